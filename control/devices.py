@@ -1,0 +1,86 @@
+"""The device interface that the simulation and the hardware backends both implement.
+
+A joint device is a set of QDD motors driven with MIT-style commands (position, velocity,
+kp, kd, feed-forward torque) and reporting position, velocity and a torque estimate. The
+mobile base is a velocity device. The control loop sees only these types.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class JointState:
+    position: np.ndarray  # rad (m for prismatic joints)
+    velocity: np.ndarray  # rad/s (m/s)
+    torque: np.ndarray  # N·m (N): the motor's own estimate, from its current
+    stamp: float  # device time of the reading (s)
+
+
+@dataclass(frozen=True)
+class MotorCommand:
+    """Per-joint torque = kp·(position − q) + kd·(velocity − q̇) + torque, clamped by the motor."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+    torque: np.ndarray
+
+    @classmethod
+    def pd(cls, position: np.ndarray, kp: np.ndarray, kd: np.ndarray,
+           torque: np.ndarray | None = None, velocity: np.ndarray | None = None
+           ) -> MotorCommand:
+        n = len(position)
+        return cls(np.asarray(position, float),
+                   np.zeros(n) if velocity is None else np.asarray(velocity, float),
+                   np.broadcast_to(np.asarray(kp, float), (n,)).copy(),
+                   np.broadcast_to(np.asarray(kd, float), (n,)).copy(),
+                   np.zeros(n) if torque is None else np.asarray(torque, float))
+
+    @classmethod
+    def torques(cls, torque: np.ndarray) -> MotorCommand:
+        n = len(torque)
+        return cls(np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.asarray(torque, float))
+
+    @classmethod
+    def damping(cls, n: int, kd: float | np.ndarray) -> MotorCommand:
+        """The SAFE command: no stiffness, only damping, so the arm sinks slowly, never drops."""
+        return cls(np.zeros(n), np.zeros(n), np.zeros(n),
+                   np.broadcast_to(np.asarray(kd, float), (n,)).copy(), np.zeros(n))
+
+    def __len__(self) -> int:
+        return len(self.position)
+
+
+@dataclass(frozen=True)
+class BaseState:
+    pose: np.ndarray  # odometry x, y (m), yaw (rad) in the start frame
+    velocity: np.ndarray  # body frame: forward, lateral (m/s), yaw rate (rad/s)
+    stamp: float
+
+
+class JointDevice(Protocol):
+    """Motors of one arm group (follower arms, leader arms)."""
+
+    @property
+    def joint_names(self) -> tuple[str, ...]: ...
+
+    def read(self) -> JointState: ...
+
+    def write(self, command: MotorCommand) -> None: ...
+
+
+class BaseDevice(Protocol):
+    """Omnidirectional base, commanded in its own frame."""
+
+    @property
+    def max_speed(self) -> float: ...
+
+    def read(self) -> BaseState: ...
+
+    def write(self, forward: float, lateral: float, yaw_rate: float) -> None: ...

@@ -1,0 +1,1 @@
+"""The `robocopilot` command: a thin composition root over control/, server/ and learning/."""
