@@ -25,6 +25,43 @@ def _cmd_urdf(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must not be negative, got {value}")
+    return value
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH such as 96x96, got {text!r}"
+                                         ) from None
+    if not (8 <= h <= 2048 and 8 <= w <= 2048):
+        raise argparse.ArgumentTypeError(f"image size out of range 8..2048: {text!r}")
+    return h, w
+
+
+def _cmd_expert(args: argparse.Namespace) -> int:
+    from robocopilot.expert_report import run
+
+    return run(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="robocopilot", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -33,6 +70,19 @@ def build_parser() -> argparse.ArgumentParser:
     urdf.add_argument("--leader", action="store_true", help="the leader device, not the robot")
     urdf.add_argument("--out", help="write to this file instead of stdout")
     urdf.set_defaults(func=_cmd_urdf)
+
+    expert = sub.add_parser("expert", help="run a task's scripted expert headless and report")
+    expert.add_argument("--task", required=True, help="pick, transport or kitchen")
+    expert.add_argument("--episodes", type=_positive_int, default=10)
+    expert.add_argument("--seed", type=_seed, default=0, help="first episode's seed")
+    expert.add_argument("--split", choices=("train", "test"), default="train",
+                        help="train or held-out test placements")
+    expert.add_argument("--perturb", action="store_true",
+                        help="push an object or an arm once, at a random mid-episode step")
+    expert.add_argument("--cameras", type=_image_size, metavar="HxW",
+                        help="also render both wrist cameras at this size every step")
+    expert.add_argument("--json", action="store_true", help="print one JSON object last")
+    expert.set_defaults(func=_cmd_expert)
     return parser
 
 

@@ -131,8 +131,10 @@ class RobotDescription:
     mount_roll: float  # rad, left mount; the right mount uses -mount_roll
     shoulder_height: float  # shoulder above the torso origin (m)
     torso_mass: float
-    torso_offset: float = 0.0  # gantry ahead of the base centre (m), so the arms reach the floor
-    torso_lift: PrismaticAxis | None = None  # follower only
+    torso_offset: float = 0.0  # gantry ahead of the base centre (m)
+    # Follower only. The gantry runs from below the base top (the torso rides ahead of the
+    # base, so the hands reach the floor) to table height and above.
+    torso_lift: PrismaticAxis | None = None
     base: tuple[PrismaticAxis, PrismaticAxis, PrismaticAxis] | None = None  # x, y, yaw
     base_mass: float = 0.0
     base_size: tuple[float, float, float] = (0.0, 0.0, 0.0)  # half extents
@@ -189,15 +191,15 @@ def _arm_joints(scale_upper: float, scale_lower: float, wrist_spacing: float,
     return (
         ArmJoint("shoulder_pitch", y, -3.1, 1.2, QDD_20NM, 0.0, masses[0], 0.0, 0.045 * r),
         ArmJoint("shoulder_roll", x, -1.8, 1.8, QDD_20NM, 0.0, masses[1], 0.03, 0.045 * r),
-        ArmJoint("upper_arm_rotate", z, -2.8, 2.8, QDD_12NM, upper_rot, masses[2],
+        ArmJoint("upper_arm_rotate", z, -3.0, 3.0, QDD_12NM, upper_rot, masses[2],
                  (scale_upper - upper_rot) * 0.5, 0.035 * r),
         ArmJoint("elbow", y, -2.6, 0.0, QDD_12NM, scale_upper - upper_rot, masses[3], 0.06,
                  0.035 * r),
-        ArmJoint("lower_arm_rotate", z, -2.8, 2.8, QDD_3NM, 0.06, masses[4],
+        ArmJoint("lower_arm_rotate", z, -3.0, 3.0, QDD_3NM, 0.06, masses[4],
                  (forearm - 0.06) * 0.5, 0.03 * r),
-        ArmJoint("wrist_yaw", x, -1.7, 1.7, QDD_3NM, forearm - 0.06, masses[5],
+        ArmJoint("wrist_yaw", x, -2.2, 2.2, QDD_3NM, forearm - 0.06, masses[5],
                  wrist_spacing * 0.5, 0.028 * r),
-        ArmJoint("wrist_pitch", y, -1.7, 1.7, QDD_3NM, wrist_spacing, masses[6], 0.015,
+        ArmJoint("wrist_pitch", y, -2.2, 2.2, QDD_3NM, wrist_spacing, masses[6], 0.015,
                  0.028 * r),
     )
 
@@ -242,7 +244,7 @@ def follower() -> RobotDescription:
         shoulder_height=0.30,
         torso_mass=6.0,
         torso_offset=0.26,
-        torso_lift=PrismaticAxis("torso_lift", (0.0, 0.0, 1.0), 0.0, 0.70, 400.0, 0.25, 200.0),
+        torso_lift=PrismaticAxis("torso_lift", (0.0, 0.0, 1.0), -0.20, 0.60, 400.0, 0.25, 200.0),
         base=(
             PrismaticAxis("base_x", (1.0, 0.0, 0.0), -50.0, 50.0, 800.0, 1.5, 0.0),
             PrismaticAxis("base_y", (0.0, 1.0, 0.0), -50.0, 50.0, 800.0, 1.5, 0.0),

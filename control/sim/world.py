@@ -58,7 +58,9 @@ def _robot_contacts(spec: mujoco.MjSpec, finger_friction: tuple[float, float, fl
         if "finger" in geom.parent.name:
             geom.friction = list(finger_friction)
             geom.condim = 4  # torsional friction keeps a held beam from spinning
-            geom.priority = 1  # finger friction wins over the object's
+            geom.priority = 1  # finger friction and stiffness win over the object's
+            geom.solref = [0.004, 1.0]  # stiff pads: a 25 N squeeze sinks in < 1 mm
+            geom.solimp = [0.95, 0.99, 0.001, 0.5, 2.0]
 
 
 def _scene(spec: mujoco.MjSpec, config: WorldConfig) -> None:

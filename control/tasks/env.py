@@ -1,0 +1,157 @@
+"""A task in the simulation as an environment: reset(seed, split), step(action).
+
+The action is follower joint targets plus a base velocity (`ActionLayout`); the env tracks
+the targets with the motors' own PD plus Pinocchio gravity feed-forward, interpolating each
+control period at the physics rate, exactly as the control loop does on the robot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from control.devices import MotorCommand
+from control.robot import models
+from control.robot.description import RobotDescription
+from control.robot.dynamics import RobotModel
+from control.sim import world
+from control.sim.backend import SimBackend
+from control.tasks.base import ActionLayout, Observation, Split, Task
+
+# Position-tracking gains per arm joint, shoulder to wrist (MIT kp ≤ 500, kd ≤ 5).
+ARM_KP = (260.0, 260.0, 160.0, 160.0, 40.0, 40.0, 40.0)
+ARM_KD = (5.0, 5.0, 3.0, 3.0, 0.8, 0.8, 0.8)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    control_dt: float = 0.05  # s between actions: 20 Hz, inside the 10–30 Hz policy band
+    image_size: tuple[int, int] | None = None  # (height, width) of wrist images; None: none
+    realtime: bool = False  # pace simulated time to the wall clock (a person in the loop)
+    arm_kp: tuple[float, ...] = ARM_KP
+    arm_kd: tuple[float, ...] = ARM_KD
+    gripper_kp: float = 3000.0  # N/m: saturates at the 25 N grip force when squeezing
+    gripper_kd: float = 30.0
+    torso_kp: float = 20000.0  # N/m: the gantry is a stiff position axis
+    torso_kd: float = 3000.0
+    world: world.WorldConfig = field(default_factory=world.WorldConfig)
+
+
+def default_config() -> EnvConfig:
+    return EnvConfig()
+
+
+@dataclass(frozen=True)
+class StepResult:
+    observation: Observation
+    subtasks: tuple[bool, ...]  # latched in order (CALVIN rule: a failed one fails the rest)
+    success: bool
+    done: bool
+
+
+class TaskEnv:
+    def __init__(self, task: Task, config: EnvConfig | None = None,
+                 robot: RobotDescription | None = None) -> None:
+        self.task = task
+        self.config = config or default_config()
+        self.robot = robot or models.follower()
+        model = world.follower_world(self.robot, task.build, self.config.world)
+        self.sim = SimBackend(self.robot, model, realtime=self.config.realtime)
+        self.layout = ActionLayout.for_robot(self.robot)
+        if self.layout.joint_names != self.sim.follower.joint_names:
+            raise RuntimeError("action layout and follower device disagree on joint order")
+        self.dynamics = RobotModel(self.robot, self.layout.joint_names)
+        self.substeps = max(1, round(self.config.control_dt / self.sim.timestep))
+        self._kp, self._kd = self._gains()
+        limits = self.robot.joint_limits()
+        self._lower = np.array([limits[n].lower for n in self.layout.joint_names])
+        self._upper = np.array([limits[n].upper for n in self.layout.joint_names])
+        self._target = np.zeros(len(self.layout.joint_names))
+        self._progress: list[bool] = []
+        self.steps = 0
+        self.episode: dict[str, object] = {}
+
+    def _gains(self) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        kp, kd = [], []
+        for name in self.layout.joint_names:
+            if name.endswith("_gripper"):
+                kp.append(c.gripper_kp)
+                kd.append(c.gripper_kd)
+            elif name == "torso_lift":
+                kp.append(c.torso_kp)
+                kd.append(c.torso_kd)
+            else:
+                i = [j.suffix for j in self.robot.arm.joints].index(name.split("_", 1)[1])
+                kp.append(c.arm_kp[i])
+                kd.append(c.arm_kd[i])
+        return np.array(kp), np.array(kd)
+
+    def reset(self, seed: int, split: Split = "train") -> Observation:
+        rng = np.random.default_rng(seed)
+        self.sim.data.qpos[:] = self.sim.model.qpos0
+        self.sim.data.qvel[:] = 0.0
+        self.sim.data.time = 0.0
+        self.sim.hold_still()
+        self.episode = {"seed": seed, "split": split, **self.task.reset(self.sim, rng, split)}
+        self.sim.forward()
+        self._target = self.sim.follower.read().position.copy()
+        self._progress = [False] * len(self.task.subtask_names)
+        self.steps = 0
+        return self.observe()
+
+    def observe(self) -> Observation:
+        joints = self.sim.follower.read()
+        base = self.sim.base.read()
+        images = {}
+        if self.config.image_size is not None:
+            h, w = self.config.image_size
+            images = {c.name: self.sim.render(c.name, h, w) for c in self.robot.cameras}
+        return Observation(joints.stamp, joints.position, joints.velocity, base.pose,
+                           base.velocity, self.task.objects(self.sim), images)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        action = np.asarray(action, float)
+        if action.shape != (self.layout.size,):
+            raise ValueError(f"action must have {self.layout.size} values, got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError("action holds NaN or inf")
+        goal = np.clip(self.layout.joints(action), self._lower, self._upper)
+        start = self._target
+        velocity = (goal - start) / self.config.control_dt
+        self.sim.base.write(*self.layout.base(action))
+        for k in range(1, self.substeps + 1):
+            target = start + (goal - start) * (k / self.substeps)
+            q = self.sim.follower.read().position
+            self.sim.follower.write(MotorCommand.pd(target, self._kp, self._kd,
+                                                    self.dynamics.gravity(q), velocity))
+            self.sim.step()
+        self._target = goal
+        self.steps += 1
+        status = self.task.subtask_status(self.sim)
+        for i, ok in enumerate(status):
+            if ok and all(self._progress[:i]):
+                self._progress[i] = True
+        success = all(self._progress)
+        done = success or self.steps >= self.task.max_steps
+        return StepResult(self.observe(), tuple(self._progress), success, done)
+
+    def perturb(self, rng: np.random.Generator) -> str:
+        """Push a free object or an arm with a velocity kick: the disturbance a closed-loop
+        expert must recover from. Returns what was pushed."""
+        bodies = self.task.movable_bodies()
+        if bodies and rng.random() < 0.5:
+            name = bodies[int(rng.integers(len(bodies)))]
+            joint = self.sim.model.body(name).jntadr[0]
+            dadr = self.sim.model.jnt_dofadr[joint]
+            kick = rng.normal(0.0, 1.0, 3)
+            kick[2] = abs(kick[2]) * 0.5
+            norm = max(float(np.linalg.norm(kick)), 1e-9)
+            self.sim.data.qvel[dadr:dadr + 3] += 0.4 * kick / norm
+            return name
+        side = ("left", "right")[int(rng.integers(2))]
+        for joint_name in self.robot.arm_joint_names(side)[:4]:
+            dof = self.sim.model.joint(joint_name).dofadr[0]
+            self.sim.data.qvel[dof] += rng.normal(0.0, 0.6)
+        return f"{side}_arm"

@@ -1,0 +1,304 @@
+"""`pick`: industrial part picking (paper, "Part Picking").
+
+An aluminium extrusion lies in a marked region on a table; the robot puts it in a bin. Four
+task types, as in the paper: long bar with both hands; short bar with the left hand, with the
+right hand, or in the middle with both hands. The bin stands at one of three train locations
+or, for held-out evaluation, at one of two test locations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+
+from control.robot.description import ARM_SIDES, RobotDescription
+from control.sim.backend import SimBackend
+from control.sim.world import OBJECT_CONAFFINITY, OBJECT_CONTYPE
+from control.tasks.base import Observation, Split, Task, body_pose, set_free_body, yaw_of
+from control.tasks.motion import (
+    GRIPPER_CLOSED,
+    GRIPPER_OPEN,
+    ArmDriver,
+    MotionLimits,
+    step_toward,
+    top_down,
+    yaw_rotation,
+)
+
+TASK_TYPES = ("long_both", "short_left", "short_right", "short_middle")
+
+
+@dataclass(frozen=True)
+class PickConfig:
+    table_height: float = 0.75  # m, table top
+    table_center: tuple[float, float] = (0.70, 0.0)  # near edge just ahead of the base
+    table_half: tuple[float, float] = (0.28, 0.60)
+    region_x: tuple[float, float] = (0.46, 0.54)  # marked region for the bar's centre
+    region_y: tuple[float, float] = (-0.10, 0.10)
+    short_offset_y: float = 0.12  # short bars for one hand lie toward that hand
+    yaw_jitter: float = 0.30  # rad around lying across the robot
+    long_length: float = 0.50  # m (two hands)
+    short_length: float = 0.28  # m
+    bar_half_section: float = 0.015  # 30 mm square extrusion
+    long_mass: float = 0.8  # kg
+    short_mass: float = 0.35
+    bin_inner_half: tuple[float, float] = (0.075, 0.31)  # m; long axis across the robot
+    bin_wall: float = 0.008
+    bin_height: float = 0.06
+    bin_train: tuple[tuple[float, float], ...] = ((0.71, -0.10), (0.71, 0.0), (0.71, 0.10))
+    bin_test: tuple[tuple[float, float], ...] = ((0.69, -0.05), (0.69, 0.05))
+    torso_height: float = 0.32  # gantry position for this table
+    max_steps: int = 400  # 20 s at 20 Hz
+
+
+def default_config() -> PickConfig:
+    return PickConfig()
+
+
+@dataclass
+class _Episode:
+    task_type: str = TASK_TYPES[0]
+    bar: str = "long_bar"
+    bin_xy: tuple[float, float] = (0.71, 0.0)
+    parked: list[str] = field(default_factory=list)
+
+
+class PickTask(Task):
+    name = "pick"
+    subtask_names = ("lift", "place")
+
+    def __init__(self, config: PickConfig | None = None, task_type: str | None = None) -> None:
+        self.config = config or default_config()
+        if task_type is not None and task_type not in TASK_TYPES:
+            raise ValueError(f"unknown pick task type {task_type!r}; one of {TASK_TYPES}")
+        self.fixed_type = task_type
+        self._episode = _Episode()
+
+    @property
+    def max_steps(self) -> int:
+        return self.config.max_steps
+
+    def movable_bodies(self) -> tuple[str, ...]:
+        return (self._episode.bar,)
+
+    # -- world --------------------------------------------------------------------------
+    def build(self, spec: mujoco.MjSpec) -> None:
+        c = self.config
+        table = spec.worldbody.add_body(name="table", pos=[*c.table_center, c.table_height / 2])
+        _box(table, "table_top", [c.table_half[0], c.table_half[1], c.table_height / 2],
+             [0.55, 0.42, 0.30, 1])
+        region = spec.worldbody.add_body(name="region", pos=[
+            (c.region_x[0] + c.region_x[1]) / 2, 0, c.table_height + 0.0005])
+        mark = _box(region, "region_mark", [(c.region_x[1] - c.region_x[0]) / 2 + 0.04,
+                                            c.region_y[1] + c.short_offset_y + 0.16, 0.0005],
+                    [0.9, 0.85, 0.2, 1])
+        mark.contype = mark.conaffinity = 0
+        for name, length, mass, rgba in (("long_bar", c.long_length, c.long_mass,
+                                          [0.75, 0.78, 0.82, 1]),
+                                         ("short_bar", c.short_length, c.short_mass,
+                                          [0.62, 0.70, 0.80, 1])):
+            bar = spec.worldbody.add_body(name=name, pos=[0, 0, -1])
+            bar.add_freejoint()
+            geom = _box(bar, f"{name}_geom", [length / 2, c.bar_half_section,
+                                              c.bar_half_section], rgba)
+            geom.mass = mass
+            geom.friction = [1.0, 0.01, 0.001]
+        bin_body = spec.worldbody.add_body(name="bin", mocap=True, pos=[0.71, 0, c.table_height])
+        ix, iy = c.bin_inner_half
+        w, h = c.bin_wall, c.bin_height
+        _box(bin_body, "bin_floor", [ix + w, iy + w, w / 2], [0.2, 0.35, 0.65, 1],
+             pos=[0, 0, w / 2])
+        for i, (sx, sy, px, py) in enumerate(((w / 2, iy + w, ix + w / 2, 0),
+                                              (w / 2, iy + w, -ix - w / 2, 0),
+                                              (ix, w / 2, 0, iy + w / 2),
+                                              (ix, w / 2, 0, -iy - w / 2))):
+            _box(bin_body, f"bin_wall{i}", [sx, sy, h / 2], [0.2, 0.35, 0.65, 1],
+                 pos=[px, py, h / 2])
+
+    def reset(self, sim: SimBackend, rng: np.random.Generator, split: Split) -> dict[str, object]:
+        c = self.config
+        task_type = self.fixed_type or TASK_TYPES[int(rng.integers(len(TASK_TYPES)))]
+        bar = "long_bar" if task_type == "long_both" else "short_bar"
+        other = "short_bar" if bar == "long_bar" else "long_bar"
+        places = c.bin_train if split == "train" else c.bin_test
+        bin_xy = places[int(rng.integers(len(places)))]
+        x = rng.uniform(*c.region_x)
+        y = rng.uniform(*c.region_y)
+        if task_type == "short_left":
+            y += c.short_offset_y
+        elif task_type == "short_right":
+            y -= c.short_offset_y
+        yaw = np.pi / 2 + rng.uniform(-c.yaw_jitter, c.yaw_jitter)
+        z = c.table_height + c.bar_half_section + 1e-4
+        set_free_body(sim, bar, np.array([x, y, z]), yaw)
+        set_free_body(sim, other, np.array([-2.0, 3.0, c.bar_half_section]), 0.0)
+        sim.data.mocap_pos[sim.model.body("bin").mocapid[0]] = [*bin_xy, c.table_height]
+        driver = ArmDriver(sim.robot)
+        sim.set_joint_positions(driver.home_positions(c.torso_height))
+        self._episode = _Episode(task_type, bar, bin_xy)
+        return {"task_type": task_type, "bin": list(bin_xy),
+                "bar_pose": [float(x), float(y), float(yaw)]}
+
+    # -- state ----------------------------------------------------------------------------
+    def objects(self, sim: SimBackend) -> dict[str, np.ndarray]:
+        ep = self._episode
+        onehot = np.zeros(len(TASK_TYPES))
+        onehot[TASK_TYPES.index(ep.task_type)] = 1.0
+        length = self.config.long_length if ep.bar == "long_bar" else self.config.short_length
+        return {
+            "bar_pose": body_pose(sim, ep.bar),
+            "bar_length": np.array([length]),
+            "task_type": onehot,
+            "bin_position": sim.data.body("bin").xpos.copy(),
+        }
+
+    def subtask_status(self, sim: SimBackend) -> tuple[bool, ...]:
+        c = self.config
+        bar = sim.data.body(self._episode.bar).xpos
+        lifted = bar[2] > c.table_height + c.bar_half_section + 0.05
+        return lifted, _resting_in_bin(bar, sim.data.body("bin").xpos, c)
+
+    def expert(self, robot: RobotDescription) -> PickExpert:
+        return PickExpert(robot, self.config)
+
+
+def _box(body: mujoco.MjsBody, name: str, half: list[float], rgba: list[float],
+         pos: list[float] | None = None) -> mujoco.MjsGeom:
+    geom = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=half, rgba=rgba)
+    if pos is not None:
+        geom.pos = pos
+    geom.contype, geom.conaffinity = OBJECT_CONTYPE, OBJECT_CONAFFINITY
+    return geom
+
+
+def _in_bin(bar: np.ndarray, bin_pos: np.ndarray, c: PickConfig) -> bool:
+    rel = bar - bin_pos
+    return bool(abs(rel[0]) < c.bin_inner_half[0] and abs(rel[1]) < c.bin_inner_half[1]
+                and rel[2] < c.bin_height)
+
+
+def _resting_in_bin(bar: np.ndarray, bin_pos: np.ndarray, c: PickConfig) -> bool:
+    """In the bin and down on its floor: let go, not still held above it."""
+    return _in_bin(bar, bin_pos, c) and bar[2] - bin_pos[2] < c.bin_wall + c.bar_half_section * 1.6
+
+
+class PickExpert:
+    """Grasp points → pre-grasp above → descend → close → lift → carry over the bin →
+    lower → release → retreat, chosen afresh from the observation at every step."""
+
+    approach_height = 0.10  # pre-grasp above the grasp point (m)
+    carry_clearance = 0.10  # bar bottom above the bin rim while carrying (m)
+    release_height = 0.035  # bar centre above the bin floor when it is let go (m)
+
+    def __init__(self, robot: RobotDescription, config: PickConfig) -> None:
+        self.config = config
+        self.driver = ArmDriver(robot, MotionLimits(speed=0.30))
+
+    def _hands(self, task_type: str, length: float) -> dict[str, float]:
+        """Hand → grasp offset along the bar (its local x)."""
+        if task_type == "short_left":
+            return {"left": 0.0}
+        if task_type == "short_right":
+            return {"right": 0.0}
+        offset = 0.17 if task_type == "long_both" else 0.085
+        return {"left": offset, "right": -offset}
+
+    def act(self, obs: Observation) -> np.ndarray:
+        c = self.config
+        d = self.driver
+        bar = obs.objects["bar_pose"]
+        task_type = TASK_TYPES[int(np.argmax(obs.objects["task_type"]))]
+        bin_pos = obs.objects["bin_position"]
+        bar_rot = pin.Quaternion(bar[3], bar[4], bar[5], bar[6]).toRotationMatrix()
+        bar_pose = pin.SE3(bar_rot, bar[:3].copy())
+        hands = self._hands(task_type, float(obs.objects["bar_length"][0]))
+        # Grasp the end that lies on each hand's side.
+        axis = bar_rot[:, 0]
+        if axis[1] < 0:
+            hands = {s: -o for s, o in hands.items()}
+        tcp = {s: d.tcp(obs, s) for s in ARM_SIDES}
+        # TCP a little above the bar's centre line, so the fingertips clear the table.
+        lift = np.array([0.0, 0.0, 0.004])
+        grasp = {s: bar_pose.translation + o * axis + lift for s, o in hands.items()}
+        across = bar_rot[:, 1]
+        half = c.bar_half_section
+        held = {s: (half - 0.008 < d.gripper(obs, s) < half + 0.004
+                    and np.linalg.norm(tcp[s].translation - grasp[s]) < 0.03) for s in hands}
+        goals: dict[str, pin.SE3 | None] = {s: None for s in ARM_SIDES}
+        grippers = {s: GRIPPER_OPEN for s in ARM_SIDES}
+
+        if _in_bin(bar[:3], bin_pos, c):
+            for s in hands:
+                grippers[s] = GRIPPER_OPEN
+                if d.gripper(obs, s) > half + 0.01:  # released: lift clear, then rest
+                    up = tcp[s].translation.copy()
+                    up[2] = bin_pos[2] + c.bin_height + 0.15
+                    low = tcp[s].translation[2] < up[2] - 0.02
+                    goals[s] = pin.SE3(tcp[s].rotation, up) if low else None
+                else:
+                    goals[s] = tcp[s]
+            return d.act(obs, goals, grippers, torso=c.torso_height)
+
+        if all(held.values()):
+            for s in hands:
+                grippers[s] = GRIPPER_CLOSED
+            carry_z = bin_pos[2] + c.bin_height + self.carry_clearance + half
+            yaw = yaw_of(bar[3:])
+            # Lie along the bin's long axis (world y): the bar yaw nearest to ±pi/2.
+            goal_yaw = np.pi / 2 if np.cos(yaw - np.pi / 2) >= 0 else -np.pi / 2
+            xy_err = np.linalg.norm(bar[:2] - bin_pos[:2])
+            aligned = xy_err < 0.015 and abs(np.sin(yaw - goal_yaw)) < 0.12
+            if aligned and bar[2] < bin_pos[2] + self.release_height + 0.01:
+                for s in hands:
+                    grippers[s] = GRIPPER_OPEN
+                bar_goal = bar_pose
+            elif aligned:
+                bar_goal = pin.SE3(yaw_rotation(goal_yaw) @ _tilt(bar_rot),
+                                   np.array([*bin_pos[:2], bin_pos[2] + self.release_height]))
+            elif bar[2] < carry_z - 0.03:
+                bar_goal = pin.SE3(bar_rot, np.array([*bar[:2], carry_z]))
+            else:
+                bar_goal = pin.SE3(yaw_rotation(goal_yaw) @ _tilt(bar_rot),
+                                   np.array([*bin_pos[:2], carry_z]))
+            # Move the bar one bounded step, and each hand rigidly with it.
+            bar_next = step_toward(bar_pose, bar_goal, d.limits)
+            for s in hands:
+                rel = bar_pose.actInv(tcp[s])
+                goals[s] = bar_next.act(rel)
+            return d.act(obs, goals, grippers, torso=c.torso_height,
+                         hand_limits=MotionLimits(speed=1.0, turn_rate=3.0))
+
+        for s in hands:
+            g = grasp[s]
+            rot = top_down(across, d.home_rotation(s))
+            pre = g + np.array([0, 0, self.approach_height])
+            here = tcp[s].translation
+            xy_off = np.linalg.norm(here[:2] - g[:2])
+            turned = np.linalg.norm(pin.log3(rot.T @ tcp[s].rotation))
+            opening = d.gripper(obs, s)
+            if held[s]:
+                # Hold still until the other hand has its grasp too.
+                grippers[s] = GRIPPER_CLOSED
+                goals[s] = tcp[s]
+            elif opening < half - 0.008:
+                # Closed on nothing: open and back off upward.
+                grippers[s] = GRIPPER_OPEN
+                goals[s] = pin.SE3(rot, np.array([*here[:2], max(here[2], pre[2])]))
+            elif xy_off < 0.012 and turned < 0.15:
+                near = np.linalg.norm(here - g) < 0.012
+                grippers[s] = GRIPPER_CLOSED if near else GRIPPER_OPEN
+                goals[s] = pin.SE3(rot, g)
+            elif here[2] < pre[2] - 0.03 and xy_off > 0.03:
+                goals[s] = pin.SE3(rot, np.array([*here[:2], pre[2]]))  # up before across
+            else:
+                goals[s] = pin.SE3(rot, pre)
+        return d.act(obs, goals, grippers, torso=c.torso_height)
+
+
+def _tilt(rot: np.ndarray) -> np.ndarray:
+    """The part of a rotation that is not about z (keep the bar's roll/pitch while turning)."""
+    yaw = np.arctan2(rot[1, 0], rot[0, 0])
+    return yaw_rotation(-yaw) @ rot
