@@ -48,8 +48,9 @@ class PickConfig:
     bin_inner_half: tuple[float, float] = (0.075, 0.31)  # m; long axis across the robot
     bin_wall: float = 0.008
     bin_height: float = 0.06
-    bin_train: tuple[tuple[float, float], ...] = ((0.71, -0.10), (0.71, 0.0), (0.71, 0.10))
-    bin_test: tuple[tuple[float, float], ...] = ((0.69, -0.05), (0.69, 0.05))
+    # Bin centres; the near wall stays clear of open fingers over the region.
+    bin_train: tuple[tuple[float, float], ...] = ((0.725, -0.10), (0.725, 0.0), (0.725, 0.10))
+    bin_test: tuple[tuple[float, float], ...] = ((0.725, -0.05), (0.725, 0.05))
     torso_height: float = 0.32  # gantry position for this table
     max_steps: int = 400  # 20 s at 20 Hz
 
@@ -62,7 +63,7 @@ def default_config() -> PickConfig:
 class _Episode:
     task_type: str = TASK_TYPES[0]
     bar: str = "long_bar"
-    bin_xy: tuple[float, float] = (0.71, 0.0)
+    bin_xy: tuple[float, float] = (0.725, 0.0)
     parked: list[str] = field(default_factory=list)
 
 
@@ -106,7 +107,8 @@ class PickTask(Task):
                                               c.bar_half_section], rgba)
             geom.mass = mass
             geom.friction = [1.0, 0.01, 0.001]
-        bin_body = spec.worldbody.add_body(name="bin", mocap=True, pos=[0.71, 0, c.table_height])
+        bin_body = spec.worldbody.add_body(name="bin", mocap=True,
+                                           pos=[*c.bin_train[0], c.table_height])
         ix, iy = c.bin_inner_half
         w, h = c.bin_wall, c.bin_height
         _box(bin_body, "bin_floor", [ix + w, iy + w, w / 2], [0.2, 0.35, 0.65, 1],
@@ -249,7 +251,12 @@ class PickExpert:
             yaw = yaw_of(bar[3:])
             # Lie along the bin's long axis (world y): the bar yaw nearest to ±pi/2.
             goal_yaw = np.pi / 2 if np.cos(yaw - np.pi / 2) >= 0 else -np.pi / 2
-            xy_err = np.linalg.norm(bar[:2] - bin_pos[:2])
+            # Anywhere along the bin's long axis will do: the nearest spot saves reach.
+            length = float(obs.objects["bar_length"][0])
+            slack = max(0.0, c.bin_inner_half[1] - length / 2 - 0.03)
+            drop_xy = np.array([bin_pos[0], np.clip(bar[1], bin_pos[1] - slack,
+                                                    bin_pos[1] + slack)])
+            xy_err = np.linalg.norm(bar[:2] - drop_xy)
             aligned = xy_err < 0.015 and abs(np.sin(yaw - goal_yaw)) < 0.12
             if aligned and bar[2] < bin_pos[2] + self.release_height + 0.01:
                 for s in hands:
@@ -257,12 +264,12 @@ class PickExpert:
                 bar_goal = bar_pose
             elif aligned:
                 bar_goal = pin.SE3(yaw_rotation(goal_yaw) @ _tilt(bar_rot),
-                                   np.array([*bin_pos[:2], bin_pos[2] + self.release_height]))
+                                   np.array([*drop_xy, bin_pos[2] + self.release_height]))
             elif bar[2] < carry_z - 0.03:
                 bar_goal = pin.SE3(bar_rot, np.array([*bar[:2], carry_z]))
             else:
                 bar_goal = pin.SE3(yaw_rotation(goal_yaw) @ _tilt(bar_rot),
-                                   np.array([*bin_pos[:2], carry_z]))
+                                   np.array([*drop_xy, carry_z]))
             # Move the bar one bounded step, and each hand rigidly with it.
             bar_next = step_toward(bar_pose, bar_goal, d.limits)
             for s in hands:
