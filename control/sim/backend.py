@@ -144,6 +144,7 @@ class SimBackend:
         self.base = SimBaseDevice(model, self.data, base_names,
                                   max_speed=robot.base[0].velocity if robot.base else 0.0)
         self.leader: SimJointDevice | None = None
+        self.leader_robot = leader
         self.leader_model = leader_model
         self.leader_data: mujoco.MjData | None = None
         if leader is not None and leader_model is not None:

@@ -13,7 +13,13 @@ def _pick() -> Task:
     return PickTask()
 
 
-TASKS: dict[str, Callable[[], Task]] = {"pick": _pick}
+def _transport() -> Task:
+    from control.tasks.transport import TransportTask
+
+    return TransportTask()
+
+
+TASKS: dict[str, Callable[[], Task]] = {"pick": _pick, "transport": _transport}
 
 
 def make_task(name: str) -> Task:

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.devices import MotorCommand
+from control.bilateral import FOLLOWER_ARM_KD, FOLLOWER_ARM_KP, tracking_command
 from control.robot import models
 from control.robot.description import RobotDescription
 from control.robot.dynamics import RobotModel
@@ -19,18 +19,14 @@ from control.sim import world
 from control.sim.backend import SimBackend
 from control.tasks.base import ActionLayout, Observation, Split, Task
 
-# Position-tracking gains per arm joint, shoulder to wrist (MIT kp ≤ 500, kd ≤ 5).
-ARM_KP = (260.0, 260.0, 160.0, 160.0, 40.0, 40.0, 40.0)
-ARM_KD = (5.0, 5.0, 3.0, 3.0, 0.8, 0.8, 0.8)
-
 
 @dataclass(frozen=True)
 class EnvConfig:
     control_dt: float = 0.05  # s between actions: 20 Hz, inside the 10–30 Hz policy band
     image_size: tuple[int, int] | None = None  # (height, width) of wrist images; None: none
     realtime: bool = False  # pace simulated time to the wall clock (a person in the loop)
-    arm_kp: tuple[float, ...] = ARM_KP
-    arm_kd: tuple[float, ...] = ARM_KD
+    arm_kp: tuple[float, ...] = FOLLOWER_ARM_KP  # per arm joint, shoulder to wrist
+    arm_kd: tuple[float, ...] = FOLLOWER_ARM_KD
     gripper_kp: float = 3000.0  # N/m: saturates at the 25 N grip force when squeezing
     gripper_kd: float = 30.0
     torso_kp: float = 20000.0  # N/m: the gantry is a stiff position axis
@@ -52,12 +48,17 @@ class StepResult:
 
 class TaskEnv:
     def __init__(self, task: Task, config: EnvConfig | None = None,
-                 robot: RobotDescription | None = None) -> None:
+                 robot: RobotDescription | None = None, with_leader: bool = False) -> None:
+        """``with_leader``: also simulate the leader device (for the control process, which
+        drives the robot through it; `step` itself never uses it)."""
         self.task = task
         self.config = config or default_config()
         self.robot = robot or models.follower()
         model = world.follower_world(self.robot, task.build, self.config.world)
-        self.sim = SimBackend(self.robot, model, realtime=self.config.realtime)
+        leader = models.leader() if with_leader else None
+        leader_model = world.leader_world(leader, self.config.world) if leader else None
+        self.sim = SimBackend(self.robot, model, leader, leader_model,
+                              realtime=self.config.realtime)
         self.layout = ActionLayout.for_robot(self.robot)
         if self.layout.joint_names != self.sim.follower.joint_names:
             raise RuntimeError("action layout and follower device disagree on joint order")
@@ -88,11 +89,20 @@ class TaskEnv:
                 kd.append(c.arm_kd[i])
         return np.array(kp), np.array(kd)
 
+    @property
+    def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper limits of the action's joint targets."""
+        return self._lower, self._upper
+
     def reset(self, seed: int, split: Split = "train") -> Observation:
         rng = np.random.default_rng(seed)
         self.sim.data.qpos[:] = self.sim.model.qpos0
         self.sim.data.qvel[:] = 0.0
         self.sim.data.time = 0.0
+        if self.sim.leader_data is not None and self.sim.leader_model is not None:
+            self.sim.leader_data.qpos[:] = self.sim.leader_model.qpos0
+            self.sim.leader_data.qvel[:] = 0.0
+            self.sim.leader_data.time = 0.0
         self.sim.hold_still()
         self.episode = {"seed": seed, "split": split, **self.task.reset(self.sim, rng, split)}
         self.sim.forward()
@@ -124,18 +134,24 @@ class TaskEnv:
         for k in range(1, self.substeps + 1):
             target = start + (goal - start) * (k / self.substeps)
             q = self.sim.follower.read().position
-            self.sim.follower.write(MotorCommand.pd(target, self._kp, self._kd,
-                                                    self.dynamics.gravity(q), velocity))
+            self.sim.follower.write(tracking_command(target, velocity, self._kp, self._kd,
+                                                     self.dynamics.gravity(q)))
             self.sim.step()
         self._target = goal
         self.steps += 1
+        progress = self.update_progress()
+        success = all(progress)
+        done = success or self.steps >= self.task.max_steps
+        return StepResult(self.observe(), progress, success, done)
+
+    def update_progress(self) -> tuple[bool, ...]:
+        """Latch the subtasks that hold now, in order (a later one counts only after all
+        earlier ones), and return the progress so far."""
         status = self.task.subtask_status(self.sim)
         for i, ok in enumerate(status):
             if ok and all(self._progress[:i]):
                 self._progress[i] = True
-        success = all(self._progress)
-        done = success or self.steps >= self.task.max_steps
-        return StepResult(self.observe(), tuple(self._progress), success, done)
+        return tuple(self._progress)
 
     def perturb(self, rng: np.random.Generator) -> str:
         """Push a free object or an arm with a velocity kick: the disturbance a closed-loop

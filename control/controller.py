@@ -1,0 +1,379 @@
+"""One cycle of the joint loop: read, check, decide who drives, command, record.
+
+`ControlCore` owns no thread and no clock: the loop runtime calls `cycle(now)` at the joint
+rate. It is the same on simulation and hardware — it sees only the device interface, the
+input bus, an optional policy runner, and callables for task object state and camera frames.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from control import bilateral
+from control.devices import BaseDevice, BaseState, JointDevice, JointState, MotorCommand
+from control.inputs import Button, InputBus
+from control.modes import Event, Mode, ModeMachine, Source, Transition
+from control.policy import PolicyRunner, ProposalStatus
+from control.robot.description import ARM_SIDES, RobotDescription
+from control.robot.dynamics import RobotModel
+from control.safety import (
+    Fault,
+    GrabConfig,
+    GrabDetector,
+    SafetyConfig,
+    Watchdog,
+    alignment_error,
+    check_limits,
+    limits_for,
+    ramp_toward,
+)
+from control.tasks.base import ActionLayout, Observation
+from control.tasks.motion import GRIPPER_OPEN
+
+# Leader gains while it tracks the follower in POLICY mode: stiff enough that the two arms
+# stay within a few milliradians (so a take-over starts aligned), light enough that a hand
+# on the handle is felt at once as a torque residual.
+POLICY_LEADER_KP = (60.0, 60.0, 40.0, 40.0, 12.0, 12.0, 12.0)
+POLICY_LEADER_KD = (1.5, 1.5, 1.0, 1.0, 0.3, 0.3, 0.3)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    period: float = 0.002  # s: the 500 Hz joint loop (the bus limit, DESIGN §6)
+    policy_period: float = 0.05  # s: observations to the policy, and recorded steps (20 Hz)
+    alpha: float = 0.3  # force feedback in TELEOP (paper eq. 1)
+    beta: float = 0.3
+    inertia_compensation: float = 0.0  # fraction of the leader's inertia cancelled in TELEOP
+    policy_leader_kp: tuple[float, ...] = POLICY_LEADER_KP
+    policy_leader_kd: tuple[float, ...] = POLICY_LEADER_KD
+    handover_blend: float = 0.10  # s over which the follower's target moves to its new source
+    gripper_kp: float = 3000.0  # N/m; saturates at the 25 N grip force
+    gripper_kd: float = 30.0
+    torso_kp: float = 20000.0
+    torso_kd: float = 3000.0
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    grab: GrabConfig = field(default_factory=GrabConfig)
+    grab_takes_over: bool = True  # a detected grab switches POLICY → TELEOP by itself
+
+
+@dataclass(frozen=True)
+class Alert:
+    t: float
+    kind: str  # "safe" | "policy_fallback" | "take_over" | "release" | "refused"
+    message: str
+
+
+@dataclass
+class StepRecord:
+    """What one recorded step holds (DESIGN §9); `fields()` is the recorder's row."""
+
+    t: float
+    observation: Observation
+    leader: JointState
+    action: np.ndarray  # what the follower was commanded (ActionLayout)
+    proposal: np.ndarray  # what the policy proposed (NaN when it had nothing)
+    source: Source
+    mode: Mode
+
+
+ObjectsFn = Callable[[], dict[str, np.ndarray]]
+
+
+class ControlCore:
+    def __init__(self, robot: RobotDescription, leader_robot: RobotDescription,
+                 follower: JointDevice, leader: JointDevice, base: BaseDevice, bus: InputBus,
+                 runner: PolicyRunner | None = None, objects: ObjectsFn | None = None,
+                 config: ControllerConfig | None = None) -> None:
+        self.config = c = config or ControllerConfig()
+        self.robot, self.leader_robot = robot, leader_robot
+        self.follower, self.leader, self.base = follower, leader, base
+        self.bus, self.runner = bus, runner
+        self._objects = objects or dict
+        self.layout = ActionLayout.for_robot(robot)
+        if tuple(follower.joint_names) != self.layout.joint_names:
+            raise ValueError("follower device joints differ from the action layout")
+        self.arm_names = tuple(n for s in ARM_SIDES for n in robot.arm_joint_names(s))
+        if tuple(leader.joint_names) != self.arm_names:
+            raise ValueError("leader device joints must be the follower's arm joints")
+        names = self.layout.joint_names
+        self._arm = np.array([names.index(n) for n in self.arm_names])
+        self._grip = np.array([names.index(robot.gripper_joint_name(s)) for s in ARM_SIDES])
+        self._torso = names.index("torso_lift")
+        self.follower_model = RobotModel(robot, names)
+        self.leader_model = RobotModel(leader_robot, self.arm_names)
+        self.follower_limits = limits_for(names, robot.joint_limits())
+        self._rated_velocity = self.follower_limits.velocity.copy()
+        self.follower_limits.velocity[self._grip] *= (c.safety.gripper_velocity_factor
+                                                      / c.safety.velocity_factor)
+        self.leader_limits = limits_for(self.arm_names, leader_robot.joint_limits())
+        n_arms = len(ARM_SIDES)
+        self.gains = bilateral.BilateralGains(
+            np.tile(bilateral.FOLLOWER_ARM_KP, n_arms), np.tile(bilateral.FOLLOWER_ARM_KD, n_arms),
+            c.alpha, c.beta, c.inertia_compensation)
+        self._leader_kp = np.tile(c.policy_leader_kp, n_arms)
+        self._leader_kd = np.tile(c.policy_leader_kd, n_arms)
+        self._kp = np.zeros(len(names))
+        self._kd = np.zeros(len(names))
+        self._kp[self._arm], self._kd[self._arm] = self.gains.kp, self.gains.kd
+        self._kp[self._grip], self._kd[self._grip] = c.gripper_kp, c.gripper_kd
+        self._kp[self._torso], self._kd[self._torso] = c.torso_kp, c.torso_kd
+        self._open = GRIPPER_OPEN  # trigger released: the opening experts and policies use
+        self.modes = ModeMachine()
+        self.modes.policy_deployed = runner is not None
+        self.grab = GrabDetector(c.grab)
+        self._accel_leader = bilateral.AccelerationEstimate(len(self.arm_names))
+        self._accel_follower = bilateral.AccelerationEstimate(len(self.arm_names))
+        self._watchdogs = {name: Watchdog(name, c.period, c.safety)
+                           for name in ("follower", "leader", "base")}
+        self.alerts: list[Alert] = []
+        self.faults: list[Fault] = []
+        self.transitions: list[tuple[float, Transition]] = []
+        self.buttons: list[tuple[float, Button]] = []  # episode buttons for the session
+        self._hold: np.ndarray | None = None  # follower target while holding still
+        self._last_target: np.ndarray | None = None
+        self._blend_from: np.ndarray | None = None
+        self._blend_start = 0.0
+        self._aligning = False
+        self._next_obs = 0.0
+        self._fallback_reported = ""
+        self.last_action = np.zeros(self.layout.size)
+        self.last_proposal = np.full(self.layout.size, np.nan)
+        self.on_step: Callable[[StepRecord], None] | None = None
+        # Called at the policy rate with the observation and the policy's current proposal.
+        self.on_observation: Callable[[Observation, np.ndarray | None], None] | None = None
+
+    # -- public controls ------------------------------------------------------------------
+    @property
+    def mode(self) -> Mode:
+        return self.modes.mode
+
+    def set_feedback(self, alpha: float, beta: float) -> None:
+        """Change the force the operator feels, live (paper: alpha, beta at run time)."""
+        self.gains = self.gains.with_feedback(alpha, beta)
+
+    def alert(self, t: float, kind: str, message: str) -> None:
+        self.alerts.append(Alert(t, kind, message))
+
+    # -- the cycle ----------------------------------------------------------------------------
+    def cycle(self, now: float) -> None:
+        states = self._read(now)
+        if states is None:
+            self._command_safe()
+            return
+        f, lead, b = states
+        for fault in (check_limits("follower", f, self.follower_limits, self.config.safety)
+                      + check_limits("leader", lead, self.leader_limits, self.config.safety)):
+            self._fault(now, fault)
+        for event in self.bus.drain():
+            self._button(now, event.button, f, lead)
+        a_leader = self._accel_leader.update(lead.velocity, now)
+        a_follower = self._accel_follower.update(f.velocity[self._arm], now)
+        if self.mode is Mode.POLICY:
+            self._detect_grab(now, f, lead, a_follower)
+        proposal = self.runner.proposal(now) if self.runner is not None else None
+        self._report_policy(now, proposal)
+        if self.mode is Mode.SAFE:
+            self._command_safe()
+        else:
+            self._command(now, f, lead, proposal, a_leader)
+        if now + 1e-9 >= self._next_obs:
+            self._next_obs = max(self._next_obs + self.config.policy_period, now)
+            self._observe(now, f, lead, b, proposal)
+
+    def _read(self, now: float) -> tuple[JointState, JointState, BaseState] | None:
+        try:
+            f = self.follower.read()
+            lead = self.leader.read()
+            b = self.base.read()
+        except Exception as exc:  # a bus error is a fault, not a crash of the loop
+            self._fault(now, Fault("device", "bus", f"{type(exc).__name__}: {exc}"))
+            return None
+        for name, stamp in (("follower", f.stamp), ("leader", lead.stamp), ("base", b.stamp)):
+            fault = self._watchdogs[name].check(stamp, now)
+            if fault is not None:
+                self._fault(now, fault)
+        return f, lead, b
+
+    def _fault(self, now: float, fault: Fault) -> None:
+        self.faults.append(fault)
+        if self.mode is not Mode.SAFE:
+            self._transition(now, Event.FAULT)
+            self.alert(now, "safe", str(fault))
+
+    def _transition(self, now: float, event: Event) -> Transition:
+        tr = self.modes.handle(event)
+        self.transitions.append((now, tr))
+        if not tr.accepted:
+            self.alert(now, "refused", f"{event.value}: {tr.reason}")
+        elif tr.changed:
+            self._blend_from = self._last_target
+            self._blend_start = now
+            self.grab.reset()
+            self._hold = None
+            if tr.after is Mode.POLICY and self.runner is not None:
+                self.runner.reset()  # the next chunk must start from the current state
+                self._next_obs = now  # and is asked for in this very cycle
+        return tr
+
+    def _button(self, now: float, button: Button, f: JointState, lead: JointState) -> None:
+        if button is Button.ESTOP:
+            self._transition(now, Event.ESTOP)
+            self.alert(now, "safe", "e-stop")
+        elif button is Button.TAKE_OVER:
+            if self._transition(now, Event.TAKE_OVER).changed:
+                self.alert(now, "take_over", "operator took over (button)")
+        elif button is Button.RELEASE:
+            if self._transition(now, Event.RELEASE).changed:
+                self.alert(now, "release", "control handed back to the policy")
+        elif button is Button.START:
+            self.start(now, f, lead)
+        elif button is Button.STOP:
+            self._transition(now, Event.STOP)
+        elif button is Button.RESET and self.mode is Mode.SAFE:
+            self._transition(now, Event.RESET)
+        if button in (Button.SAVE, Button.DISCARD, Button.RESET):
+            self.buttons.append((now, button))
+
+    def start(self, now: float, f: JointState, lead: JointState) -> bool:
+        """Safe start: refuse when the leader is far from the follower; otherwise ramp the
+        leader into alignment (in the mode's own command) and start."""
+        err = alignment_error(lead.position, f.position[self._arm])
+        if err > self.config.safety.max_alignment_error:
+            self.alert(now, "refused", f"leader and follower {err:.2f} rad apart: align first")
+            return False
+        event = Event.START_POLICY if self.runner is not None else Event.START_TELEOP
+        tr = self._transition(now, event)
+        if tr.accepted and tr.after is Mode.TELEOP:
+            self._aligning = err > 0.02
+        return tr.accepted
+
+    def _detect_grab(self, now: float, f: JointState, lead: JointState,
+                     a_follower: np.ndarray) -> None:
+        expected = self.leader_model.gravity(lead.position) + (
+            self.leader_model.mass_matrix(lead.position) @ a_follower)
+        grabbed = self.grab.update(lead.torque - expected, now)
+        if (grabbed and self.config.grab_takes_over
+                and self._transition(now, Event.TAKE_OVER).changed):
+            self.alert(now, "take_over", "operator grabbed the leader")
+
+    def _report_policy(self, now: float, proposal: np.ndarray | None) -> None:
+        if self.runner is None:
+            return
+        status = self.runner.status
+        if self.mode is Mode.POLICY and status in (ProposalStatus.LATE, ProposalStatus.INVALID):
+            if self._fallback_reported != status:
+                detail = self.runner.last_error if status == ProposalStatus.INVALID else (
+                    "no fresh action chunk")
+                self.alert(now, "policy_fallback", f"holding position: policy {status}: "
+                                                   f"{detail}")
+            self._fallback_reported = status
+        elif status == ProposalStatus.OK:
+            self._fallback_reported = ""
+
+    # -- commands -------------------------------------------------------------------------
+    def _command(self, now: float, f: JointState, lead: JointState, proposal: np.ndarray | None,
+                 a_leader: np.ndarray) -> None:
+        c = self.config
+        n = len(self.layout.joint_names)
+        velocity = np.zeros(n)
+        base = np.zeros(3)
+        g_f = self.follower_model.gravity(f.position)
+        g_l = self.leader_model.gravity(lead.position)
+        mode = self.mode
+        if mode is Mode.TELEOP:
+            axes = self.bus.axes()
+            target = self._held(f)
+            target[self._arm] = lead.position
+            velocity[self._arm] = lead.velocity
+            target[self._grip] = self._open * (1.0 - axes.gripper)
+            if axes.torso is not None:
+                target[self._torso] = axes.torso
+            base = axes.base
+            inertia = None
+            if self.gains.inertia_compensation > 0:
+                inertia = bilateral.inertia_torque(self.leader_model.mass_matrix(lead.position),
+                                                   a_leader, self.gains.inertia_compensation)
+            arm_f = JointState(f.position[self._arm], f.velocity[self._arm],
+                               f.torque[self._arm], f.stamp)
+            if self._aligning:
+                # Safe start: hold the leader on a ramp toward the follower before it is free.
+                goal = ramp_toward(lead.position, arm_f.position,
+                                   c.safety.align_speed * c.period)
+                self._aligning = alignment_error(lead.position, arm_f.position) > 0.02
+                lead_cmd = bilateral.tracking_command(goal, np.zeros(len(goal)), self._leader_kp,
+                                                  self._leader_kd, g_l)
+            else:
+                lead_cmd = bilateral.leader_command(arm_f, g_l, self.gains, inertia)
+        elif mode is Mode.POLICY:
+            if proposal is not None:
+                target = self.layout.joints(proposal).copy()
+                base = self.layout.base(proposal).copy()
+                self._hold = None
+            else:
+                target = self._held(f)
+            lead_cmd = bilateral.tracking_command(f.position[self._arm], f.velocity[self._arm],
+                                              self._leader_kp, self._leader_kd, g_l)
+        else:  # IDLE: follower holds, the leader floats under gravity compensation
+            target = self._held(f)
+            lead_cmd = MotorCommand.torques(g_l)
+        target = self.follower_limits.clamp(target)
+        if self._last_target is None:
+            self._last_target = f.position.copy()
+        if self._last_target is not None:
+            # Never ask a joint to move faster than its motor is rated for (a trigger pulled
+            # all the way, a policy jump): the motors would trip the velocity limit.
+            step = self._rated_velocity * c.period
+            target = self._last_target + np.clip(target - self._last_target, -step, step)
+        if self._blend_from is not None:
+            w = 1.0 - (now - self._blend_start) / c.handover_blend if c.handover_blend > 0 else 0
+            if w > 0:
+                target = w * self._blend_from + (1 - w) * target
+                velocity *= 1 - w
+            else:
+                self._blend_from = None
+        self._last_target = target.copy()
+        self.follower.write(bilateral.tracking_command(target, velocity, self._kp, self._kd, g_f))
+        self.leader.write(lead_cmd)
+        self.base.write(*base)
+        self.last_action = np.concatenate([target, base])
+
+    def _held(self, f: JointState) -> np.ndarray:
+        if self._hold is None:
+            self._hold = (self._last_target if self._last_target is not None
+                          else f.position).copy()
+        return self._hold.copy()
+
+    def _command_safe(self) -> None:
+        s = self.config.safety
+        kd_f = np.full(len(self.layout.joint_names), s.safe_kd_arm)
+        kd_f[self._grip] = s.safe_kd_gripper
+        kd_f[self._torso] = self.config.torso_kd
+        for device, kd in ((self.follower, kd_f),
+                           (self.leader, np.full(len(self.arm_names), s.safe_kd_arm))):
+            # The bus may be the fault: damping goes to whoever still hears it.
+            with contextlib.suppress(Exception):
+                device.write(MotorCommand.damping(len(kd), kd))
+        with contextlib.suppress(Exception):
+            self.base.write(0.0, 0.0, 0.0)
+        self.last_action = np.full(self.layout.size, np.nan)
+        self._last_target = None
+
+    # -- observation and record -------------------------------------------------------------
+    def _observe(self, now: float, f: JointState, lead: JointState, b: BaseState,
+                 proposal: np.ndarray | None) -> None:
+        obs = Observation(now, f.position.copy(), f.velocity.copy(), b.pose.copy(),
+                          b.velocity.copy(), self._objects())
+        if self.runner is not None:
+            self.runner.observe(obs)
+            proposal = self.runner.proposal(now)
+        if self.on_observation is not None:
+            self.on_observation(obs, proposal)
+        self.last_proposal = (proposal.copy() if proposal is not None
+                              else np.full(self.layout.size, np.nan))
+        if self.on_step is not None:
+            self.on_step(StepRecord(now, obs, lead, self.last_action.copy(),
+                                    self.last_proposal.copy(), self.modes.source, self.mode))

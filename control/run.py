@@ -1,0 +1,210 @@
+"""Run episodes of the control process on the simulation backend.
+
+Wires the pieces the way the control process does on the robot: devices from the sim
+backend (follower, leader, base), the input bus, an optional policy runner, the control
+core at the joint rate, and an operator (simulated, or a person at the keyboard). Each
+episode starts with START, ends with SAVE (kept) or DISCARD, and streams its steps to a sink
+(the recorder). Headless runs go as fast as the CPU allows; with a person they are paced.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+
+from control.controller import ControlCore, ControllerConfig, StepRecord
+from control.inputs import Button, InputBus
+from control.loop import FixedRateLoop, LoopMetrics
+from control.modes import Event, Mode, Source
+from control.policy import Policy, PolicyRunner, RunnerConfig
+from control.sim_operator import OperatorConfig, SimulatedOperator
+from control.tasks import make_task
+from control.tasks.base import Observation, Split
+from control.tasks.env import EnvConfig, TaskEnv
+
+OperatorKind = Literal["simulated", "keyboard", "none"]
+
+
+class EpisodeSink(Protocol):
+    """Where recorded steps go (the recorder); one instance per episode."""
+
+    def append(self, record: StepRecord, frames: dict[str, np.ndarray] | None) -> None: ...
+
+    def finish(self, outcome: dict[str, object]) -> str | None: ...
+
+    def discard(self) -> None: ...
+
+
+SinkFactory = Callable[[int, dict[str, object]], EpisodeSink]
+
+
+@dataclass(frozen=True)
+class SimRunConfig:
+    task: str
+    episodes: int = 1
+    seed: int = 0
+    split: Split = "train"
+    operator: OperatorKind = "simulated"
+    realtime: bool = False  # pace to the wall clock (a person in the loop)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    operator_config: OperatorConfig = field(default_factory=OperatorConfig)
+    runner: RunnerConfig = field(default_factory=RunnerConfig)
+    image_size: tuple[int, int] | None = None  # wrist frames recorded per step
+    episode_seconds: float | None = None  # default: the task's step limit
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    seed: int
+    steps: int
+    human_steps: int
+    interventions: int
+    success: bool
+    subtasks: tuple[bool, ...]
+    sim_time: float
+    wall_time: float
+    saved: str | None
+    alerts: tuple[str, ...]
+
+
+@dataclass
+class _Tally:
+    steps: int = 0
+    human: int = 0
+
+    def add(self, record: StepRecord) -> None:
+        self.steps += 1
+        self.human += record.source is Source.HUMAN
+
+
+@dataclass
+class _EpisodeState:
+    progress: tuple[bool, ...]
+    end: str = ""  # the button that ended the episode
+
+
+class SimSession:
+    """A control process on the simulation backend, reused across episodes."""
+
+    def __init__(self, config: SimRunConfig, policy: Policy | None = None,
+                 sink_factory: SinkFactory | None = None) -> None:
+        self.config = config
+        self.policy = policy
+        self.sink_factory = sink_factory
+        self.env = TaskEnv(make_task(config.task), EnvConfig(image_size=config.image_size),
+                           with_leader=True)
+        self.bus = InputBus()
+        self.loop = FixedRateLoop(config.controller.period, realtime=config.realtime)
+        sim = self.env.sim
+        assert sim.leader is not None
+        lower, upper = self.env.joint_limits
+        self.runner = (PolicyRunner(policy, self.env.layout.size, lower, upper, config.runner)
+                       if policy is not None else None)
+        if self.runner is not None:
+            self.runner.start()
+
+    def close(self) -> None:
+        if self.runner is not None:
+            self.runner.close()
+        self.env.sim.close()
+
+    def metrics(self) -> LoopMetrics:
+        return self.loop.stats.metrics()
+
+    def run(self, on_episode: Callable[[EpisodeSummary], None] | None = None
+            ) -> list[EpisodeSummary]:
+        out = []
+        for k in range(self.config.episodes):
+            summary = self.episode(self.config.seed + k)
+            out.append(summary)
+            if on_episode is not None:
+                on_episode(summary)
+        return out
+
+    def episode(self, seed: int) -> EpisodeSummary:
+        cfg, env = self.config, self.env
+        sim = env.sim
+        env.reset(seed, cfg.split)
+        assert sim.leader is not None
+        # The leader starts where the follower is (on hardware: the safe-start ramp does it).
+        follower = sim.follower.read()
+        arm = [env.layout.index(n) for n in sim.leader.joint_names]
+        sim.set_leader_positions(dict(zip(sim.leader.joint_names, follower.position[arm],
+                                          strict=True)))
+        sim.forward()
+        if self.runner is not None:
+            self.runner.reset()
+        assert sim.leader_robot is not None
+        core = ControlCore(env.robot, sim.leader_robot, sim.follower, sim.leader,
+                           sim.base, self.bus, self.runner, lambda: env.task.objects(sim),
+                           cfg.controller)
+        operator = None
+        if cfg.operator == "simulated":
+            operator = SimulatedOperator(env.task.expert(env.robot), env.robot, self.bus, sim,
+                                         cfg.operator_config, teleop_only=self.runner is None)
+        tally = _Tally()
+        info = {"task": cfg.task, "seed": seed, **env.episode}
+        sink = self.sink_factory(seed, info) if self.sink_factory is not None else None
+        state = _EpisodeState(tuple(False for _ in env.task.subtask_names))
+        limit = cfg.episode_seconds or env.task.max_steps * env.config.control_dt
+
+        def on_observation(obs: Observation, proposal: np.ndarray | None) -> None:
+            if operator is not None:
+                operator.observe(obs, proposal, core.mode)
+            state.progress = env.update_progress()
+            if state.end:
+                return
+            finished = all(state.progress) or obs.time >= limit
+            if finished and cfg.operator != "keyboard":
+                self.bus.press(Button.SAVE, "simulated" if operator else "auto")
+
+        def on_step(record: StepRecord) -> None:
+            tally.add(record)
+            if sink is not None:
+                frames = None
+                if cfg.image_size is not None:
+                    h, w = cfg.image_size
+                    frames = {c.name: sim.render(c.name, h, w) for c in env.robot.cameras}
+                sink.append(record, frames)
+
+        core.on_observation = on_observation
+        core.on_step = on_step
+        self.bus.drain()
+        self.bus.press(Button.START, "simulated" if operator else "auto")
+
+        def cycle(_: int) -> bool:
+            core.cycle(sim.time)
+            for _t, button in core.buttons:
+                if button in (Button.SAVE, Button.DISCARD):
+                    state.end = button.value
+            core.buttons.clear()
+            if state.end:
+                return False
+            if operator is not None:
+                operator.apply()
+            sim.step(1)
+            return True
+
+        start = time.perf_counter()
+        self.loop.run(cycle, max_cycles=int((limit + 5.0) / cfg.controller.period))
+        wall = time.perf_counter() - start
+        if core.mode is not Mode.IDLE and core.mode is not Mode.SAFE:
+            core.modes.handle(Event.STOP)
+        progress = env.update_progress()
+        success = bool(all(progress))
+        saved = None
+        if sink is not None:
+            if state.end == Button.DISCARD.value:
+                sink.discard()
+            else:
+                saved = sink.finish({"success": success, "subtasks": dict(zip(
+                    env.task.subtask_names, progress, strict=True))})
+        interventions = sum(1 for _t, tr in core.transitions
+                            if tr.accepted and tr.before is Mode.POLICY and tr.after is Mode.TELEOP)
+        return EpisodeSummary(seed, tally.steps, tally.human, interventions, success, progress,
+                              sim.time, wall, saved, tuple(f"{a.kind}: {a.message}"
+                                                           for a in core.alerts))

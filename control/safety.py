@@ -1,0 +1,144 @@
+"""Safety checks (pure): joint limits, device watchdogs, grab detection, safe start.
+
+Each check looks at one cycle's readings and returns faults; the controller turns any fault
+into SAFE (damping, never limp) and an operator alert.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.devices import JointState
+from control.robot.description import JointLimit
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: str  # "position_limit" | "velocity_limit" | "torque_limit" | "watchdog" | "device"
+    device: str
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.device}: {self.kind}: {self.detail}"
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    names: tuple[str, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    velocity: np.ndarray
+    torque: np.ndarray
+
+    def clamp(self, position: np.ndarray) -> np.ndarray:
+        return np.clip(position, self.lower, self.upper)
+
+    def contains(self, position: np.ndarray) -> bool:
+        return bool(np.all(position >= self.lower) and np.all(position <= self.upper))
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    position_margin: float = 0.05  # rad past a limit before it is a fault (sensor noise, bounce)
+    velocity_factor: float = 1.5  # fault above this multiple of the rated joint speed
+    # Fingers legitimately snap shut when a held object slips out under full grip force.
+    gripper_velocity_factor: float = 10.0
+    torque_factor: float = 1.05  # measured torque above the rating: a stuck or runaway motor
+    watchdog_periods: float = 1.0  # a device silent for longer than this many periods faults
+    safe_kd_arm: float = 2.0  # N·m·s/rad damping in SAFE: the arm sinks slowly, never drops
+    safe_kd_gripper: float = 20.0  # N·s/m
+    max_alignment_error: float = 0.6  # rad: refuse to enable teleop farther apart than this
+    align_speed: float = 0.5  # rad/s: the leader ramps into alignment no faster than this
+
+
+def check_limits(device: str, state: JointState, limits: JointLimits,
+                 config: SafetyConfig) -> list[Fault]:
+    faults = []
+    m = config.position_margin
+    low = state.position < limits.lower - m
+    high = state.position > limits.upper + m
+    for i in np.flatnonzero(low | high):
+        faults.append(Fault("position_limit", device,
+                            f"{limits.names[i]} at {state.position[i]:.3f} outside "
+                            f"[{limits.lower[i]:.3f}, {limits.upper[i]:.3f}]"))
+    fast = np.abs(state.velocity) > config.velocity_factor * limits.velocity
+    for i in np.flatnonzero(fast):
+        faults.append(Fault("velocity_limit", device,
+                            f"{limits.names[i]} at {state.velocity[i]:.2f} (rated "
+                            f"{limits.velocity[i]:.2f})"))
+    strong = np.abs(state.torque) > config.torque_factor * limits.torque
+    for i in np.flatnonzero(strong):
+        faults.append(Fault("torque_limit", device,
+                            f"{limits.names[i]} at {state.torque[i]:.2f} (rated "
+                            f"{limits.torque[i]:.2f})"))
+    if not (np.all(np.isfinite(state.position)) and np.all(np.isfinite(state.velocity))):
+        faults.append(Fault("device", device, "non-finite joint reading"))
+    return faults
+
+
+class Watchdog:
+    """A device whose readings stop advancing (missed replies) faults within one period."""
+
+    def __init__(self, device: str, period: float, config: SafetyConfig) -> None:
+        self.device = device
+        self.timeout = period * config.watchdog_periods + 1e-9
+        self._last_stamp: float | None = None
+        self._last_fresh: float | None = None
+
+    def check(self, stamp: float, now: float) -> Fault | None:
+        if self._last_stamp is None or stamp > self._last_stamp:
+            self._last_stamp = stamp
+            self._last_fresh = now
+            return None
+        assert self._last_fresh is not None
+        if now - self._last_fresh > self.timeout:
+            return Fault("watchdog", self.device,
+                         f"no fresh reading for {1e3 * (now - self._last_fresh):.1f} ms")
+        return None
+
+
+@dataclass(frozen=True)
+class GrabConfig:
+    threshold: float = 1.2  # N·m of unexplained torque on any leader arm joint
+    hold_time: float = 0.006  # s above threshold before it counts (a few ms: not a bump)
+
+
+class GrabDetector:
+    """The operator grabbing the leader in POLICY mode, from the motors as torque sensors:
+    the residual between what the leader motors push and what tracking the follower plus
+    carrying the arm's own weight needs."""
+
+    def __init__(self, config: GrabConfig | None = None) -> None:
+        self.config = config or GrabConfig()
+        self._since: float | None = None
+
+    def reset(self) -> None:
+        self._since = None
+
+    def update(self, residual: np.ndarray, now: float) -> bool:
+        if np.max(np.abs(residual)) < self.config.threshold:
+            self._since = None
+            return False
+        if self._since is None:
+            self._since = now
+        return now - self._since >= self.config.hold_time - 1e-9
+
+
+def alignment_error(leader: np.ndarray, follower: np.ndarray) -> float:
+    return float(np.max(np.abs(leader - follower))) if len(leader) else 0.0
+
+
+def ramp_toward(current: np.ndarray, goal: np.ndarray, max_step: float) -> np.ndarray:
+    """One bounded step of a joint-space ramp (safe start: bring the leader to the follower)."""
+    return current + np.clip(goal - current, -max_step, max_step)
+
+
+def limits_for(names: Sequence[str], table: Mapping[str, JointLimit]) -> JointLimits:
+    """JointLimits in ``names`` order from `RobotDescription.joint_limits()`."""
+    rows = [table[n] for n in names]
+    return JointLimits(tuple(names), np.array([r.lower for r in rows]),
+                       np.array([r.upper for r in rows]), np.array([r.velocity for r in rows]),
+                       np.array([r.effort for r in rows]))

@@ -1,0 +1,156 @@
+"""A simulated operator: plays the person at the leader arm, using the task's expert.
+
+It watches the policy the way a person would and decides when to step in:
+- `paper` rule (the paper's simulation protocol): intervene while |pi_i(s) − pi*(s)| > eps
+  and then drive (1 − beta)·pi_i + beta·pi*;
+- `gated` rule (HG-DAgger style): take over once the disagreement has stayed above eps for a
+  few policy steps, drive the expert's action, release once it has stayed below a smaller
+  release threshold.
+It drives like a person: its hand pushes the leader (joint torques from a hand impedance
+toward the target) through the same bilateral path, sets the trigger, the joystick and
+the gantry, and presses take-over / release / save on the handle's input bus.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from control.inputs import Button, InputBus
+from control.modes import Mode
+from control.robot.description import ARM_SIDES, RobotDescription
+from control.sim.backend import SimBackend
+from control.tasks.base import ActionLayout, Expert, Observation
+from control.tasks.motion import GRIPPER_OPEN
+
+# The person's hand-and-arm impedance on the leader, per joint shoulder to wrist: firm
+# enough to drag the leader against the force feedback, far from a stiff robot controller.
+HAND_KP = (90.0, 90.0, 60.0, 60.0, 12.0, 12.0, 12.0)
+HAND_KD = (5.0, 5.0, 3.0, 3.0, 0.6, 0.6, 0.6)
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    rule: Literal["gated", "paper"] = "gated"
+    epsilon: float = 0.35  # rad: largest arm-joint disagreement tolerated before stepping in
+    release_epsilon: float = 0.12  # rad: back on track
+    takeover_steps: int = 2  # policy steps above epsilon before taking over (gated)
+    release_steps: int = 8  # policy steps below release_epsilon before releasing (gated)
+    beta: float = 1.0  # paper rule: the expert's share of the executed action
+    hand_kp: tuple[float, ...] = HAND_KP
+    hand_kd: tuple[float, ...] = HAND_KD
+    takeover: Literal["button", "grab"] = "button"  # how the person signals a take-over
+    hand_speed: float = 2.0  # rad/s: a person moves the handle smoothly, not in steps
+
+
+def disagreement(layout: ActionLayout, robot: RobotDescription, a: np.ndarray,
+                 b: np.ndarray) -> float:
+    """|pi_i(s) − pi*(s)|: the largest arm-joint difference between two actions (rad)."""
+    idx = [layout.index(n) for s in ARM_SIDES for n in robot.arm_joint_names(s)]
+    return float(np.max(np.abs(a[idx] - b[idx])))
+
+
+class SimulatedOperator:
+    def __init__(self, expert: Expert, robot: RobotDescription, bus: InputBus, sim: SimBackend,
+                 config: OperatorConfig | None = None, teleop_only: bool = False) -> None:
+        """``teleop_only``: no policy — the operator demonstrates the whole episode."""
+        if sim.leader is None or sim.leader_model is None or sim.leader_data is None:
+            raise ValueError("the simulated operator needs a simulated leader")
+        self.expert = expert
+        self.robot = robot
+        self.bus = bus
+        self.sim = sim
+        self.config = c = config or OperatorConfig()
+        self.teleop_only = teleop_only
+        self.layout = ActionLayout.for_robot(robot)
+        names = sim.leader.joint_names
+        self._leader_dofs = np.array([sim.leader_model.joint(n).dofadr[0] for n in names])
+        self._leader_q = np.array([sim.leader_model.joint(n).qposadr[0] for n in names])
+        self._arm = np.array([self.layout.index(n) for n in names])
+        self._grip = [self.layout.index(robot.gripper_joint_name(s)) for s in ARM_SIDES]
+        self._torso = self.layout.index("torso_lift")
+        self._kp = np.tile(c.hand_kp, len(ARM_SIDES))
+        self._kd = np.tile(c.hand_kd, len(ARM_SIDES))
+        self._open = GRIPPER_OPEN
+        self.target: np.ndarray | None = None  # leader joint target while driving
+        self._hand: np.ndarray | None = None  # where the hand is heading right now
+        limits = sim.leader_robot.joint_limits() if sim.leader_robot else {}
+        self._lower = np.array([limits[n].lower for n in names])
+        self._upper = np.array([limits[n].upper for n in names])
+        self.driving = teleop_only
+        self._above = 0
+        self._below = 0
+        self.interventions = 0
+        self.last_disagreement = float("nan")
+
+    def observe(self, obs: Observation, proposal: np.ndarray | None, mode: Mode) -> None:
+        """At the policy rate: what the person sees, and what they decide."""
+        expert = self.expert.act(obs)
+        c = self.config
+        if self.teleop_only:
+            self._drive(expert)
+            return
+        if proposal is None or not np.all(np.isfinite(proposal)):
+            gap = float("inf") if mode is Mode.POLICY else 0.0
+        else:
+            gap = disagreement(self.layout, self.robot, proposal, expert)
+        self.last_disagreement = gap
+        if c.rule == "paper":
+            wants = gap > c.epsilon
+            if wants and not self.driving:
+                self._take_over()
+            elif not wants and self.driving:
+                self._release()
+            if self.driving:
+                blend = expert if proposal is None or not np.all(np.isfinite(proposal)) else (
+                    (1 - c.beta) * proposal + c.beta * expert)
+                self._drive(blend)
+            return
+        if not self.driving:
+            self._above = self._above + 1 if gap > c.epsilon else 0
+            if self._above >= c.takeover_steps:
+                self._take_over()
+        else:
+            self._below = self._below + 1 if gap < c.release_epsilon else 0
+            if self._below >= c.release_steps:
+                self._release()
+        if self.driving:
+            self._drive(expert)
+
+    def _take_over(self) -> None:
+        self.driving = True
+        self.interventions += 1
+        self._above = self._below = 0
+        if self.config.takeover == "button":
+            self.bus.press(Button.TAKE_OVER, "simulated")
+
+    def _release(self) -> None:
+        self.driving = False
+        self.target = None
+        self._above = self._below = 0
+        self.bus.press(Button.RELEASE, "simulated")
+
+    def _drive(self, action: np.ndarray) -> None:
+        # Nobody pushes an arm through its mechanical stops.
+        self.target = np.clip(action[self._arm], self._lower, self._upper)
+        trigger = 1.0 - np.clip(action[self._grip] / self._open, 0.0, 1.0)
+        self.bus.set_axes(gripper=trigger, base=self.layout.base(action),
+                          torso=float(action[self._torso]))
+
+    def apply(self) -> None:
+        """Every physics step: the hand's push on the leader (nothing when hands are off)."""
+        data = self.sim.leader_data
+        assert data is not None
+        if self.target is None:
+            data.qfrc_applied[self._leader_dofs] = 0.0
+            self._hand = None
+            return
+        q = data.qpos[self._leader_q]
+        dq = data.qvel[self._leader_dofs]
+        if self._hand is None:
+            self._hand = q.copy()
+        step = self.config.hand_speed * self.sim.timestep
+        self._hand = self._hand + np.clip(self.target - self._hand, -step, step)
+        data.qfrc_applied[self._leader_dofs] = self._kp * (self._hand - q) - self._kd * dq
