@@ -73,6 +73,7 @@ class StepRecord:
 
     t: float
     observation: Observation
+    follower: JointState
     leader: JointState
     action: np.ndarray  # what the follower was commanded (ActionLayout)
     proposal: np.ndarray  # what the policy proposed (NaN when it had nothing)
@@ -375,5 +376,5 @@ class ControlCore:
         self.last_proposal = (proposal.copy() if proposal is not None
                               else np.full(self.layout.size, np.nan))
         if self.on_step is not None:
-            self.on_step(StepRecord(now, obs, lead, self.last_action.copy(),
+            self.on_step(StepRecord(now, obs, f, lead, self.last_action.copy(),
                                     self.last_proposal.copy(), self.modes.source, self.mode))

@@ -85,7 +85,7 @@ class ModeMachine:
                 return mode, "no policy deployed"
             return Mode.POLICY, ""
         if event is Event.TAKE_OVER:
-            if mode is Mode.POLICY:
+            if mode in (Mode.POLICY, Mode.TELEOP):  # in TELEOP the person already drives
                 return Mode.TELEOP, ""
             return mode, f"take-over only from POLICY, not {mode.name}"
         if event is Event.RELEASE:

@@ -19,7 +19,14 @@ def _transport() -> Task:
     return TransportTask()
 
 
-TASKS: dict[str, Callable[[], Task]] = {"pick": _pick, "transport": _transport}
+def _kitchen() -> Task:
+    from control.tasks.kitchen import KitchenTask
+
+    return KitchenTask()
+
+
+TASKS: dict[str, Callable[[], Task]] = {"pick": _pick, "transport": _transport,
+                                        "kitchen": _kitchen}
 
 
 def make_task(name: str) -> Task:

@@ -1,0 +1,102 @@
+"""What the control process records: this robot's step schema, and the sink that turns a
+control-loop `StepRecord` into a recorder row (DESIGN §9)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from control.controller import StepRecord
+from control.episode import EpisodeSchema, Labels
+from control.recorder import EpisodeRecorder
+from control.robot.description import RobotDescription
+from control.tasks.base import ActionLayout
+
+
+def step_schema(robot: RobotDescription, leader: RobotDescription,
+                objects: Mapping[str, np.ndarray]) -> EpisodeSchema:
+    """Columns of a recorded step for this robot; ``objects`` is a sample of the task's
+    object state (its keys and sizes become `object.<name>` columns)."""
+    layout = ActionLayout.for_robot(robot)
+    n_follower = len(layout.joint_names)
+    n_leader = len(leader.actuated_joint_names)
+    fields: dict[str, tuple[str, tuple[int, ...]]] = {
+        "follower_position": ("float32", (n_follower,)),
+        "follower_velocity": ("float32", (n_follower,)),
+        "follower_torque": ("float32", (n_follower,)),
+        "leader_position": ("float32", (n_leader,)),
+        "leader_velocity": ("float32", (n_leader,)),
+        "leader_torque": ("float32", (n_leader,)),
+        "base_pose": ("float32", (3,)),
+        "base_velocity": ("float32", (3,)),
+        "action": ("float32", (layout.size,)),
+        "proposal": ("float32", (layout.size,)),
+    }
+    for name, value in objects.items():
+        fields[f"object.{name}"] = ("float32", (int(np.asarray(value).size),))
+    return EpisodeSchema.of(**fields)
+
+
+def step_row(record: StepRecord) -> dict[str, Any]:
+    obs, lead, follower = record.observation, record.leader, record.follower
+    row: dict[str, Any] = {
+        "t": record.t, "source": int(record.source), "mode": int(record.mode),
+        "follower_position": follower.position, "follower_velocity": follower.velocity,
+        "follower_torque": follower.torque,
+        "leader_position": lead.position, "leader_velocity": lead.velocity,
+        "leader_torque": lead.torque, "base_pose": obs.base_pose,
+        "base_velocity": obs.base_velocity, "action": record.action,
+        "proposal": record.proposal,
+    }
+    for name, value in obs.objects.items():
+        row[f"object.{name}"] = np.asarray(value).ravel()
+    return row
+
+
+class RecorderSink:
+    """One episode recorded to disk (`run.EpisodeSink`)."""
+
+    def __init__(self, recorder: EpisodeRecorder) -> None:
+        self.recorder = recorder
+        self.recorder.start()
+
+    def append(self, record: StepRecord, frames: dict[str, np.ndarray] | None) -> None:
+        self.recorder.append(step_row(record), frames)
+
+    def finish(self, outcome: dict[str, object]) -> str | None:
+        if self.recorder.num_steps == 0:
+            self.recorder.discard()
+            return None
+        subtasks = outcome.get("subtasks")
+        labels = Labels(success=bool(outcome.get("success")),
+                        subtasks=dict(subtasks) if isinstance(subtasks, dict) else {})
+        return str(self.recorder.finish(labels))
+
+    def discard(self) -> None:
+        self.recorder.discard()
+
+
+def recorder_factory(root: Path, robot: RobotDescription, leader: RobotDescription,
+                     objects: Mapping[str, np.ndarray], *, task: str, session_id: str,
+                     operator: str, fps: int, cameras: Mapping[str, tuple[int, int]],
+                     realtime: bool, round_id: str | None = None,
+                     policy_id: str | None = None) -> Callable[[int, dict[str, object]],
+                                                               RecorderSink]:
+    """A `run.SinkFactory` writing each episode under ``root``."""
+    schema = step_schema(robot, leader, objects)
+    root.mkdir(parents=True, exist_ok=True)
+
+    def make(seed: int, info: dict[str, object]) -> RecorderSink:
+        return RecorderSink(EpisodeRecorder(
+            root, schema, task=task, session_id=session_id, operator=operator, fps=fps,
+            cameras=cameras, round_id=round_id, policy_id=policy_id, seed=seed,
+            info={k: v for k, v in info.items() if _jsonable(v)}, realtime=realtime))
+
+    return make
+
+
+def _jsonable(value: object) -> bool:
+    return isinstance(value, (str, int, float, bool, list, dict, type(None)))
