@@ -24,6 +24,7 @@ from control.safety import (
     Fault,
     GrabConfig,
     GrabDetector,
+    MomentumObserver,
     SafetyConfig,
     Watchdog,
     alignment_error,
@@ -34,23 +35,24 @@ from control.safety import (
 from control.tasks.base import ActionLayout, Observation
 from control.tasks.motion import GRIPPER_OPEN
 
-# Leader gains while it tracks the follower in POLICY mode: stiff enough that the two arms
-# stay within a few milliradians (so a take-over starts aligned), light enough that a hand
-# on the handle is felt at once as a torque residual.
-POLICY_LEADER_KP = (60.0, 60.0, 40.0, 40.0, 12.0, 12.0, 12.0)
-POLICY_LEADER_KD = (1.5, 1.5, 1.0, 1.0, 0.3, 0.3, 0.3)
+# Leader gains while it tracks the follower in POLICY mode: stiffer than the TELEOP
+# feedback (alpha·kp), so the two arms stay within milliradians and a take-over starts
+# aligned; the momentum observer still reads a hand on the handle at once.
+POLICY_LEADER_KP = (100.0, 100.0, 60.0, 60.0, 15.0, 15.0, 15.0)
+POLICY_LEADER_KD = (2.0, 2.0, 1.2, 1.2, 0.3, 0.3, 0.3)
 
 
 @dataclass(frozen=True)
 class ControllerConfig:
     period: float = 0.002  # s: the 500 Hz joint loop (the bus limit, DESIGN §6)
     policy_period: float = 0.05  # s: observations to the policy, and recorded steps (20 Hz)
-    alpha: float = 0.3  # force feedback in TELEOP (paper eq. 1)
-    beta: float = 0.3
+    alpha: float = 0.15  # force feedback in TELEOP (paper eq. 1): light to move, still felt
+    beta: float = 0.15
     inertia_compensation: float = 0.0  # fraction of the leader's inertia cancelled in TELEOP
     policy_leader_kp: tuple[float, ...] = POLICY_LEADER_KP
     policy_leader_kd: tuple[float, ...] = POLICY_LEADER_KD
     handover_blend: float = 0.10  # s over which the follower's target moves to its new source
+    policy_max_speed: float = 2.0  # rad/s cap on the arm targets a policy may ask for
     gripper_kp: float = 3000.0  # N/m; saturates at the 25 N grip force
     gripper_kd: float = 30.0
     torso_kp: float = 20000.0
@@ -127,18 +129,22 @@ class ControlCore:
         self.modes.policy_deployed = runner is not None
         self.grab = GrabDetector(c.grab)
         self._accel_leader = bilateral.AccelerationEstimate(len(self.arm_names))
-        self._accel_follower = bilateral.AccelerationEstimate(len(self.arm_names))
+        self.observer = MomentumObserver(len(self.arm_names), c.grab.observer_gain)
         self._watchdogs = {name: Watchdog(name, c.period, c.safety)
                            for name in ("follower", "leader", "base")}
+        self._fresh: dict[str, bool] = {}
         self.alerts: list[Alert] = []
         self.faults: list[Fault] = []
+        self._faults_in_safe: set[Fault] = set()
         self.transitions: list[tuple[float, Transition]] = []
         self.buttons: list[tuple[float, Button]] = []  # episode buttons for the session
         self._hold: np.ndarray | None = None  # follower target while holding still
         self._last_target: np.ndarray | None = None
         self._blend_from: np.ndarray | None = None
         self._blend_start = 0.0
-        self._aligning = False
+        self._aligning = False  # safe start: the leader ramps onto the follower first
+        self._leader_setpoint: np.ndarray | None = None
+        self._had_proposal = False
         self._next_obs = 0.0
         self._fallback_reported = ""
         self.last_action = np.zeros(self.layout.size)
@@ -172,18 +178,23 @@ class ControlCore:
         for event in self.bus.drain():
             self._button(now, event.button, f, lead)
         a_leader = self._accel_leader.update(lead.velocity, now)
-        a_follower = self._accel_follower.update(f.velocity[self._arm], now)
-        if self.mode is Mode.POLICY:
-            self._detect_grab(now, f, lead, a_follower)
+        if self.mode is Mode.POLICY and not self._aligning:
+            self._detect_grab(now, lead)
         proposal = self.runner.proposal(now) if self.runner is not None else None
         self._report_policy(now, proposal)
+        if self.mode is not Mode.SAFE:
+            try:
+                self._command(now, f, lead, proposal, a_leader)
+            except Exception as exc:  # a failed write is a device fault: the loop goes on
+                self._fault(now, Fault("device", "bus", f"write failed: {exc!r}"))
         if self.mode is Mode.SAFE:
-            self._command_safe()
-        else:
-            self._command(now, f, lead, proposal, a_leader)
+            self._command_safe(f, lead)
         if now + 1e-9 >= self._next_obs:
             self._next_obs = max(self._next_obs + self.config.policy_period, now)
-            self._observe(now, f, lead, b, proposal)
+            try:
+                self._observe(now, f, lead, b, proposal)
+            except Exception as exc:  # recorder or operator trouble never stops the motors
+                self.alert(now, "error", f"observation/recording failed: {exc!r}")
 
     def _read(self, now: float) -> tuple[JointState, JointState, BaseState] | None:
         try:
@@ -193,13 +204,19 @@ class ControlCore:
         except Exception as exc:  # a bus error is a fault, not a crash of the loop
             self._fault(now, Fault("device", "bus", f"{type(exc).__name__}: {exc}"))
             return None
-        for name, stamp in (("follower", f.stamp), ("leader", lead.stamp), ("base", b.stamp)):
+        for name, stamp, position in (("follower", f.stamp, f.position),
+                                      ("leader", lead.stamp, lead.position),
+                                      ("base", b.stamp, b.pose)):
             fault = self._watchdogs[name].check(stamp, now)
+            self._fresh[name] = fault is None and bool(np.all(np.isfinite(position)))
             if fault is not None:
                 self._fault(now, fault)
         return f, lead, b
 
     def _fault(self, now: float, fault: Fault) -> None:
+        if self.mode is Mode.SAFE and fault in self._faults_in_safe:
+            return  # a standing fault, already reported: no growth at 500 Hz
+        self._faults_in_safe.add(fault)
         self.faults.append(fault)
         if self.mode is not Mode.SAFE:
             self._transition(now, Event.FAULT)
@@ -211,14 +228,22 @@ class ControlCore:
         if not tr.accepted:
             self.alert(now, "refused", f"{event.value}: {tr.reason}")
         elif tr.changed:
-            self._blend_from = self._last_target
-            self._blend_start = now
+            if tr.before is Mode.SAFE:
+                self._faults_in_safe.clear()
+            self._start_blend(now)
             self.grab.reset()
+            self.observer.reset()
             self._hold = None
             if tr.after is Mode.POLICY and self.runner is not None:
                 self.runner.reset()  # the next chunk must start from the current state
                 self._next_obs = now  # and is asked for in this very cycle
         return tr
+
+    def _start_blend(self, now: float) -> None:
+        """The follower's target moves from where it was to the new source's over
+        `handover_blend` (mode switch, or a policy resuming after a hold)."""
+        self._blend_from = self._last_target
+        self._blend_start = now
 
     def _button(self, now: float, button: Button, f: JointState, lead: JointState) -> None:
         if button is Button.ESTOP:
@@ -248,15 +273,17 @@ class ControlCore:
             return False
         event = Event.START_POLICY if self.runner is not None else Event.START_TELEOP
         tr = self._transition(now, event)
-        if tr.accepted and tr.after is Mode.TELEOP:
-            self._aligning = err > 0.02
+        if tr.accepted and tr.changed and err > 0.02:
+            self._aligning = True
+            self._leader_setpoint = lead.position.copy()
         return tr.accepted
 
-    def _detect_grab(self, now: float, f: JointState, lead: JointState,
-                     a_follower: np.ndarray) -> None:
-        expected = self.leader_model.gravity(lead.position) + (
-            self.leader_model.mass_matrix(lead.position) @ a_follower)
-        grabbed = self.grab.update(lead.torque - expected, now)
+    def _detect_grab(self, now: float, lead: JointState) -> None:
+        m = self.leader_model
+        q, v = lead.position, lead.velocity
+        external = self.observer.update(now, m.mass_matrix(q), m.coriolis_matrix(q, v),
+                                        m.gravity(q), v, lead.torque)
+        grabbed = self.grab.update(external, now)
         if (grabbed and self.config.grab_takes_over
                 and self._transition(now, Event.TAKE_OVER).changed):
             self.alert(now, "take_over", "operator grabbed the leader")
@@ -285,7 +312,23 @@ class ControlCore:
         g_f = self.follower_model.gravity(f.position)
         g_l = self.leader_model.gravity(lead.position)
         mode = self.mode
-        if mode is Mode.TELEOP:
+        if self._aligning and mode in (Mode.TELEOP, Mode.POLICY):
+            # Safe start: the follower holds while the leader's setpoint ramps onto it; only
+            # then does the person (or the policy) get the arm.
+            target = self._held(f)
+            arm_q = f.position[self._arm]
+            start = lead.position if self._leader_setpoint is None else self._leader_setpoint
+            self._leader_setpoint = ramp_toward(start, arm_q, c.safety.align_speed * c.period)
+            if (alignment_error(self._leader_setpoint, arm_q) < 1e-9
+                    and alignment_error(lead.position, arm_q) < 0.02):
+                self._aligning = False
+                self._leader_setpoint = None
+                self.observer.reset()
+            lead_cmd = bilateral.tracking_command(start if self._leader_setpoint is None
+                                                  else self._leader_setpoint,
+                                                  np.zeros(len(arm_q)), self._leader_kp,
+                                                  self._leader_kd, g_l)
+        elif mode is Mode.TELEOP:
             axes = self.bus.axes()
             target = self._held(f)
             target[self._arm] = lead.position
@@ -300,35 +343,37 @@ class ControlCore:
                                                    a_leader, self.gains.inertia_compensation)
             arm_f = JointState(f.position[self._arm], f.velocity[self._arm],
                                f.torque[self._arm], f.stamp)
-            if self._aligning:
-                # Safe start: hold the leader on a ramp toward the follower before it is free.
-                goal = ramp_toward(lead.position, arm_f.position,
-                                   c.safety.align_speed * c.period)
-                self._aligning = alignment_error(lead.position, arm_f.position) > 0.02
-                lead_cmd = bilateral.tracking_command(goal, np.zeros(len(goal)), self._leader_kp,
-                                                  self._leader_kd, g_l)
-            else:
-                lead_cmd = bilateral.leader_command(arm_f, g_l, self.gains, inertia)
+            lead_cmd = bilateral.leader_command(arm_f, g_l, self.gains, inertia)
         elif mode is Mode.POLICY:
             if proposal is not None:
+                if not self._had_proposal:
+                    self._start_blend(now)  # resuming after a hold: no step
                 target = self.layout.joints(proposal).copy()
                 base = self.layout.base(proposal).copy()
                 self._hold = None
             else:
                 target = self._held(f)
+            self._had_proposal = proposal is not None
             lead_cmd = bilateral.tracking_command(f.position[self._arm], f.velocity[self._arm],
                                               self._leader_kp, self._leader_kd, g_l)
         else:  # IDLE: follower holds, the leader floats under gravity compensation
             target = self._held(f)
             lead_cmd = MotorCommand.torques(g_l)
+        if mode is not Mode.POLICY:
+            self._had_proposal = False
+        wanted = target
         target = self.follower_limits.clamp(target)
         if self._last_target is None:
             self._last_target = f.position.copy()
-        if self._last_target is not None:
-            # Never ask a joint to move faster than its motor is rated for (a trigger pulled
-            # all the way, a policy jump): the motors would trip the velocity limit.
-            step = self._rated_velocity * c.period
-            target = self._last_target + np.clip(target - self._last_target, -step, step)
+        # Never ask a joint to move faster than its motor is rated for (a trigger pulled all
+        # the way); a policy's targets, slower still (a jumpy policy must not whip the arm).
+        speed = self._rated_velocity
+        if mode is Mode.POLICY:
+            speed = speed.copy()
+            speed[self._arm] = np.minimum(speed[self._arm], c.policy_max_speed)
+        step = speed * c.period
+        target = self._last_target + np.clip(target - self._last_target, -step, step)
+        velocity[np.abs(target - wanted) > 1e-12] = 0.0  # no feed-forward into a clamp
         if self._blend_from is not None:
             w = 1.0 - (now - self._blend_start) / c.handover_blend if c.handover_blend > 0 else 0
             if w > 0:
@@ -348,16 +393,25 @@ class ControlCore:
                           else f.position).copy()
         return self._hold.copy()
 
-    def _command_safe(self) -> None:
+    def _command_safe(self, f: JointState | None = None,
+                      lead: JointState | None = None) -> None:
+        """Damping on every motor that still listens; a device whose readings are fresh also
+        gets its gravity compensation, so it holds instead of sinking."""
         s = self.config.safety
         kd_f = np.full(len(self.layout.joint_names), s.safe_kd_arm)
         kd_f[self._grip] = s.safe_kd_gripper
         kd_f[self._torso] = self.config.torso_kd
-        for device, kd in ((self.follower, kd_f),
-                           (self.leader, np.full(len(self.arm_names), s.safe_kd_arm))):
+        kd_l = np.full(len(self.arm_names), s.safe_kd_arm)
+        for name, device, kd, state, model in (
+                ("follower", self.follower, kd_f, f, self.follower_model),
+                ("leader", self.leader, kd_l, lead, self.leader_model)):
+            command = MotorCommand.damping(len(kd), kd)
+            if state is not None and self._fresh.get(name, False):
+                command = MotorCommand(command.position, command.velocity, command.kp,
+                                       command.kd, model.gravity(state.position))
             # The bus may be the fault: damping goes to whoever still hears it.
             with contextlib.suppress(Exception):
-                device.write(MotorCommand.damping(len(kd), kd))
+                device.write(command)
         with contextlib.suppress(Exception):
             self.base.write(0.0, 0.0, 0.0)
         self.last_action = np.full(self.layout.size, np.nan)

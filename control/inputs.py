@@ -67,6 +67,11 @@ class InputBus:
             if torso is not None:
                 self._axes.torso = float(torso)
 
+    def reset_axes(self) -> None:
+        """Trigger released, joystick centred (a new episode starts from rest)."""
+        with self._lock:
+            self._axes = HandleAxes()
+
     def drain(self) -> list[HandleEvent]:
         events = []
         while True:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -52,7 +53,8 @@ class ActionChunk:
 
     @property
     def end(self) -> float:
-        return self.t0 + (len(self.actions) - 1) * self.dt
+        """Past this the chunk has nothing to say: its last action holds for one period."""
+        return self.t0 + len(self.actions) * self.dt
 
 
 class ProposalStatus:
@@ -89,6 +91,8 @@ class PolicyRunner:
         self.status = ProposalStatus.NONE
         self.chunks_received = 0
         self.chunks_refused = 0
+        # Expected time from request to chunk: simulated, or measured on the worker thread.
+        self._latency = self.config.simulated_latency
         # Threaded mode
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -98,6 +102,7 @@ class PolicyRunner:
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
+        self._stop.clear()
         if not self.config.lockstep and self._thread is None:
             self._thread = threading.Thread(target=self._worker, name="policy", daemon=True)
             self._thread.start()
@@ -121,15 +126,19 @@ class PolicyRunner:
             self._busy = False
             self._generation += 1
             self.status = ProposalStatus.NONE
+            self.last_error = ""
 
     # -- loop side --------------------------------------------------------------------------
     def observe(self, obs: Observation) -> None:
         """Called at the policy rate with the newest observation; asks for a chunk when due."""
         with self._lock:
             self._history.append(obs)
-            due = self._requested_at is None or (
-                obs.time - self._requested_at
-                >= self.config.replan_every * self.policy.action_dt - 1e-9)
+            dt = self.policy.action_dt
+            chunk = self._chunk
+            due = (self._requested_at is None
+                   or obs.time - self._requested_at >= self.config.replan_every * dt - 1e-9
+                   # the chunk would run out before a new one can land: ask now
+                   or (chunk is not None and chunk.end - obs.time <= self._latency + dt))
             if not due or self._busy:
                 return
             self._requested_at = obs.time
@@ -201,5 +210,7 @@ class PolicyRunner:
                 request, self._request = self._request, None
             if request is None:
                 continue
+            started = time.perf_counter()
             chunk, error = self._infer(request[1])
+            self._latency = 0.8 * self._latency + 0.2 * (time.perf_counter() - started)
             self._accept(chunk, error, request[0])

@@ -19,7 +19,7 @@ from control.tasks.base import ActionLayout
 def step_schema(robot: RobotDescription, leader: RobotDescription,
                 objects: Mapping[str, np.ndarray]) -> EpisodeSchema:
     """Columns of a recorded step for this robot; ``objects`` is a sample of the task's
-    object state (its keys and sizes become `object.<name>` columns)."""
+    object state (its keys and sizes become `object_<name>` columns)."""
     layout = ActionLayout.for_robot(robot)
     n_follower = len(layout.joint_names)
     n_leader = len(leader.actuated_joint_names)
@@ -36,7 +36,7 @@ def step_schema(robot: RobotDescription, leader: RobotDescription,
         "proposal": ("float32", (layout.size,)),
     }
     for name, value in objects.items():
-        fields[f"object.{name}"] = ("float32", (int(np.asarray(value).size),))
+        fields[f"object_{name}"] = ("float32", (int(np.asarray(value).size),))
     return EpisodeSchema.of(**fields)
 
 
@@ -52,7 +52,7 @@ def step_row(record: StepRecord) -> dict[str, Any]:
         "proposal": record.proposal,
     }
     for name, value in obs.objects.items():
-        row[f"object.{name}"] = np.asarray(value).ravel()
+        row[f"object_{name}"] = np.asarray(value).ravel()
     return row
 
 

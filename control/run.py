@@ -174,6 +174,7 @@ class SimSession:
         core.on_observation = on_observation
         core.on_step = on_step
         self.bus.drain()
+        self.bus.reset_axes()
         self.bus.press(Button.START, "simulated" if operator else "auto")
 
         def cycle(_: int) -> bool:

@@ -48,7 +48,7 @@ class SafetyConfig:
     gripper_velocity_factor: float = 10.0
     torque_factor: float = 1.05  # measured torque above the rating: a stuck or runaway motor
     watchdog_periods: float = 1.0  # a device silent for longer than this many periods faults
-    safe_kd_arm: float = 2.0  # N·m·s/rad damping in SAFE: the arm sinks slowly, never drops
+    safe_kd_arm: float = 4.0  # N·m·s/rad damping in SAFE: the arm sinks slowly, never drops
     safe_kd_gripper: float = 20.0  # N·s/m
     max_alignment_error: float = 0.6  # rad: refuse to enable teleop farther apart than this
     align_speed: float = 0.5  # rad/s: the leader ramps into alignment no faster than this
@@ -74,7 +74,7 @@ def check_limits(device: str, state: JointState, limits: JointLimits,
         faults.append(Fault("torque_limit", device,
                             f"{limits.names[i]} at {state.torque[i]:.2f} (rated "
                             f"{limits.torque[i]:.2f})"))
-    if not (np.all(np.isfinite(state.position)) and np.all(np.isfinite(state.velocity))):
+    if not all(np.all(np.isfinite(v)) for v in (state.position, state.velocity, state.torque)):
         faults.append(Fault("device", device, "non-finite joint reading"))
     return faults
 
@@ -102,14 +102,49 @@ class Watchdog:
 
 @dataclass(frozen=True)
 class GrabConfig:
-    threshold: float = 1.2  # N·m of unexplained torque on any leader arm joint
+    threshold: float = 1.0  # N·m of external torque on any leader arm joint
     hold_time: float = 0.006  # s above threshold before it counts (a few ms: not a bump)
+    observer_gain: float = 60.0  # 1/s: bandwidth of the external-torque estimate
+
+
+class MomentumObserver:
+    """External joint torque from the motors as torque sensors (generalized-momentum
+    observer, De Luca et al.): r = K·(p − p0 − ∫(τ + Cᵀq̇ − g + r) dt) with p = M q̇.
+    Unlike differentiating velocity, it needs no acceleration and rejects the arm's own
+    motion exactly, so a leader that tracks a fast follower reads zero, and a hand on it
+    reads the hand's torque (first-order filtered at the gain)."""
+
+    def __init__(self, n: int, gain: float) -> None:
+        self.gain = gain
+        self.r = np.zeros(n)
+        self._integral = np.zeros(n)
+        self._p0: np.ndarray | None = None
+        self._last_t: float | None = None
+
+    def reset(self) -> None:
+        self.r[:] = 0.0
+        self._integral[:] = 0.0
+        self._p0 = None
+        self._last_t = None
+
+    def update(self, t: float, mass: np.ndarray, coriolis: np.ndarray, gravity: np.ndarray,
+               velocity: np.ndarray, torque: np.ndarray) -> np.ndarray:
+        p = mass @ velocity
+        if self._p0 is None or self._last_t is None or t <= self._last_t:
+            self._p0, self._last_t = p, t
+            self._integral[:] = 0.0
+            self.r[:] = 0.0
+            return self.r
+        dt = t - self._last_t
+        self._last_t = t
+        self._integral += (torque + coriolis.T @ velocity - gravity + self.r) * dt
+        self.r = self.gain * (p - self._p0 - self._integral)
+        return self.r
 
 
 class GrabDetector:
-    """The operator grabbing the leader in POLICY mode, from the motors as torque sensors:
-    the residual between what the leader motors push and what tracking the follower plus
-    carrying the arm's own weight needs."""
+    """The operator grabbing the leader in POLICY mode: the observer's external torque
+    above a threshold for a few milliseconds."""
 
     def __init__(self, config: GrabConfig | None = None) -> None:
         self.config = config or GrabConfig()
@@ -119,7 +154,8 @@ class GrabDetector:
         self._since = None
 
     def update(self, residual: np.ndarray, now: float) -> bool:
-        if np.max(np.abs(residual)) < self.config.threshold:
+        # A non-finite residual is a sensor fault (check_limits reports it), not a hand.
+        if not np.all(np.isfinite(residual)) or np.max(np.abs(residual)) < self.config.threshold:
             self._since = None
             return False
         if self._since is None:

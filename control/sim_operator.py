@@ -18,6 +18,7 @@ from typing import Literal
 
 import numpy as np
 
+from control.devices import MotorCommand
 from control.inputs import Button, InputBus
 from control.modes import Mode
 from control.robot.description import ARM_SIDES, RobotDescription
@@ -56,7 +57,7 @@ class SimulatedOperator:
     def __init__(self, expert: Expert, robot: RobotDescription, bus: InputBus, sim: SimBackend,
                  config: OperatorConfig | None = None, teleop_only: bool = False) -> None:
         """``teleop_only``: no policy — the operator demonstrates the whole episode."""
-        if sim.leader is None or sim.leader_model is None or sim.leader_data is None:
+        if sim.leader is None or sim.hand is None:
             raise ValueError("the simulated operator needs a simulated leader")
         self.expert = expert
         self.robot = robot
@@ -66,8 +67,7 @@ class SimulatedOperator:
         self.teleop_only = teleop_only
         self.layout = ActionLayout.for_robot(robot)
         names = sim.leader.joint_names
-        self._leader_dofs = np.array([sim.leader_model.joint(n).dofadr[0] for n in names])
-        self._leader_q = np.array([sim.leader_model.joint(n).qposadr[0] for n in names])
+        self.hand = sim.hand
         self._arm = np.array([self.layout.index(n) for n in names])
         self._grip = [self.layout.index(robot.gripper_joint_name(s)) for s in ARM_SIDES]
         self._torso = self.layout.index("torso_lift")
@@ -141,16 +141,12 @@ class SimulatedOperator:
 
     def apply(self) -> None:
         """Every physics step: the hand's push on the leader (nothing when hands are off)."""
-        data = self.sim.leader_data
-        assert data is not None
         if self.target is None:
-            data.qfrc_applied[self._leader_dofs] = 0.0
+            self.hand.write(MotorCommand.torques(np.zeros(len(self._kp))))
             self._hand = None
             return
-        q = data.qpos[self._leader_q]
-        dq = data.qvel[self._leader_dofs]
         if self._hand is None:
-            self._hand = q.copy()
+            self._hand = self.hand.read().position
         step = self.config.hand_speed * self.sim.timestep
         self._hand = self._hand + np.clip(self.target - self._hand, -step, step)
-        data.qfrc_applied[self._leader_dofs] = self._kp * (self._hand - q) - self._kd * dq
+        self.hand.write(MotorCommand.pd(self._hand, self._kp, self._kd))

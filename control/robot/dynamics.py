@@ -55,6 +55,12 @@ class RobotModel:
         m = np.triu(m) + np.triu(m, 1).T
         return m[np.ix_(self._v_idx, self._v_idx)]
 
+    def coriolis_matrix(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        full_v = np.zeros(self.model.nv)
+        full_v[self._v_idx] = v
+        c = pin.computeCoriolisMatrix(self.model, self.data, self.full_q(q), full_v)
+        return c[np.ix_(self._v_idx, self._v_idx)]
+
     def frame_pose(self, q: np.ndarray, frame: str) -> pin.SE3:
         pin.framesForwardKinematics(self.model, self.data, self.full_q(q))
         return self.data.oMf[self.frame_id(frame)].copy()

@@ -17,6 +17,7 @@ import numpy as np
 
 from control.devices import BaseState, JointState, MotorCommand
 from control.robot.description import RobotDescription
+from control.sim.world import HAND_PREFIX
 
 
 class RendererUnavailableError(RuntimeError):
@@ -26,10 +27,11 @@ class RendererUnavailableError(RuntimeError):
 class SimJointDevice:
     """A group of MIT-style actuators of one MuJoCo model (see `world._add_mit_actuators`)."""
 
-    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, names: Sequence[str]) -> None:
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, names: Sequence[str],
+                 actuator_prefix: str = "") -> None:
         self._model, self._data = model, data
         self._names = tuple(names)
-        self._act = np.array([model.actuator(n).id for n in names])
+        self._act = np.array([model.actuator(actuator_prefix + n).id for n in names])
         self._qadr = np.array([model.joint(n).qposadr[0] for n in names])
         self._dadr = np.array([model.joint(n).dofadr[0] for n in names])
 
@@ -144,6 +146,7 @@ class SimBackend:
         self.base = SimBaseDevice(model, self.data, base_names,
                                   max_speed=robot.base[0].velocity if robot.base else 0.0)
         self.leader: SimJointDevice | None = None
+        self.hand: SimJointDevice | None = None  # a simulated person's hand on the leader
         self.leader_robot = leader
         self.leader_model = leader_model
         self.leader_data: mujoco.MjData | None = None
@@ -153,6 +156,8 @@ class SimBackend:
             self.leader_data = mujoco.MjData(leader_model)
             self.leader = SimJointDevice(leader_model, self.leader_data,
                                          leader.actuated_joint_names)
+            self.hand = SimJointDevice(leader_model, self.leader_data,
+                                       leader.actuated_joint_names, HAND_PREFIX)
         self._pacer = RealtimePacer() if realtime else None
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self.hold_still()
@@ -169,8 +174,9 @@ class SimBackend:
         """Zero every command (used before a reset)."""
         self.follower.write(MotorCommand.torques(np.zeros(len(self.follower.joint_names))))
         self.base.write(0.0, 0.0, 0.0)
-        if self.leader is not None:
-            self.leader.write(MotorCommand.torques(np.zeros(len(self.leader.joint_names))))
+        for device in (self.leader, self.hand):
+            if device is not None:
+                device.write(MotorCommand.torques(np.zeros(len(device.joint_names))))
 
     def step(self, n: int = 1) -> None:
         for _ in range(n):

@@ -29,16 +29,22 @@ class WorldConfig:
     finger_friction: tuple[float, float, float] = (1.6, 0.02, 0.002)  # slide, spin, roll
     shadows: bool = False  # offscreen shadows cost ~50 ms a frame on llvmpipe (DESIGN §10)
     max_image: tuple[int, int] = (480, 640)  # largest offscreen frame (height, width)
+    hand_max_torque: float = 30.0  # N·m a person can put on a leader joint through the handle
 
 
-def _add_mit_actuators(spec: mujoco.MjSpec, robot: RobotDescription) -> None:
+HAND_PREFIX = "hand_"  # the person's hand on the leader, as actuators (see leader_world)
+
+
+def _add_mit_actuators(spec: mujoco.MjSpec, robot: RobotDescription, prefix: str = "",
+                       max_force: float | None = None) -> None:
     """One general actuator per joint whose gains are set per command:
     force = kp·ctrl − kp·q − kd·q̇ + bias0, i.e. the motor firmware's PD with
     ctrl = p and bias0 = kd·v + τ_ff, clamped to the joint's effort limit.
     Putting the PD inside MuJoCo lets the implicit integrator treat kd stably."""
     for name, limit in robot.joint_limits().items():
+        effort = limit.effort if max_force is None else min(2 * limit.effort, max_force)
         act = spec.add_actuator()
-        act.name = name
+        act.name = prefix + name
         act.target = name
         act.trntype = mujoco.mjtTrn.mjTRN_JOINT
         act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
@@ -46,7 +52,7 @@ def _add_mit_actuators(spec: mujoco.MjSpec, robot: RobotDescription) -> None:
         act.gainprm[0] = 0.0
         act.biasprm[:3] = [0.0, 0.0, 0.0]
         act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        act.forcerange = [-limit.effort, limit.effort]
+        act.forcerange = [-effort, effort]
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
 
 
@@ -120,4 +126,8 @@ def leader_world(robot: RobotDescription, config: WorldConfig | None = None) -> 
     for geom in spec.geoms:  # the leader touches nothing but the operator's hand
         geom.contype = geom.conaffinity = 0
     _add_mit_actuators(spec, robot)
+    # A simulated person moves the handle with a hand-and-arm impedance; as actuators it is
+    # integrated implicitly like the motors (an explicit stiff spring on light wrist links
+    # would blow up at 2 ms), and a person's strength is bounded.
+    _add_mit_actuators(spec, robot, prefix=HAND_PREFIX, max_force=config.hand_max_torque)
     return spec.compile()

@@ -1,0 +1,156 @@
+"""Whole episodes through the control process: a simulated operator teaching a policy, the
+episodes it records, and the teleoperated warm-up demonstrations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from control.episode import Source, load_episode, validate_episode
+from control.policy import RunnerConfig
+from control.recording import recorder_factory
+from control.robot import models
+from control.run import SimRunConfig, SimSession
+from control.scripted_policy import Degradation, ExpertPolicy
+from control.sim_operator import OperatorConfig, SimulatedOperator
+from control.tasks import make_task
+from control.tasks.base import ActionLayout
+
+
+def _session(tmp_path: Path | None, seed: int = 1, policy: bool = True,
+             operator: OperatorConfig | None = None) -> SimSession:
+    config = SimRunConfig(task="pick", episodes=1, seed=seed,
+                          runner=RunnerConfig(replan_every=1),
+                          operator_config=operator or OperatorConfig())
+    pol = None
+    if policy:
+        pol = ExpertPolicy(make_task("pick"), models.follower(),
+                           degradation=Degradation(spell_probability=0.08), seed=seed)
+    factory = None
+    if tmp_path is not None:
+        env_probe = SimSession(config, None)
+        objects = env_probe.env.task.objects(env_probe.env.sim)
+        env_probe.close()
+        factory = recorder_factory(tmp_path, models.follower(), models.leader(), objects,
+                                   task="pick", session_id="test", operator="simulated",
+                                   fps=20, cameras={}, realtime=False)
+    return SimSession(config, pol, factory)
+
+
+def test_a_simulated_dagger_episode_records_who_drove_and_what_the_policy_proposed(
+        tmp_path: Path) -> None:
+    session = _session(tmp_path)
+    [summary] = session.run()
+    session.close()
+    assert summary.saved is not None and summary.interventions >= 1
+    episode_dir = Path(summary.saved)
+    assert validate_episode(episode_dir) == []
+    episode = load_episode(episode_dir)
+    meta, steps = episode.meta, episode.steps
+    source = steps["source"]
+    assert set(np.unique(source)) <= {int(Source.POLICY), int(Source.HUMAN)}
+    assert (source == Source.HUMAN).any() and (source == Source.POLICY).any()
+    assert meta.num_steps == len(source) == summary.steps
+    assert meta.num_human_steps == summary.human_steps == int((source == Source.HUMAN).sum())
+    # Interventions as segments: each a run of human steps after policy control.
+    assert len(meta.interventions) == summary.interventions
+    for start, end in meta.interventions:
+        assert np.all(source[start:end] == Source.HUMAN)
+        assert start == 0 or source[start - 1] == Source.POLICY
+    # The policy's proposal is there throughout, also while the person drives.
+    proposal = steps["proposal"]
+    human = source == Source.HUMAN
+    assert np.isfinite(proposal[human]).all(axis=1).mean() > 0.9
+    assert np.isfinite(proposal[~human]).all(axis=1).mean() > 0.9
+    # While the person drives, the action sent is the leader's pose, not the proposal.
+    layout = ActionLayout.for_robot(models.follower())
+    arm = [layout.index(n) for n in models.leader().actuated_joint_names]
+    tail = [i for s, e in meta.interventions for i in range(s + 3, e)]
+    np.testing.assert_allclose(steps["action"][tail][:, arm],
+                               steps["leader_position"][tail], atol=0.05)
+    assert meta.labels.success == summary.success
+    assert list(meta.labels.subtasks) == ["lift", "place"]
+
+
+def test_simulated_teaching_is_deterministic_for_a_seed() -> None:
+    def run() -> tuple:
+        session = _session(None, seed=3)
+        [summary] = session.run()
+        session.close()
+        return (summary.steps, summary.human_steps, summary.interventions, summary.success,
+                round(summary.sim_time, 6))
+
+    assert run() == run()
+
+
+def test_warm_up_demonstrations_through_the_leader_succeed(tmp_path: Path) -> None:
+    session = _session(tmp_path, seed=1, policy=False)
+    [summary] = session.run()
+    session.close()
+    assert summary.success
+    assert summary.human_steps == summary.steps  # a demonstration: the person drove it all
+    episode = load_episode(Path(summary.saved or ""))
+    assert np.all(episode.steps["source"] == Source.HUMAN)
+    assert np.isnan(episode.steps["proposal"]).all()  # no policy, no proposal
+
+
+class _FixedExpert:
+    def __init__(self, action: np.ndarray) -> None:
+        self.action = action
+
+    def act(self, obs):
+        return self.action.copy()
+
+
+def test_paper_rule_drives_the_blend_and_gated_rule_has_hysteresis() -> None:
+    session = _session(None, policy=False)
+    sim, robot = session.env.sim, session.env.robot
+    layout = session.env.layout
+    arm = [layout.index(n) for n in models.leader().actuated_joint_names]
+    expert_action = np.zeros(layout.size)
+    obs = session.env.reset(0)
+    from control.inputs import InputBus
+    from control.modes import Mode
+
+    paper = SimulatedOperator(_FixedExpert(expert_action), robot, InputBus(), sim,
+                              OperatorConfig(rule="paper", epsilon=0.2, beta=0.25))
+    proposal = expert_action.copy()
+    proposal[arm] = 0.4  # disagrees by 0.4 > eps
+    paper.observe(obs, proposal, Mode.POLICY)
+    assert paper.driving and paper.interventions == 1
+    assert paper.target is not None
+    np.testing.assert_allclose(paper.target, np.clip(0.75 * 0.4, paper._lower, paper._upper))
+    paper.observe(obs, expert_action + 0.1, Mode.TELEOP)  # back within eps: hands off
+    assert not paper.driving and paper.target is None
+
+    gated = SimulatedOperator(_FixedExpert(expert_action), robot, InputBus(), sim,
+                              OperatorConfig(rule="gated", epsilon=0.2, release_epsilon=0.05,
+                                             takeover_steps=2, release_steps=3))
+    gated.observe(obs, proposal, Mode.POLICY)
+    assert not gated.driving  # one bad step is not enough
+    gated.observe(obs, proposal, Mode.POLICY)
+    assert gated.driving
+    for _ in range(2):
+        gated.observe(obs, expert_action + 0.1, Mode.TELEOP)  # better, not yet on track
+    assert gated.driving
+    for k in range(3):
+        gated.observe(obs, expert_action + 0.01, Mode.TELEOP)
+        assert gated.driving == (k < 2)
+    session.close()
+
+
+@pytest.mark.parametrize("bad", ["nan"])
+def test_disagreement_with_no_proposal_counts_as_off_track(bad: str) -> None:
+    session = _session(None, policy=False)
+    obs = session.env.reset(0)
+    from control.inputs import InputBus
+    from control.modes import Mode
+
+    op = SimulatedOperator(_FixedExpert(np.zeros(session.env.layout.size)), session.env.robot,
+                           InputBus(), session.env.sim,
+                           OperatorConfig(rule="gated", takeover_steps=1))
+    op.observe(obs, np.full(session.env.layout.size, np.nan), Mode.POLICY)
+    assert op.driving and op.last_disagreement == float("inf")
+    session.close()

@@ -1,0 +1,175 @@
+"""Pure pieces of the control process: control law, modes, safety checks, inputs, loop."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from control import bilateral
+from control.devices import JointState
+from control.inputs import Button, InputBus, keyboard_thread
+from control.loop import FixedRateLoop
+from control.modes import Event, Mode, ModeMachine, Source
+from control.robot import models
+from control.safety import (
+    GrabConfig,
+    GrabDetector,
+    SafetyConfig,
+    Watchdog,
+    check_limits,
+    limits_for,
+    ramp_toward,
+)
+
+finite = st.floats(-3.0, 3.0, allow_nan=False)
+
+
+@given(st.lists(finite, min_size=14, max_size=14), st.lists(finite, min_size=14, max_size=14),
+       st.floats(0.0, 1.0), st.floats(0.0, 1.0))
+def test_bilateral_law_is_the_papers_equations(th_l, th_f, alpha, beta) -> None:
+    th_l, th_f = np.array(th_l), np.array(th_f)
+    dth_l, dth_f = th_l * 0.3, th_f * -0.2
+    gains = bilateral.arm_gains(alpha=alpha, beta=beta)
+    g_l, g_f = np.full(14, 0.5), np.full(14, -0.25)
+    leader = JointState(th_l, dth_l, np.zeros(14), 0.0)
+    follower = JointState(th_f, dth_f, np.zeros(14), 0.0)
+    cmd_f = bilateral.follower_command(leader, g_f, gains)
+    cmd_l = bilateral.leader_command(follower, g_l, gains)
+
+    def motor(cmd, q, dq):  # what the MIT firmware computes
+        return cmd.kp * (cmd.position - q) + cmd.kd * (cmd.velocity - dq) + cmd.torque
+
+    tau_f = gains.kp * (th_l - th_f) + gains.kd * (dth_l - dth_f) + g_f
+    tau_l = alpha * gains.kp * (th_f - th_l) + beta * gains.kd * (dth_f - dth_l) + g_l
+    np.testing.assert_allclose(motor(cmd_f, th_f, dth_f), tau_f, atol=1e-9)
+    np.testing.assert_allclose(motor(cmd_l, th_l, dth_l), tau_l, atol=1e-9)
+
+
+def test_feedback_gains_change_at_run_time_and_are_validated() -> None:
+    gains = bilateral.arm_gains(alpha=0.3, beta=0.3)
+    softer = gains.with_feedback(0.1, 0.05)
+    assert (softer.alpha, softer.beta) == (0.1, 0.05)
+    with pytest.raises(ValueError):
+        gains.with_feedback(1.5, 0.3)
+    with pytest.raises(ValueError):
+        bilateral.BilateralGains(gains.kp, gains.kd, inertia_compensation=0.95)
+
+
+def test_inertia_compensation_and_acceleration_estimate() -> None:
+    est = bilateral.AccelerationEstimate(2, cutoff_hz=1000.0)
+    for k in range(200):
+        t = k * 0.002
+        est.update(np.array([2.0 * t, -t]), t)
+    np.testing.assert_allclose(est.value, [2.0, -1.0], rtol=0.05)
+    m = np.array([[2.0, 0.1], [0.1, 1.0]])
+    np.testing.assert_allclose(bilateral.inertia_torque(m, est.value, 0.5),
+                               0.5 * m @ est.value)
+
+
+def test_mode_machine_take_over_release_and_safe() -> None:
+    modes = ModeMachine()
+    assert modes.handle(Event.START_POLICY).reason == "no policy deployed"
+    modes.policy_deployed = True
+    assert modes.handle(Event.TAKE_OVER).accepted is False  # nothing to take over in IDLE
+    modes.handle(Event.START_POLICY)
+    assert (modes.mode, modes.source) == (Mode.POLICY, Source.POLICY)
+    assert modes.handle(Event.TAKE_OVER).changed
+    assert (modes.mode, modes.source) == (Mode.TELEOP, Source.HUMAN)
+    assert not modes.handle(Event.TAKE_OVER).changed  # a second press changes nothing
+    assert modes.handle(Event.RELEASE).after is Mode.POLICY
+    assert modes.handle(Event.ESTOP).after is Mode.SAFE
+    for event in (Event.START_TELEOP, Event.START_POLICY, Event.RELEASE, Event.STOP):
+        tr = modes.handle(event)
+        assert not tr.accepted and modes.mode is Mode.SAFE  # SAFE is sticky
+    assert modes.handle(Event.RESET).after is Mode.IDLE
+    modes.policy_deployed = False
+    modes.handle(Event.START_TELEOP)
+    assert not modes.handle(Event.RELEASE).accepted  # nobody to hand back to
+
+
+def _leader_limits():
+    robot = models.leader()
+    return limits_for(robot.actuated_joint_names, robot.joint_limits())
+
+
+def test_limit_checks_name_the_joint() -> None:
+    limits = _leader_limits()
+    cfg = SafetyConfig()
+    ok = JointState(np.zeros(14), np.zeros(14), np.zeros(14), 0.0)
+    assert check_limits("leader", ok, limits, cfg) == []
+    q = np.zeros(14)
+    q[3] = 0.2  # elbow range is [-2.6, 0]: 0.2 is past the 0.05 margin
+    dq = np.zeros(14)
+    dq[0] = 30.0
+    tau = np.zeros(14)
+    tau[6] = 5.0  # a 3 N·m wrist motor
+    faults = check_limits("leader", JointState(q, dq, tau, 0.0), limits, cfg)
+    kinds = {f.kind: f.detail for f in faults}
+    assert set(kinds) == {"position_limit", "velocity_limit", "torque_limit"}
+    assert "left_elbow" in kinds["position_limit"]
+    assert "left_shoulder_pitch" in kinds["velocity_limit"]
+    assert "left_wrist_pitch" in kinds["torque_limit"]
+    bad = JointState(np.full(14, np.nan), np.zeros(14), np.zeros(14), 0.0)
+    assert any(f.kind == "device" for f in check_limits("leader", bad, limits, cfg))
+
+
+def test_watchdog_faults_within_one_period_of_silence() -> None:
+    dog = Watchdog("follower", 0.002, SafetyConfig())
+    assert dog.check(0.0, 0.000) is None
+    assert dog.check(0.002, 0.002) is None
+    assert dog.check(0.002, 0.004) is None  # one missed reply: still within the period
+    fault = dog.check(0.002, 0.0041)
+    assert fault is not None and fault.kind == "watchdog"
+    assert dog.check(0.006, 0.006) is None  # fresh again
+
+
+def test_grab_needs_the_residual_for_a_few_milliseconds() -> None:
+    grab = GrabDetector(GrabConfig(threshold=1.0, hold_time=0.006))
+    big = np.array([0.0, 1.5])
+    assert not grab.update(big, 0.000)
+    assert not grab.update(np.array([0.2, 0.1]), 0.002)  # a bump, then quiet: restart
+    assert not grab.update(big, 0.004)
+    assert not grab.update(big, 0.008)
+    assert grab.update(-big, 0.010)  # either sign counts
+
+
+def test_ramp_toward_is_bounded() -> None:
+    out = ramp_toward(np.zeros(3), np.array([1.0, -0.001, 0.0]), 0.01)
+    np.testing.assert_allclose(out, [0.01, -0.001, 0.0])
+
+
+def test_input_bus_and_keyboard() -> None:
+    bus = InputBus()
+    keys = iter("tzrs ")
+    keyboard_thread(bus, lambda: next(keys, "")).join(timeout=2)
+    assert [e.button for e in bus.drain()] == [Button.TAKE_OVER, Button.RELEASE, Button.SAVE,
+                                               Button.ESTOP]
+    assert bus.drain() == []
+    bus.set_axes(gripper=np.array([1.4, -0.2]), base=np.array([0.3, 0.0, 0.1]), torso=0.2)
+    axes = bus.axes()
+    np.testing.assert_array_equal(axes.gripper, [1.0, 0.0])
+    assert axes.torso == 0.2
+    axes.base[0] = 9.0  # a copy: the loop cannot corrupt the bus
+    assert bus.axes().base[0] == 0.3
+
+
+def test_fixed_rate_loop_keeps_the_period_and_counts_overruns() -> None:
+    loop = FixedRateLoop(0.002, realtime=True)
+    metrics = loop.run(lambda k: True, max_cycles=150)
+    assert metrics.cycles == 150
+    assert 450 < metrics.achieved_hz < 520
+    assert metrics.overruns <= 3
+    slow = FixedRateLoop(0.002, realtime=True)
+
+    def cycle(k: int) -> bool:
+        if k % 10 == 5:
+            time.sleep(0.005)  # overruns the 2 ms period
+        return True
+
+    metrics = slow.run(cycle, max_cycles=40)
+    assert metrics.overruns >= 4
+    assert metrics.compute_max_frac > 2.0
