@@ -180,7 +180,9 @@ class SimSession:
         def cycle(_: int) -> bool:
             core.cycle(sim.time)
             for _t, button in core.buttons:
-                if button in (Button.SAVE, Button.DISCARD):
+                # RESET outside SAFE resets the scene: the episode so far is dropped.
+                if button in (Button.SAVE, Button.DISCARD) or (
+                        button is Button.RESET and core.mode is not Mode.SAFE):
                     state.end = button.value
             core.buttons.clear()
             if state.end:
@@ -199,7 +201,7 @@ class SimSession:
         success = bool(all(progress))
         saved = None
         if sink is not None:
-            if state.end == Button.DISCARD.value:
+            if state.end in (Button.DISCARD.value, Button.RESET.value):
                 sink.discard()
             else:
                 saved = sink.finish({"success": success, "subtasks": dict(zip(

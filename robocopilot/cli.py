@@ -62,6 +62,19 @@ def _cmd_expert(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _cmd_control(args: argparse.Namespace) -> int:
+    from robocopilot.control_report import run
+
+    return run(args)
+
+
+def _rate(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="robocopilot", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -83,6 +96,26 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also render both wrist cameras at this size every step")
     expert.add_argument("--json", action="store_true", help="print one JSON object last")
     expert.set_defaults(func=_cmd_expert)
+
+    ctl = sub.add_parser("control", help="run the control process headless (simulation)")
+    ctl.add_argument("--backend", choices=("sim",), default="sim",
+                     help="sim: the MuJoCo robot and leader")
+    ctl.add_argument("--task", required=True, help="pick, transport or kitchen")
+    ctl.add_argument("--operator", choices=("simulated", "keyboard"), default="simulated",
+                     help="who holds the leader: the simulated operator or you (keys)")
+    ctl.add_argument("--policy", help="policy driving the robot: scripted | scripted-degraded;"
+                                      " none: the operator teleoperates (warm-up demos)")
+    ctl.add_argument("--episodes", type=_positive_int, default=1)
+    ctl.add_argument("--seed", type=_seed, default=0)
+    ctl.add_argument("--split", choices=("train", "test"), default="train")
+    ctl.add_argument("--rate", type=_rate, default=500.0, help="joint loop rate (Hz)")
+    ctl.add_argument("--realtime", action="store_true",
+                     help="pace to the wall clock (always so with the keyboard)")
+    ctl.add_argument("--out", help="record every episode into this directory")
+    ctl.add_argument("--cameras", type=_image_size, metavar="HxW",
+                     help="record both wrist cameras at this size (with --out)")
+    ctl.add_argument("--json", action="store_true", help="print one JSON object last")
+    ctl.set_defaults(func=_cmd_control)
     return parser
 
 

@@ -1,0 +1,111 @@
+"""`robocopilot control`: the control process headless on the simulation backend."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from robocopilot.cli import UsageError
+
+BUILTIN_POLICIES = ("scripted", "scripted-degraded")
+
+
+def run(args: argparse.Namespace) -> int:
+    import control  # noqa: F401  (chooses the offscreen GL backend before MuJoCo loads)
+    from control.controller import ControllerConfig
+    from control.policy import RunnerConfig
+    from control.recording import recorder_factory
+    from control.robot import models
+    from control.run import SimRunConfig, SimSession
+    from control.scripted_policy import Degradation, ExpertPolicy
+    from control.tasks import TASKS, make_task
+
+    if args.task not in TASKS:
+        raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
+    if not 50 <= args.rate <= 2000:
+        raise UsageError(f"--rate {args.rate:g} Hz is outside 50..2000 Hz")
+    policy = None
+    if args.policy is not None:
+        if args.policy not in BUILTIN_POLICIES:
+            raise UsageError(f"--policy {args.policy!r}: trained checkpoints are loaded by the "
+                             f"learning package, which is not part of this build yet; "
+                             f"built-in: {', '.join(BUILTIN_POLICIES)}")
+        spells = 0.05 if args.policy == "scripted-degraded" else 0.0
+        policy = ExpertPolicy(make_task(args.task), models.follower(),
+                              degradation=Degradation(spell_probability=spells), seed=args.seed)
+    config = SimRunConfig(task=args.task, episodes=args.episodes, seed=args.seed,
+                          split=args.split, operator=args.operator,
+                          realtime=args.realtime or args.operator == "keyboard",
+                          controller=ControllerConfig(period=1.0 / args.rate),
+                          runner=RunnerConfig(replan_every=1), image_size=args.cameras)
+    factory = None
+    if args.out is not None:
+        out = Path(args.out)
+        probe = SimSession(SimRunConfig(task=args.task))
+        objects = probe.env.task.objects(probe.env.sim)
+        probe.close()
+        factory = recorder_factory(out, models.follower(), models.leader(), objects,
+                                   task=args.task, session_id="local", operator=args.operator,
+                                   fps=round(1.0 / config.controller.policy_period),
+                                   cameras=({c.name: args.cameras for c in
+                                             models.follower().cameras}
+                                            if args.cameras else {}),
+                                   realtime=config.realtime)
+    session = SimSession(config, policy, factory)
+    if args.operator == "keyboard":
+        from control.inputs import keyboard_thread
+
+        keyboard_thread(session.bus)
+        print("keys: g start · t take over · r release · s save · d discard · x reset · "
+              "space e-stop", file=sys.stderr)
+    table = Table(title=f"robocopilot control · {args.task} · sim · operator {args.operator}"
+                        + (f" · policy {args.policy}" if args.policy else " · teleoperation"))
+    for col in ("seed", "steps", "human steps", "interventions", "success", "subtasks",
+                "sim s", "wall s"):
+        table.add_column(col, justify="right")
+    rows = []
+    err = Console(stderr=True)
+
+    def show(e: object) -> None:
+        from control.run import EpisodeSummary
+
+        assert isinstance(e, EpisodeSummary)
+        rows.append(e)
+        err.print(f"episode seed {e.seed}: {'success' if e.success else 'failure'}, "
+                  f"{e.steps} steps, {e.human_steps} by the person, "
+                  f"{e.interventions} interventions")
+
+    try:
+        session.run(on_episode=show)
+    finally:
+        session.close()
+    for e in rows:
+        table.add_row(str(e.seed), str(e.steps), str(e.human_steps), str(e.interventions),
+                      "yes" if e.success else "no", "".join("✓" if s else "·" for s in e.subtasks),
+                      f"{e.sim_time:.1f}", f"{e.wall_time:.1f}")
+    console = Console()
+    console.print(table)
+    m = session.metrics()
+    console.print(
+        f"joint loop: {m.cycles} cycles at {1 / m.period_s:.0f} Hz nominal · achieved "
+        f"{m.achieved_hz:.0f} Hz · jitter p50/p99/max {m.jitter_p50_ms:.3f}/"
+        f"{m.jitter_p99_ms:.3f}/{m.jitter_max_ms:.3f} ms · overruns {m.overruns} · compute "
+        f"mean/p99/max {m.compute_mean_frac:.0%}/{m.compute_p99_frac:.0%}/"
+        f"{m.compute_max_frac:.0%} of the period")
+    if args.json:
+        out_obj = {
+            "task": args.task, "operator": args.operator, "policy": args.policy,
+            "episodes": [{"seed": e.seed, "steps": e.steps, "human_steps": e.human_steps,
+                          "interventions": e.interventions, "success": e.success,
+                          "subtasks": list(e.subtasks), "sim_time": e.sim_time,
+                          "wall_time": e.wall_time, "saved": e.saved,
+                          "alerts": list(e.alerts)} for e in rows],
+            "loop": m.to_dict(),
+        }
+        sys.stdout.write(json.dumps(out_obj) + "\n")
+    return 0
