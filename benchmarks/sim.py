@@ -18,17 +18,17 @@ import platform
 import time
 from pathlib import Path
 
-import mujoco
 import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-import control  # noqa: F401  (selects the offscreen GL backend first)
 from control.tasks import TASKS, make_task
 from control.tasks.env import EnvConfig, TaskEnv
 
 
 def _physics_only(env: TaskEnv, sim_seconds: float) -> float:
+    import mujoco  # after control/, which picks the offscreen GL backend MuJoCo loads
+
     env.reset(0)
     n = int(sim_seconds / env.sim.timestep)
     start = time.perf_counter()
@@ -93,6 +93,8 @@ def main() -> None:
     Console(width=120).print(table)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    import mujoco
+
     meta = {"machine": platform.machine(), "processor": platform.processor(),
             "python": platform.python_version(), "mujoco": mujoco.__version__,
             "simulated_seconds_per_row": args.seconds, "camera": args.camera}
