@@ -46,12 +46,14 @@ class LoopStats:
         self._first: float | None = None
         self._last: float = 0.0
 
-    def record(self, start: float, lateness: float, work: float) -> None:
+    def record(self, start: float, lateness: float, work: float, paced: bool = True) -> None:
+        """``paced``: the cycle had a deadline (real time); headless cycles have none, so
+        they cannot overrun."""
         i = self._n % len(self._late)
         self._late[i] = lateness
         self._work[i] = work
         self._n += 1
-        if work + max(lateness, 0.0) > self.period:
+        if paced and work + max(lateness, 0.0) > self.period:
             self._overruns += 1
         if self._first is None:
             self._first = start
@@ -97,7 +99,8 @@ class FixedRateLoop:
             start = self.clock()
             keep_going = cycle(k)
             end = self.clock()
-            self.stats.record(start, start - deadline if self.realtime else 0.0, end - start)
+            self.stats.record(start, start - deadline if self.realtime else 0.0, end - start,
+                              paced=self.realtime)
             k += 1
             deadline += self.period
             if self.realtime and end > deadline:

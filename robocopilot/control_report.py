@@ -91,8 +91,9 @@ def run(args: argparse.Namespace) -> int:
     console = Console()
     console.print(table)
     m = session.metrics()
+    pacing = "real time" if config.realtime else "headless, as fast as the CPU allows"
     console.print(
-        f"joint loop: {m.cycles} cycles at {1 / m.period_s:.0f} Hz nominal · achieved "
+        f"joint loop ({pacing}): {m.cycles} cycles at {1 / m.period_s:.0f} Hz nominal · ran "
         f"{m.achieved_hz:.0f} Hz · jitter p50/p99/max {m.jitter_p50_ms:.3f}/"
         f"{m.jitter_p99_ms:.3f}/{m.jitter_max_ms:.3f} ms · overruns {m.overruns} · compute "
         f"mean/p99/max {m.compute_mean_frac:.0%}/{m.compute_p99_frac:.0%}/"
