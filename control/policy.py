@@ -171,6 +171,11 @@ class PolicyRunner:
             self.status = ProposalStatus.OK
             return chunk.at(now)
 
+    def current_chunk(self) -> ActionChunk | None:
+        """The chunk the loop is executing (for display: the proposal's future)."""
+        with self._lock:
+            return self._chunk
+
     # -- inference ----------------------------------------------------------------------------
     def _infer(self, history: list[Observation]) -> tuple[ActionChunk | None, str]:
         t0 = history[-1].time

@@ -25,6 +25,7 @@ from control.sim_operator import OperatorConfig, SimulatedOperator
 from control.tasks import make_task
 from control.tasks.base import Observation, Split
 from control.tasks.env import EnvConfig, TaskEnv
+from control.viser_view import RobotView
 
 OperatorKind = Literal["simulated", "keyboard", "none"]
 
@@ -93,6 +94,7 @@ class SimSession:
     def __init__(self, config: SimRunConfig, policy: Policy | None = None,
                  sink_factory: SinkFactory | None = None) -> None:
         self.config = config
+        self.view: RobotView | None = None
         self.policy = policy
         self.sink_factory = sink_factory
         self.env = TaskEnv(make_task(config.task), EnvConfig(image_size=config.image_size),
@@ -107,13 +109,31 @@ class SimSession:
         if self.runner is not None:
             self.runner.start()
 
+    def attach_view(self, host: str = "127.0.0.1", port: int = 8080) -> RobotView:
+        """A Viser view of this session, kept up to date at the policy rate; its buttons
+        press this session's handle."""
+        self.view = RobotView(self.bus, self.env.robot, host, port)
+        return self.view
+
     def close(self) -> None:
+        if self.view is not None:
+            self.view.close()
+            self.view = None
         if self.runner is not None:
             self.runner.close()
         self.env.sim.close()
 
     def metrics(self) -> LoopMetrics:
         return self.loop.stats.metrics()
+
+    def _show(self, core: ControlCore, obs: Observation) -> None:
+        assert self.view is not None and self.env.sim.leader is not None
+        chunk = self.runner.current_chunk() if self.runner is not None else None
+        alerts = " · ".join(f"{a.kind}: {a.message}" for a in core.alerts[-3:])
+        self.view.update(obs.joint_position, obs.base_pose, self.env.sim.leader.read().position,
+                         list(chunk.actions) if chunk is not None else None,
+                         f"**{core.mode.name}** · {core.modes.source.name.lower()} drives"
+                         + (f"  \n{alerts}" if alerts else ""))
 
     def run(self, on_episode: Callable[[EpisodeSummary], None] | None = None
             ) -> list[EpisodeSummary]:
@@ -155,6 +175,8 @@ class SimSession:
         def on_observation(obs: Observation, proposal: np.ndarray | None) -> None:
             if operator is not None:
                 operator.observe(obs, proposal, core.mode)
+            if self.view is not None:
+                self._show(core, obs)
             state.progress = env.update_progress()
             if state.end:
                 return

@@ -114,6 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--out", help="record every episode into this directory")
     ctl.add_argument("--cameras", type=_image_size, metavar="HxW",
                      help="record both wrist cameras at this size (with --out)")
+    ctl.add_argument("--viser", type=_seed, metavar="PORT",
+                     help="serve the Viser 3D view (with handle buttons) on 127.0.0.1:PORT")
     ctl.add_argument("--json", action="store_true", help="print one JSON object last")
     ctl.set_defaults(func=_cmd_control)
     return parser

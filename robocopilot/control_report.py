@@ -57,6 +57,9 @@ def run(args: argparse.Namespace) -> int:
                                             if args.cameras else {}),
                                    realtime=config.realtime)
     session = SimSession(config, policy, factory)
+    if args.viser is not None:
+        view = session.attach_view(port=args.viser)
+        print(f"3D view: http://127.0.0.1:{view.port}", file=sys.stderr)
     if args.operator == "keyboard":
         from control.inputs import keyboard_thread
 

@@ -1,0 +1,111 @@
+"""Viser 3D view of the robot: the follower live, the leader's command as a translucent
+ghost, the policy's proposal as a second ghost with the hands' paths over its action chunk,
+and the handle's buttons, which push into the same `InputBus` as every other input.
+
+Updated from the control process at the policy rate (never from the joint loop). Binds to
+127.0.0.1 unless told otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from control.inputs import Button, InputBus
+from control.robot import models
+from control.robot.description import ARM_SIDES, RobotDescription
+from control.robot.dynamics import RobotModel
+from control.tasks.base import ActionLayout
+
+BUTTONS = (("Start", Button.START), ("Take over", Button.TAKE_OVER),
+           ("Release", Button.RELEASE), ("Save", Button.SAVE), ("Discard", Button.DISCARD),
+           ("Reset", Button.RESET), ("E-STOP", Button.ESTOP))
+_PATH_COLORS = {"left": (40, 120, 255), "right": (255, 120, 40)}
+
+
+class RobotView:
+    def __init__(self, bus: InputBus, robot: RobotDescription | None = None,
+                 host: str = "127.0.0.1", port: int = 8080) -> None:
+        import viser
+        from viser.extras import ViserUrdf
+
+        self.robot = robot or models.follower()
+        self.layout = ActionLayout.for_robot(self.robot)
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        urdf = models.yourdfpy_urdf(self.robot)
+        self.follower = ViserUrdf(self.server, urdf, root_node_name="/follower")
+        self.leader_ghost = ViserUrdf(self.server, models.yourdfpy_urdf(self.robot),
+                                      root_node_name="/leader_ghost",
+                                      mesh_color_override=(0.3, 0.8, 0.4, 0.35))
+        self.proposal_ghost = ViserUrdf(self.server, models.yourdfpy_urdf(self.robot),
+                                        root_node_name="/proposal_ghost",
+                                        mesh_color_override=(0.3, 0.5, 1.0, 0.3))
+        self._order = list(self.follower.get_actuated_joint_names())
+        self._kin = RobotModel(self.robot)
+        self.status = self.server.gui.add_markdown("**mode** —")
+        self.buttons: dict[Button, Any] = {}
+        for label, button in BUTTONS:
+            handle = self.server.gui.add_button(label)
+            handle.on_click(self._press_cb(bus, button))
+            self.buttons[button] = handle
+        self._images: dict[str, object] = {}
+
+    @staticmethod
+    def _press_cb(bus: InputBus, button: Button) -> Callable[[object], None]:
+        def cb(_event: object) -> None:
+            bus.press(button, "viser")
+
+        return cb
+
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port())
+
+    def _cfg(self, joints: np.ndarray, base_pose: np.ndarray) -> np.ndarray:
+        """Viser's joint order from our follower joints + base pose."""
+        values = dict(zip(self.layout.joint_names, joints, strict=True))
+        values.update(zip([b.name for b in self.robot.base or ()], base_pose, strict=True))
+        return np.array([values[n] for n in self._order])
+
+    def update(self, follower: np.ndarray, base_pose: np.ndarray, leader_arm: np.ndarray | None,
+               proposal_chunk: Sequence[np.ndarray] | None, status: str,
+               images: dict[str, np.ndarray] | None = None) -> None:
+        """``follower``: joint positions (action layout); ``leader_arm``: leader joints
+        (both arms); ``proposal_chunk``: the policy's upcoming actions (action layout)."""
+        self.follower.update_cfg(self._cfg(follower, base_pose))
+        if leader_arm is not None:
+            ghost = follower.copy()
+            arm = [self.layout.index(n) for s in ARM_SIDES for n in self.robot.arm_joint_names(s)]
+            ghost[arm] = leader_arm
+            self.leader_ghost.update_cfg(self._cfg(ghost, base_pose))
+        if proposal_chunk is not None and len(proposal_chunk) and np.all(
+                np.isfinite(proposal_chunk[-1])):
+            joints = len(self.layout.joint_names)
+            end = np.asarray(proposal_chunk[-1])[:joints]
+            self.proposal_ghost.update_cfg(self._cfg(end, base_pose))
+            self._paths(proposal_chunk, base_pose)
+        self.status.content = status
+        for name, image in (images or {}).items():
+            handle = self._images.get(name)
+            if handle is None:
+                self._images[name] = self.server.gui.add_image(image, label=name)
+            else:
+                handle.image = image  # type: ignore[attr-defined]
+
+    def _paths(self, chunk: Sequence[np.ndarray], base_pose: np.ndarray) -> None:
+        joints = len(self.layout.joint_names)
+        for side in ARM_SIDES:
+            points = []
+            for action in chunk:
+                q = np.concatenate([np.asarray(action)[:joints], base_pose])
+                points.append(self._kin.frame_pose(q, self.robot.tcp_frame(side)).translation)
+            if len(points) >= 2:
+                pts = np.array(points)
+                self.server.scene.add_line_segments(
+                    f"/proposal_path/{side}", np.stack([pts[:-1], pts[1:]], axis=1),
+                    colors=_PATH_COLORS[side], thickness=0.006)
+
+    def close(self) -> None:
+        self.server.stop()

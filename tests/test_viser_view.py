@@ -1,0 +1,44 @@
+"""The Viser view draws the follower, the leader ghost and the proposal, and its buttons
+reach the control process through the input bus."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from control.inputs import Button, InputBus
+from control.robot import models
+from control.robot.dynamics import RobotModel
+from control.tasks.base import ActionLayout
+from control.viser_view import BUTTONS, RobotView
+
+
+def test_view_poses_the_robots_and_buttons_press_the_handle() -> None:
+    bus = InputBus()
+    view = RobotView(bus, port=0)
+    try:
+        assert view.server.get_host() == "127.0.0.1"
+        robot = models.follower()
+        layout = ActionLayout.for_robot(robot)
+        q = np.zeros(len(layout.joint_names))
+        q[layout.index("left_elbow")] = -1.0
+        base = np.array([0.5, -0.2, 0.3])
+        chunk = [np.concatenate([q + 0.01 * k, np.zeros(3)]) for k in range(8)]
+        leader = np.full(14, -0.1)
+        view.update(q, base, leader, chunk, "**POLICY** · policy drives",
+                    {"left_wrist": np.zeros((8, 8, 3), np.uint8)})
+        # The view's follower sits where our kinematics put it, base pose included.
+        kin = RobotModel(robot)
+        expected = kin.frame_pose(np.concatenate([q, base]), "left_tcp").translation
+        urdf = view.follower._urdf
+        got = urdf.get_transform("left_tcp", urdf.base_link)[:3, 3]
+        np.testing.assert_allclose(got, expected, atol=1e-6)
+        path = view.server.scene._handle_from_node_name.get("/proposal_path/left")
+        assert path is not None
+        for _label, button in BUTTONS:
+            for callback in view.buttons[button]._impl.update_cb:
+                callback(None)
+        pressed = [e.button for e in bus.drain()]
+        assert pressed == [b for _l, b in BUTTONS]
+        assert set(pressed) >= {Button.TAKE_OVER, Button.RELEASE, Button.ESTOP}
+    finally:
+        view.close()
