@@ -1,0 +1,272 @@
+"""One CAN bus of MIT-protocol motors as a JointDevice (control/devices.py).
+
+Per control cycle ``write()`` sends every motor's command, then ``read()`` collects the
+replies against a deadline. Replies are matched by the motor id in byte 0, never by the
+arbitration id (that is the master id, often 0). A motor whose reply is missing or late
+keeps its old stamp, and the reading's stamp is the oldest motor stamp, so the control
+core's Watchdog faults on the first silent motor. Bus-level failures raise ``BusFault``,
+which the control core turns into SAFE.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import can
+import numpy as np
+
+from control.devices import JointState, MotorCommand
+from control.hardware.mit import (
+    MitCommand,
+    MitError,
+    MotorError,
+    MotorModel,
+    MotorReply,
+    Special,
+    model_named,
+    pack_command,
+    special_frame,
+    unpack_reply,
+)
+from control.safety import Fault
+
+
+class BusFault(RuntimeError):
+    """The bus itself failed (send error, error frame, bus-off, a motor absent on enable)."""
+
+
+class CalibrationError(RuntimeError):
+    """A motor's configuration disagrees with what it reports, or a re-zero was refused."""
+
+
+class MotorSpec(NamedTuple):
+    motor_id: int
+    model: MotorModel | str
+    joint_name: str
+    direction: int = 1  # +1 or −1: joint axis against the motor axis
+    zero_offset: float = 0.0  # motor reading (rad) at the joint's zero
+
+
+@dataclass
+class BusStats:
+    cycles: int = 0
+    missing: int = 0  # replies not in by the deadline
+    late: int = 0  # replies after their deadline (or duplicates), discarded as stale
+    rejected: int = 0  # frames that failed to decode (wrong length, unknown id, bad error code)
+
+
+class MitMotorBus:
+    """The motors of one arm (or leader) on one CAN bus."""
+
+    def __init__(self, channel: str, interface: str, motors: Iterable[MotorSpec | tuple],
+                 *, master_id: int = 0, reply_timeout: float = 0.003,
+                 enable_timeout: float = 0.05, calibrated: bool = True,
+                 joint_limits: Mapping[str, tuple[float, float]] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        specs = [MotorSpec(*m) for m in motors]
+        ids = [s.motor_id for s in specs]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"duplicate motor id on bus {channel}: {ids}")
+        if any(s.direction not in (1, -1) for s in specs):
+            raise ValueError("motor directions must be +1 or -1")
+        self._ids = ids
+        self._models = {s.motor_id: model_named(s.model) if isinstance(s.model, str) else s.model
+                        for s in specs}
+        self._index = {s.motor_id: i for i, s in enumerate(specs)}
+        self._names = tuple(s.joint_name for s in specs)
+        self._direction = np.array([s.direction for s in specs], float)
+        self._offset = np.array([s.zero_offset for s in specs], float)
+        self.channel = channel
+        self.master_id = master_id
+        self.reply_timeout = reply_timeout
+        self.enable_timeout = enable_timeout
+        self.calibrated = calibrated
+        self.joint_limits = dict(joint_limits or {})
+        self.stats = BusStats()
+        self._clock = clock
+        n = len(specs)
+        # NaN until a motor first answers: the safety checks fault on non-finite readings.
+        self._position = np.full(n, np.nan)
+        self._velocity = np.full(n, np.nan)
+        self._torque = np.full(n, np.nan)
+        self._stamps = np.full(n, -np.inf)
+        self._errors = [MotorError.NONE] * n
+        self._pending: set[int] = set()
+        self._missed: set[int] = set()
+        self._deadline = 0.0
+        self._sent_at = -np.inf
+        try:
+            self._bus = can.Bus(channel=channel, interface=interface)
+        except can.CanError as e:
+            raise BusFault(f"cannot open CAN bus {interface}:{channel}: {e}") from e
+
+    # JointDevice ----------------------------------------------------------------------
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self._names
+
+    def write(self, command: MotorCommand) -> None:
+        if len(command) != len(self._ids):
+            raise ValueError(f"{len(command)} commands for {len(self._ids)} motors")
+        self._collect_late()
+        d, o = self._direction, self._offset
+        position = d * command.position + o
+        velocity, torque = d * command.velocity, d * command.torque
+        for i, motor_id in enumerate(self._ids):
+            frame = pack_command(MitCommand(float(position[i]), float(velocity[i]),
+                                            float(command.kp[i]), float(command.kd[i]),
+                                            float(torque[i])), self._models[motor_id])
+            self._send(motor_id, frame)
+        self._expect(self.reply_timeout)
+        self.stats.cycles += 1
+
+    def read(self) -> JointState:
+        self._collect()
+        return self.state()
+
+    # Sequences ------------------------------------------------------------------------
+
+    def enable(self) -> None:
+        """Enter motor mode on every motor and check the replies against the joint limits.
+
+        Never sends set-zero: re-zeroing a calibrated arm would silently move every joint's
+        zero to wherever the arm happens to rest.
+        """
+        self._special(Special.ENTER_MOTOR_MODE, require_all=True)
+        self.check_ranges()
+
+    def disable(self) -> None:
+        """Leave motor mode; best effort, since it runs on shutdown and after faults."""
+        self._special(Special.EXIT_MOTOR_MODE, require_all=False)
+
+    def set_zero(self, force: bool = False) -> None:
+        """Make every motor's present position its zero (calibration only)."""
+        if self.calibrated and not force:
+            raise CalibrationError(f"bus {self.channel} is calibrated; refusing to re-zero "
+                                   "(pass force=True during calibration)")
+        self._special(Special.SET_ZERO, require_all=True)
+
+    def check_ranges(self) -> None:
+        """A wrong model range mis-scales every reading; off zero, it usually puts a joint
+        outside its limits, which a correctly configured motor never reports at rest."""
+        state = self.state()
+        bad = []
+        for i, name in enumerate(self._names):
+            if name in self.joint_limits:
+                lower, upper = self.joint_limits[name]
+                if not lower <= state.position[i] <= upper:
+                    bad.append(f"{name} reads {state.position[i]:.3f} outside "
+                               f"[{lower:.3f}, {upper:.3f}]")
+        if bad:
+            raise CalibrationError("motor reading outside joint limits (wrong motor model "
+                                   "range, direction or zero offset?): " + "; ".join(bad))
+
+    def faults(self) -> list[Fault]:
+        """Motor-reported error codes, for the control core's safety checks."""
+        return [Fault("device", self.channel, f"{self._names[i]}: motor error {e.name}")
+                for i, e in enumerate(self._errors) if e is not MotorError.NONE]
+
+    def state(self) -> JointState:
+        d, o = self._direction, self._offset
+        return JointState(d * (self._position - o), d * self._velocity, d * self._torque,
+                          float(self._stamps.min()))
+
+    @property
+    def motor_stamps(self) -> np.ndarray:
+        return self._stamps.copy()
+
+    @property
+    def errors(self) -> Sequence[MotorError]:
+        return tuple(self._errors)
+
+    def close(self) -> None:
+        self._bus.shutdown()
+
+    def __enter__(self) -> MitMotorBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # Internals ------------------------------------------------------------------------
+
+    def _special(self, kind: Special, require_all: bool) -> None:
+        self._collect_late()
+        for motor_id in self._ids:
+            self._send(motor_id, special_frame(kind))
+        self._expect(self.enable_timeout)
+        self._collect()
+        if require_all and self._missed:
+            silent = sorted(self._names[self._index[i]] for i in self._missed)
+            raise BusFault(f"no reply on {self.channel} to {kind.name} from {', '.join(silent)}")
+
+    def _expect(self, timeout: float) -> None:
+        self._pending = set(self._ids)
+        self._missed = set()
+        # Replies are stamped with the time their request went out, not with their own
+        # arrival, so that one silent motor leaves the reading's (minimum) stamp exactly
+        # where the previous reading put it.
+        self._sent_at = self._clock()
+        self._deadline = self._sent_at + timeout
+
+    def _send(self, motor_id: int, data: bytes) -> None:
+        try:
+            self._bus.send(can.Message(arbitration_id=motor_id, data=data, is_extended_id=False))
+        except can.CanError as e:
+            raise BusFault(f"CAN send to motor {motor_id} on {self.channel} failed: {e}") from e
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            msg = self._bus.recv(timeout=timeout)
+        except can.CanError as e:
+            raise BusFault(f"CAN receive on {self.channel} failed: {e}") from e
+        if msg is not None and msg.is_error_frame:
+            raise BusFault(f"error frame on {self.channel} (class 0x{msg.arbitration_id:x}; "
+                           "0x40 is bus-off)")
+        if self._bus.state is can.BusState.ERROR:
+            raise BusFault(f"bus {self.channel} is off")
+        return msg
+
+    def _collect(self) -> None:
+        while self._pending:
+            remaining = self._deadline - self._clock()
+            if remaining <= 0:
+                break
+            msg = self._recv(remaining)
+            if msg is not None:
+                self._accept(bytes(msg.data), fresh=True)
+        self._missed = set(self._pending)
+        self.stats.missing += len(self._pending)
+        self._pending = set()
+
+    def _collect_late(self) -> None:
+        """Drain what came after the last deadline: stale by now, so counted and dropped."""
+        while (msg := self._recv(0.0)) is not None:
+            self._accept(bytes(msg.data), fresh=False)
+
+    def _accept(self, data: bytes, fresh: bool) -> None:
+        try:
+            reply = unpack_reply(data, self._models)
+        except MitError:
+            self.stats.rejected += 1
+            return
+        # Without a sequence number a reply delayed past its own cycle's deadline but
+        # arriving before the next reply of that motor is indistinguishable from it; the
+        # drain at the start of each cycle catches the ones that came in between cycles.
+        if not fresh or reply.motor_id not in self._pending:
+            self.stats.late += 1
+            return
+        self._pending.discard(reply.motor_id)
+        self._store(reply)
+
+    def _store(self, reply: MotorReply) -> None:
+        i = self._index[reply.motor_id]
+        self._position[i] = reply.position
+        self._velocity[i] = reply.velocity
+        self._torque[i] = reply.torque
+        self._errors[i] = reply.error
+        self._stamps[i] = self._sent_at

@@ -1,0 +1,237 @@
+"""Emulated MIT-protocol motors on the far side of a python-can bus.
+
+Behaves like the firmware as the host sees it: one reply per received frame, motor mode
+on/off, set zero, the ~25 ms command watchdog, the MIT control law clamped to the model,
+an optional 1 Mbit/s bus timing model and injectable faults. The physics is a per-motor
+inertia + damping by default, or a callback so that a simulator can stand behind it.
+"""
+
+from __future__ import annotations
+
+import heapq
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import can
+
+from control.hardware.mit import (
+    MitCommand,
+    MitError,
+    MotorError,
+    MotorModel,
+    MotorReply,
+    Special,
+    frame_bits,
+    pack_reply,
+    special_kind,
+    unpack_command,
+)
+
+WATCHDOG_S = 0.025
+_IDLE = MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
+
+# Physics callback: applied torque per motor id and a time step in, the new absolute
+# (position, velocity) per motor id out, in the motors' own frames.
+Physics = Callable[[Mapping[int, float], float], Mapping[int, tuple[float, float]]]
+
+
+@dataclass
+class MotorFaults:
+    """Faults to inject into one motor's replies; counts are consumed reply by reply."""
+
+    drop: int = 0  # the next replies not sent at all
+    corrupt: int = 0  # the next replies sent with the id byte garbled
+    delay: float = 0.0  # s added to every reply
+    error: MotorError = MotorError.NONE  # reported in byte 7 of 8-byte replies
+
+
+@dataclass
+class EmulatedMotor:
+    motor_id: int
+    model: MotorModel
+    reply_length: int = 8
+    inertia: float = 0.02  # kg·m² at the output, for the built-in physics
+    damping: float = 0.1  # N·m·s/rad
+    angle: float = 0.0  # absolute output angle (rad); the encoder reads angle − zero
+    velocity: float = 0.0
+    zero: float = 0.0
+    enabled: bool = False
+    command: MitCommand = _IDLE
+    applied_torque: float = 0.0
+    last_command: float | None = None  # emulator clock of the last command frame
+    watchdog_tripped: bool = False
+    faults: MotorFaults = field(default_factory=MotorFaults)
+
+    @property
+    def position(self) -> float:
+        return self.angle - self.zero
+
+    def control_torque(self) -> float:
+        if not self.enabled:
+            return 0.0
+        c = self.command
+        tau = c.kp * (c.position - self.position) + c.kd * (c.velocity - self.velocity) + c.torque
+        return self.model.torque.clamp(tau)
+
+
+class MotorEmulator:
+    """Motors on virtual channel ``channel``; replies go to ``master_id``.
+
+    With ``bitrate`` set, frames are serialized on a modelled bus: each received command
+    and each reply occupies its frame's bit time, so a reply comes no earlier than real
+    hardware would allow.
+    """
+
+    def __init__(self, channel: str, motors: Sequence[EmulatedMotor], *, master_id: int = 0,
+                 interface: str = "virtual", bitrate: float | None = None,
+                 worst_case_stuffing: bool = False, physics: Physics | None = None,
+                 step: float = 5e-4) -> None:
+        ids = [m.motor_id for m in motors]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"duplicate motor ids {ids}")
+        self.motors = {m.motor_id: m for m in motors}
+        self.master_id = master_id
+        self.bitrate = bitrate
+        self.worst_case_stuffing = worst_case_stuffing
+        self.physics = physics
+        self.step = step
+        self._bus = can.Bus(channel=channel, interface=interface)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._outbox: list[tuple[float, int, bytes]] = []  # (due, sequence, data) heap
+        self._sequence = 0
+        self._bus_free_at = 0.0
+        self._now = time.monotonic()
+        self._thread = threading.Thread(target=self._run, name=f"mit-emulator-{channel}",
+                                        daemon=True)
+
+    def __enter__(self) -> MotorEmulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        self._now = time.monotonic()
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self._bus.shutdown()
+
+    def snapshot(self, motor_id: int) -> EmulatedMotor:
+        """A consistent copy of one motor's state, safe to read from another thread."""
+        with self._lock:
+            m = self.motors[motor_id]
+            return replace(m, faults=replace(m.faults))
+
+    def inject(self, motor_id: int, **faults: object) -> None:
+        """Set fault fields (``drop=2``, ``error=MotorError.ENCODER``, ...) for one motor."""
+        with self._lock:
+            for key, value in faults.items():
+                if key not in MotorFaults.__dataclass_fields__:
+                    raise TypeError(f"unknown fault {key!r}")
+                setattr(self.motors[motor_id].faults, key, value)
+
+    def move(self, motor_id: int, angle: float, velocity: float = 0.0) -> None:
+        """Put a motor's output somewhere by hand (an operator moving a limp arm)."""
+        with self._lock:
+            self.motors[motor_id].angle = angle
+            self.motors[motor_id].velocity = velocity
+
+    def send_error_frame(self) -> None:
+        """What a controller reports when the bus goes off (socketcan CAN_ERR_BUSOFF)."""
+        self._bus.send(can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8,
+                                   data=bytes(8), is_extended_id=False))
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            timeout = self.step
+            if self._outbox:
+                timeout = max(0.0, min(timeout, self._outbox[0][0] - time.monotonic()))
+            msg = self._bus.recv(timeout=timeout)
+            now = time.monotonic()
+            with self._lock:
+                self._advance(now)
+                if msg is not None and not msg.is_error_frame:
+                    self._receive(msg, now)
+                due = self._due(now)
+            for data in due:
+                self._bus.send(can.Message(arbitration_id=self.master_id, data=data,
+                                           is_extended_id=False))
+
+    def _advance(self, now: float) -> None:
+        while self._now < now:
+            dt = min(self.step, now - self._now)
+            self._now += dt
+            for m in self.motors.values():
+                if (m.enabled and m.last_command is not None and not m.watchdog_tripped
+                        and self._now - m.last_command > WATCHDOG_S):
+                    # Firmware behaviour: silence zeroes the gains and the arm goes limp.
+                    m.command = replace(m.command, kp=0.0, kd=0.0, torque=0.0)
+                    m.watchdog_tripped = True
+                m.applied_torque = m.control_torque()
+            if self.physics is not None:
+                states = self.physics({i: m.applied_torque for i, m in self.motors.items()}, dt)
+                for i, (angle, velocity) in states.items():
+                    self.motors[i].angle, self.motors[i].velocity = angle, velocity
+            else:
+                for m in self.motors.values():
+                    m.velocity += dt * (m.applied_torque - m.damping * m.velocity) / m.inertia
+                    m.angle += dt * m.velocity
+
+    def _receive(self, msg: can.Message, now: float) -> None:
+        m = self.motors.get(msg.arbitration_id)
+        if m is None or msg.is_remote_frame:
+            return
+        data = bytes(msg.data)
+        kind = special_kind(data)
+        if kind is Special.ENTER_MOTOR_MODE:
+            m.enabled = True
+            m.command, m.last_command, m.watchdog_tripped = _IDLE, now, False
+        elif kind is Special.EXIT_MOTOR_MODE:
+            m.enabled, m.command = False, _IDLE
+        elif kind is Special.SET_ZERO:
+            m.zero = m.angle
+        else:
+            try:
+                command = unpack_command(data, m.model)
+            except MitError:
+                return  # the firmware ignores frames it cannot parse, and does not answer
+            m.last_command, m.watchdog_tripped = now, False
+            if m.enabled:
+                m.command = command
+        # The firmware's current loop runs at tens of kHz: by the time it answers, the new
+        # command already sets the torque it reports.
+        m.applied_torque = m.control_torque()
+        self._reply(m, len(data), now)
+
+    def _reply(self, m: EmulatedMotor, request_dlc: int, now: float) -> None:
+        due = now
+        if self.bitrate is not None:
+            stuffing = self.worst_case_stuffing
+            start = max(now, self._bus_free_at)
+            due = start + (frame_bits(request_dlc, stuffing)
+                           + frame_bits(m.reply_length, stuffing)) / self.bitrate
+            self._bus_free_at = due
+        if m.faults.drop > 0:
+            m.faults.drop -= 1
+            return
+        data = bytearray(pack_reply(
+            MotorReply(m.motor_id, m.position, m.velocity, m.applied_torque, extra=40,
+                       error=m.faults.error), m.model, m.reply_length))
+        if m.faults.corrupt > 0:
+            m.faults.corrupt -= 1
+            data[0] ^= 0x80
+        self._sequence += 1
+        heapq.heappush(self._outbox, (due + m.faults.delay, self._sequence, bytes(data)))
+
+    def _due(self, now: float) -> list[bytes]:
+        out = []
+        while self._outbox and self._outbox[0][0] <= now:
+            out.append(heapq.heappop(self._outbox)[2])
+        return out

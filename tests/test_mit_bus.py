@@ -1,0 +1,245 @@
+"""MitMotorBus against MotorEmulator on python-can's virtual bus: no mocks, no hardware."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+
+from control.devices import MotorCommand
+from control.hardware.bus import BusFault, CalibrationError, MitMotorBus, MotorSpec
+from control.hardware.emulator import EmulatedMotor, MotorEmulator
+from control.hardware.mit import MotorError, model_from_config, model_named
+from control.safety import SafetyConfig, Watchdog
+
+# One follower arm, shoulder to gripper (DESIGN §4).
+ARM = ["qdd_20nm_9to1"] * 2 + ["qdd_12nm_40to1"] * 2 + ["qdd_3nm_10to1"] * 4
+NAMES = [f"j{i}" for i in range(1, 8)] + ["gripper"]
+# Generous so that a loaded machine (pytest -n) never misses a deadline by scheduling
+# alone; the deadline logic is the same at the 3 ms default, and a cycle whose replies are
+# all in returns at once.
+TIMEOUT = 0.1
+
+
+def arm_specs() -> list[MotorSpec]:
+    return [MotorSpec(i + 1, m, n) for i, (m, n) in enumerate(zip(ARM, NAMES, strict=True))]
+
+
+def eventually(predicate, timeout: float = 1.0) -> bool:
+    """The emulator runs on its own thread: wait for it rather than for a fixed time."""
+    end = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.001)
+    return True
+
+
+@contextmanager
+def rig(specs: list[MotorSpec] | None = None, motors: list[EmulatedMotor] | None = None,
+        **bus_kwargs) -> Iterator[tuple[MitMotorBus, MotorEmulator]]:
+    channel = f"mit-{uuid.uuid4().hex}"
+    specs = specs or arm_specs()
+    motors = motors or [EmulatedMotor(i + 1, model_named(m)) for i, m in enumerate(ARM)]
+    bus_kwargs.setdefault("reply_timeout", TIMEOUT)
+    bus_kwargs.setdefault("enable_timeout", 5 * TIMEOUT)
+    bitrate = bus_kwargs.pop("emulator_bitrate", None)
+    physics = bus_kwargs.pop("physics", None)
+    with MotorEmulator(channel, motors, bitrate=bitrate, physics=physics) as emu, \
+            MitMotorBus(channel, "virtual", specs, **bus_kwargs) as bus:
+        yield bus, emu
+
+
+def cycle(bus: MitMotorBus, command: MotorCommand):
+    bus.write(command)
+    return bus.read()
+
+
+def test_enable_command_read_eight_motors():
+    specs = arm_specs()
+    specs[1] = specs[1]._replace(direction=-1)
+    specs[2] = specs[2]._replace(zero_offset=0.1)
+    with rig(specs) as (bus, emu):
+        assert bus.joint_names == tuple(NAMES)
+        bus.enable()
+        first = bus.state()
+        assert np.allclose(first.position, [0, 0, -0.1, 0, 0, 0, 0, 0], atol=1e-3)
+        target = np.full(8, 0.3)
+        command = MotorCommand.pd(target, kp=np.full(8, 20.0), kd=np.full(8, 1.0))
+        for _ in range(150):
+            state = cycle(bus, command)
+            time.sleep(0.002)
+        assert state.stamp > first.stamp
+        assert np.allclose(state.position, target, atol=0.03)
+        assert bus.stats.cycles == 150 and bus.stats.missing == 0
+        # Direction and zero offset are applied on the way out and on the way back.
+        assert emu.snapshot(2).position == pytest.approx(-0.3, abs=0.03)
+        assert emu.snapshot(3).position == pytest.approx(0.4, abs=0.03)
+
+
+def test_emulator_watchdog_zeroes_gains_after_25ms_of_silence():
+    with rig() as (bus, emu):
+        bus.enable()
+        cycle(bus, MotorCommand.pd(np.zeros(8), kp=np.full(8, 20.0), kd=np.full(8, 1.0),
+                                   torque=np.full(8, 0.5)))
+        time.sleep(0.005)
+        assert emu.snapshot(1).command.kp == pytest.approx(20.0, abs=0.2)
+        time.sleep(0.04)
+        m = emu.snapshot(1)
+        assert m.watchdog_tripped
+        assert (m.command.kp, m.command.kd, m.command.torque) == (0.0, 0.0, 0.0)
+        assert m.applied_torque == 0.0
+        # The next command restores control.
+        cycle(bus, MotorCommand.pd(np.zeros(8), kp=np.full(8, 20.0), kd=np.full(8, 1.0)))
+        assert not emu.snapshot(1).watchdog_tripped
+
+
+def test_dropped_replies_are_counted_and_leave_the_stamp_stale():
+    with rig() as (bus, emu):
+        bus.enable()
+        command = MotorCommand.damping(8, 1.0)
+        before = cycle(bus, command)
+        watchdog = Watchdog("arm", period=0.005, config=SafetyConfig())
+        assert watchdog.check(before.stamp, now=0.0) is None
+        emu.inject(3, drop=2)
+        stamps = bus.motor_stamps
+        for k in (1, 2):
+            state = cycle(bus, command)
+            assert bus.stats.missing == k
+            assert bus.motor_stamps[2] == stamps[2]
+            assert state.stamp == stamps[2]
+        assert watchdog.check(state.stamp, now=0.01) is not None
+        state = cycle(bus, command)
+        assert state.stamp > stamps[2]
+        assert watchdog.check(state.stamp, now=0.011) is None
+
+
+def test_corrupted_reply_is_rejected_and_counted():
+    with rig() as (bus, emu):
+        bus.enable()
+        command = MotorCommand.damping(8, 1.0)
+        cycle(bus, command)
+        stamps = bus.motor_stamps
+        emu.inject(4, corrupt=1)
+        cycle(bus, command)
+        assert bus.stats.rejected == 1
+        assert bus.stats.missing == 1
+        assert bus.motor_stamps[3] == stamps[3]
+        assert np.all(np.delete(bus.motor_stamps, 3) > np.delete(stamps, 3))
+
+
+def test_delayed_reply_is_missing_then_counted_late():
+    with rig() as (bus, emu):
+        bus.enable()
+        emu.inject(2, delay=3 * TIMEOUT)
+        command = MotorCommand.damping(8, 1.0)
+        cycle(bus, command)
+        assert bus.stats.missing == 1
+        emu.inject(2, delay=0.0)
+        time.sleep(3 * TIMEOUT)
+        cycle(bus, command)
+        assert bus.stats.late == 1
+        assert bus.stats.missing == 1
+
+
+def test_motor_error_code_surfaces_as_a_fault():
+    with rig() as (bus, emu):
+        bus.enable()
+        assert bus.faults() == []
+        emu.inject(5, error=MotorError.OVER_TEMPERATURE)
+        cycle(bus, MotorCommand.damping(8, 1.0))
+        assert bus.errors[4] is MotorError.OVER_TEMPERATURE
+        (fault,) = bus.faults()
+        assert fault.kind == "device" and "j5" in fault.detail
+        assert "OVER_TEMPERATURE" in fault.detail
+
+
+def test_set_zero_rezeros_and_enable_never_does():
+    motors = [EmulatedMotor(i + 1, model_named(m), angle=1.0) for i, m in enumerate(ARM)]
+    with rig(motors=motors) as (bus, emu):
+        bus.enable()
+        assert emu.snapshot(1).zero == 0.0
+        assert bus.state().position[0] == pytest.approx(1.0, abs=1e-3)
+        with pytest.raises(CalibrationError, match="refusing to re-zero"):
+            bus.set_zero()
+        bus.set_zero(force=True)
+        assert bus.state().position[0] == pytest.approx(0.0, abs=1e-3)
+        assert emu.snapshot(1).zero == pytest.approx(1.0)
+
+
+def test_uncalibrated_bus_may_zero_without_force():
+    motors = [EmulatedMotor(i + 1, model_named(m), angle=-0.5) for i, m in enumerate(ARM)]
+    with rig(motors=motors, calibrated=False) as (bus, _):
+        bus.enable()
+        bus.set_zero()
+        assert np.allclose(bus.state().position, 0.0, atol=1e-3)
+
+
+def test_wrong_model_range_is_detected_on_enable():
+    # The motor is an AK80-9 (P ±12.5 rad) resting at 1 rad; the config claims a ±95.5 rad
+    # firmware: raw 35389 decodes as 35389·191/65535 − 95.5 ≈ 7.64 rad.
+    wrong = model_from_config({"name": "ak10-9-old", "base": "ak80-9",
+                               "position": [-95.5, 95.5]})
+    specs = [MotorSpec(1, wrong, "j1")]
+    motors = [EmulatedMotor(1, model_named("ak80-9"), angle=1.0)]
+    with rig(specs, motors, joint_limits={"j1": (-2.6, 2.6)}) as (bus, _), \
+            pytest.raises(CalibrationError, match=r"j1 reads 7\.6\d* outside"):
+        bus.enable()
+
+
+def test_error_frame_raises_bus_fault():
+    with rig() as (bus, emu):
+        bus.enable()
+        emu.send_error_frame()
+        time.sleep(0.01)
+        with pytest.raises(BusFault, match="bus-off"):
+            cycle(bus, MotorCommand.damping(8, 1.0))
+
+
+def test_can_operation_error_raises_bus_fault():
+    with rig() as (bus, _):
+        bus.enable()
+        bus.close()
+        with pytest.raises(BusFault, match="failed"):
+            bus.write(MotorCommand.damping(8, 1.0))
+
+
+def test_enable_fails_when_a_motor_is_absent():
+    specs = [MotorSpec(1, "ak80-9", "j1"), MotorSpec(9, "ak80-9", "j2")]
+    motors = [EmulatedMotor(1, model_named("ak80-9"))]
+    with rig(specs, motors) as (bus, _), pytest.raises(BusFault, match="ENTER_MOTOR_MODE from j2"):
+        bus.enable()
+
+
+def test_timing_model_serializes_the_bus():
+    # 8 × (111 + 95) bit times at 1 Mbit/s = 1.648 ms before the last reply can arrive.
+    with rig(emulator_bitrate=1e6) as (bus, _):
+        bus.enable()
+        command = MotorCommand.damping(8, 1.0)
+        for _ in range(5):
+            start = time.monotonic()
+            cycle(bus, command)
+            assert time.monotonic() - start >= 8 * 206e-6
+        assert bus.stats.missing == 0
+
+
+def test_physics_callback_sees_clamped_control_torque():
+    torques: dict[int, float] = {}
+
+    def held_still(applied, dt):
+        torques.update(applied)
+        return {i: (0.0, 0.0) for i in applied}
+
+    with rig(physics=held_still) as (bus, _):
+        bus.enable()
+        state = cycle(bus, MotorCommand.pd(np.full(8, 0.1), kp=np.full(8, 100.0), kd=np.zeros(8)))
+        # kp·(p − q) = 100 · 0.1 = 10 N·m (less 0.03 for p's quantization); the 3 N·m
+        # modules clamp to their ±3.75 range.
+        expected = [10.0] * 4 + [3.75] * 4
+        assert state.torque == pytest.approx(expected, abs=0.05)
+        assert eventually(lambda: [torques.get(i) for i in range(1, 9)]
+                          == pytest.approx(expected, abs=0.05))
