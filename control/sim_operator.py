@@ -26,10 +26,11 @@ from control.sim.backend import SimBackend
 from control.tasks.base import ActionLayout, Expert, Observation
 from control.tasks.motion import GRIPPER_OPEN
 
-# The person's hand-and-arm impedance on the leader, per joint shoulder to wrist: firm
-# enough to drag the leader against the force feedback, far from a stiff robot controller.
-HAND_KP = (90.0, 90.0, 60.0, 60.0, 12.0, 12.0, 12.0)
-HAND_KD = (5.0, 5.0, 3.0, 3.0, 0.6, 0.6, 0.6)
+# The person's hand-and-arm impedance on the leader, per joint shoulder to wrist: a firm
+# grip on the handle (with a relaxed one, 90 N·m/rad at the shoulder, the force feedback
+# held the follower a few centimetres short and only 8 of 12 pick demonstrations landed).
+HAND_KP = (270.0, 270.0, 180.0, 180.0, 36.0, 36.0, 36.0)
+HAND_KD = (8.7, 8.7, 5.2, 5.2, 1.0, 1.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,7 @@ class OperatorConfig:
     hand_kp: tuple[float, ...] = HAND_KP
     hand_kd: tuple[float, ...] = HAND_KD
     takeover: Literal["button", "grab"] = "button"  # how the person signals a take-over
-    hand_speed: float = 2.0  # rad/s: a person moves the handle smoothly, not in steps
+    hand_speed: float = 3.0  # rad/s: a person moves the handle smoothly, not in steps
 
 
 def disagreement(layout: ActionLayout, robot: RobotDescription, a: np.ndarray,
