@@ -7,6 +7,10 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from server.settings import Settings
 
 
 class UsageError(Exception):
@@ -68,6 +72,47 @@ def _cmd_control(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _settings(**overrides: object) -> Settings:
+    from pydantic import ValidationError
+
+    from server.settings import Settings
+
+    try:
+        return Settings.model_validate({k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _cmd_db_upgrade(args: argparse.Namespace) -> int:
+    from server.manage import db_upgrade
+
+    db_upgrade(_settings(), args.revision)
+    return 0
+
+
+def _cmd_token_create(args: argparse.Namespace) -> int:
+    from server.manage import create_token
+    from server.models import Role
+
+    token = create_token(_settings(), Role(args.role), args.name, args.operator)
+    print(token)
+    return 0
+
+
+def _cmd_server(args: argparse.Namespace) -> int:
+    from server.manage import serve
+
+    serve(_settings(host=args.host, port=args.port))
+    return 0
+
+
+def _port(text: str) -> int:
+    value = _positive_int(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"not a TCP port: {value}")
+    return value
+
+
 def _rate(text: str) -> float:
     try:
         return float(text)
@@ -118,6 +163,26 @@ def build_parser() -> argparse.ArgumentParser:
                      help="serve the Viser 3D view (with handle buttons) on 127.0.0.1:PORT")
     ctl.add_argument("--json", action="store_true", help="print one JSON object last")
     ctl.set_defaults(func=_cmd_control)
+
+    db = sub.add_parser("db", help="the server's database (ROBOCOPILOT_DATABASE_URL)")
+    db_sub = db.add_subparsers(dest="db_command", required=True)
+    upgrade = db_sub.add_parser("upgrade", help="apply the schema migrations")
+    upgrade.add_argument("--revision", default="head")
+    upgrade.set_defaults(func=_cmd_db_upgrade)
+
+    token = sub.add_parser("token", help="API tokens")
+    token_sub = token.add_subparsers(dest="token_command", required=True)
+    create = token_sub.add_parser("create", help="create a token and print it (only once)")
+    create.add_argument("--role", required=True,
+                        choices=("admin", "operator", "control", "worker", "viewer"))
+    create.add_argument("--name", default="cli", help="what the token is for")
+    create.add_argument("--operator", help="the person it belongs to (labels carry the name)")
+    create.set_defaults(func=_cmd_token_create)
+
+    srv = sub.add_parser("server", help="run the API server (migrates the database first)")
+    srv.add_argument("--host", help="bind address (default 127.0.0.1: loopback only)")
+    srv.add_argument("--port", type=_port)
+    srv.set_defaults(func=_cmd_server)
     return parser
 
 

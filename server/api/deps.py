@@ -1,0 +1,139 @@
+"""Typed dependencies: settings, sessions, the caller's token and role checks."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Query, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session, sessionmaker
+
+from server import auth
+from server.artifacts import ArtifactStore
+from server.db import writing
+from server.events import Broker
+from server.jobs import JobStore
+from server.models import Role
+from server.settings import Settings
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_factory(request: Request) -> sessionmaker[Session]:
+    factory: sessionmaker[Session] = request.app.state.sessions
+    return factory
+
+
+def get_session(factory: Annotated[sessionmaker[Session], Depends(get_factory)]
+                ) -> Iterator[Session]:
+    with factory() as session:
+        yield session
+
+
+def get_writing_session(factory: Annotated[sessionmaker[Session], Depends(get_factory)]
+                        ) -> Iterator[Session]:
+    with writing(factory) as session:
+        yield session
+
+
+def get_store(request: Request) -> ArtifactStore:
+    store: ArtifactStore = request.app.state.store
+    return store
+
+
+def get_broker(request: Request) -> Broker:
+    broker: Broker = request.app.state.broker
+    return broker
+
+
+def get_jobs(request: Request) -> JobStore:
+    jobs: JobStore = request.app.state.jobs
+    return jobs
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+FactoryDep = Annotated[sessionmaker[Session], Depends(get_factory)]
+SessionDep = Annotated[Session, Depends(get_session)]
+# For mutating routes: one transaction holding the write lock (SQLite) from its start.
+WriteSessionDep = Annotated[Session, Depends(get_writing_session)]
+StoreDep = Annotated[ArtifactStore, Depends(get_store)]
+BrokerDep = Annotated[Broker, Depends(get_broker)]
+JobsDep = Annotated[JobStore, Depends(get_jobs)]
+
+bearer = HTTPBearer(auto_error=False, description="an API token: robocopilot token create")
+
+
+@dataclass(frozen=True)
+class Principal:
+    token_id: str
+    role: Role
+    name: str  # the operator's name when the token belongs to one, else the token's
+
+
+def _unauthorized(detail: str) -> HTTPException:
+    return HTTPException(status.HTTP_401_UNAUTHORIZED, detail,
+                         headers={"WWW-Authenticate": "Bearer"})
+
+
+def _principal(factory: sessionmaker[Session], secret: str | None) -> Principal:
+    if not secret:
+        raise _unauthorized("missing bearer token")
+    # A short session of its own, closed before the route's transaction begins.
+    with factory() as session:
+        token = auth.find_token(session, secret)
+        if token is None:
+            raise _unauthorized("unknown or revoked token")
+        name = token.operator.name if token.operator is not None else token.name
+        return Principal(token.id, Role(token.role), name)
+
+
+def get_principal(factory: FactoryDep,
+                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+                  ) -> Principal:
+    return _principal(factory, credentials.credentials if credentials else None)
+
+
+def get_stream_principal(
+        factory: FactoryDep,
+        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+        token: Annotated[str | None, Query(description="for EventSource, which cannot "
+                                                       "send headers")] = None,
+) -> Principal:
+    return _principal(factory, credentials.credentials if credentials else token)
+
+
+def require(*roles: Role) -> Callable[[Principal], Principal]:
+    """A dependency admitting the given roles (and admin, which may do everything)."""
+    allowed = frozenset(roles) | {Role.ADMIN}
+
+    def check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+        if principal.role not in allowed:
+            raise HTTPException(status.HTTP_403_FORBIDDEN,
+                                f"role {principal.role.value} may not do this; needs one of "
+                                f"{sorted(r.value for r in allowed)}")
+        return principal
+
+    return check
+
+
+Reader = Annotated[Principal, Depends(get_principal)]  # any valid token may read
+Admin = Annotated[Principal, Depends(require(Role.ADMIN))]
+OperatorRole = Annotated[Principal, Depends(require(Role.OPERATOR))]
+ControlRole = Annotated[Principal, Depends(require(Role.CONTROL))]
+WorkerRole = Annotated[Principal, Depends(require(Role.WORKER))]
+Uploader = Annotated[Principal, Depends(require(Role.CONTROL, Role.OPERATOR))]
+ArtifactWriter = Annotated[Principal, Depends(require(Role.WORKER, Role.CONTROL))]
+StreamReader = Annotated[Principal, Depends(get_stream_principal)]
+
+
+def not_found(what: str, ident: str) -> HTTPException:
+    return HTTPException(status.HTTP_404_NOT_FOUND, f"{what} {ident} not found")
+
+
+def unprocessable(detail: str) -> HTTPException:
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail)

@@ -1,0 +1,92 @@
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, status
+from sqlalchemy import func, select
+
+from server.api.deps import (
+    Reader,
+    SessionDep,
+    WorkerRole,
+    WriteSessionDep,
+    not_found,
+    unprocessable,
+)
+from server.api.schemas import EvaluationCreate, EvaluationOut, PolicyCreate, PolicyOut
+from server.models import (
+    Artifact,
+    Episode,
+    Evaluation,
+    Policy,
+    TeachingSession,
+    TrainingJob,
+)
+
+router = APIRouter(tags=["policies"])
+
+
+@router.post("/policies", status_code=status.HTTP_201_CREATED,
+             summary="register a trained checkpoint (upload the artifact first)")
+def create_policy(body: PolicyCreate, session: WriteSessionDep, _: WorkerRole) -> PolicyOut:
+    if session.get(Artifact, body.checkpoint_sha256) is None:
+        raise unprocessable(f"artifact {body.checkpoint_sha256} has not been uploaded")
+    for model, ident, what in ((TeachingSession, body.session_id, "session"),
+                               (Policy, body.parent_id, "parent policy"),
+                               (TrainingJob, body.job_id, "job")):
+        if ident is not None and session.get(model, ident) is None:
+            raise unprocessable(f"{what} {ident} does not exist")
+    wanted = set(body.episode_ids)
+    if len(wanted) != len(body.episode_ids):
+        raise unprocessable("episode_ids has duplicates")
+    found = session.scalar(select(func.count()).select_from(Episode)
+                           .where(Episode.id.in_(wanted))) if wanted else 0
+    if found != len(wanted):
+        raise unprocessable(f"{len(wanted) - (found or 0)} of episode_ids do not exist")
+    row = Policy(**body.model_dump())
+    session.add(row)
+    session.commit()
+    return PolicyOut.model_validate(row)
+
+
+@router.get("/policies")
+def list_policies(session: SessionDep, _: Reader,
+                  session_id: Annotated[str | None, Query(max_length=36)] = None
+                  ) -> list[PolicyOut]:
+    query = select(Policy).order_by(Policy.created_at)
+    if session_id is not None:
+        query = query.where(Policy.session_id == session_id)
+    return [PolicyOut.model_validate(p) for p in session.scalars(query)]
+
+
+@router.get("/policies/{policy_id}")
+def get_policy(policy_id: str, session: SessionDep, _: Reader) -> PolicyOut:
+    row = session.get(Policy, policy_id)
+    if row is None:
+        raise not_found("policy", policy_id)
+    return PolicyOut.model_validate(row)
+
+
+@router.post("/evaluations", status_code=status.HTTP_201_CREATED)
+def create_evaluation(body: EvaluationCreate, session: WriteSessionDep, _: WorkerRole
+                      ) -> EvaluationOut:
+    if session.get(Policy, body.policy_id) is None:
+        raise unprocessable(f"policy {body.policy_id} does not exist")
+    if body.job_id is not None and session.get(TrainingJob, body.job_id) is None:
+        raise unprocessable(f"job {body.job_id} does not exist")
+    if body.successes > body.episodes or any(
+            not 0 <= v <= body.episodes for v in body.subtask_successes.values()):
+        raise unprocessable("successes must lie within 0..episodes")
+    row = Evaluation(**body.model_dump())
+    session.add(row)
+    session.commit()
+    return EvaluationOut.model_validate(row)
+
+
+@router.get("/policies/{policy_id}/evaluations")
+def list_evaluations(policy_id: str, session: SessionDep, _: Reader) -> list[EvaluationOut]:
+    if session.get(Policy, policy_id) is None:
+        raise not_found("policy", policy_id)
+    rows = session.scalars(select(Evaluation).where(Evaluation.policy_id == policy_id)
+                           .order_by(Evaluation.created_at))
+    return [EvaluationOut.model_validate(e) for e in rows]

@@ -1,0 +1,99 @@
+"""The control-process protocol: register, heartbeat with state, fetch commands; and the
+operator's commands to a robot (the only way the API moves one)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+from sqlalchemy import select
+
+from server.api.deps import (
+    BrokerDep,
+    ControlRole,
+    OperatorRole,
+    Reader,
+    SessionDep,
+    WriteSessionDep,
+    not_found,
+)
+from server.api.schemas import CommandCreate, CommandOut, RobotOut, RobotRegister, RobotState
+from server.models import CommandStatus, Robot, RobotCommand, utcnow
+
+router = APIRouter(tags=["robots"])
+
+
+def _robot(session: SessionDep, robot_id: str) -> Robot:
+    row = session.get(Robot, robot_id)
+    if row is None:
+        raise not_found("robot", robot_id)
+    return row
+
+
+@router.post("/robots", summary="register a control process; idempotent by name")
+def register(body: RobotRegister, session: WriteSessionDep, _: ControlRole) -> RobotOut:
+    row = session.scalar(select(Robot).where(Robot.name == body.name))
+    if row is None:
+        row = Robot(name=body.name, backend=body.backend)
+        session.add(row)
+    row.backend = body.backend
+    session.commit()
+    return RobotOut.model_validate(row)
+
+
+@router.get("/robots")
+def list_robots(session: SessionDep, _: Reader) -> list[RobotOut]:
+    return [RobotOut.model_validate(r)
+            for r in session.scalars(select(Robot).order_by(Robot.name))]
+
+
+@router.get("/robots/{robot_id}")
+def get_robot(robot_id: str, session: SessionDep, _: Reader) -> RobotOut:
+    return RobotOut.model_validate(_robot(session, robot_id))
+
+
+@router.post("/robots/{robot_id}/heartbeat", summary="report liveness and current state")
+def heartbeat(robot_id: str, body: RobotState, session: WriteSessionDep, _: ControlRole,
+              broker: BrokerDep) -> RobotOut:
+    row = _robot(session, robot_id)
+    row.state, row.last_heartbeat_at = body.model_dump(), utcnow()
+    session.commit()
+    out = RobotOut.model_validate(row)
+    broker.publish("robot", out.model_dump(mode="json"))
+    return out
+
+
+@router.post("/robots/{robot_id}/commands", status_code=status.HTTP_201_CREATED)
+def issue_command(robot_id: str, body: CommandCreate, session: WriteSessionDep,
+                  who: OperatorRole, broker: BrokerDep) -> CommandOut:
+    _robot(session, robot_id)
+    row = RobotCommand(robot_id=robot_id, kind=body.kind, payload=body.payload,
+                       issued_by=who.name)
+    session.add(row)
+    session.commit()
+    out = CommandOut.model_validate(row)
+    broker.publish("command", out.model_dump(mode="json"))
+    return out
+
+
+@router.post("/robots/{robot_id}/commands/next",
+             summary="take the pending commands, oldest first; each is delivered once")
+def take_commands(robot_id: str, session: WriteSessionDep, _: ControlRole
+                  ) -> list[CommandOut]:
+    _robot(session, robot_id)
+    rows = session.scalars(select(RobotCommand)
+                           .where(RobotCommand.robot_id == robot_id,
+                                  RobotCommand.status == CommandStatus.PENDING)
+                           .order_by(RobotCommand.created_at, RobotCommand.id)
+                           .with_for_update()).all()
+    now = utcnow()
+    for row in rows:
+        row.status, row.delivered_at = CommandStatus.DELIVERED, now
+    session.commit()
+    return [CommandOut.model_validate(r) for r in rows]
+
+
+@router.get("/robots/{robot_id}/commands", summary="command history, newest first")
+def list_commands(robot_id: str, session: SessionDep, _: Reader) -> list[CommandOut]:
+    _robot(session, robot_id)
+    rows = session.scalars(select(RobotCommand).where(RobotCommand.robot_id == robot_id)
+                           .order_by(RobotCommand.created_at.desc()).limit(1000))
+    return [CommandOut.model_validate(r) for r in rows]

@@ -1,0 +1,154 @@
+"""Teaching sessions, their rounds, statistics and the stopping recommendation."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+from fastapi import APIRouter, status
+from sqlalchemy import func, select
+
+from server import statistics, stopping
+from server.api.deps import (
+    BrokerDep,
+    OperatorRole,
+    Reader,
+    SessionDep,
+    WriteSessionDep,
+    not_found,
+    unprocessable,
+)
+from server.api.schemas import (
+    RateOut,
+    RecommendationOut,
+    RoundCreate,
+    RoundOut,
+    RoundStats,
+    SessionCreate,
+    SessionOut,
+    SessionStats,
+    SessionUpdate,
+    StatsOut,
+)
+from server.models import Episode, Policy, Round, RoundStatus, TeachingSession, utcnow
+
+router = APIRouter(tags=["sessions"])
+
+
+def _session(session: SessionDep, session_id: str) -> TeachingSession:
+    row = session.get(TeachingSession, session_id)
+    if row is None:
+        raise not_found("session", session_id)
+    return row
+
+
+@router.post("/sessions", status_code=status.HTTP_201_CREATED)
+def create_session(body: SessionCreate, session: WriteSessionDep, who: OperatorRole,
+                   broker: BrokerDep) -> SessionOut:
+    row = TeachingSession(name=body.name, task=body.task, settings=body.settings,
+                          stopping_rule=body.stopping_rule.model_dump(), created_by=who.name)
+    session.add(row)
+    session.commit()
+    out = SessionOut.model_validate(row)
+    broker.publish("session", out.model_dump(mode="json"))
+    return out
+
+
+@router.get("/sessions")
+def list_sessions(session: SessionDep, _: Reader) -> list[SessionOut]:
+    rows = session.scalars(select(TeachingSession).order_by(TeachingSession.created_at))
+    return [SessionOut.model_validate(r) for r in rows]
+
+
+@router.get("/sessions/{session_id}")
+def get_session(session_id: str, session: SessionDep, _: Reader) -> SessionOut:
+    return SessionOut.model_validate(_session(session, session_id))
+
+
+@router.patch("/sessions/{session_id}")
+def update_session(session_id: str, body: SessionUpdate, session: WriteSessionDep,
+                   _: OperatorRole) -> SessionOut:
+    row = _session(session, session_id)
+    if body.name is not None:
+        row.name = body.name
+    if body.settings is not None:
+        row.settings = body.settings
+    if body.stopping_rule is not None:
+        row.stopping_rule = body.stopping_rule.model_dump()
+    session.commit()
+    return SessionOut.model_validate(row)
+
+
+@router.post("/sessions/{session_id}/rounds", status_code=status.HTTP_201_CREATED)
+def create_round(session_id: str, body: RoundCreate, session: WriteSessionDep,
+                 _: OperatorRole, broker: BrokerDep) -> RoundOut:
+    _session(session, session_id)
+    if body.policy_id is not None and session.get(Policy, body.policy_id) is None:
+        raise unprocessable(f"policy {body.policy_id} does not exist")
+    last = session.scalar(select(func.max(Round.index)).where(Round.session_id == session_id))
+    row = Round(session_id=session_id, index=0 if last is None else last + 1, kind=body.kind,
+                policy_id=body.policy_id)
+    session.add(row)
+    session.commit()
+    out = RoundOut.model_validate(row)
+    broker.publish("round", out.model_dump(mode="json"))
+    return out
+
+
+@router.get("/sessions/{session_id}/rounds")
+def list_rounds(session_id: str, session: SessionDep, _: Reader) -> list[RoundOut]:
+    _session(session, session_id)
+    rows = session.scalars(select(Round).where(Round.session_id == session_id)
+                           .order_by(Round.index))
+    return [RoundOut.model_validate(r) for r in rows]
+
+
+@router.post("/rounds/{round_id}/close")
+def close_round(round_id: str, session: WriteSessionDep, _: OperatorRole) -> RoundOut:
+    row = session.get(Round, round_id)
+    if row is None:
+        raise not_found("round", round_id)
+    if row.status != RoundStatus.CLOSED:
+        row.status, row.ended_at = RoundStatus.CLOSED, utcnow()
+        session.commit()
+    return RoundOut.model_validate(row)
+
+
+def _stats_out(stats: statistics.Stats) -> StatsOut:
+    def rate(r: statistics.Rate) -> RateOut:
+        return RateOut(successes=r.successes, n=r.n, value=r.value, low=r.low, high=r.high)
+
+    data = asdict(stats)
+    data.update(intervened=rate(stats.intervened), success=rate(stats.success),
+                autonomous_success=rate(stats.autonomous_success),
+                subtasks={k: rate(v) for k, v in stats.subtasks.items()})
+    return StatsOut(**data)
+
+
+def session_statistics(session: SessionDep, session_id: str) -> SessionStats:
+    row = _session(session, session_id)
+    rounds = session.scalars(select(Round).where(Round.session_id == session_id)
+                             .order_by(Round.index)).all()
+    columns = (Episode.round_id, Episode.num_steps, Episode.num_human_steps,
+               Episode.interventions, Episode.success, Episode.subtasks, Episode.discarded)
+    summaries = [
+        statistics.EpisodeSummary(round_id=r, num_steps=n, num_human_steps=h,
+                                  num_interventions=len(segs), success=ok, subtasks=sub,
+                                  discarded=disc)
+        for r, n, h, segs, ok, sub, disc in session.execute(
+            select(*columns).where(Episode.session_id == session_id))]
+    per_round = statistics.by_round(summaries, [r.id for r in rounds])
+    # The stopping rule judges the rounds where a policy drove (DAgger rounds).
+    judged = [per_round[r.id] for r in rounds if r.kind == "dagger"]
+    rec = stopping.recommend(stopping.StoppingRule.model_validate(row.stopping_rule), judged)
+    return SessionStats(
+        session=_stats_out(statistics.summarize(summaries)),
+        rounds=[RoundStats(round_id=r.id, index=r.index, kind=r.kind,
+                           stats=_stats_out(per_round[r.id])) for r in rounds],
+        recommendation=RecommendationOut(stop=rec.stop, reason=rec.reason,
+                                         criterion=rec.criterion))
+
+
+@router.get("/sessions/{session_id}/statistics",
+            summary="per-session and per-round statistics and the stopping recommendation")
+def get_statistics(session_id: str, session: SessionDep, _: Reader) -> SessionStats:
+    return session_statistics(session, session_id)

@@ -1,0 +1,40 @@
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+from sqlalchemy import select
+
+from server import auth
+from server.api.deps import Admin, Reader, SessionDep, WriteSessionDep, not_found
+from server.api.schemas import TokenCreate, TokenCreated, TokenOut, WhoAmI
+from server.models import ApiToken, utcnow
+
+router = APIRouter(tags=["auth"])
+
+
+@router.get("/whoami")
+def whoami(principal: Reader) -> WhoAmI:
+    return WhoAmI(token_id=principal.token_id, role=principal.role, name=principal.name)
+
+
+@router.post("/tokens", status_code=status.HTTP_201_CREATED)
+def create_token(body: TokenCreate, session: WriteSessionDep, _: Admin) -> TokenCreated:
+    token, secret = auth.create_token(session, body.role, body.name, body.operator)
+    session.commit()
+    return TokenCreated(**TokenOut.model_validate(token).model_dump(), token=secret)
+
+
+@router.get("/tokens")
+def list_tokens(session: SessionDep, _: Admin) -> list[TokenOut]:
+    rows = session.scalars(select(ApiToken).order_by(ApiToken.created_at)).all()
+    return [TokenOut.model_validate(t) for t in rows]
+
+
+@router.delete("/tokens/{token_id}")
+def revoke_token(token_id: str, session: WriteSessionDep, _: Admin) -> TokenOut:
+    token = session.get(ApiToken, token_id)
+    if token is None:
+        raise not_found("token", token_id)
+    if token.revoked_at is None:
+        auth.revoke(token, utcnow())
+        session.commit()
+    return TokenOut.model_validate(token)

@@ -1,0 +1,340 @@
+"""Request and response bodies of the REST API."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from server.models import CommandKind, CommandStatus, JobKind, JobStatus, Role, RoundKind
+from server.stopping import StoppingRule
+
+Name = Field(min_length=1, max_length=128, pattern=r"^[\w .@:-]+$")
+Id = Field(min_length=1, max_length=36)
+
+
+class Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+class Health(BaseModel):
+    status: str
+    database: str
+    version: str
+
+
+class TokenCreate(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"role": "worker", "name": "gpu-box-1"}]})
+    role: Role
+    name: str = Name
+    operator: str | None = Field(default=None, min_length=1, max_length=128,
+                                 description="the person the token belongs to")
+
+
+class TokenOut(Out):
+    id: str
+    name: str
+    role: Role
+    created_at: datetime
+    revoked_at: datetime | None
+
+
+class TokenCreated(TokenOut):
+    token: str = Field(description="the secret; shown this once, stored only as a hash")
+
+
+class WhoAmI(BaseModel):
+    token_id: str
+    role: Role
+    name: str
+
+
+class SessionCreate(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"name": "beam picking, week 3", "task": "pick", "settings": {"fps": 30},
+         "stopping_rule": {"max_intervention_upper": 0.2, "intervention_rounds": 2}}]})
+    name: str = Name
+    task: str = Field(min_length=1, max_length=64, pattern=r"^[a-z][a-z0-9_]*$")
+    settings: dict[str, Any] = Field(default_factory=dict)
+    stopping_rule: StoppingRule = Field(default_factory=StoppingRule)
+
+
+class SessionUpdate(Body):
+    name: str | None = Name
+    settings: dict[str, Any] | None = None
+    stopping_rule: StoppingRule | None = None
+
+
+class SessionOut(Out):
+    id: str
+    name: str
+    task: str
+    settings: dict[str, Any]
+    stopping_rule: dict[str, Any]
+    created_by: str
+    created_at: datetime
+
+
+class RoundCreate(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"kind": "dagger", "policy_id": "0b6f8f2e-6d0c-4f7e-9a55-3f7c2b8d9e10"}]})
+    kind: RoundKind
+    policy_id: str | None = Field(default=None, max_length=36,
+                                  description="the policy that drives this round")
+
+
+class RoundOut(Out):
+    id: str
+    session_id: str
+    index: int
+    kind: RoundKind
+    policy_id: str | None
+    status: str
+    started_at: datetime
+    ended_at: datetime | None
+
+
+class EpisodeOut(Out):
+    id: str
+    session_id: str
+    round_id: str | None
+    policy_id: str | None
+    artifact_sha256: str
+    content_hash: str
+    size_bytes: int
+    task: str
+    operator: str
+    seed: int | None
+    num_steps: int
+    num_human_steps: int
+    interventions: list[list[int]]
+    duration_s: float | None
+    success: bool | None
+    subtasks: dict[str, bool | None]
+    discarded: bool
+    notes: str
+    labelled_by: str | None
+    labelled_at: datetime | None
+    partial: bool
+    recorded_at: datetime
+    uploaded_at: datetime
+
+
+class LabelsUpdate(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"success": False, "subtasks": {"open_door": True, "pick_tomato": False},
+         "notes": "dropped the tomato"}]})
+    success: bool | None = None
+    subtasks: dict[str, bool | None] | None = None
+    discarded: bool | None = None
+    notes: str | None = Field(default=None, max_length=4000)
+
+
+class PolicyCreate(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"name": "pick-r2", "checkpoint_sha256": "ab" * 32, "episode_ids": [],
+         "metrics": {"train_loss": 0.012}}]})
+    name: str = Name
+    session_id: str | None = Field(default=None, max_length=36)
+    checkpoint_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    parent_id: str | None = Field(default=None, max_length=36)
+    job_id: str | None = Field(default=None, max_length=36)
+    episode_ids: list[str] = Field(default_factory=list, max_length=1_000_000)
+    metrics: dict[str, Any] = Field(default_factory=dict)
+
+
+class PolicyOut(Out):
+    id: str
+    name: str
+    session_id: str | None
+    checkpoint_sha256: str
+    parent_id: str | None
+    job_id: str | None
+    episode_ids: list[str]
+    metrics: dict[str, Any]
+    created_at: datetime
+
+
+class EvaluationCreate(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"policy_id": "0b6f8f2e-6d0c-4f7e-9a55-3f7c2b8d9e10", "split": "test",
+         "episodes": 50, "successes": 41}]})
+    policy_id: str = Id
+    job_id: str | None = Field(default=None, max_length=36)
+    split: str = Field(pattern=r"^(train|test)$")
+    episodes: int = Field(ge=0)
+    successes: int = Field(ge=0)
+    subtask_successes: dict[str, int] = Field(default_factory=dict)
+    metrics: dict[str, Any] = Field(default_factory=dict)
+
+
+class EvaluationOut(Out):
+    id: str
+    policy_id: str
+    job_id: str | None
+    split: str
+    episodes: int
+    successes: int
+    subtask_successes: dict[str, int]
+    metrics: dict[str, Any]
+    created_at: datetime
+
+
+class JobCreate(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"kind": "finetune", "session_id": "5d1c7a9e-2f4b-4c8d-8e1a-6b3f9d2c7e40",
+         "base_policy_id": "0b6f8f2e-6d0c-4f7e-9a55-3f7c2b8d9e10",
+         "params": {"epochs": 50}, "priority": 0}]})
+    kind: JobKind
+    session_id: str | None = Field(default=None, max_length=36)
+    base_policy_id: str | None = Field(default=None, max_length=36)
+    params: dict[str, Any] = Field(default_factory=dict)
+    priority: int = Field(default=0, ge=-1000, le=1000)
+    max_attempts: int = Field(default=3, ge=1, le=100)
+
+
+class JobOut(Out):
+    id: str
+    kind: JobKind
+    session_id: str | None
+    base_policy_id: str | None
+    params: dict[str, Any]
+    status: JobStatus
+    priority: int
+    attempts: int
+    max_attempts: int
+    run_after: datetime
+    worker: str | None
+    lease_expires_at: datetime | None
+    heartbeat_at: datetime | None
+    progress: float
+    log_tail: str
+    result: dict[str, Any] | None
+    error: str | None
+    cancel_requested: bool
+    created_at: datetime
+    finished_at: datetime | None
+
+
+class Claim(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [{"worker": "gpu-box-1"}]})
+    worker: str = Name
+    kinds: list[JobKind] | None = None
+
+
+class Lease(Body):
+    worker: str = Name
+    attempt: int = Field(ge=1, description="the job's attempts value when it was claimed")
+
+
+class Heartbeat(Lease):
+    progress: float | None = Field(default=None, ge=0, le=1)
+    log: str = Field(default="", max_length=64_000, description="new log lines")
+
+
+class Complete(Lease):
+    result: dict[str, Any] = Field(default_factory=dict)
+
+
+class Fail(Lease):
+    error: str = Field(min_length=1, max_length=8000)
+    retryable: bool = True
+
+
+class RobotRegister(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"name": "sim-1", "backend": "sim"}]})
+    name: str = Name
+    backend: str = Field(pattern=r"^(sim|hardware)$")
+
+
+class RobotState(Body):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"mode": "policy", "in_control": "policy", "episode_id": None,
+         "loop_hz": 499.7, "alerts": []}]})
+    mode: str = Field(pattern=r"^(idle|teleop|policy|safe)$")
+    in_control: str = Field(pattern=r"^(none|policy|human)$")
+    episode_id: str | None = Field(default=None, max_length=36)
+    loop_hz: float | None = Field(default=None, ge=0)
+    alerts: list[str] = Field(default_factory=list, max_length=100)
+
+
+class RobotOut(Out):
+    id: str
+    name: str
+    backend: str
+    registered_at: datetime
+    last_heartbeat_at: datetime | None
+    state: dict[str, Any]
+
+
+class CommandCreate(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"kind": "load_policy", "payload": {"policy_id":
+                                            "0b6f8f2e-6d0c-4f7e-9a55-3f7c2b8d9e10"}}]})
+    kind: CommandKind
+    payload: dict[str, Any] = Field(default_factory=dict)
+
+
+class CommandOut(Out):
+    id: str
+    robot_id: str
+    kind: CommandKind
+    payload: dict[str, Any]
+    status: CommandStatus
+    issued_by: str
+    created_at: datetime
+    delivered_at: datetime | None
+
+
+class ArtifactOut(Out):
+    sha256: str
+    size: int
+    created_at: datetime
+
+
+class RateOut(BaseModel):
+    successes: int
+    n: int
+    value: float | None
+    low: float
+    high: float
+
+
+class StatsOut(BaseModel):
+    episodes: int
+    steps: int
+    human_steps: int
+    interventions: int
+    human_step_fraction: float | None
+    interventions_per_episode: float | None
+    mean_autonomous_steps_between_interventions: float | None
+    intervened: RateOut
+    success: RateOut
+    autonomous_success: RateOut
+    subtasks: dict[str, RateOut]
+
+
+class RoundStats(BaseModel):
+    round_id: str
+    index: int
+    kind: RoundKind
+    stats: StatsOut
+
+
+class RecommendationOut(BaseModel):
+    stop: bool
+    reason: str
+    criterion: str | None
+
+
+class SessionStats(BaseModel):
+    session: StatsOut
+    rounds: list[RoundStats]
+    recommendation: RecommendationOut

@@ -1,0 +1,126 @@
+"""The FastAPI application factory."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from datetime import timedelta
+
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from fastapi import APIRouter, FastAPI, Request, status
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from sqlalchemy import Engine
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from server import auth
+from server.api.routes import (
+    artifacts,
+    episodes,
+    events,
+    health,
+    jobs,
+    policies,
+    robots,
+    sessions,
+    tokens,
+)
+from server.artifacts import ArtifactStore
+from server.db import make_engine, session_factory, writing
+from server.events import Broker
+from server.jobs import JobNotFound, JobStore
+from server.migrate import alembic_config
+from server.models import Role
+from server.queue import QueueError, QueuePolicy
+from server.settings import Settings
+
+log = logging.getLogger("robocopilot.server")
+API_PREFIX = "/api/v1"
+BOOTSTRAP_TOKEN_FILE = "admin-token"
+
+
+class SchemaError(RuntimeError):
+    pass
+
+
+def check_schema(engine: Engine, url: str) -> None:
+    """Refuse to serve a database whose schema is not the code's (run db upgrade)."""
+    head = ScriptDirectory.from_config(alembic_config(url)).get_current_head()
+    with engine.connect() as conn:
+        current = MigrationContext.configure(conn).get_current_revision()
+    if current != head:
+        raise SchemaError(f"database is at revision {current}, the code needs {head}: "
+                          "run `robocopilot db upgrade`")
+
+
+def bootstrap_admin(settings: Settings, factory: sessionmaker[Session]) -> None:
+    """The first start writes an admin token to <data_dir>/admin-token (mode 0600), so
+    someone with the machine's account can take over; later starts create nothing."""
+    with writing(factory) as session:
+        if auth.has_admin(session):
+            return
+        _, secret = auth.create_token(session, Role.ADMIN, "bootstrap admin")
+        path = settings.data_dir / BOOTSTRAP_TOKEN_FILE
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(secret + "\n")
+        session.commit()
+    log.warning("no admin token existed: created one, saved in %s", path)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        engine = make_engine(settings.sqlalchemy_url, echo=settings.dev_mode)
+        try:
+            check_schema(engine, settings.sqlalchemy_url)
+            factory = session_factory(engine)
+            bootstrap_admin(settings, factory)
+            app.state.settings = settings
+            app.state.sessions = factory
+            app.state.store = ArtifactStore(settings.artifacts_dir)
+            app.state.broker = Broker(settings.sse_queue_size, loop=asyncio.get_running_loop())
+            app.state.jobs = JobStore(factory, QueuePolicy(
+                lease=timedelta(seconds=settings.lease_seconds),
+                backoff=timedelta(seconds=settings.backoff_seconds),
+                backoff_max=timedelta(seconds=settings.backoff_max_seconds)))
+            yield
+        finally:
+            engine.dispose()
+
+    app = FastAPI(title="RoboCopilot", version=health.VERSION, lifespan=lifespan,
+                  description="Operator console service for human-in-the-loop robot "
+                              "learning. Every route but /api/v1/health needs a bearer "
+                              "token; mutating routes need a role.")
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
+                           allow_methods=["*"], allow_headers=["Authorization",
+                                                               "Content-Type"])
+    api = APIRouter(prefix=API_PREFIX)
+    for module in (health, tokens, sessions, episodes, artifacts, policies, jobs, robots,
+                   events):
+        api.include_router(module.router)
+    app.include_router(api)
+
+    @app.exception_handler(QueueError)
+    async def _queue_error(_: Request, exc: QueueError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status.HTTP_409_CONFLICT)
+
+    @app.exception_handler(JobNotFound)
+    async def _job_not_found(_: Request, exc: JobNotFound) -> JSONResponse:
+        return JSONResponse({"detail": f"job {exc} not found"}, status.HTTP_404_NOT_FOUND)
+
+    @app.exception_handler(IntegrityError)
+    async def _integrity(_: Request, exc: IntegrityError) -> JSONResponse:
+        return JSONResponse({"detail": f"conflicts with stored data: {exc.orig}"},
+                            status.HTTP_409_CONFLICT)
+
+    return app

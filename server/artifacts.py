@@ -1,0 +1,84 @@
+"""Content-addressed blob store on disk: <root>/<sha[:2]>/<sha>. A blob is streamed to a
+temp file while hashing, checked, then renamed into place, so a reader never sees a
+partial file and storing the same bytes twice keeps one copy."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import tempfile
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import anyio
+
+SHA256_RE = re.compile(r"[0-9a-f]{64}")
+
+
+class ArtifactError(Exception):
+    """Refused upload; nothing was stored."""
+
+
+class TooLarge(ArtifactError):
+    pass
+
+
+@dataclass
+class Staged:
+    path: Path
+    sha256: str
+    size: int
+
+
+class ArtifactStore:
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self.incoming = self.root / ".incoming"
+        self.incoming.mkdir(parents=True, exist_ok=True)
+
+    def path(self, sha256: str) -> Path:
+        if not SHA256_RE.fullmatch(sha256):
+            raise ValueError(f"not a sha256 hex digest: {sha256!r}")
+        return self.root / sha256[:2] / sha256
+
+    def exists(self, sha256: str) -> bool:
+        return self.path(sha256).is_file()
+
+    async def receive(self, chunks: AsyncIterator[bytes], max_bytes: int) -> Staged:
+        """Stream into a temp file; refuses (and deletes) past max_bytes."""
+        fd, name = tempfile.mkstemp(dir=self.incoming)
+        digest, size = hashlib.sha256(), 0
+        try:
+            with os.fdopen(fd, "wb") as out:
+                async for chunk in chunks:
+                    size += len(chunk)
+                    if size > max_bytes:
+                        raise TooLarge(f"upload exceeds the limit of {max_bytes} bytes")
+                    digest.update(chunk)
+                    await anyio.to_thread.run_sync(out.write, chunk)
+                await anyio.to_thread.run_sync(_sync, out)
+        except BaseException:
+            os.unlink(name)
+            raise
+        return Staged(Path(name), digest.hexdigest(), size)
+
+    def keep(self, staged: Staged) -> Path:
+        """Move a checked upload into place; a blob already stored is kept as it is."""
+        target = self.path(staged.sha256)
+        if target.is_file():
+            self.discard(staged)
+            return target
+        target.parent.mkdir(exist_ok=True)
+        os.replace(staged.path, target)
+        return target
+
+    @staticmethod
+    def discard(staged: Staged) -> None:
+        staged.path.unlink(missing_ok=True)
+
+
+def _sync(file: object) -> None:
+    file.flush()  # type: ignore[attr-defined]
+    os.fsync(file.fileno())  # type: ignore[attr-defined]

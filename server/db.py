@@ -1,0 +1,52 @@
+"""Engine and sessions. On SQLite, writing transactions start with BEGIN IMMEDIATE: one
+writer at a time, taken up front, so a read-then-write never fails on a stale snapshot."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.orm import Session, sessionmaker
+
+# Execution option that makes the SQLite transaction of a session take the write lock first.
+IMMEDIATE = "robocopilot_immediate"
+
+
+def make_engine(url: str, echo: bool = False) -> Engine:
+    if not url.startswith("sqlite"):
+        return create_engine(url, echo=echo, pool_pre_ping=True, pool_size=16,
+                             max_overflow=64)
+    engine = create_engine(url, echo=echo, pool_size=16, max_overflow=64,
+                           connect_args={"check_same_thread": False, "timeout": 30})
+
+    @event.listens_for(engine, "connect")
+    def _connect(dbapi_conn: Any, _record: Any) -> None:
+        # Let SQLAlchemy (the "begin" hook below) issue BEGIN, not the driver.
+        dbapi_conn.isolation_level = None
+        cursor = dbapi_conn.cursor()
+        for pragma in ("journal_mode=WAL", "foreign_keys=ON", "synchronous=NORMAL",
+                       "busy_timeout=30000"):
+            cursor.execute(f"PRAGMA {pragma}")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _begin(conn: Any) -> None:
+        immediate = conn.get_execution_options().get(IMMEDIATE, False)
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+    return engine
+
+
+def session_factory(engine: Engine) -> sessionmaker[Session]:
+    return sessionmaker(engine, expire_on_commit=False)
+
+
+@contextmanager
+def writing(factory: sessionmaker[Session]) -> Iterator[Session]:
+    """A session whose transaction holds the write lock from its start (SQLite); on
+    PostgreSQL rows are locked explicitly (FOR UPDATE) where it matters."""
+    with factory() as session:
+        session.connection(execution_options={IMMEDIATE: True})
+        yield session

@@ -1,0 +1,48 @@
+"""The server's one settings class: environment variables prefixed ROBOCOPILOT_."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def default_data_dir() -> Path:
+    """The per-user data directory (XDG on Linux), as platformdirs would choose it."""
+    base = os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share"
+    return Path(base) / "robocopilot"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="ROBOCOPILOT_", extra="ignore")
+
+    data_dir: Path = Field(default_factory=default_data_dir,
+                           description="holds the SQLite file and the artifact store")
+    database_url: str | None = Field(
+        default=None, description="SQLAlchemy URL, e.g. postgresql+psycopg://u:p@host/db; "
+                                  "default: SQLite in data_dir")
+    # Loopback unless configured: the API moves a robot.
+    host: str = "127.0.0.1"
+    port: int = Field(default=8420, ge=1, le=65535)
+    max_upload_bytes: int = Field(default=4 << 30, gt=0)
+    # Browsers from other origins are refused unless listed here.
+    cors_origins: list[str] = Field(default_factory=list)
+    lease_seconds: float = Field(default=60.0, gt=0, description="training-job lease")
+    backoff_seconds: float = Field(default=10.0, ge=0, description="first retry delay")
+    backoff_max_seconds: float = Field(default=900.0, ge=0)
+    sse_queue_size: int = Field(default=256, gt=0, description="events buffered per client")
+    dev_mode: bool = Field(default=False, description="echo SQL and log at debug level")
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        url = self.database_url or f"sqlite:///{self.data_dir / 'robocopilot.db'}"
+        # psycopg 3 is the driver we ship; plain postgresql:// would pick psycopg2.
+        if url.startswith(("postgresql://", "postgres://")):
+            url = "postgresql+psycopg://" + url.split("://", 1)[1]
+        return url
+
+    @property
+    def artifacts_dir(self) -> Path:
+        return self.data_dir / "artifacts"

@@ -1,0 +1,299 @@
+"""The REST API end to end on SQLite and PostgreSQL: role matrix over every route, the
+teaching flow, uploads, and bad input (4xx with a message, nothing changed)."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import tarfile
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from srvtest import auth, episode_archive
+
+from server.models import Role
+
+ANY = frozenset(Role)
+A = {Role.ADMIN}
+OP, CTL, WRK = A | {Role.OPERATOR}, A | {Role.CONTROL}, A | {Role.WORKER}
+X = "00000000-0000-4000-8000-000000000000"
+SHA = "0" * 64
+
+# (method, path) -> roles that may call it; None: no token needed.
+MATRIX: dict[tuple[str, str], frozenset[Role] | set[Role] | None] = {
+    ("GET", "/api/v1/health"): None,
+    ("GET", "/api/v1/whoami"): ANY,
+    ("POST", "/api/v1/tokens"): A,
+    ("GET", "/api/v1/tokens"): A,
+    ("DELETE", "/api/v1/tokens/{token_id}"): A,
+    ("POST", "/api/v1/sessions"): OP,
+    ("GET", "/api/v1/sessions"): ANY,
+    ("GET", "/api/v1/sessions/{session_id}"): ANY,
+    ("PATCH", "/api/v1/sessions/{session_id}"): OP,
+    ("POST", "/api/v1/sessions/{session_id}/rounds"): OP,
+    ("GET", "/api/v1/sessions/{session_id}/rounds"): ANY,
+    ("GET", "/api/v1/sessions/{session_id}/statistics"): ANY,
+    ("POST", "/api/v1/rounds/{round_id}/close"): OP,
+    ("POST", "/api/v1/episodes"): OP | CTL,
+    ("GET", "/api/v1/episodes"): ANY,
+    ("GET", "/api/v1/episodes/{episode_id}"): ANY,
+    ("GET", "/api/v1/episodes/{episode_id}/archive"): ANY,
+    ("PATCH", "/api/v1/episodes/{episode_id}/labels"): OP,
+    ("PUT", "/api/v1/artifacts/{sha256}"): WRK | CTL,
+    ("GET", "/api/v1/artifacts/{sha256}"): ANY,
+    ("POST", "/api/v1/policies"): WRK,
+    ("GET", "/api/v1/policies"): ANY,
+    ("GET", "/api/v1/policies/{policy_id}"): ANY,
+    ("GET", "/api/v1/policies/{policy_id}/evaluations"): ANY,
+    ("POST", "/api/v1/evaluations"): WRK,
+    ("POST", "/api/v1/jobs"): OP,
+    ("GET", "/api/v1/jobs"): ANY,
+    ("GET", "/api/v1/jobs/{job_id}"): ANY,
+    ("POST", "/api/v1/jobs/claim"): WRK,
+    ("POST", "/api/v1/jobs/{job_id}/heartbeat"): WRK,
+    ("POST", "/api/v1/jobs/{job_id}/complete"): WRK,
+    ("POST", "/api/v1/jobs/{job_id}/fail"): WRK,
+    ("POST", "/api/v1/jobs/{job_id}/cancel"): OP,
+    ("POST", "/api/v1/robots"): CTL,
+    ("GET", "/api/v1/robots"): ANY,
+    ("GET", "/api/v1/robots/{robot_id}"): ANY,
+    ("POST", "/api/v1/robots/{robot_id}/heartbeat"): CTL,
+    ("POST", "/api/v1/robots/{robot_id}/commands"): OP,
+    ("POST", "/api/v1/robots/{robot_id}/commands/next"): CTL,
+    ("GET", "/api/v1/robots/{robot_id}/commands"): ANY,
+    ("GET", "/api/v1/events"): ANY,
+}
+
+
+def test_matrix_covers_every_route(client: TestClient) -> None:
+    # Every route is in the OpenAPI schema (none opts out), so it lists them all.
+    schema = client.get("/openapi.json").json()
+    assert {(m.upper(), p) for p, ops in schema["paths"].items() for m in ops} == set(MATRIX)
+
+
+def call(client: TestClient, method: str, path: str, headers: dict[str, str]) -> int:
+    url = path.format(token_id=X, session_id=X, round_id=X, episode_id=X, sha256=SHA,
+                      policy_id=X, job_id=X, robot_id=X)
+    if path.endswith("/events"):
+        url += "?token=" + headers.pop("Authorization", "Bearer ").split(" ", 1)[1]
+        with client.stream(method, url, headers=headers) as response:
+            return response.status_code  # refused before streaming, or streaming
+    return client.request(method, url, headers=headers, content=b"{}" if method != "GET"
+                          else None).status_code
+
+
+@pytest.mark.parametrize("route", sorted(MATRIX), ids=lambda r: f"{r[0]} {r[1]}")
+def test_role_matrix(client: TestClient, tokens: dict[Role, str],
+                     route: tuple[str, str]) -> None:
+    method, path = route
+    allowed = MATRIX[route]
+    if allowed is None:
+        assert call(client, method, path, {}) == 200
+        return
+    assert call(client, method, path, {}) == 401
+    assert call(client, method, path, auth("rcp_not-a-token")) == 401
+    for role in Role:
+        if path.endswith("/events") and role in allowed:
+            continue  # an admitted stream never ends; covered in test_events_stream
+        status = call(client, method, path, auth(tokens[role]))
+        if role in allowed:
+            assert status not in (401, 403), (role, status)
+            assert status < 500
+        else:
+            assert status == 403, (role, status)
+
+
+def test_cors_closed_by_default(client: TestClient) -> None:
+    response = client.options("/api/v1/health", headers={
+        "Origin": "https://evil.example", "Access-Control-Request-Method": "GET"})
+    assert "access-control-allow-origin" not in response.headers
+
+
+def test_revoked_token_is_refused(client: TestClient, tokens: dict[Role, str]) -> None:
+    created = client.post("/api/v1/tokens", json={"role": "viewer", "name": "tmp"},
+                          headers=auth(tokens[Role.ADMIN])).json()
+    assert client.get("/api/v1/whoami", headers=auth(created["token"])).status_code == 200
+    client.delete(f"/api/v1/tokens/{created['id']}", headers=auth(tokens[Role.ADMIN]))
+    assert client.get("/api/v1/whoami", headers=auth(created["token"])).status_code == 401
+
+
+@pytest.fixture(scope="module")
+def session_id(client: TestClient, tokens: dict[Role, str]) -> str:
+    response = client.post("/api/v1/sessions", headers=auth(tokens[Role.OPERATOR]), json={
+        "name": "test", "task": "pick",
+        "stopping_rule": {"min_episodes_per_round": 1, "intervention_rounds": 1}})
+    assert response.status_code == 201, response.text
+    sid: str = response.json()["id"]
+    return sid
+
+
+def upload(client: TestClient, token: str, data: bytes, sha: str | None = None
+           ) -> Any:
+    params = {} if sha is None else {"sha256": sha}
+    return client.post("/api/v1/episodes", content=data, params=params, headers=auth(token))
+
+
+def counts(client: TestClient, token: str, session_id: str) -> tuple[int, int]:
+    episodes = client.get("/api/v1/episodes", params={"session_id": session_id},
+                          headers=auth(token)).json()
+    return len(episodes), sum(1 for _ in (Path(client.app.state.settings.artifacts_dir)  # type: ignore[attr-defined]
+                                          .glob("??/*")))
+
+
+def test_teaching_flow(client: TestClient, tokens: dict[Role, str], session_id: str,
+                       tmp_path: Path) -> None:
+    op, ctl = auth(tokens[Role.OPERATOR]), auth(tokens[Role.CONTROL])
+    rnd = client.post(f"/api/v1/sessions/{session_id}/rounds", json={"kind": "dagger"},
+                      headers=op).json()
+    assert rnd["index"] == 0
+    data = episode_archive(tmp_path, session_id, round_id=rnd["id"],
+                           cameras={"wrist": (16, 16)})
+    sha = hashlib.sha256(data).hexdigest()
+    first = upload(client, tokens[Role.CONTROL], data, sha)
+    assert first.status_code == 201, first.text
+    ep = first.json()
+    assert (ep["num_steps"], ep["num_human_steps"], ep["interventions"]) == (25, 4, [[5, 9]])
+    before = counts(client, tokens[Role.VIEWER], session_id)
+    again = upload(client, tokens[Role.CONTROL], data)
+    assert again.status_code == 200 and again.json()["id"] == ep["id"]
+    assert counts(client, tokens[Role.VIEWER], session_id) == before  # stored once
+    archive = client.get(f"/api/v1/episodes/{ep['id']}/archive", headers=ctl)
+    assert archive.content == data
+    labelled = client.patch(f"/api/v1/episodes/{ep['id']}/labels", headers=op,
+                            json={"success": False, "notes": "dropped it"}).json()
+    assert labelled["success"] is False and labelled["labelled_by"] == "operator-person"
+    stats = client.get(f"/api/v1/sessions/{session_id}/statistics", headers=ctl).json()
+    assert stats["session"]["human_step_fraction"] == pytest.approx(4 / 25)
+    assert stats["rounds"][0]["stats"]["success"]["n"] == 1
+    assert stats["recommendation"]["stop"] is False
+
+
+def test_jobs_and_policies_over_http(client: TestClient, tokens: dict[Role, str],
+                                     session_id: str) -> None:
+    op, wrk = auth(tokens[Role.OPERATOR]), auth(tokens[Role.WORKER])
+    job = client.post("/api/v1/jobs", headers=op, json={"kind": "from_scratch",
+                                                        "session_id": session_id}).json()
+    lease = client.post("/api/v1/jobs/claim", headers=wrk, json={"worker": "w1"})
+    assert lease.status_code == 200 and lease.json()["id"] == job["id"]
+    assert client.post("/api/v1/jobs/claim", headers=wrk, json={"worker": "w2"}
+                       ).status_code == 204
+    beat = client.post(f"/api/v1/jobs/{job['id']}/heartbeat", headers=wrk,
+                       json={"worker": "w1", "attempt": 1, "progress": 0.5, "log": "ep 1\n"})
+    assert beat.json()["progress"] == 0.5
+    blob = b"checkpoint bytes"
+    sha = hashlib.sha256(blob).hexdigest()
+    put = client.put(f"/api/v1/artifacts/{sha}", content=blob, headers=wrk)
+    assert put.status_code == 201
+    assert client.put(f"/api/v1/artifacts/{sha}", content=blob, headers=wrk).status_code == 200
+    assert client.get(f"/api/v1/artifacts/{sha}", headers=wrk).content == blob
+    episodes = [e["id"] for e in client.get("/api/v1/episodes", headers=wrk).json()]
+    policy = client.post("/api/v1/policies", headers=wrk, json={
+        "name": "p0", "session_id": session_id, "checkpoint_sha256": sha,
+        "job_id": job["id"], "episode_ids": episodes})
+    assert policy.status_code == 201, policy.text
+    done = client.post(f"/api/v1/jobs/{job['id']}/complete", headers=wrk, json={
+        "worker": "w1", "attempt": 1, "result": {"policy_id": policy.json()["id"]}})
+    assert done.json()["status"] == "succeeded"
+    twice = client.post(f"/api/v1/jobs/{job['id']}/complete", headers=wrk, json={
+        "worker": "w1", "attempt": 1, "result": {}})
+    assert twice.status_code == 409 and "succeeded" in twice.json()["detail"]
+    ev = client.post("/api/v1/evaluations", headers=wrk, json={
+        "policy_id": policy.json()["id"], "split": "test", "episodes": 10, "successes": 7})
+    assert ev.status_code == 201
+
+
+def test_robot_protocol(client: TestClient, tokens: dict[Role, str]) -> None:
+    ctl, op = auth(tokens[Role.CONTROL]), auth(tokens[Role.OPERATOR])
+    robot = client.post("/api/v1/robots", headers=ctl, json={"name": "sim-1",
+                                                            "backend": "sim"}).json()
+    assert client.post("/api/v1/robots", headers=ctl, json={
+        "name": "sim-1", "backend": "sim"}).json()["id"] == robot["id"]
+    state = {"mode": "policy", "in_control": "policy", "loop_hz": 500.0, "alerts": []}
+    assert client.post(f"/api/v1/robots/{robot['id']}/heartbeat", headers=ctl,
+                       json=state).json()["state"]["mode"] == "policy"
+    for kind in ("take_over", "estop"):
+        client.post(f"/api/v1/robots/{robot['id']}/commands", headers=op, json={"kind": kind})
+    taken = client.post(f"/api/v1/robots/{robot['id']}/commands/next", headers=ctl).json()
+    assert [c["kind"] for c in taken] == ["take_over", "estop"]
+    assert client.post(f"/api/v1/robots/{robot['id']}/commands/next", headers=ctl).json() == []
+
+
+def tar_with(name: str, data: bytes) -> bytes:
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w") as tar:
+        info = tarfile.TarInfo(name)
+        info.size = len(data)
+        tar.addfile(info, io.BytesIO(data))
+    return buffer.getvalue()
+
+
+def test_bad_uploads_are_refused_and_store_nothing(
+        client: TestClient, tokens: dict[Role, str], session_id: str, tmp_path: Path) -> None:
+    token = tokens[Role.CONTROL]
+    good = episode_archive(tmp_path, session_id)
+    with tarfile.open(fileobj=io.BytesIO(good)) as tar:
+        steps = tar.getmember("steps.parquet")  # the archive ends in zero padding: cut data
+    middle = steps.offset_data + steps.size // 2
+    corrupt = bytearray(good)
+    corrupt[middle] ^= 0xFF
+    other_session = episode_archive(tmp_path / "o", "no-such-session")
+    before = counts(client, tokens[Role.VIEWER], session_id)
+    cases = {
+        "truncated": (good[:middle], None, 422),
+        "corrupted": (bytes(corrupt), None, 422),
+        "wrong hash": (good, "a" * 64, 400),
+        "traversal": (tar_with("../episode.json", b"{}"), None, 422),
+        "foreign file": (tar_with("evil.sh", b"rm -rf /"), None, 422),
+        "not a tar": (b"hello", None, 422),
+        "empty": (b"", None, 400),
+        "unknown session": (other_session, None, 422),
+        "oversize": (b"\0" * 2_000_001, None, 413),
+    }
+    for name, (data, sha, expected) in cases.items():
+        response = upload(client, token, data, sha)
+        assert response.status_code == expected, (name, response.text)
+        assert response.json()["detail"], name
+    assert counts(client, tokens[Role.VIEWER], session_id) == before
+    assert list(Path(client.app.state.store.incoming).iterdir()) == []  # type: ignore[attr-defined]
+
+
+def test_bad_requests_get_clear_4xx(client: TestClient, tokens: dict[Role, str],
+                                    session_id: str) -> None:
+    op, wrk = auth(tokens[Role.OPERATOR]), auth(tokens[Role.WORKER])
+    jobs_before = client.get("/api/v1/jobs", headers=op).json()
+    cases = [
+        ("POST", "/api/v1/jobs", {"kind": "bogus"}, 422),
+        ("POST", "/api/v1/jobs", {"kind": "finetune"}, 422),
+        ("POST", "/api/v1/jobs", {"kind": "evaluate", "base_policy_id": X}, 422),
+        ("POST", "/api/v1/jobs", {"kind": "from_scratch", "session_id": X}, 422),
+        ("POST", f"/api/v1/jobs/{X}/cancel", None, 404),
+        ("POST", "/api/v1/sessions", {"name": "x", "task": "Bad Task"}, 422),
+        ("POST", "/api/v1/sessions", {"name": "x", "task": "pick",
+                                      "stopping_rule": {"intervention_rounds": 0}}, 422),
+        ("POST", f"/api/v1/sessions/{X}/rounds", {"kind": "dagger"}, 404),
+        ("POST", f"/api/v1/sessions/{session_id}/rounds", {"kind": "nope"}, 422),
+        ("PATCH", f"/api/v1/episodes/{X}/labels", {"success": True}, 404),
+        ("POST", f"/api/v1/robots/{X}/commands", {"kind": "dance"}, 422),
+        ("GET", f"/api/v1/artifacts/{'z' * 64}", None, 422),
+        ("GET", "/api/v1/jobs?status=bogus", None, 422),
+    ]
+    for method, path, body, expected in cases:
+        response = client.request(method, path, json=body, headers=op)
+        assert response.status_code == expected, (path, body, response.text)
+        assert response.json()["detail"]
+    for body in ({"name": "p", "checkpoint_sha256": SHA},
+                 {"name": "p", "checkpoint_sha256": "xyz"}):
+        assert client.post("/api/v1/policies", json=body, headers=wrk).status_code == 422
+    assert client.post(f"/api/v1/jobs/{X}/complete", headers=wrk,
+                       json={"worker": "w", "attempt": 1}).status_code == 404
+    assert client.post("/api/v1/sessions", content=b"{not json", headers={
+        **op, "Content-Type": "application/json"}).status_code == 422
+    assert client.get("/api/v1/jobs", headers=op).json() == jobs_before
+
+
+def test_openapi_has_examples(client: TestClient) -> None:
+    schema = client.get("/openapi.json").json()
+    assert json.dumps(schema).count('"examples"') >= 8

@@ -1,0 +1,57 @@
+"""Alembic: empty -> head -> base -> head on SQLite and PostgreSQL, and the schema matches
+the models (nothing left for autogenerate)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from sqlalchemy import create_engine, inspect
+
+from server import migrate
+from server.models import Base
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def tables(url: str) -> set[str]:
+    engine = create_engine(url)
+    try:
+        return set(inspect(engine).get_table_names()) - {"alembic_version"}
+    finally:
+        engine.dispose()
+
+
+def test_upgrade_downgrade_roundtrip(database_url: str) -> None:
+    migrate.upgrade(database_url)
+    assert tables(database_url) == set(Base.metadata.tables)
+    engine = create_engine(database_url)
+    try:
+        with engine.connect() as conn:
+            diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+    finally:
+        engine.dispose()
+    assert diff == []
+    migrate.downgrade(database_url, "base")
+    assert tables(database_url) == set()
+    migrate.upgrade(database_url)
+    assert tables(database_url) == set(Base.metadata.tables)
+
+
+def test_cli_db_upgrade_from_any_directory(tmp_path: Path) -> None:
+    env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(tmp_path / "data")}
+    env.pop("ROBOCOPILOT_DATABASE_URL", None)
+    cwd = tmp_path / "elsewhere"
+    cwd.mkdir()
+    subprocess.run([sys.executable, "-m", "robocopilot.cli", "db", "upgrade"], cwd=cwd,
+                   env=env, check=True, capture_output=True)
+    assert tables(f"sqlite:///{tmp_path / 'data' / 'robocopilot.db'}") == set(
+        Base.metadata.tables)
+    out = subprocess.run([sys.executable, "-m", "robocopilot.cli", "token", "create",
+                          "--role", "worker", "--name", "gpu"], cwd=cwd, env=env,
+                         check=True, capture_output=True, text=True).stdout
+    assert out.startswith("rcp_") and len(out.strip()) > 40
