@@ -4,6 +4,7 @@ pays for (and only needs) what it uses; nothing imports this module."""
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -13,8 +14,7 @@ if TYPE_CHECKING:
     from server.settings import Settings
 
 
-class UsageError(Exception):
-    """A bad argument or environment: reported as one line, exit status 2."""
+from robocopilot.args import UsageError, image_size, port, positive_int, rate, seed
 
 
 def _cmd_urdf(args: argparse.Namespace) -> int:
@@ -27,37 +27,6 @@ def _cmd_urdf(args: argparse.Namespace) -> int:
     else:
         models.write_urdf(robot, Path(args.out))
     return 0
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must not be negative, got {value}")
-    return value
-
-
-def _image_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH such as 96x96, got {text!r}"
-                                         ) from None
-    if not (8 <= h <= 2048 and 8 <= w <= 2048):
-        raise argparse.ArgumentTypeError(f"image size out of range 8..2048: {text!r}")
-    return h, w
 
 
 def _cmd_expert(args: argparse.Namespace) -> int:
@@ -106,18 +75,9 @@ def _cmd_server(args: argparse.Namespace) -> int:
     return 0
 
 
-def _port(text: str) -> int:
-    value = _positive_int(text)
-    if value > 65535:
-        raise argparse.ArgumentTypeError(f"not a TCP port: {value}")
-    return value
-
-
-def _rate(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+# Parts of the system that bring their own subcommands: each module has
+# `add_commands(sub)` and imports what its commands run only when they run.
+COMMAND_MODULES: tuple[str, ...] = ()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -131,13 +91,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     expert = sub.add_parser("expert", help="run a task's scripted expert headless and report")
     expert.add_argument("--task", required=True, help="pick, transport or kitchen")
-    expert.add_argument("--episodes", type=_positive_int, default=10)
-    expert.add_argument("--seed", type=_seed, default=0, help="first episode's seed")
+    expert.add_argument("--episodes", type=positive_int, default=10)
+    expert.add_argument("--seed", type=seed, default=0, help="first episode's seed")
     expert.add_argument("--split", choices=("train", "test"), default="train",
                         help="train or held-out test placements")
     expert.add_argument("--perturb", action="store_true",
                         help="push an object or an arm once, at a random mid-episode step")
-    expert.add_argument("--cameras", type=_image_size, metavar="HxW",
+    expert.add_argument("--cameras", type=image_size, metavar="HxW",
                         help="also render both wrist cameras at this size every step")
     expert.add_argument("--json", action="store_true", help="print one JSON object last")
     expert.set_defaults(func=_cmd_expert)
@@ -150,16 +110,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="who holds the leader: the simulated operator or you (keys)")
     ctl.add_argument("--policy", help="policy driving the robot: scripted | scripted-degraded;"
                                       " none: the operator teleoperates (warm-up demos)")
-    ctl.add_argument("--episodes", type=_positive_int, default=1)
-    ctl.add_argument("--seed", type=_seed, default=0)
+    ctl.add_argument("--episodes", type=positive_int, default=1)
+    ctl.add_argument("--seed", type=seed, default=0)
     ctl.add_argument("--split", choices=("train", "test"), default="train")
-    ctl.add_argument("--rate", type=_rate, default=500.0, help="joint loop rate (Hz)")
+    ctl.add_argument("--rate", type=rate, default=500.0, help="joint loop rate (Hz)")
     ctl.add_argument("--realtime", action="store_true",
                      help="pace to the wall clock (always so with the keyboard)")
     ctl.add_argument("--out", help="record every episode into this directory")
-    ctl.add_argument("--cameras", type=_image_size, metavar="HxW",
+    ctl.add_argument("--cameras", type=image_size, metavar="HxW",
                      help="record both wrist cameras at this size (with --out)")
-    ctl.add_argument("--viser", type=_seed, metavar="PORT",
+    ctl.add_argument("--viser", type=seed, metavar="PORT",
                      help="serve the Viser 3D view (with handle buttons) on 127.0.0.1:PORT")
     ctl.add_argument("--json", action="store_true", help="print one JSON object last")
     ctl.set_defaults(func=_cmd_control)
@@ -181,8 +141,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     srv = sub.add_parser("server", help="run the API server (migrates the database first)")
     srv.add_argument("--host", help="bind address (default 127.0.0.1: loopback only)")
-    srv.add_argument("--port", type=_port)
+    srv.add_argument("--port", type=port)
     srv.set_defaults(func=_cmd_server)
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).add_commands(sub)
     return parser
 
 

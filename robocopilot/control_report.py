@@ -10,7 +10,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from robocopilot.cli import UsageError
+from robocopilot.args import UsageError
 
 BUILTIN_POLICIES = ("scripted", "scripted-degraded")
 

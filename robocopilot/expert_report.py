@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from robocopilot.cli import UsageError
+from robocopilot.args import UsageError
 
 
 def run(args: argparse.Namespace) -> int:
