@@ -90,10 +90,17 @@ def recorder_factory(root: Path, robot: RobotDescription, leader: RobotDescripti
     root.mkdir(parents=True, exist_ok=True)
 
     def make(seed: int, info: dict[str, object]) -> RecorderSink:
+        # A start command from the server names the session, round and policy it is for.
+        def given(key: str, default: str | None) -> str | None:
+            value = info.get(key)
+            return str(value) if value is not None else default
+
         return RecorderSink(EpisodeRecorder(
-            root, schema, task=task, session_id=session_id, operator=operator, fps=fps,
-            cameras=cameras, round_id=round_id, policy_id=policy_id, seed=seed,
-            info={k: v for k, v in info.items() if _jsonable(v)}, realtime=realtime))
+            root, schema, task=task, session_id=given("session_id", session_id) or session_id,
+            operator=given("operator", operator) or operator, fps=fps, cameras=cameras,
+            round_id=given("round_id", round_id), policy_id=given("policy_id", policy_id),
+            seed=seed, info={k: v for k, v in info.items() if _jsonable(v)},
+            realtime=realtime))
 
     return make
 

@@ -9,9 +9,12 @@ episode starts with START, ends with SAVE (kept) or DISCARD, and streams its ste
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal, Protocol
 
 import numpy as np
@@ -21,13 +24,16 @@ from control.inputs import Button, InputBus
 from control.loop import FixedRateLoop, LoopMetrics
 from control.modes import Event, Mode, Source
 from control.policy import Policy, PolicyRunner, RunnerConfig
+from control.server_link import RobotStatus, ServerLink, StartRequest
 from control.sim_operator import OperatorConfig, SimulatedOperator
 from control.tasks import make_task
 from control.tasks.base import Observation, Split
 from control.tasks.env import EnvConfig, TaskEnv
 from control.viser_view import RobotView
 
-OperatorKind = Literal["simulated", "keyboard", "none"]
+# Who holds the leader: the simulated operator, a person at the keyboard, the console's
+# buttons through the server (nobody's hand in simulation), or nobody.
+OperatorKind = Literal["simulated", "keyboard", "server", "none"]
 
 
 class EpisodeSink(Protocol):
@@ -92,14 +98,19 @@ class SimSession:
     """A control process on the simulation backend, reused across episodes."""
 
     def __init__(self, config: SimRunConfig, policy: Policy | None = None,
-                 sink_factory: SinkFactory | None = None) -> None:
+                 sink_factory: SinkFactory | None = None, bus: InputBus | None = None
+                 ) -> None:
+        """``bus``: the handle's input bus, when other inputs (server link, keyboard)
+        already feed one."""
         self.config = config
         self.view: RobotView | None = None
+        self.on_saved: Callable[[Path], None] | None = None  # a finished episode dir
+        self.on_status: Callable[[ControlCore], None] | None = None  # at the policy rate
         self.policy = policy
         self.sink_factory = sink_factory
         self.env = TaskEnv(make_task(config.task), EnvConfig(image_size=config.image_size),
                            with_leader=True)
-        self.bus = InputBus()
+        self.bus = bus or InputBus()
         self.loop = FixedRateLoop(config.controller.period, realtime=config.realtime)
         sim = self.env.sim
         assert sim.leader is not None
@@ -145,7 +156,24 @@ class SimSession:
                 on_episode(summary)
         return out
 
-    def episode(self, seed: int) -> EpisodeSummary:
+    def serve(self, link: ServerLink, stop: threading.Event, first_seed: int = 0
+              ) -> list[EpisodeSummary]:
+        """Episodes on the server's command: wait for a `start_episode` command, run the
+        episode under its session and round, hand the recording to the link for upload."""
+        out = []
+        seed = first_seed
+        self.on_saved = link.submit_episode
+        self.on_status = lambda core: _report(link, core)
+        while not stop.is_set():
+            try:
+                request = link.starts.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            out.append(self.episode(seed, request))
+            seed += 1
+        return out
+
+    def episode(self, seed: int, request: StartRequest | None = None) -> EpisodeSummary:
         cfg, env = self.config, self.env
         sim = env.sim
         env.reset(seed, cfg.split)
@@ -167,7 +195,10 @@ class SimSession:
             operator = SimulatedOperator(env.task.expert(env.robot), env.robot, self.bus, sim,
                                          cfg.operator_config, teleop_only=self.runner is None)
         tally = _Tally()
-        info = {"task": cfg.task, "seed": seed, **env.episode}
+        info: dict[str, object] = {"task": cfg.task, "seed": seed, **env.episode}
+        if request is not None:
+            info.update(session_id=request.session_id, round_id=request.round_id,
+                        policy_id=request.policy_id, operator=request.issued_by or None)
         sink = self.sink_factory(seed, info) if self.sink_factory is not None else None
         state = _EpisodeState(tuple(False for _ in env.task.subtask_names))
         limit = cfg.episode_seconds or env.task.max_steps * env.config.control_dt
@@ -177,6 +208,8 @@ class SimSession:
                 operator.observe(obs, proposal, core.mode)
             if self.view is not None:
                 self._show(core, obs)
+            if self.on_status is not None:
+                self.on_status(core)
             state.progress = env.update_progress()
             if state.end:
                 return
@@ -228,8 +261,15 @@ class SimSession:
             else:
                 saved = sink.finish({"success": success, "subtasks": dict(zip(
                     env.task.subtask_names, progress, strict=True))})
+                if saved is not None and self.on_saved is not None:
+                    self.on_saved(Path(saved))
         interventions = sum(1 for _t, tr in core.transitions
                             if tr.accepted and tr.before is Mode.POLICY and tr.after is Mode.TELEOP)
         return EpisodeSummary(seed, tally.steps, tally.human, interventions, success, progress,
                               sim.time, wall, saved, tuple(f"{a.kind}: {a.message}"
                                                            for a in core.alerts))
+
+
+def _report(link: ServerLink, core: ControlCore) -> None:
+    link.status = RobotStatus(core.mode.name.lower(), core.modes.source.name.lower(), None,
+                              None, tuple(f"{a.kind}: {a.message}" for a in core.alerts[-5:]))

@@ -106,8 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--backend", choices=("sim",), default="sim",
                      help="sim: the MuJoCo robot and leader")
     ctl.add_argument("--task", required=True, help="pick, transport or kitchen")
-    ctl.add_argument("--operator", choices=("simulated", "keyboard"), default="simulated",
-                     help="who holds the leader: the simulated operator or you (keys)")
+    ctl.add_argument("--operator", choices=("simulated", "keyboard", "server"),
+                     default="simulated",
+                     help="who holds the leader: the simulated operator, you (keys), or the "
+                          "console's buttons (needs --server)")
     ctl.add_argument("--policy", help="policy driving the robot: scripted | scripted-degraded;"
                                       " none: the operator teleoperates (warm-up demos)")
     ctl.add_argument("--episodes", type=positive_int, default=1)
@@ -119,6 +121,12 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--out", help="record every episode into this directory")
     ctl.add_argument("--cameras", type=image_size, metavar="HxW",
                      help="record both wrist cameras at this size (with --out)")
+    ctl.add_argument("--server", metavar="URL",
+                     help="take episodes from the console's commands, report state, upload "
+                          "recordings (they wait in --out while the server is away)")
+    ctl.add_argument("--token", help="control-role API token for --server "
+                                     "(or ROBOCOPILOT_CONTROL_TOKEN)")
+    ctl.add_argument("--robot-name", default="sim-1", help="name this robot registers under")
     ctl.add_argument("--viser", type=seed, metavar="PORT",
                      help="serve the Viser 3D view (with handle buttons) on 127.0.0.1:PORT")
     ctl.add_argument("--json", action="store_true", help="print one JSON object last")

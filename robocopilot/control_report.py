@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import threading
 from pathlib import Path
 
 from rich.console import Console
@@ -18,15 +20,22 @@ BUILTIN_POLICIES = ("scripted", "scripted-degraded")
 def run(args: argparse.Namespace) -> int:
     import control  # noqa: F401  (chooses the offscreen GL backend before MuJoCo loads)
     from control.controller import ControllerConfig
+    from control.inputs import InputBus
     from control.policy import RunnerConfig
     from control.recording import recorder_factory
     from control.robot import models
     from control.run import SimRunConfig, SimSession
     from control.scripted_policy import Degradation, ExpertPolicy
+    from control.server_link import ServerLink
     from control.tasks import TASKS, make_task
 
     if args.task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
+    token = args.token or os.environ.get("ROBOCOPILOT_CONTROL_TOKEN")
+    if args.operator == "server" and args.server is None:
+        raise UsageError("--operator server needs --server URL")
+    if args.server is not None and not token:
+        raise UsageError("--server needs a control token: --token or ROBOCOPILOT_CONTROL_TOKEN")
     if not 50 <= args.rate <= 2000:
         raise UsageError(f"--rate {args.rate:g} Hz is outside 50..2000 Hz")
     policy = None
@@ -40,12 +49,19 @@ def run(args: argparse.Namespace) -> int:
                               degradation=Degradation(spell_probability=spells), seed=args.seed)
     config = SimRunConfig(task=args.task, episodes=args.episodes, seed=args.seed,
                           split=args.split, operator=args.operator,
-                          realtime=args.realtime or args.operator == "keyboard",
+                          realtime=args.realtime or args.operator in ("keyboard", "server"),
                           controller=ControllerConfig(period=1.0 / args.rate),
                           runner=RunnerConfig(replan_every=1), image_size=args.cameras)
     factory = None
+    if args.server is not None and args.out is None:
+        args.out = "data/outbox"  # recordings wait here until the server has them
     if args.out is not None:
         out = Path(args.out)
+        if out.is_dir():
+            from control.recorder import recover_partials
+
+            for path in recover_partials(out):  # left by a crash: kept, marked partial
+                print(f"recovered partial episode {path.name}", file=sys.stderr)
         probe = SimSession(SimRunConfig(task=args.task))
         objects = probe.env.task.objects(probe.env.sim)
         probe.close()
@@ -56,7 +72,13 @@ def run(args: argparse.Namespace) -> int:
                                              models.follower().cameras}
                                             if args.cameras else {}),
                                    realtime=config.realtime)
-    session = SimSession(config, policy, factory)
+    bus = InputBus()
+    session = SimSession(config, policy, factory, bus)
+    link = None
+    if args.server is not None:
+        link = ServerLink(args.server, token or "", args.robot_name, "sim", bus,
+                          Path(args.out))
+        link.start()
     if args.viser is not None:
         view = session.attach_view(port=args.viser)
         print(f"3D view: http://127.0.0.1:{view.port}", file=sys.stderr)
@@ -84,9 +106,21 @@ def run(args: argparse.Namespace) -> int:
                   f"{e.interventions} interventions")
 
     try:
-        session.run(on_episode=show)
+        if link is None:
+            session.run(on_episode=show)
+        else:
+            print(f"serving {args.server} as robot {args.robot_name!r}; Ctrl-C stops",
+                  file=sys.stderr)
+            stop = threading.Event()
+            try:
+                for e in session.serve(link, stop, args.seed):
+                    show(e)
+            except KeyboardInterrupt:
+                stop.set()
     finally:
         session.close()
+        if link is not None:
+            link.close(drain_seconds=10)
     for e in rows:
         table.add_row(str(e.seed), str(e.steps), str(e.human_steps), str(e.interventions),
                       "yes" if e.success else "no", "".join("✓" if s else "·" for s in e.subtasks),

@@ -1,0 +1,195 @@
+"""The control process's link to the server: register, heartbeat with state, take the
+operator's commands, and upload finished episodes.
+
+The robot never waits for the server. The link runs on its own thread; commands become
+handle presses on the `InputBus` (like any other input) or start requests the session
+picks up; finished episodes go to an on-disk outbox and are uploaded with retries, so a
+server that is down or restarting loses nothing (uploads are idempotent by content hash),
+and a control process restarted later still uploads what its outbox holds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from control.episode import pack
+from control.inputs import Button, InputBus
+
+UPLOADED_MARK = ".uploaded"  # written into an episode dir once the server has it
+REJECTED_MARK = ".rejected"  # the server refused it for good: kept, not retried
+_BUTTONS = {"take_over": Button.TAKE_OVER, "release": Button.RELEASE, "estop": Button.ESTOP,
+            "stop_episode": Button.SAVE}
+
+
+@dataclass(frozen=True)
+class StartRequest:
+    """An operator asked for an episode (the `start_episode` command's payload)."""
+
+    session_id: str
+    round_id: str | None
+    policy_id: str | None
+    issued_by: str
+
+
+@dataclass
+class RobotStatus:
+    """What the heartbeat reports (filled in by the control process)."""
+
+    mode: str = "idle"
+    in_control: str = "none"
+    episode_id: str | None = None
+    loop_hz: float | None = None
+    alerts: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    heartbeat_period: float = 0.25  # s: the console's live view of the robot
+    poll_period: float = 0.1  # s between command polls: a take-over from the console lands
+    retry_min: float = 0.5  # s: first retry after the server failed to answer
+    retry_max: float = 10.0  # s: backoff cap while the server stays away
+    timeout: float = 5.0  # s per request (uploads stream for longer: see `upload_timeout`)
+    upload_timeout: float = 120.0
+
+
+class ServerLink:
+    def __init__(self, url: str, token: str, robot_name: str, backend: str, bus: InputBus,
+                 outbox: Path, config: LinkConfig | None = None,
+                 transport: httpx.BaseTransport | None = None) -> None:
+        self.config = c = config or LinkConfig()
+        self.bus = bus
+        self.outbox = outbox
+        self.outbox.mkdir(parents=True, exist_ok=True)
+        self._client = httpx.Client(base_url=url.rstrip("/") + "/api/v1", timeout=c.timeout,
+                                    headers={"Authorization": f"Bearer {token}"},
+                                    transport=transport)
+        self.robot_name, self.backend = robot_name, backend
+        self.robot_id: str | None = None
+        self.status = RobotStatus()
+        self.starts: queue.SimpleQueue[StartRequest] = queue.SimpleQueue()
+        self.on_load_policy: Callable[[str], None] | None = None
+        self.connected = False
+        self.last_error = ""
+        self.uploaded: list[str] = []
+        self._stop = threading.Event()
+        self._pending_uploads: queue.SimpleQueue[Path] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def start(self) -> None:
+        for path in sorted(self.outbox.iterdir()):
+            done = (path / UPLOADED_MARK).exists() or (path / REJECTED_MARK).exists()
+            if path.is_dir() and not path.name.startswith(".") and not done:
+                self._pending_uploads.put(path)  # left by an earlier run: still to upload
+        self._thread = threading.Thread(target=self._run, name="server-link", daemon=True)
+        self._thread.start()
+
+    def close(self, drain_seconds: float = 0.0) -> None:
+        """Stop; with ``drain_seconds``, first give pending uploads that long to land."""
+        deadline = time.monotonic() + drain_seconds
+        while not self._pending_uploads.empty() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=self.config.upload_timeout)
+        self._client.close()
+
+    def submit_episode(self, episode_dir: Path) -> None:
+        """Queue a finished episode (already in the outbox) for upload."""
+        self._pending_uploads.put(episode_dir)
+
+    # -- the link thread ----------------------------------------------------------------
+    def _run(self) -> None:
+        c = self.config
+        backoff = c.retry_min
+        next_beat = 0.0
+        while not self._stop.is_set():
+            try:
+                if self.robot_id is None:
+                    self._register()
+                now = time.monotonic()
+                if now >= next_beat:
+                    self._heartbeat()
+                    next_beat = now + c.heartbeat_period
+                self._take_commands()
+                self._upload_one()
+                self.connected, backoff = True, c.retry_min
+                self._stop.wait(c.poll_period)
+            except (httpx.HTTPError, ServerError) as exc:
+                self.connected = False
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                self._stop.wait(backoff)
+                backoff = min(c.retry_max, backoff * 2)
+
+    def _call(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        response = self._client.request(method, path, **kwargs)
+        if response.status_code >= 500:
+            raise ServerError(f"{method} {path}: {response.status_code}")
+        if response.status_code >= 400:
+            raise RejectedError(f"{method} {path}: {response.status_code} {response.text}")
+        return response
+
+    def _register(self) -> None:
+        out = self._call("POST", "/robots", json={"name": self.robot_name,
+                                                  "backend": self.backend}).json()
+        self.robot_id = out["id"]
+
+    def _heartbeat(self) -> None:
+        s = self.status
+        self._call("POST", f"/robots/{self.robot_id}/heartbeat", json={
+            "mode": s.mode, "in_control": s.in_control, "episode_id": s.episode_id,
+            "loop_hz": s.loop_hz, "alerts": list(s.alerts[-20:])})
+
+    def _take_commands(self) -> None:
+        for command in self._call("POST", f"/robots/{self.robot_id}/commands/next").json():
+            kind, payload = command["kind"], command.get("payload") or {}
+            if kind == "start_episode":
+                # The session starts the episode (and presses START) when it takes this.
+                self.starts.put(StartRequest(str(payload.get("session_id", "")),
+                                             payload.get("round_id"), payload.get("policy_id"),
+                                             command.get("issued_by", "")))
+            elif kind == "load_policy":
+                if self.on_load_policy is not None:
+                    self.on_load_policy(str(payload.get("policy_id", "")))
+            elif kind in _BUTTONS:
+                self.bus.press(_BUTTONS[kind], "server", command.get("issued_by", ""))
+
+    def _upload_one(self) -> None:
+        try:
+            path = self._pending_uploads.get_nowait()
+        except queue.Empty:
+            return
+        try:
+            data = pack(path)
+            digest = hashlib.sha256(data).hexdigest()
+            self._call("POST", "/episodes", params={"sha256": digest}, content=data,
+                       headers={"Content-Type": "application/x-tar"},
+                       timeout=self.config.upload_timeout)
+        except RejectedError as exc:
+            # The server refused it for good (bad reference, invalid archive): keep it on
+            # disk, marked, so nothing is lost and the next run does not retry forever.
+            (path / REJECTED_MARK).write_text(str(exc))
+            self.last_error = str(exc)
+            return
+        except BaseException:
+            self._pending_uploads.put(path)  # try again after the backoff
+            raise
+        (path / UPLOADED_MARK).write_text(digest)
+        self.uploaded.append(path.name)
+
+
+class ServerError(RuntimeError):
+    """The server answered 5xx: retried."""
+
+
+class RejectedError(RuntimeError):
+    """The server answered 4xx: not retried."""

@@ -1,0 +1,185 @@
+"""The control process and the server over real HTTP: commands from the console drive
+episodes, state is reported, and recordings reach the server even when it was down."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+
+from control.inputs import Button, InputBus
+from control.recording import recorder_factory
+from control.robot import models
+from control.run import SimRunConfig, SimSession
+from control.server_link import UPLOADED_MARK, LinkConfig, ServerLink
+from server import manage
+from server.models import Role
+from server.settings import Settings
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class _Server:
+    def __init__(self, settings: Settings, port: int) -> None:
+        from server.app import create_app
+
+        self.server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1",
+                                                    port=port, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def __enter__(self) -> _Server:
+        self.thread.start()
+        while not self.server.started:
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=10)
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[dict]:
+    settings = Settings(data_dir=tmp_path / "server", max_upload_bytes=50_000_000)
+    manage.db_upgrade(settings)
+    tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
+                                        operator=f"{role.value}-person")
+              for role in (Role.OPERATOR, Role.CONTROL)}
+    port = _free_port()
+    yield {"settings": settings, "tokens": tokens, "port": port,
+           "url": f"http://127.0.0.1:{port}"}
+
+
+def _session_factory(outbox: Path, task: str = "pick"):
+    probe = SimSession(SimRunConfig(task=task))
+    objects = probe.env.task.objects(probe.env.sim)
+    probe.close()
+    return recorder_factory(outbox, models.follower(), models.leader(), objects, task=task,
+                            session_id="local", operator="simulated", fps=20, cameras={},
+                            realtime=False)
+
+
+def test_console_commands_start_episodes_that_land_on_the_server(stack, tmp_path) -> None:
+    op = {"Authorization": f"Bearer {stack['tokens'][Role.OPERATOR]}"}
+    outbox = tmp_path / "outbox"
+    with _Server(stack["settings"], stack["port"]):
+        api = httpx.Client(base_url=stack["url"] + "/api/v1", headers=op, timeout=10)
+        session_id = api.post("/sessions", json={"name": "link test", "task": "pick"}).json()[
+            "id"]
+        bus = InputBus()
+        link = ServerLink(stack["url"], stack["tokens"][Role.CONTROL], "sim-test", "sim", bus,
+                          outbox, LinkConfig(heartbeat_period=0.05, poll_period=0.05))
+        session = SimSession(SimRunConfig(task="pick", seed=1), None, _session_factory(outbox),
+                             bus)
+        link.start()
+        try:
+            for _ in range(100):
+                if link.robot_id is not None:
+                    break
+                time.sleep(0.05)
+            assert link.robot_id is not None
+            robot = api.get(f"/robots/{link.robot_id}").json()
+            assert robot["name"] == "sim-test"
+            api.post(f"/robots/{link.robot_id}/commands",
+                     json={"kind": "start_episode", "payload": {"session_id": session_id}})
+            stop = threading.Event()
+            runs: list = []
+            worker = threading.Thread(target=lambda: runs.extend(session.serve(link, stop)))
+            worker.start()
+            deadline = time.monotonic() + 30
+            while session.env.sim.time < 0.5 and time.monotonic() < deadline:
+                time.sleep(0.05)  # the command was taken and its episode is running
+            stop.set()  # no further episodes: serve returns after this one
+            worker.join(timeout=60)
+            assert runs and runs[0].saved is not None
+            link.close(drain_seconds=20)
+        finally:
+            session.close()
+        episodes = api.get("/episodes", params={"session_id": session_id}).json()
+        assert len(episodes) == 1
+        assert episodes[0]["operator"] == "operator-person"  # who pressed start
+        assert episodes[0]["num_steps"] == runs[0].steps
+        state = api.get(f"/robots/{link.robot_id}").json()["state"]
+        assert state["mode"] in ("idle", "teleop")
+        assert (Path(runs[0].saved) / UPLOADED_MARK).exists()
+
+
+def test_a_server_that_was_down_still_gets_every_episode_once(stack, tmp_path) -> None:
+    outbox = tmp_path / "outbox"
+    op = {"Authorization": f"Bearer {stack['tokens'][Role.OPERATOR]}"}
+    # Two episodes recorded while no server is listening.
+    with _Server(stack["settings"], stack["port"]):
+        api = httpx.Client(base_url=stack["url"] + "/api/v1", headers=op, timeout=10)
+        session_id = api.post("/sessions", json={"name": "offline", "task": "pick"}).json()[
+            "id"]
+    link = ServerLink(stack["url"], stack["tokens"][Role.CONTROL], "sim-off", "sim",
+                      InputBus(), outbox, LinkConfig(retry_min=0.05, retry_max=0.2))
+    link.start()
+    factory = _session_factory(outbox)
+    session = SimSession(SimRunConfig(task="pick", episodes=2, seed=1), None,
+                         lambda seed, info: factory(seed, {**info, "session_id": session_id}))
+    session.on_saved = link.submit_episode
+    runs = session.run()
+    session.close()
+    time.sleep(0.5)
+    assert not link.connected and link.uploaded == []
+    link.close()
+    assert all(r.saved for r in runs)
+    # The server comes back; a new control process finds the outbox and uploads it all.
+    with _Server(stack["settings"], stack["port"]):
+        again = ServerLink(stack["url"], stack["tokens"][Role.CONTROL], "sim-off", "sim",
+                           InputBus(), outbox, LinkConfig(poll_period=0.05))
+        again.start()
+        deadline = time.monotonic() + 30
+        while len(again.uploaded) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        again.close()
+        api = httpx.Client(base_url=stack["url"] + "/api/v1", headers=op, timeout=10)
+        stored = api.get("/episodes", params={"session_id": session_id}).json()
+        assert sorted(e["num_steps"] for e in stored) == sorted(r.steps for r in runs)
+        # Uploading again stores nothing twice.
+        third = ServerLink(stack["url"], stack["tokens"][Role.CONTROL], "sim-off", "sim",
+                           InputBus(), outbox)
+        for run in runs:
+            (Path(run.saved or "") / UPLOADED_MARK).unlink()
+        third.start()
+        deadline = time.monotonic() + 30
+        while len(third.uploaded) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        third.close()
+        assert len(api.get("/episodes", params={"session_id": session_id}).json()) == 2
+
+
+def test_console_take_over_reaches_the_input_bus(stack, tmp_path) -> None:
+    op = {"Authorization": f"Bearer {stack['tokens'][Role.OPERATOR]}"}
+    bus = InputBus()
+    with _Server(stack["settings"], stack["port"]):
+        link = ServerLink(stack["url"], stack["tokens"][Role.CONTROL], "sim-bus", "sim", bus,
+                          tmp_path / "outbox", LinkConfig(poll_period=0.05))
+        link.start()
+        for _ in range(100):
+            if link.robot_id is not None:
+                break
+            time.sleep(0.05)
+        api = httpx.Client(base_url=stack["url"] + "/api/v1", headers=op, timeout=10)
+        for kind in ("take_over", "release", "estop"):
+            api.post(f"/robots/{link.robot_id}/commands", json={"kind": kind})
+        deadline = time.monotonic() + 10
+        events: list = []
+        while len(events) < 3 and time.monotonic() < deadline:
+            events += bus.drain()
+            time.sleep(0.05)
+        link.close()
+    assert [e.button for e in events] == [Button.TAKE_OVER, Button.RELEASE, Button.ESTOP]
+    assert {e.source for e in events} == {"server"}
+    assert {e.operator for e in events} == {"operator-person"}
