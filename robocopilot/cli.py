@@ -71,8 +71,14 @@ def _cmd_token_create(args: argparse.Namespace) -> int:
 def _cmd_server(args: argparse.Namespace) -> int:
     from server.manage import serve
 
-    serve(_settings(host=args.host, port=args.port))
+    serve(_settings(host=args.host, port=args.port), access_log=args.access_log)
     return 0
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from robocopilot.up import run
+
+    return run(args)
 
 
 # Parts of the system that bring their own subcommands: each module has
@@ -150,7 +156,21 @@ def build_parser() -> argparse.ArgumentParser:
     srv = sub.add_parser("server", help="run the API server (migrates the database first)")
     srv.add_argument("--host", help="bind address (default 127.0.0.1: loopback only)")
     srv.add_argument("--port", type=port)
+    srv.add_argument("--no-access-log", dest="access_log", action="store_false",
+                     help="no line per request (the robot's polls would flood the log)")
     srv.set_defaults(func=_cmd_server)
+    up = sub.add_parser("up", help="the whole stack on this machine: server, control process "
+                                   "on the simulated robot (supervised; Ctrl-C stops)")
+    up.add_argument("--port", type=port, default=8420, help="console and API port")
+    up.add_argument("--viser-port", type=port, default=8080, help="3D view port")
+    up.add_argument("--task", default="pick", help="pick, transport or kitchen")
+    up.add_argument("--operator", choices=("simulated", "server"), default="simulated",
+                    help="who holds the simulated leader when the console starts an episode")
+    up.add_argument("--data-dir", help="database, artifacts and recordings "
+                                       "(default: ROBOCOPILOT_DATA_DIR or the user data dir)")
+    up.add_argument("--exit-after", type=positive_int, metavar="SECONDS",
+                    help="stop everything after this long (demos, tests)")
+    up.set_defaults(func=_cmd_up)
     for module in COMMAND_MODULES:
         importlib.import_module(module).add_commands(sub)
     return parser

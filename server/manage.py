@@ -26,11 +26,11 @@ def create_token(settings: Settings, role: Role, name: str, operator: str | None
         engine.dispose()
 
 
-def serve(settings: Settings) -> None:
+def serve(settings: Settings, access_log: bool = True) -> None:
     import uvicorn
 
     from server.app import create_app
 
     db_upgrade(settings)
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
-                log_level="debug" if settings.dev_mode else "info")
+                log_level="debug" if settings.dev_mode else "info", access_log=access_log)

@@ -1,0 +1,192 @@
+"""`robocopilot up`: the whole stack on one machine, as supervised child processes.
+
+Applies the migrations to the embedded SQLite (or ROBOCOPILOT_DATABASE_URL), makes sure the
+control process and the console operator have tokens, then runs the server and the control
+process on the simulated robot; a child that dies is restarted with backoff, every line it
+prints is shown with its name in front, and Ctrl-C stops them all. Starting again resumes
+with everything the data directory holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+from robocopilot.args import UsageError
+
+TOKENS_FILE = "up-tokens.json"  # tokens of the processes `up` runs (mode 0600)
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    env: dict[str, str]
+    process: subprocess.Popen[str] | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+    backoff: float = 1.0
+    started_at: float = 0.0
+    readers: list[threading.Thread] = field(default_factory=list)
+
+
+class Supervisor:
+    def __init__(self, out: TextIO | None = None) -> None:
+        self.children: list[Child] = []
+        self._lock = threading.Lock()
+        self._stopping = False
+        self._out = out or sys.stdout
+
+    def say(self, name: str, line: str) -> None:
+        with self._lock:
+            print(f"[{name:>7}] {line}", file=self._out, flush=True)
+
+    def add(self, child: Child) -> Child:
+        self.children.append(child)
+        self._start(child)
+        return child
+
+    def _start(self, child: Child) -> None:
+        child.process = subprocess.Popen(
+            child.argv, env=child.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL, text=True, bufsize=1, start_new_session=True)
+        child.started_at = time.monotonic()
+        reader = threading.Thread(target=self._pump, args=(child, child.process), daemon=True)
+        reader.start()
+        child.readers = [reader]
+        self.say(child.name, f"started (pid {child.process.pid})")
+
+    def _pump(self, child: Child, process: subprocess.Popen[str]) -> None:
+        assert process.stdout is not None
+        for line in process.stdout:
+            self.say(child.name, line.rstrip())
+
+    def watch(self, until: float | None = None) -> None:
+        """Restart children that exit, until `stop()` (or the ``until`` monotonic time)."""
+        while not self._stopping and (until is None or time.monotonic() < until):
+            now = time.monotonic()
+            for child in self.children:
+                p = child.process
+                if p is None or p.poll() is None:
+                    if p is not None and now - child.started_at > 30:
+                        child.backoff = 1.0  # stayed up: a later crash restarts quickly
+                    continue
+                if child.next_start == 0.0:
+                    self.say(child.name, f"exited with {p.returncode}; restarting in "
+                                         f"{child.backoff:.0f} s")
+                    child.next_start = now + child.backoff
+                elif now >= child.next_start:
+                    child.restarts += 1
+                    child.next_start = 0.0
+                    child.backoff = min(30.0, child.backoff * 2)
+                    self._start(child)
+            time.sleep(0.2)
+
+    def stop(self, grace: float = 10.0) -> None:
+        self._stopping = True
+        for child in reversed(self.children):  # control first, the server last
+            p = child.process
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGINT)
+        deadline = time.monotonic() + grace
+        for child in self.children:
+            p = child.process
+            if p is None:
+                continue
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+            self.say(child.name, f"stopped ({p.returncode})")
+
+
+def _tokens(settings: object, data_dir: Path) -> tuple[dict[str, str], str | None]:
+    """Tokens for the control process (and later workers), made once and kept; the console
+    operator's token is made once and printed that one time."""
+    from server import manage
+    from server.models import Role
+
+    path = data_dir / TOKENS_FILE
+    tokens: dict[str, str] = json.loads(path.read_text()) if path.exists() else {}
+    fresh_operator = None
+    for role, name in ((Role.CONTROL, "control"), (Role.WORKER, "worker"),
+                       (Role.OPERATOR, "operator")):
+        if name not in tokens:
+            tokens[name] = manage.create_token(settings, role, f"up-{name}",  # type: ignore[arg-type]
+                                               operator="console operator")
+            if name == "operator":
+                fresh_operator = tokens[name]
+    data_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(tokens))
+    path.chmod(0o600)
+    return tokens, fresh_operator
+
+
+def _wait_healthy(url: str, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(f"{url}/api/v1/health", timeout=2) as r:
+                if r.status == 200:
+                    return True
+        except OSError:
+            pass
+        time.sleep(0.25)
+    return False
+
+
+def run(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from server import manage
+    from server.settings import Settings
+
+    overrides = {"port": args.port}
+    if args.data_dir is not None:
+        overrides["data_dir"] = args.data_dir
+    try:
+        settings = Settings.model_validate(overrides)
+    except ValidationError as exc:
+        raise UsageError(str(exc)) from None
+    data_dir = Path(settings.data_dir)
+    manage.db_upgrade(settings)
+    tokens, fresh_operator = _tokens(settings, data_dir)
+    url = f"http://{settings.host}:{settings.port}"
+    env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(data_dir),
+           "ROBOCOPILOT_PORT": str(settings.port), "PYTHONUNBUFFERED": "1"}
+    me = [sys.executable, "-m", "robocopilot.cli"]
+    sup = Supervisor()
+    sup.add(Child("server", [*me, "server", "--port", str(settings.port), "--no-access-log"],
+                  env))
+    if not _wait_healthy(url, 60):
+        sup.stop()
+        raise UsageError(f"the server did not come up on {url}")
+    sup.add(Child("control", [
+        *me, "control", "--task", args.task, "--server", url, "--operator", args.operator,
+        "--robot-name", "sim-1", "--out", str(data_dir / "outbox"),
+        "--viser", str(args.viser_port)], {**env, "ROBOCOPILOT_CONTROL_TOKEN": tokens["control"]}))
+    print(f"console:  {url}/", flush=True)
+    print(f"3D view:  http://127.0.0.1:{args.viser_port}", flush=True)
+    if fresh_operator is not None:
+        print(f"operator token (shown once): {fresh_operator}", flush=True)
+    else:
+        print(f"operator token: in {data_dir / TOKENS_FILE}", flush=True)
+    until = time.monotonic() + args.exit_after if args.exit_after else None
+    try:
+        sup.watch(until)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sup.stop()
+    return 0

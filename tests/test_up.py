@@ -1,0 +1,96 @@
+"""`robocopilot up` as a newcomer runs it: real child processes, a real server, restarts."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is dead for our purpose.
+    status = Path(f"/proc/{pid}/status")
+    return not (status.exists() and "zombie" in status.read_text())
+
+
+def test_up_runs_the_stack_restarts_a_crashed_child_and_stops_cleanly(tmp_path: Path) -> None:
+    port, viser = _free_port(), _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir", str(tmp_path / "data"),
+         "--port", str(port), "--viser-port", str(viser), "--exit-after", "120"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+    assert proc.stdout is not None
+    lines: list[str] = []
+    token = None
+    pids: dict[str, int] = {}
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline and (token is None or len(pids) < 2):
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if m := re.search(r"operator token \(shown once\): (\S+)", line):
+                token = m.group(1)
+            if m := re.search(r"\[\s*(\w+)\] started \(pid (\d+)\)", line):
+                pids[m.group(1)] = int(m.group(2))
+        assert token is not None, "".join(lines)
+        assert any(f"console:  http://127.0.0.1:{port}/" in x for x in lines)
+        api = httpx.Client(base_url=f"http://127.0.0.1:{port}/api/v1",
+                           headers={"Authorization": f"Bearer {token}"}, timeout=5)
+
+        def robots() -> list[dict]:
+            try:
+                return api.get("/robots").json()
+            except httpx.HTTPError:
+                return []
+
+        deadline = time.monotonic() + 60
+        while not robots() and time.monotonic() < deadline:
+            time.sleep(0.5)
+        [robot] = robots()
+        assert robot["name"] == "sim-1" and robot["state"]["mode"] == "idle"
+        # The server crashes: the supervisor brings it back, and the robot reconnects.
+        os.kill(pids["server"], signal.SIGKILL)
+        deadline = time.monotonic() + 60
+        restarted = False
+        while time.monotonic() < deadline and not restarted:
+            line = proc.stdout.readline()
+            lines.append(line)
+            restarted = bool(re.search(r"\[\s*server\] started \(pid (\d+)\)", line))
+        assert restarted, "".join(lines[-20:])
+        deadline = time.monotonic() + 30
+        while not robots() and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert robots()
+        child_pids = [int(p) for p in re.findall(r"started \(pid (\d+)\)", "".join(lines))]
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+        lines.append(out)
+    assert proc.returncode == 0, "".join(lines[-30:])
+    assert not any(_alive(pid) for pid in child_pids)
+    # Starting again resumes with the same data: no new operator token is printed.
+    again = subprocess.run(
+        [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir", str(tmp_path / "data"),
+         "--port", str(port), "--viser-port", str(viser), "--exit-after", "3"],
+        capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stdout[-2000:]
+    assert "shown once" not in again.stdout
