@@ -104,6 +104,7 @@ class SimSession:
         already feed one."""
         self.config = config
         self.view: RobotView | None = None
+        self.viser_url: str | None = None
         self.on_saved: Callable[[Path], None] | None = None  # a finished episode dir
         self.on_status: Callable[[ControlCore], None] | None = None  # at the policy rate
         self.policy = policy
@@ -114,16 +115,33 @@ class SimSession:
         self.loop = FixedRateLoop(config.controller.period, realtime=config.realtime)
         sim = self.env.sim
         assert sim.leader is not None
-        lower, upper = self.env.joint_limits
-        self.runner = (PolicyRunner(policy, self.env.layout.size, lower, upper, config.runner)
-                       if policy is not None else None)
+        self.runner: PolicyRunner | None = None
+        self.policy_id: str | None = None  # the server's id of the deployed policy, if any
+        self._pending_policy: tuple[Policy, str | None] | None = None
+        self._lock = threading.Lock()
+        if policy is not None:
+            self._deploy(policy)
+
+    def _deploy(self, policy: Policy) -> None:
         if self.runner is not None:
-            self.runner.start()
+            self.runner.close()
+        lower, upper = self.env.joint_limits
+        self.runner = PolicyRunner(policy, self.env.layout.size, lower, upper,
+                                   self.config.runner)
+        self.runner.start()
+
+    def request_policy(self, policy: Policy, policy_id: str | None = None) -> None:
+        """Deploy a policy from the next episode on (never in the middle of one); any
+        thread may call this (the server link does, on a load-policy command)."""
+        with self._lock:
+            self._pending_policy = (policy, policy_id)
 
     def attach_view(self, host: str = "127.0.0.1", port: int = 8080) -> RobotView:
         """A Viser view of this session, kept up to date at the policy rate; its buttons
         press this session's handle."""
         self.view = RobotView(self.bus, self.env.robot, host, port)
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        self.viser_url = f"http://{shown}:{self.view.port}"
         return self.view
 
     def close(self) -> None:
@@ -163,7 +181,8 @@ class SimSession:
         out = []
         seed = first_seed
         self.on_saved = link.submit_episode
-        self.on_status = lambda core: _report(link, core)
+        self.on_status = lambda core: _report(link, core, self.viser_url)
+        link.status = RobotStatus(viser_url=self.viser_url)  # idle until the first command
         while not stop.is_set():
             try:
                 request = link.starts.get(timeout=0.1)
@@ -174,6 +193,11 @@ class SimSession:
         return out
 
     def episode(self, seed: int, request: StartRequest | None = None) -> EpisodeSummary:
+        with self._lock:
+            pending, self._pending_policy = self._pending_policy, None
+        if pending is not None:
+            self._deploy(pending[0])
+            self.policy_id = pending[1]
         cfg, env = self.config, self.env
         sim = env.sim
         env.reset(seed, cfg.split)
@@ -196,9 +220,13 @@ class SimSession:
                                          cfg.operator_config, teleop_only=self.runner is None)
         tally = _Tally()
         info: dict[str, object] = {"task": cfg.task, "seed": seed, **env.episode}
+        if self.policy_id is not None:
+            info["policy_id"] = self.policy_id
         if request is not None:
             info.update(session_id=request.session_id, round_id=request.round_id,
-                        policy_id=request.policy_id, operator=request.issued_by or None)
+                        operator=request.issued_by or None)
+            if request.policy_id is not None:
+                info["policy_id"] = request.policy_id
         sink = self.sink_factory(seed, info) if self.sink_factory is not None else None
         state = _EpisodeState(tuple(False for _ in env.task.subtask_names))
         limit = cfg.episode_seconds or env.task.max_steps * env.config.control_dt
@@ -270,6 +298,7 @@ class SimSession:
                                                            for a in core.alerts))
 
 
-def _report(link: ServerLink, core: ControlCore) -> None:
+def _report(link: ServerLink, core: ControlCore, viser_url: str | None) -> None:
     link.status = RobotStatus(core.mode.name.lower(), core.modes.source.name.lower(), None,
-                              None, tuple(f"{a.kind}: {a.message}" for a in core.alerts[-5:]))
+                              None, tuple(f"{a.kind}: {a.message}" for a in core.alerts[-5:]),
+                              viser_url)

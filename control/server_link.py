@@ -49,6 +49,7 @@ class RobotStatus:
     episode_id: str | None = None
     loop_hz: float | None = None
     alerts: tuple[str, ...] = ()
+    viser_url: str | None = None
 
 
 @dataclass(frozen=True)
@@ -103,6 +104,30 @@ class ServerLink:
             self._thread.join(timeout=self.config.upload_timeout)
         self._client.close()
 
+    def download_policy(self, policy_id: str, dest_dir: Path) -> Path:
+        """The policy's checkpoint, fetched once into ``dest_dir`` (verified by its hash)."""
+        policy = self._call("GET", f"/policies/{policy_id}").json()
+        sha = policy["checkpoint_sha256"]
+        target = dest_dir / f"{sha}.ckpt"
+        if target.exists() and _sha256_file(target) == sha:
+            return target
+        dest_dir.mkdir(parents=True, exist_ok=True)
+        partial = target.with_suffix(".part")
+        digest = hashlib.sha256()
+        with self._client.stream("GET", f"/artifacts/{sha}",
+                                 timeout=self.config.upload_timeout) as response:
+            if response.status_code != 200:
+                raise RejectedError(f"checkpoint {sha}: {response.status_code}")
+            with partial.open("wb") as f:
+                for chunk in response.iter_bytes():
+                    digest.update(chunk)
+                    f.write(chunk)
+        if digest.hexdigest() != sha:
+            partial.unlink()
+            raise RejectedError(f"checkpoint {sha} arrived with another hash")
+        partial.replace(target)
+        return target
+
     def submit_episode(self, episode_dir: Path) -> None:
         """Queue a finished episode (already in the outbox) for upload."""
         self._pending_uploads.put(episode_dir)
@@ -147,7 +172,7 @@ class ServerLink:
         s = self.status
         self._call("POST", f"/robots/{self.robot_id}/heartbeat", json={
             "mode": s.mode, "in_control": s.in_control, "episode_id": s.episode_id,
-            "loop_hz": s.loop_hz, "alerts": list(s.alerts[-20:])})
+            "loop_hz": s.loop_hz, "alerts": list(s.alerts[-20:]), "viser_url": s.viser_url})
 
     def _take_commands(self) -> None:
         for command in self._call("POST", f"/robots/{self.robot_id}/commands/next").json():
@@ -159,7 +184,10 @@ class ServerLink:
                                              command.get("issued_by", "")))
             elif kind == "load_policy":
                 if self.on_load_policy is not None:
-                    self.on_load_policy(str(payload.get("policy_id", "")))
+                    try:
+                        self.on_load_policy(str(payload.get("policy_id", "")))
+                    except Exception as exc:  # a bad checkpoint must not stop the link
+                        self.last_error = f"load_policy failed: {exc!r}"
             elif kind in _BUTTONS:
                 self.bus.press(_BUTTONS[kind], "server", command.get("issued_by", ""))
 
@@ -185,6 +213,14 @@ class ServerLink:
             raise
         (path / UPLOADED_MARK).write_text(digest)
         self.uploaded.append(path.name)
+
+
+def _sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 class ServerError(RuntimeError):

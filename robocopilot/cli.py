@@ -134,7 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "(or ROBOCOPILOT_CONTROL_TOKEN)")
     ctl.add_argument("--robot-name", default="sim-1", help="name this robot registers under")
     ctl.add_argument("--viser", type=seed, metavar="PORT",
-                     help="serve the Viser 3D view (with handle buttons) on 127.0.0.1:PORT")
+                     help="serve the Viser 3D view (with handle buttons) on PORT")
+    ctl.add_argument("--viser-host", default="127.0.0.1",
+                     help="address the 3D view binds to (default: loopback only)")
     ctl.add_argument("--json", action="store_true", help="print one JSON object last")
     ctl.set_defaults(func=_cmd_control)
 

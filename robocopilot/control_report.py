@@ -8,13 +8,30 @@ import os
 import sys
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.table import Table
 
 from robocopilot.args import UsageError
 
+if TYPE_CHECKING:
+    from control.policy import Policy
+
 BUILTIN_POLICIES = ("scripted", "scripted-degraded")
+
+
+def _checkpoint_policy(path: Path) -> Policy:
+    if not path.is_file():
+        raise UsageError(f"--policy {str(path)!r}: no such checkpoint (built-in: "
+                         f"{', '.join(BUILTIN_POLICIES)})")
+    from learning.checkpoint import CheckpointError
+    from learning.policy_adapter import load_policy
+
+    try:
+        return load_policy(path)
+    except CheckpointError as exc:
+        raise UsageError(f"--policy {str(path)!r}: {exc}") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,15 +55,13 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--server needs a control token: --token or ROBOCOPILOT_CONTROL_TOKEN")
     if not 50 <= args.rate <= 2000:
         raise UsageError(f"--rate {args.rate:g} Hz is outside 50..2000 Hz")
-    policy = None
-    if args.policy is not None:
-        if args.policy not in BUILTIN_POLICIES:
-            raise UsageError(f"--policy {args.policy!r}: trained checkpoints are loaded by the "
-                             f"learning package, which is not part of this build yet; "
-                             f"built-in: {', '.join(BUILTIN_POLICIES)}")
+    policy: Policy | None = None
+    if args.policy in BUILTIN_POLICIES:
         spells = 0.05 if args.policy == "scripted-degraded" else 0.0
         policy = ExpertPolicy(make_task(args.task), models.follower(),
                               degradation=Degradation(spell_probability=spells), seed=args.seed)
+    elif args.policy is not None:
+        policy = _checkpoint_policy(Path(args.policy))
     config = SimRunConfig(task=args.task, episodes=args.episodes, seed=args.seed,
                           split=args.split, operator=args.operator,
                           realtime=args.realtime or args.operator in ("keyboard", "server"),
@@ -74,14 +89,24 @@ def run(args: argparse.Namespace) -> int:
                                    realtime=config.realtime)
     bus = InputBus()
     session = SimSession(config, policy, factory, bus)
+    if args.viser is not None:
+        view = session.attach_view(host=args.viser_host, port=args.viser)
+        print(f"3D view: http://{args.viser_host}:{view.port}", file=sys.stderr)
     link = None
     if args.server is not None:
         link = ServerLink(args.server, token or "", args.robot_name, "sim", bus,
                           Path(args.out))
+        policies_dir = Path(args.out) / ".policies"
+
+        def load_policy(policy_id: str) -> None:
+            assert link is not None
+            path = link.download_policy(policy_id, policies_dir)
+            session.request_policy(_checkpoint_policy(path), policy_id)
+            print(f"policy {policy_id} deployed from the next episode on", file=sys.stderr)
+
+        link.on_load_policy = load_policy
+        link.status.viser_url = session.viser_url  # before the first heartbeat goes out
         link.start()
-    if args.viser is not None:
-        view = session.attach_view(port=args.viser)
-        print(f"3D view: http://127.0.0.1:{view.port}", file=sys.stderr)
     if args.operator == "keyboard":
         from control.inputs import keyboard_thread
 

@@ -8,19 +8,24 @@ import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from datetime import timedelta
+from pathlib import Path
 
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from fastapi import APIRouter, FastAPI, Request, status
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
+from starlette.responses import Response
+from starlette.types import Scope
 
 from server import auth
 from server.api.routes import (
     artifacts,
+    console,
     episodes,
     events,
     health,
@@ -42,6 +47,18 @@ from server.settings import Settings
 log = logging.getLogger("robocopilot.server")
 API_PREFIX = "/api/v1"
 BOOTSTRAP_TOKEN_FILE = "admin-token"
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+
+
+class ConsoleFiles(StaticFiles):
+    """The browser console. Its files keep their names across versions (no build step, no
+    hashed names), so browsers must revalidate each one (ETag, 304) instead of caching."""
+
+    async def get_response(self, path: str, scope: Scope) -> Response:
+        response = await super().get_response(path, scope)
+        response.headers["Cache-Control"] = "no-cache"
+        response.headers["X-Content-Type-Options"] = "nosniff"
+        return response
 
 
 class SchemaError(RuntimeError):
@@ -106,9 +123,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                                                "Content-Type"])
     api = APIRouter(prefix=API_PREFIX)
     for module in (health, tokens, sessions, episodes, artifacts, policies, jobs, robots,
-                   events):
+                   events, console):
         api.include_router(module.router)
     app.include_router(api)
+    # Last, so every API route matches before the catch-all file mount.
+    app.mount("/", ConsoleFiles(directory=WEB_DIR, html=True), name="console")
 
     @app.exception_handler(QueueError)
     async def _queue_error(_: Request, exc: QueueError) -> JSONResponse:

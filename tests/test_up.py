@@ -62,11 +62,15 @@ def test_up_runs_the_stack_restarts_a_crashed_child_and_stops_cleanly(tmp_path: 
             except httpx.HTTPError:
                 return []
 
+        def reporting() -> bool:  # registered, and its first heartbeat is in
+            return any(r["state"].get("mode") for r in robots())
+
         deadline = time.monotonic() + 60
-        while not robots() and time.monotonic() < deadline:
+        while not reporting() and time.monotonic() < deadline:
             time.sleep(0.5)
         [robot] = robots()
         assert robot["name"] == "sim-1" and robot["state"]["mode"] == "idle"
+        assert robot["state"]["viser_url"] == f"http://127.0.0.1:{viser}"
         # The server crashes: the supervisor brings it back, and the robot reconnects.
         os.kill(pids["server"], signal.SIGKILL)
         deadline = time.monotonic() + 60

@@ -263,6 +263,8 @@ class RobotState(Body):
     episode_id: str | None = Field(default=None, max_length=36)
     loop_hz: float | None = Field(default=None, ge=0)
     alerts: list[str] = Field(default_factory=list, max_length=100)
+    viser_url: str | None = Field(default=None, max_length=200, pattern=r"^https?://",
+                                  description="the robot's 3D view, for the console's iframe")
 
 
 class RobotOut(Out):

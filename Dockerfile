@@ -1,0 +1,31 @@
+# One image for every process of the stack (server, control process on the simulation,
+# training worker); the compose file picks the command. Built and run where a Docker engine
+# is available (the development machines have none).
+FROM python:3.11-slim
+
+# EGL + Mesa for MuJoCo's offscreen rendering on CPU; nothing else is needed at run time.
+RUN apt-get update && apt-get install -y --no-install-recommends \
+        libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+COPY pyproject.toml README.md alembic.ini ./
+COPY control control
+COPY server server
+COPY learning learning
+COPY robocopilot robocopilot
+COPY migrations migrations
+COPY web web
+# TORCH_SPEC: the default resolves to the registry's default build (CUDA-enabled on
+# x86_64, which the GPU worker wants); pass a CPU-only spec for a smaller image.
+ARG TORCH_SPEC="torch>=2.4"
+RUN pip install --no-cache-dir "${TORCH_SPEC}" && pip install --no-cache-dir .
+
+ENV MUJOCO_GL=egl \
+    ROBOCOPILOT_DATA_DIR=/data \
+    PYTHONUNBUFFERED=1
+RUN useradd --create-home robocopilot && mkdir -p /data /outbox \
+    && chown robocopilot /data /outbox
+USER robocopilot
+ENTRYPOINT ["robocopilot"]
+CMD ["server", "--host", "0.0.0.0"]

@@ -1,0 +1,95 @@
+# The same stack as `robocopilot up`, with PostgreSQL and one container per process.
+# Needs a Docker engine (not on the development machines: build and run the images
+# elsewhere). Secrets come from the environment or an .env file beside this file:
+#   POSTGRES_PASSWORD, ROBOCOPILOT_CONTROL_TOKEN, ROBOCOPILOT_WORKER_TOKEN
+# (create the tokens once with `docker-compose run --rm server token create --role ...`).
+# More workers, here or on other machines: `docker-compose up --scale worker=3`, or run
+# `robocopilot worker --server URL --token TOKEN` anywhere that reaches the server.
+version: "3.8"
+
+x-app: &app
+  build: .
+  image: robocopilot:latest
+  restart: unless-stopped
+
+services:
+  db:
+    image: postgres:16
+    restart: unless-stopped
+    environment:
+      POSTGRES_USER: robocopilot
+      POSTGRES_DB: robocopilot
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U robocopilot -d robocopilot"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+
+  server:
+    <<: *app
+    command: ["server", "--host", "0.0.0.0", "--port", "8420", "--no-access-log"]
+    environment:
+      ROBOCOPILOT_DATABASE_URL: postgresql+psycopg://robocopilot:${POSTGRES_PASSWORD}@db/robocopilot
+      ROBOCOPILOT_DATA_DIR: /data
+    volumes:
+      - artifacts:/data
+    ports:
+      - "127.0.0.1:8420:8420"  # the console; loopback unless you publish it on purpose
+    depends_on:
+      db:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request as u; u.urlopen('http://127.0.0.1:8420/api/v1/health', timeout=3)"]
+      interval: 5s
+      timeout: 4s
+      retries: 20
+
+  control:
+    <<: *app
+    command: ["control", "--task", "pick", "--server", "http://server:8420",
+              "--operator", "simulated", "--robot-name", "sim-1", "--out", "/outbox",
+              "--viser", "8080", "--viser-host", "0.0.0.0"]
+    environment:
+      ROBOCOPILOT_CONTROL_TOKEN: ${ROBOCOPILOT_CONTROL_TOKEN:?set ROBOCOPILOT_CONTROL_TOKEN}
+    volumes:
+      - outbox:/outbox  # recordings wait here while the server is away
+    ports:
+      - "127.0.0.1:8080:8080"  # the Viser 3D view
+    depends_on:
+      server:
+        condition: service_healthy
+
+  worker:
+    <<: *app
+    command: ["worker", "--server", "http://server:8420"]
+    environment:
+      ROBOCOPILOT_WORKER_TOKEN: ${ROBOCOPILOT_WORKER_TOKEN:?set ROBOCOPILOT_WORKER_TOKEN}
+    depends_on:
+      server:
+        condition: service_healthy
+
+  # A worker on an NVIDIA GPU: `docker-compose --profile gpu up`.
+  worker-gpu:
+    <<: *app
+    profiles: ["gpu"]
+    command: ["worker", "--server", "http://server:8420"]
+    environment:
+      ROBOCOPILOT_WORKER_TOKEN: ${ROBOCOPILOT_WORKER_TOKEN:?set ROBOCOPILOT_WORKER_TOKEN}
+    depends_on:
+      server:
+        condition: service_healthy
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: all
+              capabilities: [gpu]
+
+volumes:
+  pgdata:
+  artifacts:
+  outbox:

@@ -1,0 +1,107 @@
+"""Read-only views the browser console draws from stored episodes: who drove at each step,
+how far the human's action was from the policy's proposal, and joint traces, decimated so a
+long episode costs the browser a few kilobytes instead of the whole parquet file."""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Query
+from pydantic import BaseModel
+
+from control.episode import EpisodeError, load_episode, unpack
+from server.api.deps import Reader, SessionDep, SettingsDep, StoreDep, not_found, unprocessable
+from server.artifacts import ArtifactStore
+from server.models import Episode
+
+# The console's own read model, shaped for its plots; not part of the public API contract.
+router = APIRouter(prefix="/console", tags=["console"], include_in_schema=False)
+
+ACTION, PROPOSAL = "action", "proposal"
+
+
+class SourceRun(BaseModel):
+    start: int  # first step
+    end: int  # one past the last step
+    source: int  # control.episode.Source
+
+
+class EpisodeTrace(BaseModel):
+    episode_id: str
+    num_steps: int
+    fps: int
+    steps: list[int]  # the sampled step indices every series below is given at
+    t: list[float]
+    sources: list[SourceRun]  # every step, run-length encoded: nothing is decimated away
+    disagreement: list[float | None] | None  # |action - proposal|; None without both fields
+    traces: dict[str, list[list[float | None]]]  # field -> [sample][joint]
+
+
+def _runs(source: np.ndarray) -> list[SourceRun]:
+    if len(source) == 0:
+        return []
+    edges = np.flatnonzero(np.diff(source)) + 1
+    starts = np.concatenate(([0], edges))
+    ends = np.concatenate((edges, [len(source)]))
+    return [SourceRun(start=int(s), end=int(e), source=int(source[s]))
+            for s, e in zip(starts, ends, strict=True)]
+
+
+def _disagreement(steps: dict[str, np.ndarray], index: np.ndarray) -> list[float | None]:
+    diff = steps[ACTION][index].astype(np.float64) - steps[PROPOSAL][index]
+    # The proposal is NaN where the policy had nothing to propose: no disagreement to show.
+    finite = np.isfinite(diff).all(axis=1)
+    norms = np.linalg.norm(np.where(np.isfinite(diff), diff, 0.0), axis=1)
+    return [float(v) if ok else None for v, ok in zip(norms, finite, strict=True)]
+
+
+def _json_rows(values: np.ndarray) -> list[list[float | None]]:
+    # JSON has no NaN: a missing value is null, which the plot draws as a gap.
+    rows: list[list[float]] = values.tolist()
+    return [[v if math.isfinite(v) else None for v in row] for row in rows]
+
+
+def trace(episode_dir: Path, episode_id: str, max_points: int) -> EpisodeTrace:
+    episode = load_episode(episode_dir)
+    steps, meta = episode.steps, episode.meta
+    n = meta.num_steps
+    index = np.unique(np.linspace(0, n - 1, min(n, max_points)).round().astype(np.int64)) \
+        if n else np.zeros(0, np.int64)
+    fields = {c.name for c in meta.schema.fields}
+    traces = {c.name: _json_rows(steps[c.name][index].reshape(len(index), -1).astype(np.float64))
+              for c in meta.schema.fields
+              if c.name.endswith("position") and c.dtype.startswith("float")}
+    return EpisodeTrace(
+        episode_id=episode_id, num_steps=n, fps=meta.fps, steps=index.tolist(),
+        t=steps["t"][index].astype(float).tolist(), sources=_runs(steps["source"]),
+        disagreement=_disagreement(steps, index) if {ACTION, PROPOSAL} <= fields else None,
+        traces=traces)
+
+
+def _trace_from_archive(store: ArtifactStore, sha256: str, episode_id: str, limit: int,
+                        max_points: int) -> EpisodeTrace:
+    scratch = Path(tempfile.mkdtemp(dir=store.incoming))
+    try:
+        episode_dir = unpack(store.path(sha256).read_bytes(), scratch / "episode", limit)
+        return trace(episode_dir, episode_id, max_points)
+    except EpisodeError as e:
+        raise unprocessable(f"stored episode {episode_id} cannot be read: {e}") from e
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+@router.get("/episodes/{episode_id}/trace")
+def episode_trace(episode_id: str, session: SessionDep, store: StoreDep,
+                        settings: SettingsDep, _: Reader,
+                        max_points: Annotated[int, Query(ge=2, le=20_000)] = 600
+                        ) -> EpisodeTrace:
+    row = session.get(Episode, episode_id)
+    if row is None or not store.exists(row.artifact_sha256):
+        raise not_found("episode", episode_id)
+    return _trace_from_archive(store, row.artifact_sha256, episode_id,
+                               settings.max_upload_bytes, max_points)

@@ -1,0 +1,219 @@
+"""The browser console end to end: a real uvicorn server on a free loopback port with
+SQLite, driven in headless Chromium by Playwright. Logging in, roles, labelling with the
+keyboard, statistics, the training queue, live robot status over SSE, and a clean console."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import uvicorn
+from playwright.sync_api import Browser, Page, expect, sync_playwright
+from test_console_api import record_episode
+
+from server import manage
+from server.app import create_app
+from server.models import Role
+from server.settings import Settings
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+EPISODES = 6
+
+
+@dataclass
+class Console:
+    url: str
+    tokens: dict[Role, str]
+    session_id: str
+    robot_id: str
+    episode_ids: list[str]
+
+    def api(self, method: str, path: str, role: Role = Role.OPERATOR, **kw: Any) -> Any:
+        response = httpx.request(method, f"{self.url}/api/v1{path}", timeout=10,
+                                 headers={"Authorization": f"Bearer {self.tokens[role]}"}, **kw)
+        response.raise_for_status()
+        return response.json() if response.content else None
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@pytest.fixture(scope="module")
+def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
+    settings = Settings(data_dir=tmp_path_factory.mktemp("data"))
+    manage.db_upgrade(settings)
+    tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
+                                        operator=f"{role.value}-person") for role in Role}
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1",
+                                           port=_free_port(), log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started:
+        assert thread.is_alive() and time.monotonic() < deadline, "uvicorn did not start"
+        time.sleep(0.05)
+    port = server.servers[0].sockets[0].getsockname()[1]
+    c = Console(f"http://127.0.0.1:{port}", tokens, "", "", [])
+    c.session_id = c.api("POST", "/sessions", json={"name": "seeded picking", "task": "pick"}
+                         )["id"]
+    round_id = c.api("POST", f"/sessions/{c.session_id}/rounds", json={"kind": "dagger"})["id"]
+    root = tmp_path_factory.mktemp("episodes")
+    for _ in range(EPISODES):
+        c.episode_ids.append(c.api("POST", "/episodes", Role.CONTROL,
+                                   content=record_episode(root, c.session_id, round_id))["id"])
+    c.robot_id = c.api("POST", "/robots", Role.CONTROL, json={"name": "sim-1", "backend": "sim"}
+                       )["id"]
+    heartbeat(c, mode="policy", in_control="policy")
+    try:
+        yield c
+    finally:
+        server.should_exit = True
+        thread.join(10)
+
+
+def heartbeat(c: Console, **state: Any) -> None:
+    c.api("POST", f"/robots/{c.robot_id}/heartbeat", Role.CONTROL,
+          json={"loop_hz": 500.0, "alerts": [], **state})
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser: Browser) -> Iterator[Page]:
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})
+    pg = context.new_page()
+    errors: list[str] = []
+    pg.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    yield pg
+    context.close()
+    assert errors == [], errors
+
+
+def login(page: Page, console: Console, role: Role) -> None:
+    page.goto(console.url + "/")
+    page.fill("#token", console.tokens[role])
+    page.click("#login button[type=submit]")
+    expect(page.locator("#who")).to_contain_text(role.value)
+    expect(page.locator("#live")).to_have_text("live")
+
+
+def test_viewer_sees_but_cannot_act(page: Page, console: Console) -> None:
+    login(page, console, Role.VIEWER)
+    expect(page.locator("#sessions")).to_contain_text("seeded picking")
+    expect(page.locator("#create-session")).to_be_hidden()
+    page.goto(f"{console.url}/#/sessions/{console.session_id}")
+    expect(page.locator("#episodes-table tbody tr")).to_have_count(EPISODES)
+    expect(page.locator("#robot-mode")).to_have_text("policy")
+    for button in ("#cmd-take_over", "#cmd-release", "#cmd-estop", "#start-dagger",
+                   "#stop-round"):
+        expect(page.locator(button)).to_be_hidden()
+    page.keyboard.press("s")  # a viewer's shortcut changes nothing
+    page.goto(f"{console.url}/#/training")
+    expect(page.locator("#enqueue")).to_be_hidden()
+
+
+def test_operator_teaches_through_the_session_page(page: Page, console: Console,
+                                                   tmp_path: Path) -> None:
+    login(page, console, Role.OPERATOR)
+    page.fill("#new-session-name", "fresh session")
+    page.click("#create-session button[type=submit]")
+    expect(page.locator("h1")).to_have_text("fresh session")
+    assert any(s["name"] == "fresh session" for s in console.api("GET", "/sessions"))
+
+    page.goto(f"{console.url}/#/sessions/{console.session_id}")
+    rows = page.locator("#episodes-table tbody tr")
+    expect(rows).to_have_count(EPISODES)
+    first, second = (rows.nth(i).get_attribute("data-id") for i in range(2))
+    page.keyboard.press("s")
+    expect(rows.nth(0).locator(".label-cell")).to_have_text("success")
+    page.keyboard.press("j")
+    page.keyboard.press("f")
+    page.keyboard.press("1")
+    page.keyboard.press("d")
+    expect(rows.nth(1)).to_have_class("selected discarded")
+    page.keyboard.press("n")
+    page.fill("#notes-text", "dropped the part")
+    page.keyboard.press("Enter")
+    expect(rows.nth(1).locator(".notes-cell")).to_have_text("dropped the part")
+    assert console.api("GET", f"/episodes/{first}")["success"] is True
+    labelled = console.api("GET", f"/episodes/{second}")
+    assert (labelled["success"], labelled["subtasks"]["grasp"], labelled["discarded"],
+            labelled["notes"], labelled["labelled_by"]) == (
+        False, True, True, "dropped the part", "operator-person")
+
+    reason = console.api("GET", f"/sessions/{console.session_id}/statistics"
+                         )["recommendation"]["reason"]
+    expect(page.locator("#recommendation-reason")).to_have_text(reason)
+    expect(page.locator("#statistics svg.plot")).to_have_count(3)
+
+    heartbeat(console, mode="teleop", in_control="human", alerts=["help"])
+    expect(page.locator("#robot-mode")).to_have_text("teleop")
+    expect(page.locator("#robot-in-control")).to_have_text("human")
+    expect(page.locator("#robot-alerts")).to_contain_text("asking for help")
+    page.click("#cmd-take_over")
+    expect(page.locator("#cmd-take_over")).to_be_enabled()
+    kinds = [c["kind"] for c in console.api("GET", f"/robots/{console.robot_id}/commands")]
+    assert "take_over" in kinds
+    expect(page.locator("#no-viser")).to_have_text("No 3D view")
+    page.screenshot(path=str(tmp_path / "session.png"), full_page=True)
+
+
+def test_episode_page_shows_who_drove_when(page: Page, console: Console,
+                                           tmp_path: Path) -> None:
+    login(page, console, Role.VIEWER)
+    page.goto(f"{console.url}/#/episodes/{console.episode_ids[-1]}")
+    timeline = page.locator("#control-timeline")
+    expect(timeline.locator("rect.source-human")).to_have_count(1)
+    expect(timeline.locator("rect.source-policy")).to_have_count(2)
+    expect(page.locator("svg[aria-label^='Disagreement'] path.trace")).to_have_count(1)
+    page.screenshot(path=str(tmp_path / "episode.png"), full_page=True)
+
+
+def test_training_queue_is_live_and_cancellable(page: Page, console: Console,
+                                                tmp_path: Path) -> None:
+    login(page, console, Role.OPERATOR)
+    page.goto(f"{console.url}/#/training")
+    page.select_option("#job-kind", "from_scratch")
+    page.fill("#job-params", '{"epochs": 2}')
+    page.click("#enqueue button[type=submit]")
+    jobs = page.locator("#jobs tbody tr")
+    expect(jobs).to_have_count(1)
+    queued = console.api("GET", "/jobs")[0]
+    assert (queued["kind"], queued["params"]) == ("from_scratch", {"epochs": 2})
+
+    running = console.api("POST", "/jobs", json={"kind": "from_scratch"})
+    claimed = console.api("POST", "/jobs/claim", Role.WORKER, json={"worker": "w1"})
+    assert claimed["id"] == queued["id"]  # oldest first
+    page.locator(f"#jobs tr[data-id='{queued['id']}']").click()
+    console.api("POST", f"/jobs/{queued['id']}/heartbeat", Role.WORKER,
+                json={"worker": "w1", "attempt": 1, "progress": 0.5,
+                      "log": "epoch 1 loss=0.90\nepoch 2 loss=0.40\n"})
+    expect(page.locator(f"#jobs tr[data-id='{queued['id']}']")).to_contain_text("50 %")
+    expect(page.locator("#job-detail path.trace")).to_have_count(1)
+
+    page.locator(f"#jobs tr[data-id='{running['id']}'] button.cancel").click()
+    expect(page.locator(f"#jobs tr[data-id='{running['id']}'] .badge")).to_have_text("cancelled")
+    assert console.api("GET", f"/jobs/{running['id']}")["status"] == "cancelled"
+    page.locator(f"#jobs tr[data-id='{running['id']}'] button.retry").click()
+    expect(jobs).to_have_count(3)
+    page.screenshot(path=str(tmp_path / "training.png"), full_page=True)

@@ -1,0 +1,159 @@
+// The live robot panel: status from heartbeats over SSE, and the operator's commands.
+
+import { api, auth, on } from "./api.js";
+import { fmtTime, h, shortId, showError } from "./dom.js";
+
+const ROBOT_KEY = "robocopilot.robot";
+const VISER_KEY = "robocopilot.viserUrl";
+// A robot that has not sent a heartbeat for this long is shown as silent.
+const STALE_MS = 5000;
+
+export async function chooseRobot() {
+  const robots = await api("/robots");
+  const wanted = localStorage.getItem(ROBOT_KEY);
+  return { robots, robot: robots.find((r) => r.id === wanted) ?? robots[0] ?? null };
+}
+
+export function rememberRobot(id) {
+  localStorage.setItem(ROBOT_KEY, id);
+}
+
+export async function sendCommand(robot, kind, payload = {}) {
+  return api(`/robots/${robot.id}/commands`, { method: "POST", body: { kind, payload } });
+}
+
+function describeAlert(alert) {
+  const known = {
+    comms_loss: "Communication with the robot lost",
+    safe: "Robot in SAFE mode",
+    policy_fallback: "Policy fell back to a safe action",
+    help: "The policy is asking for help",
+  };
+  return known[alert] ?? alert;
+}
+
+export async function robotPanel(onLeave, { onRobot } = {}) {
+  const card = h("section", { class: "card robot", id: "robot-panel" });
+  let { robots, robot } = await chooseRobot();
+  let deployed = null;
+  const status = h("div", { class: "status" });
+  const alerts = h("ul", { class: "alerts", id: "robot-alerts" });
+  const message = h("div");
+
+  const button = (kind, label, cls) => h("button", {
+    class: `op ${cls}`, id: `cmd-${kind}`, disabled: !robot,
+    onclick: async () => {
+      try {
+        await sendCommand(robot, kind);
+        showError(message, null);
+      } catch (err) {
+        showError(message, err);
+      }
+    },
+  }, label);
+
+  const draw = () => {
+    if (!robot) {
+      status.replaceChildren(h("p", { class: "muted" },
+        "No robot has registered. Start the control process to see it here."));
+      alerts.replaceChildren();
+      return;
+    }
+    const st = robot.state ?? {};
+    const age = robot.last_heartbeat_at ? Date.now() - Date.parse(robot.last_heartbeat_at)
+      : Infinity;
+    const silent = age > STALE_MS;
+    status.replaceChildren(
+      h("dl", { class: "facts" },
+        h("dt", {}, "Robot"), h("dd", {}, `${robot.name} (${robot.backend})`),
+        h("dt", {}, "Mode"), h("dd", { id: "robot-mode", class: `mode mode-${st.mode ?? "none"}` },
+                               st.mode ?? "unknown"),
+        h("dt", {}, "In control"), h("dd", { id: "robot-in-control",
+                                              class: `who-${st.in_control ?? "none"}` },
+                                     st.in_control ?? "unknown"),
+        h("dt", {}, "Loop"), h("dd", {}, st.loop_hz ? `${st.loop_hz.toFixed(1)} Hz` : "—"),
+        h("dt", {}, "Episode"), h("dd", {}, st.episode_id ? shortId(st.episode_id) : "none"),
+        h("dt", {}, "Heartbeat"), h("dd", { class: silent ? "bad" : "" },
+          silent ? `silent since ${fmtTime(robot.last_heartbeat_at)}` : "live"),
+        h("dt", {}, "Deployed policy"), h("dd", { id: "deployed-policy" },
+          deployed ? shortId(deployed) : "none sent")));
+    const items = [...(st.alerts ?? []).map(describeAlert)];
+    if (silent && robot.last_heartbeat_at) items.unshift("No heartbeat from the control process");
+    alerts.replaceChildren(...items.map((a) => h("li", {}, a)));
+  };
+
+  const loadDeployed = async () => {
+    if (!robot) return;
+    const commands = await api(`/robots/${robot.id}/commands`);
+    deployed = commands.find((c) => c.kind === "load_policy")?.payload?.policy_id ?? null;
+  };
+
+  const picker = robots.length > 1 ? h("select", {
+    id: "robot-select",
+    onchange: async (e) => {
+      robot = robots.find((r) => r.id === e.target.value);
+      rememberRobot(robot.id);
+      await loadDeployed();
+      draw();
+      onRobot?.(robot);
+    },
+  }, ...robots.map((r) => h("option", { value: r.id, selected: r.id === robot?.id }, r.name)))
+    : null;
+
+  card.append(h("div", { class: "card-head" }, h("h2", {}, "Robot"), picker), status, alerts,
+    h("div", { class: "buttons" },
+      button("take_over", "Take over", ""), button("release", "Release to policy", ""),
+      button("estop", "E-STOP", "danger")),
+    message);
+  if (!auth.canAct) card.append(h("p", { class: "muted" }, "Viewer: commands need an operator."));
+
+  onLeave(on("robot", (r) => {
+    const known = robots.findIndex((x) => x.id === r.id);
+    if (known < 0) robots.push(r);
+    else robots[known] = r;
+    if (!robot) robot = r;
+    if (r.id !== robot.id) return;
+    robot = r;
+    for (const b of card.querySelectorAll("button.op")) b.disabled = false;
+    draw();
+    onRobot?.(robot);
+  }));
+  onLeave(on("command", (c) => {
+    if (robot && c.robot_id === robot.id && c.kind === "load_policy") {
+      deployed = c.payload.policy_id ?? null;
+      draw();
+    }
+  }));
+  // Re-judge "silent" even when no event arrives.
+  const timer = setInterval(draw, 2000);
+  onLeave(() => clearInterval(timer));
+  await loadDeployed();
+  draw();
+  return { card, robot: () => robot };
+}
+
+// The Viser 3D view in an iframe. The URL comes from the robot's state when the control
+// process reports one, else from what this browser was told; absent, the slot says so.
+export function viserSlot(getRobot, onLeave) {
+  const frameBox = h("div", { class: "viser-frame" });
+  const input = h("input", { id: "viser-url", type: "url", placeholder: "http://127.0.0.1:8080",
+                             value: localStorage.getItem(VISER_KEY) ?? "" });
+  let shown = null;
+  const draw = () => {
+    const url = getRobot()?.state?.viser_url || localStorage.getItem(VISER_KEY) || "";
+    if (url === shown) return;
+    shown = url;
+    frameBox.replaceChildren(url
+      ? h("iframe", { src: url, title: "3D view of the robot", id: "viser" })
+      : h("p", { class: "no-view", id: "no-viser" }, "No 3D view"));
+  };
+  const form = h("form", { class: "row compact", onsubmit: (e) => {
+    e.preventDefault();
+    if (input.value) localStorage.setItem(VISER_KEY, input.value);
+    else localStorage.removeItem(VISER_KEY);
+    draw();
+  } }, input, h("button", { type: "submit", class: "quiet" }, "Set 3D view URL"));
+  onLeave(on("robot", draw));
+  draw();
+  return h("section", { class: "card viser" }, h("h2", {}, "3D view"), frameBox, form);
+}

@@ -1,0 +1,92 @@
+// One teaching session: rounds, the live robot, the 3D view, statistics and episodes.
+
+import { api, on } from "./api.js";
+import { fmtTime, h, shortId, showError } from "./dom.js";
+import { episodesTable } from "./episodes.js";
+import { robotPanel, viserSlot } from "./robot.js";
+import { drawStatistics } from "./stats.js";
+
+const ROUND_KINDS = [["warmup", "Start warm-up demonstrations"], ["dagger", "Start DAgger round"],
+                     ["evaluation", "Start evaluation"]];
+
+export async function sessionPage(view, { params: [sessionId], onLeave }) {
+  const [session, policies] = await Promise.all([api(`/sessions/${sessionId}`),
+                                                 api("/policies")]);
+  let rounds = await api(`/sessions/${sessionId}/rounds`);
+  const statsCard = h("section", { class: "card", id: "statistics" });
+  const roundsBox = h("div", { class: "timeline", id: "rounds" });
+  const roundMessage = h("div");
+  const policySelect = h("select", { id: "round-policy" },
+    h("option", { value: "" }, "no policy (warm-up)"),
+    ...policies.slice().reverse().map((p) => h("option", { value: p.id },
+      `${p.name} · ${shortId(p.id)}`)));
+  const stopButton = h("button", { class: "op", id: "stop-round", onclick: async () => {
+    const open = rounds.find((r) => r.status === "open");
+    try {
+      await api(`/rounds/${open.id}/close`, { method: "POST" });
+      await reloadRounds();
+    } catch (err) {
+      showError(roundMessage, err);
+    }
+  } }, "Stop round");
+
+  const refreshStats = () => drawStatistics(statsCard, sessionId)
+    .catch((err) => showError(statsCard, err));
+  const table = episodesTable(sessionId, () => rounds, onLeave, refreshStats);
+
+  const drawRounds = () => {
+    const open = rounds.find((r) => r.status === "open");
+    stopButton.disabled = !open;
+    stopButton.textContent = open ? `Stop round ${open.index}` : "Stop round";
+    for (const b of view.querySelectorAll("button.start-round")) b.disabled = Boolean(open);
+    roundsBox.replaceChildren(...rounds.map((r) => h("div", {
+      class: `round kind-${r.kind} ${r.status}`, dataset: { id: r.id },
+    },
+      h("strong", {}, `Round ${r.index}`), h("span", {}, r.kind),
+      h("span", { class: "muted" }, r.status === "open" ? "running since" : "ran"),
+      h("span", { class: "muted" }, fmtTime(r.started_at)),
+      r.policy_id ? h("span", { class: "muted" }, `policy ${shortId(r.policy_id)}`) : null)));
+    if (!rounds.length) roundsBox.append(h("p", { class: "muted" }, "No rounds yet."));
+    table.refreshRounds(rounds);
+  };
+  const reloadRounds = async () => {
+    rounds = await api(`/sessions/${sessionId}/rounds`);
+    drawRounds();
+    refreshStats();
+  };
+
+  const startButtons = ROUND_KINDS.map(([kind, text]) => h("button", {
+    class: "op start-round", id: `start-${kind}`, onclick: async () => {
+      try {
+        const policyId = kind === "warmup" ? null : policySelect.value || null;
+        await api(`/sessions/${sessionId}/rounds`, { method: "POST",
+                                                     body: { kind, policy_id: policyId } });
+        await reloadRounds();
+        showError(roundMessage, null);
+      } catch (err) {
+        showError(roundMessage, err);
+      }
+    },
+  }, text));
+
+  const robot = await robotPanel(onLeave);
+  view.append(
+    h("div", { class: "page-head" },
+      h("h1", {}, session.name),
+      h("span", { class: "muted" }, `task ${session.task} · created by ${session.created_by} `
+        + fmtTime(session.created_at))),
+    h("div", { class: "grid" },
+      h("div", { class: "column" },
+        robot.card,
+        h("section", { class: "card" }, h("h2", {}, "Rounds"), roundsBox,
+          h("div", { class: "buttons op" }, ...startButtons, stopButton),
+          h("label", { class: "op" }, "Policy for DAgger / evaluation ", policySelect),
+          roundMessage)),
+      viserSlot(robot.robot, onLeave)),
+    h("h2", { class: "section" }, "Statistics"), statsCard, table.card);
+
+  onLeave(on("round", (r) => { if (r.session_id === sessionId) reloadRounds(); }));
+  onLeave(on("statistics", (s) => { if (s.session_id === sessionId) refreshStats(); }));
+  drawRounds();
+  await Promise.all([table.load(), refreshStats()]);
+}
