@@ -125,7 +125,7 @@ def test_viewer_sees_but_cannot_act(page: Page, console: Console) -> None:
     expect(page.locator("#episodes-table tbody tr")).to_have_count(EPISODES)
     expect(page.locator("#robot-mode")).to_have_text("policy")
     for button in ("#cmd-take_over", "#cmd-release", "#cmd-estop", "#start-dagger",
-                   "#stop-round"):
+                   "#stop-round", "#start-episode", "#save-episode"):
         expect(page.locator(button)).to_be_hidden()
     page.keyboard.press("s")  # a viewer's shortcut changes nothing
     page.goto(f"{console.url}/#/training")
@@ -174,6 +174,18 @@ def test_operator_teaches_through_the_session_page(page: Page, console: Console,
     expect(page.locator("#cmd-take_over")).to_be_enabled()
     kinds = [c["kind"] for c in console.api("GET", f"/robots/{console.robot_id}/commands")]
     assert "take_over" in kinds
+    # Episodes start on the robot under this session (and its open round, if any).
+    page.click("#start-episode")
+    page.click("#save-episode")
+    deadline = time.monotonic() + 10
+    commands: list = []
+    while time.monotonic() < deadline and {"start_episode", "stop_episode"} - {
+            c["kind"] for c in commands}:
+        time.sleep(0.1)
+        commands = console.api("GET", f"/robots/{console.robot_id}/commands")
+    start = next(c for c in commands if c["kind"] == "start_episode")
+    assert start["payload"]["session_id"] == console.session_id
+    assert any(c["kind"] == "stop_episode" for c in commands)
     expect(page.locator("#no-viser")).to_have_text("No 3D view")
     page.screenshot(path=str(tmp_path / "session.png"), full_page=True)
 

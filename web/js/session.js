@@ -3,7 +3,7 @@
 import { api, on } from "./api.js";
 import { fmtTime, h, shortId, showError } from "./dom.js";
 import { episodesTable } from "./episodes.js";
-import { robotPanel, viserSlot } from "./robot.js";
+import { robotPanel, sendCommand, viserSlot } from "./robot.js";
 import { drawStatistics } from "./stats.js";
 
 const ROUND_KINDS = [["warmup", "Start warm-up demonstrations"], ["dagger", "Start DAgger round"],
@@ -61,6 +61,9 @@ export async function sessionPage(view, { params: [sessionId], onLeave }) {
         const policyId = kind === "warmup" ? null : policySelect.value || null;
         await api(`/sessions/${sessionId}/rounds`, { method: "POST",
                                                      body: { kind, policy_id: policyId } });
+        // The round's policy drives the robot from its next episode on.
+        const current = robot.robot();
+        if (policyId && current) await sendCommand(current, "load_policy", { policy_id: policyId });
         await reloadRounds();
         showError(roundMessage, null);
       } catch (err) {
@@ -70,6 +73,26 @@ export async function sessionPage(view, { params: [sessionId], onLeave }) {
   }, text));
 
   const robot = await robotPanel(onLeave);
+  // Episodes run on the robot; each belongs to the open round (or to none: free practice).
+  const episodeButton = (id, text, kind, payload) => h("button", {
+    class: "op", id, onclick: async () => {
+      const current = robot.robot();
+      if (!current) return showError(roundMessage, new Error("no robot has registered"));
+      try {
+        await sendCommand(current, kind, payload());
+        showError(roundMessage, null);
+      } catch (err) {
+        showError(roundMessage, err);
+      }
+    },
+  }, text);
+  const episodeButtons = h("div", { class: "buttons op" },
+    episodeButton("start-episode", "Start episode", "start_episode", () => {
+      const open = rounds.find((r) => r.status === "open");
+      return { session_id: sessionId, round_id: open?.id ?? null,
+               policy_id: open?.policy_id ?? null };
+    }),
+    episodeButton("save-episode", "Save episode", "stop_episode", () => ({})));
   view.append(
     h("div", { class: "page-head" },
       h("h1", {}, session.name),
@@ -80,6 +103,7 @@ export async function sessionPage(view, { params: [sessionId], onLeave }) {
         robot.card,
         h("section", { class: "card" }, h("h2", {}, "Rounds"), roundsBox,
           h("div", { class: "buttons op" }, ...startButtons, stopButton),
+          episodeButtons,
           h("label", { class: "op" }, "Policy for DAgger / evaluation ", policySelect),
           roundMessage)),
       viserSlot(robot.robot, onLeave)),
