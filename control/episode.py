@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, fields
 from datetime import datetime
 from enum import IntEnum, StrEnum
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import av
 import numpy as np
@@ -636,60 +636,80 @@ def pack(path: Path) -> bytes:
 
 
 def unpack(data: bytes, dest_dir: Path, max_bytes: int) -> Path:
-    """Extract a `pack` archive to dest_dir (which must not exist), atomically.
+    """Extract a `pack` archive held in memory; see `unpack_file`."""
+    return unpack_file(io.BytesIO(data), dest_dir, max_bytes)
 
-    Only regular files at layout paths are accepted; the whole archive is checked before a
-    byte is written, and a temp dir beside dest_dir is renamed into place at the end.
+
+def unpack_file(source: str | os.PathLike[str] | IO[bytes], dest_dir: Path,
+                max_bytes: int) -> Path:
+    """Extract a `pack` archive from a path or a binary file object to dest_dir (which must
+    not exist), atomically, reading the tar as a stream: memory stays bounded whatever the
+    archive's size, and the file object need not be seekable.
+
+    Only regular files at layout paths are accepted and at most max_bytes of content. Each
+    member is checked before a byte of it is written, into a temp dir beside dest_dir that is
+    renamed into place only once the whole archive passed; a refused archive leaves nothing.
     """
     dest_dir = Path(dest_dir)
     if dest_dir.exists():
         raise UnpackError(f"{dest_dir} already exists")
-    try:
-        with tarfile.open(fileobj=io.BytesIO(data), mode="r:") as tar:
-            members = tar.getmembers()
-            _check_members(members, max_bytes)
-            _extract(tar, members, dest_dir)
-    except (tarfile.TarError, EOFError) as e:
-        raise UnpackError(f"not an uncompressed tar archive: {e}") from e
-    return dest_dir
+    if isinstance(source, (str, os.PathLike)):
+        with open(source, "rb") as f:
+            return _unpack_stream(f, dest_dir, max_bytes)
+    return _unpack_stream(source, dest_dir, max_bytes)
 
 
-def _extract(tar: tarfile.TarFile, members: list[tarfile.TarInfo], dest_dir: Path) -> None:
+def _unpack_stream(source: IO[bytes], dest_dir: Path, max_bytes: int) -> Path:
     dest_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".unpack-", dir=dest_dir.parent))
     try:
-        for member in members:
-            source = tar.extractfile(member)
-            assert source is not None  # regular files only, checked above
-            target = tmp / member.name
-            target.parent.mkdir(exist_ok=True)
-            with open(target, "wb") as out:
-                shutil.copyfileobj(source, out)
-                out.flush()
-                os.fsync(out.fileno())
+        try:
+            # "r|": an uncompressed tar read front to back, one member at a time.
+            with tarfile.open(fileobj=source, mode="r|") as tar:
+                names: set[str] = set()
+                total = 0
+                for member in tar:
+                    _check_member(member, names)
+                    total += member.size
+                    if total > max_bytes:
+                        raise UnpackError(f"archive holds at least {total} bytes, more than "
+                                          f"the limit of {max_bytes}")
+                    _write_member(tar, member, tmp)
+        except (tarfile.TarError, EOFError) as e:
+            raise UnpackError(f"not an uncompressed tar archive: {e}") from e
+        if META_FILE not in names:
+            raise UnpackError(f"archive has no {META_FILE}")
+        if dest_dir.exists():
+            raise UnpackError(f"{dest_dir} already exists")
         os.rename(tmp, dest_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     fsync_dir(dest_dir.parent)
+    return dest_dir
 
 
-def _check_members(members: list[tarfile.TarInfo], max_bytes: int) -> None:
-    names = set()
-    for m in members:
-        if m.name.startswith("/"):
-            raise UnpackError(f"absolute path {m.name!r}")
-        if ".." in m.name.split("/"):
-            raise UnpackError(f"path traversal {m.name!r}")
-        if m.type not in (tarfile.REGTYPE, tarfile.AREGTYPE):
-            kind = "symlink" if m.issym() else "hard link" if m.islnk() else "non-regular file"
-            raise UnpackError(f"{kind} {m.name!r} refused")
-        if not _is_layout_path(m.name):
-            raise UnpackError(f"{m.name!r} is not part of the episode layout")
-        if m.name in names:
-            raise UnpackError(f"duplicate member {m.name!r}")
-        names.add(m.name)
-    if META_FILE not in names:
-        raise UnpackError(f"archive has no {META_FILE}")
-    if (total := sum(m.size for m in members)) > max_bytes:
-        raise UnpackError(f"archive holds {total} bytes, more than the limit of {max_bytes}")
+def _write_member(tar: tarfile.TarFile, member: tarfile.TarInfo, tmp: Path) -> None:
+    data = tar.extractfile(member)
+    assert data is not None  # regular files only, checked before
+    target = tmp / member.name
+    target.parent.mkdir(exist_ok=True)
+    with open(target, "wb") as out:
+        shutil.copyfileobj(data, out, 256 << 10)
+        out.flush()
+        os.fsync(out.fileno())
+
+
+def _check_member(m: tarfile.TarInfo, names: set[str]) -> None:
+    if m.name.startswith("/"):
+        raise UnpackError(f"absolute path {m.name!r}")
+    if ".." in m.name.split("/"):
+        raise UnpackError(f"path traversal {m.name!r}")
+    if m.type not in (tarfile.REGTYPE, tarfile.AREGTYPE):
+        kind = "symlink" if m.issym() else "hard link" if m.islnk() else "non-regular file"
+        raise UnpackError(f"{kind} {m.name!r} refused")
+    if not _is_layout_path(m.name):
+        raise UnpackError(f"{m.name!r} is not part of the episode layout")
+    if m.name in names:
+        raise UnpackError(f"duplicate member {m.name!r}")
+    names.add(m.name)

@@ -6,8 +6,10 @@ import io
 import json
 import shutil
 import tarfile
+import tracemalloc
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any, BinaryIO
 
 import numpy as np
 import pytest
@@ -29,6 +31,7 @@ from control.episode import (
     pack,
     read_meta,
     unpack,
+    unpack_file,
     validate_episode,
     verify,
 )
@@ -340,7 +343,7 @@ def link_member(name: str, kind: bytes, target: str) -> tuple[tarfile.TarInfo, N
     return info, None
 
 
-@pytest.mark.parametrize(("archive", "reason"), [
+BAD_ARCHIVES = [
     (tar_with(file_member("episode.json", b"{}"), file_member("../x", b"evil")), "traversal"),
     (tar_with(file_member("episode.json", b"{}"), file_member("videos/../../x.mp4", b"")),
      "traversal"),
@@ -358,7 +361,10 @@ def link_member(name: str, kind: bytes, target: str) -> tuple[tarfile.TarInfo, N
     (tar_with(file_member("episode.json", bytes(2000))), "more than the limit"),
     (b"this is not a tar archive at all" * 40, "not an uncompressed tar"),
     (b"", "not an uncompressed tar"),
-])
+]
+
+
+@pytest.mark.parametrize(("archive", "reason"), BAD_ARCHIVES)
 def test_unpack_refuses_bad_archives_and_leaves_nothing(tmp_path: Path, archive: bytes,
                                                         reason: str) -> None:
     dest = tmp_path / "store" / "episode"
@@ -380,3 +386,91 @@ def test_unpack_does_not_overwrite(recorded: Path, tmp_path: Path) -> None:
     (tmp_path / "copy").mkdir()
     with pytest.raises(UnpackError, match="already exists"):
         unpack(pack(recorded), tmp_path / "copy", max_bytes=10**8)
+
+
+# -- unpack_file: the same refusals, streamed from a file ----------------------------------
+
+
+class ReadOnly(io.RawIOBase):
+    """A file object that can only be read front to back, like a socket."""
+
+    def __init__(self, data: bytes) -> None:
+        self._data = io.BytesIO(data)
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any, /) -> int:
+        view = memoryview(buffer).cast("B")
+        chunk = self._data.read(len(view))
+        view[:len(chunk)] = chunk
+        return len(chunk)
+
+
+def as_source(kind: str, data: bytes, tmp_path: Path) -> Path | BinaryIO:
+    if kind == "path":
+        (tmp_path / "archive.tar").write_bytes(data)
+        return tmp_path / "archive.tar"
+    return io.BufferedReader(ReadOnly(data)) if kind == "stream" else io.BytesIO(data)
+
+
+@pytest.mark.parametrize("kind", ["path", "stream"])
+@pytest.mark.parametrize(("archive", "reason"), BAD_ARCHIVES)
+def test_unpack_file_refuses_bad_archives_and_leaves_nothing(
+        tmp_path: Path, archive: bytes, reason: str, kind: str) -> None:
+    source = as_source(kind, archive, tmp_path)
+    (tmp_path / "store").mkdir()
+    with pytest.raises(UnpackError, match=reason):
+        unpack_file(source, tmp_path / "store" / "episode", max_bytes=1000)
+    assert list((tmp_path / "store").iterdir()) == []
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("kind", ["path", "stream", "seekable"])
+def test_unpack_file_round_trips_and_refuses_oversize(recorded: Path, tmp_path: Path,
+                                                      kind: str) -> None:
+    data = pack(recorded)
+    (tmp_path / "store").mkdir()
+    with pytest.raises(UnpackError, match="more than the limit"):
+        unpack_file(as_source(kind, data, tmp_path), tmp_path / "store" / "copy",
+                    max_bytes=len(data) // 2)
+    assert list((tmp_path / "store").iterdir()) == []
+    copy = unpack_file(as_source(kind, data, tmp_path), tmp_path / "store" / "copy",
+                       max_bytes=10**8)
+    assert validate_episode(copy) == [] and pack(copy) == data
+    with pytest.raises(UnpackError, match="already exists"):
+        unpack_file(as_source(kind, data, tmp_path), copy, max_bytes=10**8)
+
+
+def test_unpack_file_refuses_a_truncated_archive(recorded: Path, tmp_path: Path) -> None:
+    data = pack(recorded)
+    (tmp_path / "store").mkdir()
+    with pytest.raises(UnpackError, match="not an uncompressed tar"):
+        unpack_file(io.BufferedReader(ReadOnly(data[:len(data) // 2])),
+                    tmp_path / "store" / "copy", 10**8)
+    assert list((tmp_path / "store").iterdir()) == []
+
+
+def test_unpack_file_memory_stays_far_below_the_archive_size(tmp_path: Path) -> None:
+    """A ~50 MB archive (layout-valid; unpack does not decode content) is extracted with a
+    Python heap peak of a few MB: the archive is never held in memory."""
+    video = tmp_path / "big.mp4"
+    with open(video, "wb") as f:
+        for i in range(50):
+            f.write(np.random.default_rng(i).bytes(1 << 20))
+    archive = tmp_path / "big.tar"
+    with tarfile.open(archive, "w", format=tarfile.USTAR_FORMAT) as tar:
+        info, content = file_member("episode.json", b"{}")
+        tar.addfile(info, io.BytesIO(content))
+        tar.add(video, arcname="videos/wrist.mp4")
+    size = archive.stat().st_size
+    assert size > 50 << 20
+    tracemalloc.start()
+    try:
+        copy = unpack_file(archive, tmp_path / "copy", max_bytes=size)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert (copy / "videos" / "wrist.mp4").stat().st_size == video.stat().st_size
+    print(f"unpack_file of {size / 1e6:.1f} MB: tracemalloc peak {peak / 1e6:.2f} MB")
+    assert peak < size / 10, f"peak {peak} bytes for a {size}-byte archive"

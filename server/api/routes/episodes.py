@@ -13,7 +13,13 @@ from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 
-from control.episode import EpisodeError, EpisodeMeta, read_meta, unpack, validate_episode
+from control.episode import (
+    EpisodeError,
+    EpisodeMeta,
+    read_meta,
+    unpack_file,
+    validate_episode,
+)
 from server.api.deps import (
     BrokerDep,
     FactoryDep,
@@ -37,10 +43,11 @@ router = APIRouter(tags=["episodes"])
 
 
 def _read_archive(store: ArtifactStore, staged: Staged, limit: int) -> EpisodeMeta:
-    """Unpack and validate in a scratch dir that is always removed."""
+    """Unpack (streamed from the staged file: memory stays bounded whatever the archive's
+    size) and validate in a scratch dir that is always removed."""
     scratch = FsPath(tempfile.mkdtemp(dir=store.incoming))
     try:
-        episode_dir = unpack(staged.path.read_bytes(), scratch / "episode", limit)
+        episode_dir = unpack_file(staged.path, scratch / "episode", limit)
         if problems := validate_episode(episode_dir):
             raise unprocessable("invalid episode: " + "; ".join(problems))
         return read_meta(episode_dir)

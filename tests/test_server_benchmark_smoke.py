@@ -1,0 +1,64 @@
+"""benchmarks/server.py in quick mode against SQLite: it runs end to end on a real uvicorn
+server, writes the JSON it promises, and the claim run never hands a job out twice. Speed
+is judged by the benchmark itself, never here."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("bench_server", ROOT / "benchmarks" /
+                                                  "server.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up by name
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_quick_run_on_sqlite_writes_the_promised_json(bench: ModuleType, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    start = time.monotonic()
+    bench.main(["--quick", "--db", "sqlite", "--out", str(tmp_path)])
+    elapsed = time.monotonic() - start
+    assert "API latency" in capsys.readouterr().out
+    results = json.loads((tmp_path / "server.json").read_text())
+
+    assert results["quick"] is True
+    assert {"platform", "cpu", "cores", "python"} <= results["machine"].keys()
+    assert list(results["databases"]) == ["sqlite"]
+    one = results["databases"]["sqlite"]
+    assert one["database"] == "sqlite" and one["version"]
+
+    assert set(one["latency"]) == {"health", "statistics", "heartbeat"}
+    for rows in one["latency"].values():
+        assert [r["concurrency"] for r in rows] == list(bench.CONCURRENCY) == [1, 16, 64]
+        for r in rows:
+            assert r["requests"] >= r["concurrency"] and r["errors"] == 0
+            assert 0 < r["p50_ms"] <= r["p99_ms"] and r["rps"] > 0
+
+    claims = one["claims"]
+    assert claims["jobs"] == bench.QUICK.jobs
+    assert claims["claimed"] == claims["jobs"] == claims["running"]
+    assert claims["double_claims"] == 0
+    assert claims["unclaimed_or_mismatched"] == 0 and claims["errors"] == 0
+    assert claims["claims_per_s"] > 0
+
+    stats = one["statistics"]
+    assert stats["episodes"] == bench.QUICK.stats_episodes
+    for key in ("endpoint_ms_median", "endpoint_ms_min", "load_rows_ms_median",
+                "pure_ms_median"):
+        assert stats[key] > 0
+    assert elapsed < 60  # a smoke run; ~10 s on a 2-core VM
