@@ -83,7 +83,9 @@ def _cmd_up(args: argparse.Namespace) -> int:
 
 # Parts of the system that bring their own subcommands: each module has
 # `add_commands(sub)` and imports what its commands run only when they run.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("robocopilot.learning_commands",
+                                     "robocopilot.hardware_commands",
+                                     "robocopilot.lerobot_commands")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,10 +1,10 @@
 """`robocopilot up`: the whole stack on one machine, as supervised child processes.
 
 Applies the migrations to the embedded SQLite (or ROBOCOPILOT_DATABASE_URL), makes sure the
-control process and the console operator have tokens, then runs the server and the control
-process on the simulated robot; a child that dies is restarted with backoff, every line it
-prints is shown with its name in front, and Ctrl-C stops them all. Starting again resumes
-with everything the data directory holds.
+control process, the worker and the console operator have tokens, then runs the server, the
+control process on the simulated robot and one training worker. A child that dies is
+restarted with backoff, every line it prints is shown with its name in front, and Ctrl-C
+stops them all. Starting again resumes with everything the data directory holds.
 """
 
 from __future__ import annotations
@@ -176,6 +176,9 @@ def run(args: argparse.Namespace) -> int:
         *me, "control", "--task", args.task, "--server", url, "--operator", args.operator,
         "--robot-name", "sim-1", "--out", str(data_dir / "outbox"),
         "--viser", str(args.viser_port)], {**env, "ROBOCOPILOT_CONTROL_TOKEN": tokens["control"]}))
+    sup.add(Child("worker", [*me, "worker", "--server", url, "--name", "local-worker",
+                             "--workdir", str(data_dir / "worker")],
+                  {**env, "ROBOCOPILOT_WORKER_TOKEN": tokens["worker"]}))
     print(f"console:  {url}/", flush=True)
     print(f"3D view:  http://127.0.0.1:{args.viser_port}", flush=True)
     if fresh_operator is not None:

@@ -42,7 +42,7 @@ def test_up_runs_the_stack_restarts_a_crashed_child_and_stops_cleanly(tmp_path: 
     pids: dict[str, int] = {}
     deadline = time.monotonic() + 60
     try:
-        while time.monotonic() < deadline and (token is None or len(pids) < 2):
+        while time.monotonic() < deadline and (token is None or len(pids) < 3):
             line = proc.stdout.readline()
             if not line:
                 break

@@ -65,7 +65,8 @@ class MitMotorBus:
                  *, master_id: int = 0, reply_timeout: float = 0.003,
                  enable_timeout: float = 0.05, calibrated: bool = True,
                  joint_limits: Mapping[str, tuple[float, float]] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None) -> None:
         specs = [MotorSpec(*m) for m in motors]
         ids = [s.motor_id for s in specs]
         if len(set(ids)) != len(ids):
@@ -99,9 +100,12 @@ class MitMotorBus:
         self._deadline = 0.0
         self._sent_at = -np.inf
         try:
-            self._bus = can.Bus(channel=channel, interface=interface)
+            bus = can.Bus(channel=channel, interface=interface)
         except can.CanError as e:
             raise BusFault(f"cannot open CAN bus {interface}:{channel}: {e}") from e
+        # ``wrap_bus`` puts a recorder (control.hardware.canlog.LoggedBus) between the
+        # motors and the bus: it sees what is sent, which a listener on the bus does not.
+        self._bus = wrap_bus(bus) if wrap_bus is not None else bus
 
     # JointDevice ----------------------------------------------------------------------
 

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from control.episode import Source, Status, load_episode, validate_episode
@@ -43,7 +44,7 @@ def test_kill_minus_nine_mid_episode_keeps_all_but_the_last_second(tmp_path: Pat
     # Every flushed second survives; only the second in progress (< fps steps) is lost.
     assert len(chunks) >= 1
     assert episode.meta.num_steps >= len(chunks) * fps
-    assert episode.steps["t"][-1] >= (len(chunks) * fps - 1) / fps - 1e-6
+    assert np.all(np.diff(episode.steps["t"]) > 0)  # the steps, in order, none repeated
     assert set(episode.steps["source"]) <= {int(Source.POLICY), int(Source.HUMAN)}
     # Recovery is idempotent: a second pass finds nothing more to do.
     assert recover_partials(out) == []

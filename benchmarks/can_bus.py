@@ -1,0 +1,148 @@
+"""The full bimanual joint cycle on CAN: 4 buses × 8 MIT motors (two arms, two leaders)
+against the motor emulators, at the highest rate it sustains.
+
+Each cycle sends all 32 commands (8 per bus) before collecting any reply, so the buses
+work in parallel, as control.hardware.backend.JointGroup does. The emulators' 1 Mbit/s
+timing model serializes every command and reply at its frame's bit time, so a reply
+comes no earlier than on real hardware.
+
+Baselines, same run: the computed bus limit (DESIGN §6: 206–250 µs per motor per cycle,
+here with the 8-byte replies the emulators send) and the same cycle with the timing model
+off, which is what host and emulators alone allow.
+
+A rate counts as sustained when the loop achieves 98 % of it and at most 0.1 % of the
+replies are missing. "host CPU" is the loop thread's own CPU time per cycle (sending,
+decoding, bookkeeping), as against the wall time a cycle takes waiting for the bus.
+
+Usage: python benchmarks/can_bus.py [--seconds 3] [--out benchmarks/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from control.devices import MotorCommand
+from control.hardware.bus import MitMotorBus, MotorSpec
+from control.hardware.emulator import EmulatedMotor, MotorEmulator
+from control.hardware.mit import frame_bits, model_named
+from control.loop import FixedRateLoop
+
+BUSES = ("left_arm", "right_arm", "left_leader", "right_leader")
+MODELS = ["qdd_20nm_9to1"] * 2 + ["qdd_12nm_40to1"] * 2 + ["qdd_3nm_10to1"] * 4
+BITRATE = 1_000_000
+REPLY_BYTES = 8
+RATES = (600, 560, 500, 450, 400, 350, 300, 250, 200, 150, 100)
+
+
+def bus_limit_hz(motors: int, worst_case_stuffing: bool) -> float:
+    per_motor = (frame_bits(8, worst_case_stuffing)
+                 + frame_bits(REPLY_BYTES, worst_case_stuffing)) / BITRATE
+    return 1.0 / (motors * per_motor)
+
+
+def run_rate(rate: float, seconds: float, timing: bool) -> dict[str, float]:
+    tag = uuid.uuid4().hex[:8]
+    emulators = [MotorEmulator(f"{name}-{tag}", [EmulatedMotor(i + 1, model_named(m))
+                                                  for i, m in enumerate(MODELS)],
+                               bitrate=BITRATE if timing else None) for name in BUSES]
+    for e in emulators:
+        e.start()
+    # The deadline: a period, so that a slow reply is counted late rather than stalling.
+    buses = [MitMotorBus(f"{name}-{tag}", "virtual",
+                         [MotorSpec(i + 1, m, f"{name}_{i + 1}") for i, m in enumerate(MODELS)],
+                         reply_timeout=1.0 / rate, enable_timeout=0.2)
+             for name in BUSES]
+    try:
+        for b in buses:
+            b.enable()
+        command = MotorCommand.pd(np.zeros(8), kp=np.full(8, 5.0), kd=np.full(8, 0.2))
+        cpu = np.zeros(int(seconds * rate) + 1)
+
+        def cycle(k: int) -> bool:
+            t0 = time.thread_time()
+            for b in buses:
+                b.write(command)
+            for b in buses:
+                b.read()
+            cpu[k] = time.thread_time() - t0
+            return True
+
+        loop = FixedRateLoop(1.0 / rate, realtime=True)
+        m = loop.run(cycle, max_cycles=len(cpu))
+        replies = sum(b.stats.cycles for b in buses) * 8
+        missing = sum(b.stats.missing for b in buses)
+        late = sum(b.stats.late for b in buses)
+    finally:
+        for b in buses:
+            b.disable()
+            b.close()
+        for e in emulators:
+            e.stop()
+    return {"target_hz": rate, "achieved_hz": m.achieved_hz,
+            "sustained": m.achieved_hz >= 0.98 * rate and missing <= 1e-3 * replies,
+            "jitter_p99_ms": m.jitter_p99_ms, "overruns": m.overruns,
+            "cycle_wall_mean_ms": 1e3 * m.compute_mean_frac * m.period_s,
+            "host_cpu_mean_us": 1e6 * float(cpu.mean()),
+            "host_cpu_p99_us": 1e6 * float(np.percentile(cpu, 99)),
+            "replies": replies, "missing": missing, "late": late}
+
+
+def sweep(seconds: float, timing: bool) -> list[dict[str, float]]:
+    """Rates from the top down until one is sustained (the ones above show why not)."""
+    rows = []
+    for rate in RATES:
+        rows.append(run_rate(rate, seconds, timing))
+        if rows[-1]["sustained"]:
+            break
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=3.0, help="wall time per rate")
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    limits = {"nominal": bus_limit_hz(8, False), "worst-case stuffing": bus_limit_hz(8, True)}
+    results = {"timing on": sweep(args.seconds, True),
+               "timing off (baseline)": sweep(args.seconds, False)}
+    console = Console(width=140)
+    console.print(f"computed bus limit, 8 motors, 8-byte command + {REPLY_BYTES}-byte reply at "
+                  f"1 Mbit/s: {limits['nominal']:.0f} Hz nominal, "
+                  f"{limits['worst-case stuffing']:.0f} Hz worst-case stuffing")
+    table = Table(title=f"4 buses × 8 motors, {args.seconds:g} s per rate "
+                        f"({platform.machine()}, {os.cpu_count()} CPUs)")
+    for col in ("run", "target Hz", "achieved Hz", "sustained", "jitter p99 ms", "overruns",
+                "cycle wall ms", "host CPU µs", "p99 µs", "missing", "late"):
+        table.add_column(col, justify="left" if col == "run" else "right")
+    for name, rows in results.items():
+        for r in rows:
+            table.add_row(name, f"{r['target_hz']:.0f}", f"{r['achieved_hz']:.1f}",
+                          "yes" if r["sustained"] else "no", f"{r['jitter_p99_ms']:.3f}",
+                          str(r["overruns"]), f"{r['cycle_wall_mean_ms']:.3f}",
+                          f"{r['host_cpu_mean_us']:.0f}", f"{r['host_cpu_p99_us']:.0f}",
+                          f"{r['missing']}/{r['replies']}", str(r["late"]))
+    console.print(table)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "can_bus.json").write_text(json.dumps(
+        {"meta": {"machine": platform.machine(), "cpus": os.cpu_count(),
+                  "python": platform.python_version(), "seconds_per_rate": args.seconds,
+                  "buses": len(BUSES), "motors_per_bus": 8, "bitrate": BITRATE},
+         "computed_limit_hz": limits,
+         "highest_sustained_hz": {k: max([r["target_hz"] for r in rows if r["sustained"]],
+                                         default=None) for k, rows in results.items()},
+         "rows": results}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

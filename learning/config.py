@@ -1,0 +1,91 @@
+"""Policy and training configuration: plain dataclasses, so a checkpoint stores them as
+dicts and rebuilds them without the training code's state."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    obs_horizon: int = 2  # observations the policy conditions on (DESIGN §8)
+    pred_horizon: int = 16  # actions predicted per chunk
+    action_horizon: int = 8  # actions executed before replanning (the runner's replan_every)
+    down_dims: tuple[int, ...] = (64, 128, 256)  # U-Net channels per level
+    kernel_size: int = 5
+    n_groups: int = 8  # GroupNorm groups in the U-Net blocks
+    step_embed_dim: int = 128  # sinusoidal diffusion-step embedding width
+    lowdim_feature_dim: int = 64  # per-step width of the low-dim encoder's output
+    image_size: tuple[int, int] | None = None  # (h, w) the wrist frames are resized to
+    cameras: tuple[str, ...] = ()  # cameras used (empty: low-dim only)
+    image_channels: tuple[int, ...] = (16, 32, 64, 128)  # ResNet-18 stage widths
+    image_keypoints: int = 32  # spatial-softmax keypoints per camera
+    image_feature_dim: int = 64  # per-camera feature width
+    num_train_timesteps: int = 100  # DDPM steps
+    num_inference_steps: int = 10  # DDIM steps at inference (configurable at load time)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        known = {f.name for f in fields(cls)}
+        if unknown := set(data) - known:
+            raise ValueError(f"unknown policy config keys {sorted(unknown)}")
+        tuples = {"down_dims", "image_channels", "cameras"}
+        values: dict[str, Any] = {
+            k: tuple(v) if k in tuples or (k == "image_size" and v is not None) else v
+            for k, v in data.items()}
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    steps: int = 3000  # gradient steps
+    batch_size: int = 64
+    lr: float = 1e-4  # AdamW, as in Chi et al. (DESIGN §8)
+    weight_decay: float = 1e-6
+    warmup_steps: int = 100  # linear learning-rate warm-up, then cosine decay
+    ema_max_decay: float = 0.9999
+    val_fraction: float = 0.1  # episodes held out for the validation loss
+    val_every: int = 250  # steps between validation losses
+    checkpoint_every: int = 250  # steps between resumable training-state saves
+    intervention_weight: float = 1.0  # loss weight of windows whose action was a human's
+    device: str = "auto"  # auto: cuda if present, else cpu
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        data = dict(data)
+        policy = PolicyConfig.from_dict(data.pop("policy", {}))
+        known = {f.name for f in fields(cls)}
+        if unknown := set(data) - known:
+            raise ValueError(f"unknown training config keys {sorted(unknown)}")
+        return cls(policy=policy, **data)
+
+
+def small_config(**overrides: Any) -> TrainConfig:
+    """Trains in minutes on a 2-core CPU."""
+    return replace(TrainConfig(), **overrides)
+
+
+def paper_config(**overrides: Any) -> TrainConfig:
+    """The paper-size U-Net (~66 M parameters) and a full ResNet-18 image encoder: GPUs."""
+    policy = PolicyConfig(down_dims=(256, 512, 1024), image_channels=(64, 128, 256, 512),
+                          lowdim_feature_dim=128, image_feature_dim=128, step_embed_dim=256)
+    return replace(TrainConfig(policy=policy, steps=50_000, batch_size=256), **overrides)
+
+
+CONFIGS = {"small": small_config, "paper": paper_config}
+
+
+def resolve_device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name

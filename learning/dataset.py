@@ -1,0 +1,205 @@
+"""Training windows over recorded episodes (control.episode format).
+
+A sample at step t of an episode: the observations of steps t-To+1 .. t and the actions of
+steps t .. t+Tp-1 (obs horizon To, prediction horizon Tp), padded at the episode's ends by
+repeating its first observation and last action, as diffusion policy does; so action 0 of a
+predicted chunk is the action for the newest observation, which is what `control.policy`
+expects of a chunk. The low-dim observation is follower_position, base_pose and every
+object_* column the episode has (the same vector as `Observation.low_dim`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from control.episode import META_FILE, EpisodeError, EpisodeMeta, Source, load_episode
+from learning.normalize import MinMax, Normalizer
+
+ROBOT_KEYS = ("follower_position", "base_pose")
+OBJECT_PREFIX = "object_"
+ACTION_KEY = "action"
+
+
+class DatasetError(ValueError):
+    """Episodes that cannot be trained on together (or none at all)."""
+
+
+@dataclass(frozen=True)
+class Layout:
+    """What the policy's input and output vectors are made of, recorded in the checkpoint."""
+
+    obs_keys: tuple[tuple[str, int], ...]  # (column, size) in vector order
+    action_size: int
+    fps: int  # steps per second: the chunk's action spacing is 1 / fps
+
+    @property
+    def obs_dim(self) -> int:
+        return sum(size for _, size in self.obs_keys)
+
+    @classmethod
+    def of(cls, meta: EpisodeMeta) -> Layout:
+        columns = {c.name: c.size for c in meta.schema.fields}
+        missing = [k for k in (*ROBOT_KEYS, ACTION_KEY) if k not in columns]
+        if missing:
+            raise DatasetError(f"episode {meta.episode_id} lacks columns {missing}")
+        keys = [(k, columns[k]) for k in ROBOT_KEYS]
+        keys += [(c.name, c.size) for c in meta.schema.fields if c.name.startswith(OBJECT_PREFIX)]
+        return cls(tuple(keys), columns[ACTION_KEY], meta.fps)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"obs_keys": [list(k) for k in self.obs_keys], "action_size": self.action_size,
+                "fps": self.fps}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Layout:
+        return cls(tuple((str(n), int(s)) for n, s in d["obs_keys"]), int(d["action_size"]),
+                   int(d["fps"]))
+
+
+@dataclass
+class EpisodeArrays:
+    episode_id: str
+    obs: np.ndarray  # (n, obs_dim) float32, raw
+    action: np.ndarray  # (n, action_size) float32, raw
+    human: np.ndarray  # (n,) bool: the step's action came from the person
+    images: dict[str, np.ndarray]  # camera -> (n, 3, h, w) uint8
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+
+def find_episode_dirs(paths: Iterable[Path]) -> list[Path]:
+    """Each path is an episode directory or a directory of them (one level)."""
+    found = []
+    for path in map(Path, paths):
+        if (path / META_FILE).is_file():
+            found.append(path)
+        elif path.is_dir():
+            found += sorted(p for p in path.iterdir() if (p / META_FILE).is_file())
+        else:
+            raise DatasetError(f"{path} is neither an episode nor a directory of episodes")
+    return found
+
+
+def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(n, H, W, 3) uint8 -> (n, 3, h, w) uint8, area-averaged (antialiased) bilinear."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
+    if tuple(x.shape[-2:]) != tuple(size):
+        x = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
+    return x.round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+def load_episodes(paths: Iterable[Path], cameras: Sequence[str] = (),
+                  image_size: tuple[int, int] | None = None
+                  ) -> tuple[list[EpisodeArrays], Layout]:
+    """Every non-discarded episode under ``paths``, sorted by id, on one common layout."""
+    episodes, layout = [], None
+    for path in find_episode_dirs(paths):
+        try:
+            episode = load_episode(path)
+        except EpisodeError as e:
+            raise DatasetError(f"{path}: {e}") from e
+        meta = episode.meta
+        if meta.labels.discarded or meta.num_steps == 0:
+            continue
+        this = Layout.of(meta)
+        if layout is None:
+            layout = this
+        elif this != layout:
+            raise DatasetError(f"episode {meta.episode_id} has layout {this}, others {layout}")
+        steps = episode.steps
+        obs = np.concatenate([steps[k].reshape(len(steps[k]), -1) for k, _ in layout.obs_keys],
+                             axis=1).astype(np.float32)
+        images = {}
+        for cam in cameras:
+            if cam not in meta.cameras:
+                raise DatasetError(f"episode {meta.episode_id} has no camera {cam!r}")
+            if image_size is None:
+                raise DatasetError("cameras given without an image size")
+            images[cam] = resize_frames(np.stack(list(episode.video(cam))), image_size)
+        episodes.append(EpisodeArrays(meta.episode_id, obs, steps[ACTION_KEY].astype(np.float32),
+                                      steps["source"] == Source.HUMAN, images))
+    if layout is None:
+        raise DatasetError("no episodes to train on (none found, or all discarded)")
+    episodes.sort(key=lambda e: e.episode_id)
+    return episodes, layout
+
+
+def split_episodes(episodes: Sequence[EpisodeArrays], val_fraction: float, seed: int
+                   ) -> tuple[list[EpisodeArrays], list[EpisodeArrays]]:
+    """Train / validation by whole episodes (windows of one episode never straddle the
+    split). At least one training episode; a validation one only when two or more exist."""
+    n = len(episodes)
+    n_val = min(n - 1, max(1, round(n * val_fraction))) if val_fraction > 0 and n >= 2 else 0
+    order = np.random.default_rng(seed).permutation(n)
+    val = set(order[:n_val].tolist())
+    return ([e for i, e in enumerate(episodes) if i not in val],
+            [e for i, e in enumerate(episodes) if i in val])
+
+
+def fit_normalizer(episodes: Sequence[EpisodeArrays]) -> Normalizer:
+    return Normalizer(MinMax.fit(np.concatenate([e.obs for e in episodes])),
+                      MinMax.fit(np.concatenate([e.action for e in episodes])))
+
+
+@dataclass
+class Batch:
+    obs: torch.Tensor  # (B, To, D) normalised
+    images: dict[str, torch.Tensor]  # camera -> (B, To, 3, h, w) float in [0, 1]
+    action: torch.Tensor  # (B, Tp, A) normalised
+    weight: torch.Tensor  # (B,)
+
+    def to(self, device: str) -> Batch:
+        return Batch(self.obs.to(device), {k: v.to(device) for k, v in self.images.items()},
+                     self.action.to(device), self.weight.to(device))
+
+
+class WindowDataset:
+    """All windows of some episodes, normalised once up front (the data is small)."""
+
+    def __init__(self, episodes: Sequence[EpisodeArrays], normalizer: Normalizer,
+                 obs_horizon: int, pred_horizon: int, intervention_weight: float = 1.0) -> None:
+        if not episodes:
+            raise DatasetError("a window dataset needs at least one episode")
+        self.obs_horizon, self.pred_horizon = obs_horizon, pred_horizon
+        self._obs = [normalizer.obs.normalize(e.obs) for e in episodes]
+        self._action = [normalizer.action.normalize(e.action) for e in episodes]
+        self._images = [e.images for e in episodes]
+        self._human = [e.human for e in episodes]
+        self.cameras = tuple(episodes[0].images)
+        self.intervention_weight = intervention_weight
+        self.index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e))],
+                              dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _rows(self, t: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        obs_rows = np.clip(np.arange(t - self.obs_horizon + 1, t + 1), 0, n - 1)
+        action_rows = np.clip(np.arange(t, t + self.pred_horizon), 0, n - 1)
+        return obs_rows, action_rows
+
+    def batch(self, indices: Sequence[int] | np.ndarray) -> Batch:
+        obs, actions, weights = [], [], []
+        images: dict[str, list[np.ndarray]] = {c: [] for c in self.cameras}
+        for k in indices:
+            i, t = self.index[k]
+            obs_rows, action_rows = self._rows(int(t), len(self._action[i]))
+            obs.append(self._obs[i][obs_rows])
+            actions.append(self._action[i][action_rows])
+            for cam in self.cameras:
+                images[cam].append(self._images[i][cam][obs_rows])
+            # Windows weigh in by the share of their actions a person gave.
+            human = float(self._human[i][action_rows].mean())
+            weights.append(1.0 + (self.intervention_weight - 1.0) * human)
+        return Batch(torch.from_numpy(np.stack(obs)),
+                     {c: torch.from_numpy(np.stack(v)).float() / 255.0 for c, v in images.items()},
+                     torch.from_numpy(np.stack(actions)),
+                     torch.tensor(weights, dtype=torch.float32))

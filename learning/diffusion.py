@@ -1,0 +1,81 @@
+"""The diffusion policy network (Chi et al. 2023): observation encoder + conditional 1-D
+U-Net, trained with DDPM epsilon prediction and sampled with DDIM; and its EMA."""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from learning.config import PolicyConfig
+from learning.encoders import ObservationEncoder
+from learning.schedulers import DDIMScheduler, DDPMScheduler
+from learning.unet import ConditionalUnet1D
+
+
+class DiffusionPolicyModel(nn.Module):
+    def __init__(self, config: PolicyConfig, obs_dim: int, action_dim: int) -> None:
+        super().__init__()
+        self.config, self.obs_dim, self.action_dim = config, obs_dim, action_dim
+        self.encoder = ObservationEncoder(obs_dim, config.lowdim_feature_dim, config.cameras,
+                                          config.image_channels, config.image_keypoints,
+                                          config.image_feature_dim, config.obs_horizon)
+        self.unet = ConditionalUnet1D(action_dim, self.encoder.out_dim, config.down_dims,
+                                      config.kernel_size, config.n_groups, config.step_embed_dim)
+        self.noise_scheduler = DDPMScheduler(config.num_train_timesteps)
+        self.sampler = DDIMScheduler(config.num_train_timesteps)
+
+    def loss(self, obs: torch.Tensor, images: dict[str, torch.Tensor], actions: torch.Tensor,
+             weights: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """Weighted epsilon-prediction MSE of one batch; noise and steps from ``generator``
+        so a training run is reproducible."""
+        cond = self.encoder(obs, images)
+        noise = torch.randn(actions.shape, generator=generator, device=actions.device)
+        t = torch.randint(0, self.config.num_train_timesteps, (len(actions),),
+                          generator=generator, device=actions.device)
+        noisy = self.noise_scheduler.add_noise(actions, noise, t)
+        pred = self.unet(noisy, t, cond)
+        per_sample = F.mse_loss(pred, noise, reduction="none").mean(dim=(1, 2))
+        return (per_sample * weights).sum() / weights.sum()
+
+    @torch.no_grad()
+    def sample(self, obs: torch.Tensor, images: dict[str, torch.Tensor],
+               generator: torch.Generator, num_inference_steps: int | None = None,
+               scheduler: DDPMScheduler | None = None) -> torch.Tensor:
+        """Normalised action chunks (B, pred_horizon, action_dim) by reverse diffusion (DDIM
+        unless another scheduler is given)."""
+        scheduler = scheduler or self.sampler
+        cond = self.encoder(obs, images)
+        shape = (len(obs), self.config.pred_horizon, self.action_dim)
+        x = torch.randn(shape, generator=generator, device=obs.device)
+        for t in scheduler.timesteps(num_inference_steps or self.config.num_inference_steps):
+            steps = torch.full((len(obs),), t, device=obs.device, dtype=torch.long)
+            eps = self.unet(x, steps, cond)
+            noise = torch.randn(shape, generator=generator, device=obs.device)
+            x = scheduler.step(eps, t, x, noise)
+        return x
+
+
+class EMA:
+    """Exponential moving average of the weights, with the warm-up of Chi et al.'s EMAModel
+    (decay 1 - (1 + step)^-0.75, capped): early steps follow the model closely."""
+
+    def __init__(self, model: DiffusionPolicyModel, max_decay: float = 0.9999,
+                 power: float = 0.75) -> None:
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.max_decay, self.power = max_decay, power
+        self.updates = 0
+
+    def decay(self) -> float:
+        return min(self.max_decay, max(0.0, 1.0 - (1.0 + self.updates) ** -self.power))
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        d = self.decay()
+        for ema_p, p in zip(self.model.parameters(), model.parameters(), strict=True):
+            ema_p.mul_(d).add_(p.detach(), alpha=1.0 - d)
+        for ema_b, b in zip(self.model.buffers(), model.buffers(), strict=True):
+            ema_b.copy_(b)
+        self.updates += 1

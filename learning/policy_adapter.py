@@ -1,0 +1,91 @@
+"""A trained checkpoint as a `control.policy.Policy`: observation history in, action chunk
+in the robot's action layout out (denormalised, joints within their limits)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from control.tasks.base import Observation
+from learning.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+from learning.config import resolve_device
+from learning.dataset import OBJECT_PREFIX, resize_frames
+
+
+class DiffusionPolicy:
+    def __init__(self, checkpoint: Checkpoint, num_inference_steps: int | None = None,
+                 device: str = "auto", seed: int = 0) -> None:
+        self.checkpoint = checkpoint
+        self.device = resolve_device(device)
+        self.model = checkpoint.build_model(self.device)
+        self.config = checkpoint.policy_config
+        self.num_inference_steps = num_inference_steps or self.config.num_inference_steps
+        # Validates the step count now rather than at the first chunk.
+        self.model.sampler.timesteps(self.num_inference_steps)
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(seed)
+        self._lower = checkpoint.robot.joint_lower
+        self._upper = checkpoint.robot.joint_upper
+
+    @property
+    def obs_horizon(self) -> int:
+        return self.config.obs_horizon
+
+    @property
+    def action_dt(self) -> float:
+        return 1.0 / self.checkpoint.layout.fps
+
+    def _low_dim(self, obs: Observation) -> np.ndarray:
+        parts = []
+        for name, size in self.checkpoint.layout.obs_keys:
+            if name == "follower_position":
+                value = obs.joint_position
+            elif name == "base_pose":
+                value = obs.base_pose
+            elif name.startswith(OBJECT_PREFIX) and name[len(OBJECT_PREFIX):] in obs.objects:
+                value = obs.objects[name[len(OBJECT_PREFIX):]]
+            else:
+                raise ValueError(f"observation has no {name!r}, which the policy was trained on")
+            flat = np.asarray(value, np.float64).ravel()
+            if flat.size != size:
+                raise ValueError(f"{name} has {flat.size} values, the policy expects {size}")
+            parts.append(flat)
+        return np.concatenate(parts)
+
+    def infer(self, history: Sequence[Observation]) -> np.ndarray:
+        if not history:
+            raise ValueError("empty observation history")
+        # At an episode's start the history is short: repeat its oldest observation, as the
+        # training windows pad.
+        steps = list(history)[-self.obs_horizon:]
+        steps = [steps[0]] * (self.obs_horizon - len(steps)) + steps
+        normalizer = self.checkpoint.normalizer
+        obs = np.stack([normalizer.obs.normalize(self._low_dim(o)) for o in steps])
+        images = {}
+        size = self.config.image_size
+        for cam in self.config.cameras:
+            if any(cam not in o.images for o in steps):
+                raise ValueError(f"observation has no image from camera {cam!r}")
+            assert size is not None  # a config with cameras has an image size
+            frames = resize_frames(np.stack([o.images[cam] for o in steps]), size)
+            images[cam] = torch.from_numpy(frames).float().div(255.0)[None].to(self.device)
+        x = torch.from_numpy(obs)[None].to(self.device)
+        with torch.inference_mode():
+            sample = self.model.sample(x, images, self.generator, self.num_inference_steps)
+        actions = normalizer.action.denormalize(sample[0].double().cpu().numpy())
+        joints = len(self._lower)
+        actions[:, :joints] = np.clip(actions[:, :joints], self._lower, self._upper)
+        return actions
+
+
+def load_policy(checkpoint_path: Path, num_inference_steps: int | None = None,
+                device: str = "auto", seed: int = 0) -> DiffusionPolicy:
+    """The checkpoint as a policy the control process runs (`control.policy.Policy`)."""
+    checkpoint = load_checkpoint(checkpoint_path)
+    if checkpoint.layout.action_size != len(checkpoint.robot.action_names):
+        raise CheckpointError(f"{checkpoint_path}: action size {checkpoint.layout.action_size} "
+                              f"does not match its robot layout")
+    return DiffusionPolicy(checkpoint, num_inference_steps, device, seed)

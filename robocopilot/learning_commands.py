@@ -1,0 +1,97 @@
+"""`robocopilot train`, `evaluate` and `worker`: the learning package's commands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from robocopilot.args import UsageError, positive_int, seed
+
+
+def add_commands(sub: Any) -> None:
+    p = sub.add_parser("train", help="train a diffusion policy on recorded episodes")
+    p.add_argument("--episodes", type=Path, action="append", required=True,
+                   help="an episode directory or a directory of them (repeatable)")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint to write")
+    p.add_argument("--init", type=Path, help="fine-tune this checkpoint")
+    p.add_argument("--config", choices=("small", "paper"), default="small")
+    p.add_argument("--steps", type=positive_int)
+    p.add_argument("--batch-size", type=positive_int)
+    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("evaluate", help="run a checkpoint in simulation")
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=positive_int, default=10)
+    p.add_argument("--split", choices=("train", "test"), default="test")
+    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--workers", type=positive_int, default=2, help="parallel processes")
+    p.add_argument("--ddim-steps", type=positive_int, help="default: the checkpoint's")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("worker", help="train jobs from the server's queue")
+    p.add_argument("--server", required=True, help="e.g. http://127.0.0.1:8420")
+    p.add_argument("--token", default=os.environ.get("ROBOCOPILOT_WORKER_TOKEN"),
+                   help="a worker token (default: ROBOCOPILOT_WORKER_TOKEN)")
+    p.add_argument("--name", help="default: host-pid")
+    p.add_argument("--workdir", type=Path, help="download cache and job scratch")
+    p.add_argument("--poll", type=float, default=5.0, help="seconds between empty claims")
+    p.set_defaults(func=_cmd_worker)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from learning.checkpoint import CheckpointError
+    from learning.config import CONFIGS
+    from learning.dataset import DatasetError
+    from learning.train import train
+
+    overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size))
+                 if v is not None}
+    config = CONFIGS[args.config](device=args.device, **overrides)
+    try:
+        result = train(args.episodes, config, args.out, init_checkpoint=args.init,
+                       seed=args.seed, progress_bar=True)
+    except (DatasetError, CheckpointError) as e:
+        raise UsageError(str(e)) from None
+    print(json.dumps({"checkpoint": str(result.checkpoint), **result.metrics()}))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from control.tasks import TASKS
+    from learning.checkpoint import CheckpointError, load_checkpoint
+    from learning.evaluate import evaluate
+
+    if args.task not in TASKS:
+        raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
+    try:
+        load_checkpoint(args.checkpoint)
+    except CheckpointError as e:
+        raise UsageError(str(e)) from None
+    summary = evaluate(args.checkpoint, args.task, args.episodes, args.seed, args.split,
+                       args.workers, args.ddim_steps)
+    if args.json:
+        print(json.dumps(summary.to_dict()))
+        return 0
+    low, high = summary.success_ci95
+    print(f"{summary.task} ({summary.split}, {summary.episodes} episodes): success "
+          f"{summary.success_rate:.0%} [95 % CI {low:.0%}–{high:.0%}], mean "
+          f"{summary.mean_steps:.0f} steps")
+    for name, rate in summary.subtask_rates.items():
+        print(f"  {name}: {rate:.0%}")
+    return 0
+
+
+def _cmd_worker(args: argparse.Namespace) -> int:
+    from learning.worker import serve
+
+    if not args.token:
+        raise UsageError("a worker token is needed: --token or ROBOCOPILOT_WORKER_TOKEN")
+    serve(args.server, args.token, args.name, args.workdir, args.poll)
+    return 0

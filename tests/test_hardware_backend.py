@@ -1,0 +1,127 @@
+"""The whole hardware backend on the example config, switched to virtual buses + emulators."""
+
+from __future__ import annotations
+
+import io
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from control.devices import MotorCommand
+from control.hardware.backend import build_devices, start_emulators
+from control.hardware.canlog import CandumpWriter, Decoder, LoggedBus, parse_line
+from control.hardware.config import ConfigError, as_virtual, load_config
+from control.robot.description import follower, leader
+from control.tasks.base import ActionLayout
+
+EXAMPLE = Path(__file__).parent.parent / "config" / "robocopilot.example.toml"
+TIMEOUT = 0.1  # generous: a loaded machine (pytest -n) must not miss deadlines by scheduling
+
+
+def virtual_example():
+    return as_virtual(load_config(EXAMPLE), uuid.uuid4().hex)
+
+
+def test_follower_leader_and_base_end_to_end():
+    config = virtual_example()
+    with start_emulators(config) as emulators:
+        f, ld, base = build_devices(config, reply_timeout=TIMEOUT, enable_timeout=5 * TIMEOUT)
+        try:
+            assert f.joint_names == ActionLayout.for_robot(follower()).joint_names
+            assert len(f.joint_names) == 17
+            assert ld.joint_names == tuple(leader().actuated_joint_names)
+            assert len(ld.joint_names) == 14
+            f.enable()
+            ld.enable()
+            base.start()
+            target = np.zeros(17)
+            target[f.joint_names.index("left_shoulder_pitch")] = 0.3
+            target[f.joint_names.index("left_gripper")] = 0.02  # m
+            target[f.joint_names.index("torso_lift")] = 0.1  # m
+            # Joint-space gains: N/m on the gripper and torso, which the ratio turns into
+            # the motor's N·m/rad.
+            kp = np.r_[np.full(14, 30.0), 3000.0, 3000.0, 20000.0]
+            kd = np.r_[np.full(14, 1.0), 100.0, 100.0, 1000.0]
+            command = MotorCommand.pd(target, kp, kd)
+            for _ in range(200):
+                f.write(command)
+                ld.write(MotorCommand.damping(14, 0.1))
+                state = f.read()
+                lstate = ld.read()
+                base.write(0.5, 0.0, 0.0)
+                time.sleep(0.002)
+            assert np.allclose(state.position, target, atol=0.01)
+            assert np.all(np.isfinite(lstate.position)) and lstate.position.shape == (14,)
+            # A reply the emulator thread could not send in time on a loaded machine is a
+            # scheduling artefact, not a protocol one: allow a few in 6200 replies.
+            assert f.stats.missing + ld.stats.missing <= 30
+            # The torso drum: 0.1 m is 2 motor radians at 0.05 m/rad.
+            torso = emulators.motors["torso"].snapshot(1)
+            assert torso.position == pytest.approx(2.0, abs=0.1)
+            deadline = time.monotonic() + 2.0
+            while base.read().pose[0] < 0.05 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert base.read().pose[0] > 0.05
+            assert f.faults() == [] and base.faults() == []
+        finally:
+            f.close()
+            ld.close()
+            base.close()
+
+
+def test_a_silent_motor_on_one_bus_stales_the_whole_follower():
+    config = virtual_example()
+    with start_emulators(config) as emulators:
+        f, ld, base = build_devices(config, reply_timeout=TIMEOUT, enable_timeout=5 * TIMEOUT)
+        try:
+            f.enable()
+            command = MotorCommand.damping(17, 0.5)
+            f.write(command)
+            f.read()
+            emulators.motors["right_arm"].inject(3, drop=2)
+            stamps = []
+            for _ in range(2):
+                f.write(command)
+                stamps.append(f.read().stamp)
+            # The reading's stamp stops at that motor's last reply: the control core's
+            # Watchdog sees no progress although the other 16 motors answered.
+            assert stamps[1] == stamps[0]
+            assert f.stats.missing >= 2
+        finally:
+            f.close()
+            ld.close()
+            base.close()
+
+
+def test_can_log_of_the_backend_decodes():
+    config = virtual_example()
+    stream = io.StringIO()
+    writer = CandumpWriter(stream)
+    with start_emulators(config):
+        f, ld, base = build_devices(config, reply_timeout=TIMEOUT, enable_timeout=5 * TIMEOUT,
+                                    wrap=lambda bus, name: LoggedBus(bus, writer, name))
+        try:
+            f.enable()
+            f.write(MotorCommand.damping(17, 0.5))
+            f.read()
+        finally:
+            f.close()
+            ld.close()
+            base.close()
+    lines = stream.getvalue().splitlines()
+    # Enter motor mode + one command cycle, out and back, on the three follower buses.
+    assert len(lines) == 4 * 17
+    names = {b.name: b for b in config.buses}
+    decoder = Decoder({name: Decoder.for_config(config)._channels[b.channel]
+                       for name, b in names.items()})
+    kinds = [decoder.decode(parse_line(line))["kind"] for line in lines]
+    assert kinds.count("special") == 17 and kinds.count("command") == 17
+    assert kinds.count("reply") == 34
+
+
+def test_emulators_need_virtual_interfaces():
+    with pytest.raises(ConfigError, match=r"bus\[left_arm\]\.interface"):
+        start_emulators(load_config(EXAMPLE))

@@ -1,0 +1,125 @@
+"""The diffusion policy's parts without data: schedulers, U-Net, encoders, normaliser."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from learning.config import PolicyConfig, paper_config
+from learning.diffusion import EMA, DiffusionPolicyModel
+from learning.encoders import ResNetImageEncoder, SpatialSoftmax
+from learning.normalize import MinMax
+from learning.schedulers import DDIMScheduler, DDPMScheduler, squaredcos_cap_v2
+from learning.unet import ConditionalUnet1D
+
+
+def test_squaredcos_schedule_is_a_valid_monotone_noise_schedule() -> None:
+    betas = squaredcos_cap_v2(100)
+    assert betas.shape == (100,) and torch.all(betas > 0) and torch.all(betas <= 0.999)
+    ac = DDPMScheduler(100).alphas_cumprod
+    assert torch.all(ac[1:] < ac[:-1])  # signal only ever decays
+    assert ac[0] > 0.99 and ac[-1] < 1e-3
+
+
+def test_ddim_with_every_step_and_eta_one_is_the_ddpm_posterior() -> None:
+    ddpm, ddim = DDPMScheduler(100), DDIMScheduler(100, eta=1.0)
+    g = torch.Generator().manual_seed(0)
+    steps = ddim.timesteps(100)
+    assert steps == ddpm.timesteps()
+    for t in (99, 50, 10, 1):
+        x = torch.randn(4, 16, 3, generator=g)
+        eps = torch.randn(4, 16, 3, generator=g)
+        z = torch.randn(4, 16, 3, generator=g)
+        torch.testing.assert_close(ddim.step(eps, t, x), ddpm.step(eps, t, x), atol=1e-5,
+                                   rtol=1e-5)
+        torch.testing.assert_close(ddim.step(eps, t, x, z), ddpm.step(eps, t, x, z), atol=1e-5,
+                                   rtol=1e-5)
+
+
+def test_ddim_spacing_and_bad_step_counts() -> None:
+    ddim = DDIMScheduler(100)
+    assert ddim.timesteps(10) == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+    assert ddim.timesteps(1) == [0]
+    with pytest.raises(ValueError):
+        ddim.timesteps(101)
+
+
+def test_add_noise_recovers_x0_when_the_noise_is_known() -> None:
+    s = DDPMScheduler(100, clip_sample=False)
+    x0 = torch.rand(2, 16, 5, dtype=torch.float64) * 2 - 1
+    eps = torch.randn(2, 16, 5, dtype=torch.float64)
+    for t in (0, 40, 99):
+        xt = s.add_noise(x0, eps, torch.tensor([t, t]))
+        torch.testing.assert_close(s.predict_x0(eps, t, xt), x0, atol=1e-4, rtol=1e-4)
+
+
+def test_unet_shapes_and_film_conditioning() -> None:
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(20, 12, (16, 32, 64), kernel_size=3, n_groups=4, step_embed_dim=16)
+    x, t = torch.randn(3, 16, 20), torch.tensor([0, 5, 99])
+    cond = torch.randn(3, 12)
+    out = net(x, t, cond)
+    assert out.shape == (3, 16, 20)
+    # The condition reaches the output (FiLM), and so does the diffusion step.
+    assert not torch.allclose(out, net(x, t, cond + 1.0))
+    assert not torch.allclose(out, net(x, t + 1, cond))
+    # Samples are independent: one's condition does not leak into another's output.
+    changed = cond.clone()
+    changed[1] += 1.0
+    torch.testing.assert_close(net(x, t, changed)[0], out[0])
+
+
+def test_image_encoder_and_spatial_softmax() -> None:
+    enc = ResNetImageEncoder((8, 16, 16, 32), keypoints=4, out_dim=10)
+    assert enc(torch.rand(2, 3, 96, 96)).shape == (2, 10)
+    pool = SpatialSoftmax(1, 1)
+    with torch.no_grad():
+        pool.project.weight.fill_(1.0)
+        pool.project.bias.zero_()
+    peak = torch.zeros(1, 1, 5, 5)
+    peak[0, 0, 4, 0] = 50.0  # bottom-left corner
+    torch.testing.assert_close(pool(peak), torch.tensor([[-1.0, 1.0]]), atol=1e-3, rtol=0)
+
+
+def test_paper_config_is_the_66m_network() -> None:
+    model = DiffusionPolicyModel(paper_config().policy, 42, 20)
+    params = sum(p.numel() for p in model.unet.parameters())
+    assert 60e6 < params < 70e6
+
+
+def test_sampling_is_deterministic_for_a_seed_and_in_range() -> None:
+    torch.manual_seed(0)
+    model = DiffusionPolicyModel(PolicyConfig(down_dims=(16, 32), n_groups=4, step_embed_dim=16,
+                                              lowdim_feature_dim=8), 7, 3).eval()
+    obs = torch.randn(2, 2, 7)
+    a = model.sample(obs, {}, torch.Generator().manual_seed(3), 5)
+    b = model.sample(obs, {}, torch.Generator().manual_seed(3), 5)
+    assert a.shape == (2, 16, 3) and torch.equal(a, b)
+    assert a.abs().max() <= 1.0 + 1e-6
+
+
+def test_ema_follows_with_warmup() -> None:
+    wrapped = DiffusionPolicyModel(PolicyConfig(down_dims=(8, 16), n_groups=4, step_embed_dim=8,
+                                                lowdim_feature_dim=4), 2, 2)
+    ema = EMA(wrapped, max_decay=0.99)
+    assert ema.decay() == 0.0  # the first update copies the weights
+    for p in wrapped.parameters():
+        p.data.add_(1.0)
+    ema.update(wrapped)
+    for e, p in zip(ema.model.parameters(), wrapped.parameters(), strict=True):
+        torch.testing.assert_close(e, p)
+    ema.updates = 10**6
+    assert ema.decay() == 0.99
+
+
+def test_minmax_maps_to_unit_range_and_back() -> None:
+    rng = np.random.default_rng(0)
+    data = rng.normal(size=(100, 4)) * [1, 10, 0, 3] + [0, 5, 2, -1]
+    mm = MinMax.fit(data)
+    y = mm.normalize(data)
+    assert y.min() >= -1 - 1e-6 and y.max() <= 1 + 1e-6
+    assert np.allclose(y[:, [0, 1, 3]].min(axis=0), -1) and np.allclose(y[:, 2], 0)
+    np.testing.assert_allclose(mm.denormalize(y), data, atol=1e-4)
+    back = MinMax.from_dict(mm.to_dict())
+    np.testing.assert_array_equal(back.low, mm.low)

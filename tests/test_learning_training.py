@@ -1,0 +1,172 @@
+"""Datasets, training, checkpoints and the policy adapter on real recorded episodes."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_learning_helpers import TINY_POLICY, record_demos, tiny
+
+from control.episode import read_meta, write_meta
+from control.tasks import make_task
+from control.tasks.env import EnvConfig, TaskEnv
+from learning.checkpoint import CheckpointError, load_checkpoint
+from learning.dataset import (
+    DatasetError,
+    WindowDataset,
+    fit_normalizer,
+    load_episodes,
+    split_episodes,
+)
+from learning.policy_adapter import load_policy
+from learning.train import state_path, train
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four recorded demonstrations (one with wrist cameras), and one discarded."""
+    root = tmp_path_factory.mktemp("demos")
+    dirs = record_demos(root, 4, seconds=1.5)
+    meta = read_meta(dirs[-1])
+    meta.labels.discarded = True
+    write_meta(dirs[-1], meta)
+    return root
+
+
+def test_dataset_excludes_discarded_and_builds_padded_windows(demos: Path) -> None:
+    episodes, layout = load_episodes([demos])
+    assert len(episodes) == 3
+    names = [n for n, _ in layout.obs_keys]
+    assert names[:2] == ["follower_position", "base_pose"]
+    assert all(n.startswith("object_") for n in names[2:]) and len(names) > 2
+    assert layout.action_size == 20 and layout.fps == 20
+    ep = episodes[0]
+    assert ep.obs.shape == (len(ep), layout.obs_dim) and ep.human.all()
+    norm = fit_normalizer(episodes)
+    data = WindowDataset(episodes, norm, obs_horizon=2, pred_horizon=16)
+    assert len(data) == sum(len(e) for e in episodes)
+    b = data.batch([0, len(episodes[0]) - 1])
+    assert b.obs.shape == (2, 2, layout.obs_dim) and b.action.shape == (2, 16, 20)
+    # First window: the first observation repeated; actions from step 0 on.
+    torch.testing.assert_close(b.obs[0, 0], b.obs[0, 1])
+    np.testing.assert_allclose(norm.action.denormalize(b.action[0].numpy()),
+                               ep.action[:16], atol=1e-4)
+    # Last window: the last action repeated past the episode's end.
+    assert torch.equal(b.action[1, 0], b.action[1, -1])
+    assert b.obs.abs().max() <= 1 + 1e-5 and b.action.abs().max() <= 1 + 1e-5
+
+
+def test_intervention_weighting_and_split_by_episode(demos: Path) -> None:
+    episodes, _ = load_episodes([demos])
+    norm = fit_normalizer(episodes)
+    assert WindowDataset(episodes, norm, 2, 16).batch([0]).weight.item() == 1.0
+    assert WindowDataset(episodes, norm, 2, 16, intervention_weight=3.0).batch([0]).weight.item(
+        ) == 3.0  # every step of a teleop demonstration is a person's
+    train_eps, val_eps = split_episodes(episodes, 0.34, seed=0)
+    assert len(val_eps) == 1 and len(train_eps) == 2
+    assert {e.episode_id for e in train_eps}.isdisjoint(e.episode_id for e in val_eps)
+    assert split_episodes(episodes, 0.34, seed=0)[1][0].episode_id == val_eps[0].episode_id
+    assert split_episodes(episodes[:1], 0.5, seed=0)[1] == []
+
+
+def test_dataset_errors_are_clear(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="no episodes"):
+        load_episodes([tmp_path])
+    with pytest.raises(DatasetError, match="neither"):
+        load_episodes([tmp_path / "missing"])
+
+
+def test_tiny_training_reduces_loss_and_is_reproducible(demos: Path, tmp_path: Path) -> None:
+    config = tiny(steps=60, lr=1e-2, batch_size=16, val_every=30)
+    a = train([demos], config, tmp_path / "a.pt", seed=3)
+    b = train([demos], config, tmp_path / "b.pt", seed=3)
+    assert a.losses == b.losses  # bit-identical on CPU
+    assert np.mean(a.losses[-10:]) < 0.95 * np.mean(a.losses[:5])
+    assert a.val_losses and len(a.val_episode_ids) == 1 and len(a.episode_ids) == 2
+    c = train([demos], replace(config, steps=5), tmp_path / "c.pt", seed=4)
+    assert c.losses != a.losses[:5]
+    ck = load_checkpoint(a.checkpoint)
+    assert ck.training["episode_ids"] == a.episode_ids and ck.training["seed"] == 3
+    assert ck.policy_config == TINY_POLICY and not state_path(a.checkpoint).exists()
+
+
+def test_resume_after_interruption_continues_the_same_curve(demos: Path, tmp_path: Path) -> None:
+    config = tiny(steps=20, checkpoint_every=10)
+    full = train([demos], config, tmp_path / "full.pt", seed=5)
+
+    class Interrupt(Exception):
+        pass
+
+    def stop_at_15(p: object) -> None:
+        if getattr(p, "step", 0) == 15:
+            raise Interrupt
+
+    out = tmp_path / "resumed.pt"
+    with pytest.raises(Interrupt):
+        train([demos], config, out, seed=5, progress_callback=stop_at_15)
+    assert state_path(out).exists() and not out.exists()
+    resumed = train([demos], config, out, seed=5)
+    assert resumed.resumed_from == 10
+    assert resumed.losses == full.losses
+    a, b = load_checkpoint(full.checkpoint), load_checkpoint(out)
+    for key, value in a.state_dict.items():
+        assert torch.equal(value, b.state_dict[key]), key
+
+
+def test_checkpoint_round_trip_policy_on_a_task_env(demos: Path, tmp_path: Path) -> None:
+    result = train([demos], tiny(steps=10), tmp_path / "p.pt", seed=0)
+    env = TaskEnv(make_task("pick"), EnvConfig())
+    obs = env.reset(7, "test")
+    first = load_policy(result.checkpoint, num_inference_steps=5, seed=1)
+    second = load_policy(result.checkpoint, num_inference_steps=5, seed=1)
+    chunk = first.infer([obs])
+    assert chunk.shape == (16, 20) and np.isfinite(chunk).all()
+    np.testing.assert_array_equal(chunk, second.infer([obs]))  # identical actions
+    lower, upper = env.joint_limits
+    assert np.all(chunk[:, :17] >= lower) and np.all(chunk[:, :17] <= upper)
+    assert first.obs_horizon == 2 and first.action_dt == pytest.approx(env.config.control_dt)
+    # The chunk drives the simulated robot.
+    step = env.step(chunk[0])
+    assert first.infer([obs, step.observation]).shape == (16, 20)
+    env.sim.close()
+    # Fine-tune from it: same architecture and normaliser, new weights.
+    tuned = train([demos], tiny(steps=5), tmp_path / "tuned.pt", init_checkpoint=result.checkpoint)
+    base, new = load_checkpoint(result.checkpoint), load_checkpoint(tuned.checkpoint)
+    np.testing.assert_array_equal(new.normalizer.obs.low, base.normalizer.obs.low)
+    np.testing.assert_array_equal(new.normalizer.action.high, base.normalizer.action.high)
+    assert new.training["init_checkpoint"]["episode_ids"] == base.training["episode_ids"]
+
+
+def test_a_corrupt_checkpoint_gets_a_clear_error(demos: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="no such file"):
+        load_checkpoint(tmp_path / "missing.pt")
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="is not a"):
+        load_checkpoint(tmp_path / "other.pt")
+    good = train([demos], tiny(steps=2), tmp_path / "good.pt").checkpoint
+    data = good.read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path / "cut.pt")
+
+
+def test_images_from_episode_videos(tmp_path: Path) -> None:
+    record_demos(tmp_path, 1, seconds=0.5, cameras=(48, 64))
+    policy = replace(TINY_POLICY, cameras=("left_wrist", "right_wrist"), image_size=(32, 32),
+                     image_channels=(4, 8, 8, 8), image_keypoints=4, image_feature_dim=8)
+    episodes, _ = load_episodes([tmp_path], policy.cameras, policy.image_size)
+    frames = episodes[0].images["left_wrist"]
+    assert frames.shape == (len(episodes[0]), 3, 32, 32) and frames.dtype == np.uint8
+    result = train([tmp_path], tiny(steps=2, policy=policy, val_fraction=0.0),
+                   tmp_path / "img.pt")
+    env = TaskEnv(make_task("pick"), EnvConfig(image_size=(48, 64)))
+    chunk = load_policy(result.checkpoint, num_inference_steps=2).infer([env.reset(0)])
+    env.sim.close()
+    assert chunk.shape == (16, 20) and np.isfinite(chunk).all()

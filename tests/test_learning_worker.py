@@ -1,0 +1,167 @@
+"""The training worker against a real server (uvicorn on a loopback port, SQLite): a queued
+job is claimed, trained, uploaded and completed; a worker killed mid-job loses its lease
+and the job runs again on another worker."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import uvicorn
+from test_learning_helpers import TINY_POLICY, record_demos
+
+from control.episode import pack
+from control.tasks import make_task
+from control.tasks.env import TaskEnv
+from learning.policy_adapter import load_policy
+from learning.worker import Worker
+from server import manage
+from server.models import Role
+from server.settings import Settings
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_PARAMS: dict[str, Any] = {
+    "steps": 8, "batch_size": 8, "lr": 3e-3, "warmup_steps": 2, "val_every": 4,
+    "checkpoint_every": 4, "val_fraction": 0.5,
+    "policy": {k: v for k, v in TINY_POLICY.to_dict().items()
+               if k in ("down_dims", "kernel_size", "n_groups", "step_embed_dim",
+                        "lowdim_feature_dim")}}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    from server.app import create_app
+
+    data = tmp_path_factory.mktemp("server")
+    settings = Settings(data_dir=data, database_url=f"sqlite:///{data / 'db.sqlite'}",
+                        lease_seconds=2.0, backoff_seconds=0.0)
+    manage.db_upgrade(settings)
+    tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
+                                        operator=f"{role.value}-person")
+              for role in (Role.OPERATOR, Role.WORKER)}
+    port = _free_port()
+    srv = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port,
+                                        log_level="warning"))
+    thread = threading.Thread(target=srv.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not srv.started:
+        assert time.monotonic() < deadline, "server did not start"
+        time.sleep(0.05)
+    url = f"http://127.0.0.1:{port}"
+    operator = httpx.Client(base_url=url + "/api/v1",
+                            headers={"Authorization": f"Bearer {tokens[Role.OPERATOR]}"})
+    sid = operator.post("/sessions", json={"name": "worker test", "task": "pick"}).json()["id"]
+    episodes = record_demos(tmp_path_factory.mktemp("episodes"), 3, session_id=sid,
+                            seconds=1.0)
+    for ep in episodes:
+        assert operator.post("/episodes", content=pack(ep)).status_code == 201
+    # The operator discards one: the worker must follow the server's label.
+    discarded = episodes[-1].name
+    assert operator.patch(f"/episodes/{discarded}/labels",
+                          json={"discarded": True}).status_code == 200
+    yield {"url": url, "worker_token": tokens[Role.WORKER], "operator": operator,
+           "session": sid, "discarded": discarded}
+    operator.close()
+    srv.should_exit = True
+    thread.join(timeout=10)
+
+
+def _enqueue(server: dict[str, Any], **params: Any) -> str:
+    body = {"kind": "from_scratch", "session_id": server["session"],
+            "params": {**TINY_PARAMS, **params}}
+    response = server["operator"].post("/jobs", json=body)
+    assert response.status_code == 201, response.text
+    job_id: str = response.json()["id"]
+    return job_id
+
+
+def _job(server: dict[str, Any], job_id: str) -> dict[str, Any]:
+    job: dict[str, Any] = server["operator"].get(f"/jobs/{job_id}").json()
+    return job
+
+
+def test_worker_claims_trains_uploads_and_completes(server: dict[str, Any],
+                                                    tmp_path: Path) -> None:
+    job_id = _enqueue(server, seed=1)
+    worker = Worker(server["url"], server["worker_token"], name="w-1", workdir=tmp_path)
+    assert worker.run_once()
+    job = _job(server, job_id)
+    assert job["status"] == "succeeded", job
+    assert job["progress"] == 1.0 and "loss" in job["log_tail"]
+    policy = server["operator"].get(f"/policies/{job['result']['policy_id']}").json()
+    assert policy["job_id"] == job_id and len(policy["episode_ids"]) == 2
+    assert server["discarded"] not in policy["episode_ids"]
+    blob = server["operator"].get(f"/artifacts/{policy['checkpoint_sha256']}")
+    path = tmp_path / "downloaded.pt"
+    path.write_bytes(blob.content)
+    env = TaskEnv(make_task("pick"))
+    chunk = load_policy(path, num_inference_steps=2).infer([env.reset(0)])
+    env.sim.close()
+    assert chunk.shape == (16, 20) and np.isfinite(chunk).all()
+    # Nothing else waits: the next claim is empty.
+    assert not worker.run_once()
+
+    # A fine-tune of that policy names it as parent.
+    body = {"kind": "finetune", "session_id": server["session"],
+            "base_policy_id": policy["id"], "params": {"steps": 3, "batch_size": 4}}
+    tune_id = server["operator"].post("/jobs", json=body).json()["id"]
+    assert worker.run_once()
+    tuned = _job(server, tune_id)
+    assert tuned["status"] == "succeeded", tuned
+    child = server["operator"].get(f"/policies/{tuned['result']['policy_id']}").json()
+    assert child["parent_id"] == policy["id"]
+
+
+def test_bad_params_fail_the_job_without_retry(server: dict[str, Any], tmp_path: Path) -> None:
+    job_id = _enqueue(server, stepz=3)
+    assert Worker(server["url"], server["worker_token"], name="w-2", workdir=tmp_path).run_once()
+    job = _job(server, job_id)
+    assert job["status"] == "failed" and "stepz" in job["error"] and job["attempts"] == 1
+
+
+def test_a_killed_worker_loses_its_lease_and_the_job_runs_again(server: dict[str, Any],
+                                                                tmp_path: Path) -> None:
+    job_id = _enqueue(server, steps=400, seed=2)
+    code = ("import sys; from learning.worker import Worker; "
+            "Worker(sys.argv[1], sys.argv[2], name='doomed', workdir=sys.argv[3]).run_once()")
+    proc = subprocess.Popen([sys.executable, "-c", code, server["url"], server["worker_token"],
+                             str(tmp_path / "doomed")], cwd=ROOT,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        deadline = time.monotonic() + 60
+        while (job := _job(server, job_id))["progress"] == 0.0:
+            assert time.monotonic() < deadline and proc.poll() is None, job
+            time.sleep(0.1)
+        assert job["status"] == "running" and job["worker"] == "doomed"
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    # A second worker, after the lease (2 s) ran out, gets the job again and finishes it
+    # (a shorter run: the same params would only cost time).
+    time.sleep(2.5)
+    rescuer = Worker(server["url"], server["worker_token"], name="rescuer", workdir=tmp_path)
+    claimed = rescuer.client.post("/jobs/claim", json={"worker": "rescuer"}).json()
+    assert claimed["id"] == job_id and claimed["attempts"] == 2
+    claimed["params"] = {**claimed["params"], "steps": 4}
+    rescuer._run_job(claimed)
+    job = _job(server, job_id)
+    assert job["status"] == "succeeded" and job["worker"] == "rescuer"
