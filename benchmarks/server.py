@@ -278,6 +278,8 @@ def pure_statistics_seconds(settings: Settings, session_id: str, repeats: int
 
 
 def percentile(values: list[float], q: float) -> float:
+    if not values:
+        return float("nan")
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, max(0, round(q / 100 * (len(ordered) - 1))))]
 
@@ -293,7 +295,9 @@ async def load(client: httpx.AsyncClient, send: Callable[[httpx.AsyncClient],
 
     async def one_client() -> None:
         nonlocal issued, errors
-        while issued < requests and time.perf_counter() < deadline:
+        first = True  # every client is measured at least once, however slow the machine
+        while first or (issued < requests and time.perf_counter() < deadline):
+            first = False
             issued += 1
             t0 = time.perf_counter()
             try:

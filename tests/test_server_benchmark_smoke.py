@@ -46,9 +46,8 @@ def test_quick_run_on_sqlite_writes_the_promised_json(bench: ModuleType, tmp_pat
     for rows in one["latency"].values():
         assert [r["concurrency"] for r in rows] == list(bench.CONCURRENCY) == [1, 16, 64]
         for r in rows:
-            # A time-bounded level on a loaded machine may finish fewer requests than it
-            # has clients; every one of them must still succeed.
-            assert r["requests"] >= 1 and r["errors"] == 0
+            # Every client is measured at least once; every request must succeed.
+            assert r["requests"] >= r["concurrency"] and r["errors"] == 0
             assert 0 < r["p50_ms"] <= r["p99_ms"] and r["rps"] > 0
 
     claims = one["claims"]
