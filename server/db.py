@@ -3,9 +3,8 @@ writer at a time, taken up front, so a read-then-write never fails on a stale sn
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
@@ -44,27 +43,10 @@ def session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(engine, expire_on_commit=False)
 
 
-# SQLite has one writer at a time. Writers of this process queue on a lock of their own
-# first: under many concurrent requests (64 heartbeating clients on a loaded machine) the
-# SQLite busy handler alone let some BEGIN IMMEDIATE fail with "database is locked".
-_sqlite_writers: dict[str, threading.Lock] = {}
-_sqlite_writers_guard = threading.Lock()
-
-
-def _writer_lock(engine: Engine) -> threading.Lock | None:
-    if engine.dialect.name != "sqlite":
-        return None
-    key = str(engine.url)
-    with _sqlite_writers_guard:
-        return _sqlite_writers.setdefault(key, threading.Lock())
-
-
 @contextmanager
 def writing(factory: sessionmaker[Session]) -> Iterator[Session]:
     """A session whose transaction holds the write lock from its start (SQLite); on
     PostgreSQL rows are locked explicitly (FOR UPDATE) where it matters."""
-    bind = factory.kw.get("bind")
-    lock = _writer_lock(bind) if isinstance(bind, Engine) else None
-    with lock if lock is not None else nullcontext(), factory() as session:
+    with factory() as session:
         session.connection(execution_options={IMMEDIATE: True})
         yield session
