@@ -1,5 +1,5 @@
 """LeRobot v3.0 export/import (control.lerobot) and the `robocopilot export|import`
-commands, checked against the sample LeRobot 0.4.4 wrote itself (shared/reference)."""
+commands, checked against the sample LeRobot 0.4.4 wrote itself (tests/data)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,8 @@ from control.tasks.base import ActionLayout
 from robocopilot.args import UsageError
 from robocopilot.lerobot_commands import add_commands
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "lerobot-v3-sample"
+# Written by LeRobot 0.4.4 itself (LeRobotDataset.create), kept with the tests.
+REFERENCE = Path(__file__).resolve().parent / "data" / "lerobot-v3-sample"
 REF_CAMERA = "observation.images.wrist_left"
 LAYOUT = ActionLayout.for_robot(models.follower())
 N_STATE, N_ACTION = len(LAYOUT.joint_names), LAYOUT.size
