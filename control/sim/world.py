@@ -35,6 +35,16 @@ class WorldConfig:
 HAND_PREFIX = "hand_"  # the person's hand on the leader, as actuators (see leader_world)
 
 
+def object_box(body: mujoco.MjsBody, name: str, half: list[float], rgba: list[float],
+               pos: list[float] | None = None) -> mujoco.MjsGeom:
+    """A box of furniture or a task object: collides with the robot and other objects."""
+    geom = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=half, rgba=rgba)
+    if pos is not None:
+        geom.pos = pos
+    geom.contype, geom.conaffinity = OBJECT_CONTYPE, OBJECT_CONAFFINITY
+    return geom
+
+
 def _add_mit_actuators(spec: mujoco.MjSpec, robot: RobotDescription, prefix: str = "",
                        max_force: float | None = None) -> None:
     """One general actuator per joint whose gains are set per command:

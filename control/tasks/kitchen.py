@@ -18,7 +18,7 @@ import pinocchio as pin
 
 from control.robot.description import ARM_SIDES, RobotDescription
 from control.sim.backend import SimBackend
-from control.sim.world import OBJECT_CONAFFINITY, OBJECT_CONTYPE
+from control.sim.world import OBJECT_CONAFFINITY, OBJECT_CONTYPE, object_box
 from control.tasks.base import Observation, Split, Task, body_pose, set_free_body
 from control.tasks.motion import (
     GRIPPER_CLOSED,
@@ -163,7 +163,7 @@ class KitchenTask(Task):
         c = self.config
         wood, steel = [0.62, 0.47, 0.33, 1], [0.55, 0.57, 0.60, 1]
         table = spec.worldbody.add_body(name="table", pos=[*c.table_center, c.table_height / 2])
-        _box(table, "table_top", [c.table_half[0], c.table_half[1], c.table_height / 2],
+        object_box(table, "table_top", [c.table_half[0], c.table_half[1], c.table_height / 2],
              [0.85, 0.85, 0.82, 1])
         self._build_cabinet(spec, wood)
         self._build_stove(spec, steel)
@@ -182,7 +182,7 @@ class KitchenTask(Task):
         sides = 16
         for i in range(sides):
             a = 2 * np.pi * i / sides
-            wall = _box(pot, f"pot_wall{i}", [w / 2, (r + w) * np.tan(np.pi / sides), h / 2],
+            wall = object_box(pot, f"pot_wall{i}", [w / 2, (r + w) * np.tan(np.pi / sides), h / 2],
                         [0.3, 0.3, 0.33, 1], pos=[(r + w / 2) * np.cos(a),
                                                   (r + w / 2) * np.sin(a), h / 2])
             wall.quat = [np.cos(a / 2), 0, 0, np.sin(a / 2)]
@@ -197,13 +197,13 @@ class KitchenTask(Task):
         half_x, half_y = (x1 - x0 + t) / 2, (y1 - y0) / 2 + t
         cab = spec.worldbody.add_body(name="cabinet")
         top = floor_z + c.cabinet_height
-        _box(cab, "cabinet_floor", [half_x, half_y, t / 2], rgba,
+        object_box(cab, "cabinet_floor", [half_x, half_y, t / 2], rgba,
              pos=[cx, cy, c.table_height + t / 2])
-        _box(cab, "cabinet_top", [half_x, half_y, t / 2], rgba, pos=[cx, cy, top + t / 2])
-        _box(cab, "cabinet_back", [t / 2, half_y, c.cabinet_height / 2], rgba,
+        object_box(cab, "cabinet_top", [half_x, half_y, t / 2], rgba, pos=[cx, cy, top + t / 2])
+        object_box(cab, "cabinet_back", [t / 2, half_y, c.cabinet_height / 2], rgba,
              pos=[x1 + t / 2, cy, floor_z + c.cabinet_height / 2])
         for name, y in (("cabinet_right", y0 - t / 2), ("cabinet_left", y1 + t / 2)):
-            _box(cab, name, [half_x, t / 2, c.cabinet_height / 2], rgba,
+            object_box(cab, name, [half_x, t / 2, c.cabinet_height / 2], rgba,
                  pos=[cx, y, floor_z + c.cabinet_height / 2])
         door = spec.worldbody.add_body(name="door", pos=_hinge(c).tolist())
         hinge = door.add_joint(name="door_hinge", type=mujoco.mjtJoint.mjJNT_HINGE,
@@ -214,9 +214,10 @@ class KitchenTask(Task):
         hinge.damping = [c.door_damping, 0, 0]
         height, width = _door_top(c) - c.table_height, _door_width(c)
         clear = 0.003  # the door's bottom edge off the counter: the hinge alone holds it
-        panel = _box(door, "door_panel", [c.door_thickness / 2, width / 2, (height - clear) / 2],
-                     [0.75, 0.60, 0.45, 1],
-                     pos=[c.door_thickness / 2, -width / 2, (height + clear) / 2])
+        panel = object_box(door, "door_panel",
+                           [c.door_thickness / 2, width / 2, (height - clear) / 2],
+                           [0.75, 0.60, 0.45, 1],
+                           pos=[c.door_thickness / 2, -width / 2, (height + clear) / 2])
         panel.mass = c.door_mass
         bar = handle_position(c, 0.0) - _hinge(c)
         handle_rgba = [0.2, 0.2, 0.22, 1]
@@ -226,7 +227,7 @@ class KitchenTask(Task):
         grip.mass = 0.05
         post_half = (c.handle_height + c.handle_radius) / 2
         for i, side in enumerate((-1.0, 1.0)):
-            post = _box(door, f"door_handle_post{i}", [0.006, 0.006, post_half], handle_rgba,
+            post = object_box(door, f"door_handle_post{i}", [0.006, 0.006, post_half], handle_rgba,
                         pos=[bar[0], bar[1] + side * (c.handle_length / 2 + 0.006),
                              height + post_half])
             post.mass = 0.02
@@ -236,7 +237,7 @@ class KitchenTask(Task):
         top = c.table_height + c.stove_thickness
         stove = spec.worldbody.add_body(name="stove")
         (x0, x1), (y0, y1) = c.stove_x, c.stove_y
-        _box(stove, "stove_top", [(x1 - x0) / 2, (y1 - y0) / 2, c.stove_thickness / 2], rgba,
+        object_box(stove, "stove_top", [(x1 - x0) / 2, (y1 - y0) / 2, c.stove_thickness / 2], rgba,
              pos=[(x0 + x1) / 2, (y0 + y1) / 2, c.table_height + c.stove_thickness / 2])
         for i, (bx, by) in enumerate(c.burners):
             ring = _cylinder(stove, f"burner{i}", 0.05, 0.0005, [0.12, 0.12, 0.12, 1],
@@ -258,7 +259,7 @@ class KitchenTask(Task):
             base = _cylinder(dial, f"dial{i}_base", c.dial_radius, base_half, knob_rgba,
                              pos=[0, 0, base_half])
             base.mass = 0.02
-            grip = _box(dial, f"dial{i}_fin", list(fin), [0.85, 0.85, 0.85, 1],
+            grip = object_box(dial, f"dial{i}_fin", list(fin), [0.85, 0.85, 0.85, 1],
                         pos=[0, 0, 2 * base_half + fin[2]])
             grip.mass = 0.01
 
@@ -310,15 +311,6 @@ class KitchenTask(Task):
 
     def expert(self, robot: RobotDescription) -> KitchenExpert:
         return KitchenExpert(robot, self.config)
-
-
-def _box(body: mujoco.MjsBody, name: str, half: list[float], rgba: list[float],
-         pos: list[float] | None = None) -> mujoco.MjsGeom:
-    geom = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=half, rgba=rgba)
-    if pos is not None:
-        geom.pos = pos
-    geom.contype, geom.conaffinity = OBJECT_CONTYPE, OBJECT_CONAFFINITY
-    return geom
 
 
 def _cylinder(body: mujoco.MjsBody, name: str, radius: float, half_height: float,

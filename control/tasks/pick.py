@@ -16,7 +16,7 @@ import pinocchio as pin
 
 from control.robot.description import ARM_SIDES, RobotDescription
 from control.sim.backend import SimBackend
-from control.sim.world import OBJECT_CONAFFINITY, OBJECT_CONTYPE
+from control.sim.world import object_box
 from control.tasks.base import Observation, Split, Task, body_pose, set_free_body, yaw_of
 from control.tasks.motion import (
     GRIPPER_CLOSED,
@@ -89,11 +89,11 @@ class PickTask(Task):
     def build(self, spec: mujoco.MjSpec) -> None:
         c = self.config
         table = spec.worldbody.add_body(name="table", pos=[*c.table_center, c.table_height / 2])
-        _box(table, "table_top", [c.table_half[0], c.table_half[1], c.table_height / 2],
+        object_box(table, "table_top", [c.table_half[0], c.table_half[1], c.table_height / 2],
              [0.55, 0.42, 0.30, 1])
         region = spec.worldbody.add_body(name="region", pos=[
             (c.region_x[0] + c.region_x[1]) / 2, 0, c.table_height + 0.0005])
-        mark = _box(region, "region_mark", [(c.region_x[1] - c.region_x[0]) / 2 + 0.04,
+        mark = object_box(region, "region_mark", [(c.region_x[1] - c.region_x[0]) / 2 + 0.04,
                                             c.region_y[1] + c.short_offset_y + 0.16, 0.0005],
                     [0.9, 0.85, 0.2, 1])
         mark.contype = mark.conaffinity = 0
@@ -103,7 +103,7 @@ class PickTask(Task):
                                           [0.62, 0.70, 0.80, 1])):
             bar = spec.worldbody.add_body(name=name, pos=[0, 0, -1])
             bar.add_freejoint()
-            geom = _box(bar, f"{name}_geom", [length / 2, c.bar_half_section,
+            geom = object_box(bar, f"{name}_geom", [length / 2, c.bar_half_section,
                                               c.bar_half_section], rgba)
             geom.mass = mass
             geom.friction = [1.0, 0.01, 0.001]
@@ -111,13 +111,13 @@ class PickTask(Task):
                                            pos=[*c.bin_train[0], c.table_height])
         ix, iy = c.bin_inner_half
         w, h = c.bin_wall, c.bin_height
-        _box(bin_body, "bin_floor", [ix + w, iy + w, w / 2], [0.2, 0.35, 0.65, 1],
+        object_box(bin_body, "bin_floor", [ix + w, iy + w, w / 2], [0.2, 0.35, 0.65, 1],
              pos=[0, 0, w / 2])
         for i, (sx, sy, px, py) in enumerate(((w / 2, iy + w, ix + w / 2, 0),
                                               (w / 2, iy + w, -ix - w / 2, 0),
                                               (ix, w / 2, 0, iy + w / 2),
                                               (ix, w / 2, 0, -iy - w / 2))):
-            _box(bin_body, f"bin_wall{i}", [sx, sy, h / 2], [0.2, 0.35, 0.65, 1],
+            object_box(bin_body, f"bin_wall{i}", [sx, sy, h / 2], [0.2, 0.35, 0.65, 1],
                  pos=[px, py, h / 2])
 
     def reset(self, sim: SimBackend, rng: np.random.Generator, split: Split) -> dict[str, object]:
@@ -165,15 +165,6 @@ class PickTask(Task):
 
     def expert(self, robot: RobotDescription) -> PickExpert:
         return PickExpert(robot, self.config)
-
-
-def _box(body: mujoco.MjsBody, name: str, half: list[float], rgba: list[float],
-         pos: list[float] | None = None) -> mujoco.MjsGeom:
-    geom = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=half, rgba=rgba)
-    if pos is not None:
-        geom.pos = pos
-    geom.contype, geom.conaffinity = OBJECT_CONTYPE, OBJECT_CONAFFINITY
-    return geom
 
 
 def _in_bin(bar: np.ndarray, bin_pos: np.ndarray, c: PickConfig) -> bool:

@@ -18,7 +18,7 @@ import pinocchio as pin
 
 from control.robot.description import ARM_SIDES, RobotDescription
 from control.sim.backend import SimBackend
-from control.sim.world import OBJECT_CONAFFINITY, OBJECT_CONTYPE, ROBOT_CONTYPE
+from control.sim.world import ROBOT_CONTYPE, object_box
 from control.tasks.base import Observation, Split, Task, body_pose, set_free_body, yaw_of
 from control.tasks.motion import (
     GRIPPER_CLOSED,
@@ -84,7 +84,7 @@ class TransportTask(Task):
         c = self.config
         beam = spec.worldbody.add_body(name="beam", pos=[0, 0, -1])
         beam.add_freejoint()
-        geom = _box(beam, "beam_geom", [c.beam_length / 2, c.beam_half_section,
+        geom = object_box(beam, "beam_geom", [c.beam_length / 2, c.beam_half_section,
                                         c.beam_half_section], [0.75, 0.78, 0.82, 1])
         geom.mass = c.beam_mass
         geom.friction = [1.0, 0.01, 0.001]
@@ -93,12 +93,12 @@ class TransportTask(Task):
         ix, iy = c.tote_inner_half
         w, h = c.tote_wall, c.tote_height
         rgba = [0.85, 0.45, 0.15, 1]
-        _box(tote, "tote_floor", [ix + w, iy + w, w / 2], rgba, pos=[0, 0, w / 2])
+        object_box(tote, "tote_floor", [ix + w, iy + w, w / 2], rgba, pos=[0, 0, w / 2])
         for i, (sx, sy, px, py) in enumerate(((w / 2, iy + w, ix + w / 2, 0),
                                               (w / 2, iy + w, -ix - w / 2, 0),
                                               (ix, w / 2, 0, iy + w / 2),
                                               (ix, w / 2, 0, -iy - w / 2))):
-            _box(tote, f"tote_wall{i}", [sx, sy, h / 2], rgba, pos=[px, py, h / 2])
+            object_box(tote, f"tote_wall{i}", [sx, sy, h / 2], rgba, pos=[px, py, h / 2])
 
     def reset(self, sim: SimBackend, rng: np.random.Generator, split: Split) -> dict[str, object]:
         c = self.config
@@ -135,15 +135,6 @@ class TransportTask(Task):
 
     def expert(self, robot: RobotDescription) -> TransportExpert:
         return TransportExpert(robot, self.config)
-
-
-def _box(body: mujoco.MjsBody, name: str, half: list[float], rgba: list[float],
-         pos: list[float] | None = None) -> mujoco.MjsGeom:
-    geom = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=half, rgba=rgba)
-    if pos is not None:
-        geom.pos = pos
-    geom.contype, geom.conaffinity = OBJECT_CONTYPE, OBJECT_CONAFFINITY
-    return geom
 
 
 def _over_tote(point: np.ndarray, tote: np.ndarray, c: TransportConfig) -> bool:
