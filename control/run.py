@@ -159,10 +159,14 @@ class SimSession:
         assert self.view is not None and self.env.sim.leader is not None
         chunk = self.runner.current_chunk() if self.runner is not None else None
         alerts = " · ".join(f"{a.kind}: {a.message}" for a in core.alerts[-3:])
+        images = None
+        if self.config.image_size is not None:  # the wrist cameras, as they are recorded
+            h, w = self.config.image_size
+            images = {c.name: self.env.sim.render(c.name, h, w) for c in self.env.robot.cameras}
         self.view.update(obs.joint_position, obs.base_pose, self.env.sim.leader.read().position,
                          list(chunk.actions) if chunk is not None else None,
                          f"**{core.mode.name}** · {core.modes.source.name.lower()} drives"
-                         + (f"  \n{alerts}" if alerts else ""))
+                         + (f"  \n{alerts}" if alerts else ""), images)
 
     def run(self, on_episode: Callable[[EpisodeSummary], None] | None = None
             ) -> list[EpisodeSummary]:

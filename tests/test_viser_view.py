@@ -42,3 +42,18 @@ def test_view_poses_the_robots_and_buttons_press_the_handle() -> None:
         assert set(pressed) >= {Button.TAKE_OVER, Button.RELEASE, Button.ESTOP}
     finally:
         view.close()
+
+
+def test_a_session_keeps_the_view_live_with_wrist_images() -> None:
+    from control.run import SimRunConfig, SimSession
+
+    session = SimSession(SimRunConfig(task="pick", image_size=(32, 32), episode_seconds=0.3))
+    view = session.attach_view(port=0)
+    try:
+        assert session.viser_url == f"http://127.0.0.1:{view.port}"
+        [summary] = session.run()
+        assert summary.steps >= 5
+        assert set(view._images) == {c.name for c in models.follower().cameras}
+        assert "drives" in view.status.content
+    finally:
+        session.close()
