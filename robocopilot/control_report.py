@@ -67,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
                           realtime=args.realtime or args.operator in ("keyboard", "server"),
                           controller=ControllerConfig(period=1.0 / args.rate),
                           runner=RunnerConfig(replan_every=1), image_size=args.cameras)
-    factory = None
+    bus = InputBus()
+    session = SimSession(config, policy, None, bus)
     if args.server is not None and args.out is None:
         args.out = "data/outbox"  # recordings wait here until the server has them
     if args.out is not None:
@@ -77,18 +78,16 @@ def run(args: argparse.Namespace) -> int:
 
             for path in recover_partials(out):  # left by a crash: kept, marked partial
                 print(f"recovered partial episode {path.name}", file=sys.stderr)
-        probe = SimSession(SimRunConfig(task=args.task))
-        objects = probe.env.task.objects(probe.env.sim)
-        probe.close()
-        factory = recorder_factory(out, models.follower(), models.leader(), objects,
+        # The step schema takes the task's object state as it is in this very session.
+        objects = session.env.task.objects(session.env.sim)
+        session.sink_factory = recorder_factory(out, models.follower(), models.leader(),
+                                                objects,
                                    task=args.task, session_id="local", operator=args.operator,
                                    fps=round(1.0 / config.controller.policy_period),
                                    cameras=({c.name: args.cameras for c in
                                              models.follower().cameras}
                                             if args.cameras else {}),
                                    realtime=config.realtime)
-    bus = InputBus()
-    session = SimSession(config, policy, factory, bus)
     if args.viser is not None:
         view = session.attach_view(host=args.viser_host, port=args.viser)
         print(f"3D view: http://{args.viser_host}:{view.port}", file=sys.stderr)
