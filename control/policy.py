@@ -66,7 +66,9 @@ class ProposalStatus:
 
 @dataclass(frozen=True)
 class RunnerConfig:
-    replan_every: int = 8  # actions executed from a chunk before the next is asked for
+    # Actions executed from a chunk before the next is asked for; None: the policy's own
+    # `action_horizon` when it declares one (a diffusion policy's checkpoint does), else 1.
+    replan_every: int | None = None
     lockstep: bool = True  # simulate inference latency in sim time instead of a thread
     simulated_latency: float = 0.03  # s, lockstep only: when a requested chunk lands
     limit_margin: float = 0.02  # rad tolerated beyond a joint limit before a chunk is refused
@@ -93,6 +95,8 @@ class PolicyRunner:
         self.chunks_refused = 0
         # Expected time from request to chunk: simulated, or measured on the worker thread.
         self._latency = self.config.simulated_latency
+        self.replan_every = (self.config.replan_every
+                             or int(getattr(policy, "action_horizon", 1) or 1))
         # Threaded mode
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -136,7 +140,7 @@ class PolicyRunner:
             dt = self.policy.action_dt
             chunk = self._chunk
             due = (self._requested_at is None
-                   or obs.time - self._requested_at >= self.config.replan_every * dt - 1e-9
+                   or obs.time - self._requested_at >= self.replan_every * dt - 1e-9
                    # the chunk would run out before a new one can land: ask now
                    or (chunk is not None and chunk.end - obs.time <= self._latency + dt))
             if not due or self._busy:

@@ -8,7 +8,10 @@ While recording, an episode lives in ``<root>/.partial-<id>/``::
 
 so a kill -9 loses at most the last second. `finish` merges the chunks into
 steps.parquet, seals the metadata and renames the directory to ``<root>/<id>/``;
-`recover_partials` does the same for directories a crash left behind.
+`recover_partials` does the same for directories a crash left behind. A recorder holds an
+exclusive lock on ``.writer.lock`` inside its directory while it writes (the kernel drops it
+when the process dies), so recovery skips episodes another live process is still recording:
+several control processes, or a pool of rollout workers, may share one root.
 
 `append` only copies the step into a buffer and the frames into bounded queues; parquet
 writes and H.264 encoding run on background threads, so a slow disk or encoder shows up as
@@ -17,11 +20,13 @@ counted dropped frames, never as a stalled control loop.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import queue
 import shutil
 import threading
+import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping
 from datetime import UTC, datetime
@@ -53,6 +58,9 @@ from control.episode import (
 )
 
 PARTIAL_PREFIX = ".partial-"
+STAGING_PREFIX = ".starting-"
+WRITER_LOCK = ".writer.lock"
+STAGING_GRACE_S = 60.0  # a lockless staging dir younger than this may be a start() under way
 CHUNK_DIR = "chunks"
 _DROPPED_KEY = b"robocopilot.dropped_frames"  # cumulative drops, in each chunk's metadata
 
@@ -167,6 +175,7 @@ class EpisodeRecorder:
         self._chunks: queue.Queue[Any] = queue.Queue()  # unbounded: steps are never dropped
         self._chunk_index = 0
         self._state = "new"
+        self._lock_fd: int | None = None
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -175,8 +184,10 @@ class EpisodeRecorder:
             raise RuntimeError(f"recorder already {self._state}")
         # Build the directory under a name recovery ignores, so a .partial-* dir always has
         # its metadata.
-        staging = self.root / f".starting-{self.meta.episode_id}"
-        (staging / CHUNK_DIR).mkdir(parents=True)
+        staging = self.root / f"{STAGING_PREFIX}{self.meta.episode_id}"
+        staging.mkdir(parents=True)
+        self._lock_fd = _lock(staging / WRITER_LOCK, block=True)
+        (staging / CHUNK_DIR).mkdir()
         (staging / VIDEO_DIR).mkdir()
         write_meta(staging, self.meta)
         os.rename(staging, self.path)
@@ -252,7 +263,10 @@ class EpisodeRecorder:
         self.meta.status = Status.COMPLETE
         table, _ = _read_chunks(self.path)
         assert table is not None and table.num_rows == self.num_steps
-        return _finalise(self.path, self.meta, table)
+        try:
+            return _finalise(self.path, self.meta, table)
+        finally:
+            self._unlock()
 
     def discard(self) -> None:
         """Stop recording and delete everything written for this episode."""
@@ -262,6 +276,12 @@ class EpisodeRecorder:
                 encoder.container.close()
         self._state = "discarded"
         shutil.rmtree(self.path, ignore_errors=True)
+        self._unlock()
+
+    def _unlock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
 
     # -- internals ------------------------------------------------------------------------
 
@@ -349,8 +369,35 @@ def _move_into_place(partial: Path, meta: EpisodeMeta) -> Path:
     shutil.rmtree(partial / CHUNK_DIR, ignore_errors=True)
     final = partial.parent / meta.episode_id
     os.rename(partial, final)
+    # Only after the rename: until then the lock tells recovery the episode is in hand.
+    (final / WRITER_LOCK).unlink(missing_ok=True)
     fsync_dir(partial.parent)
     return final
+
+
+def _lock(file: Path, block: bool) -> int | None:
+    """An exclusive lock on ``file`` (created if missing): its descriptor, or None when
+    another process holds it and ``block`` is false."""
+    fd = os.open(file, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if block else fcntl.LOCK_NB))
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _claim(directory: Path) -> tuple[str, int | None]:
+    """Recovery's claim on a recorder's directory: ("claimed", lock descriptor), ("held",
+    None) while a live recorder writes it, or ("lockless", None) when it has no lock file
+    (a start() before its lock, or a directory written before recorders locked)."""
+    if not (directory / WRITER_LOCK).exists():
+        return "lockless", None
+    try:
+        fd = _lock(directory / WRITER_LOCK, block=False)
+    except FileNotFoundError:  # finished and moved between the check and the open
+        return "held", None
+    return ("held", None) if fd is None else ("claimed", fd)
 
 
 def recover_partials(root: Path) -> list[Path]:
@@ -359,33 +406,57 @@ def recover_partials(root: Path) -> list[Path]:
     Keeps every step of the intact chunks (all but at most the last second); videos are
     re-encoded to exactly one frame per kept step, steps whose frames were lost repeating
     the last decodable frame (counted as dropped). Safe to run again after a crash of its
-    own; must not run while a recorder is writing under `root`.
+    own; episodes that live recorders are writing (in this or another process) are left
+    alone.
     """
     root = Path(root)
-    for staging in root.glob(".starting-*"):
-        shutil.rmtree(staging)  # a start() that never finished: no steps were recorded
+    for staging in root.glob(f"{STAGING_PREFIX}*"):
+        state, fd = _claim(staging)
+        if state == "held":
+            continue  # a start() under way
+        if state == "lockless":
+            try:
+                if time.time() - staging.stat().st_mtime < STAGING_GRACE_S:
+                    continue  # its start() may not have taken the lock yet
+            except FileNotFoundError:
+                continue
+        shutil.rmtree(staging, ignore_errors=True)  # a start() that never finished: no steps
+        if fd is not None:
+            os.close(fd)
     recovered = []
-    for partial in sorted(root.glob(f"{PARTIAL_PREFIX}*")):
+    for partial in sorted(p for p in root.glob(f"{PARTIAL_PREFIX}*") if p.is_dir()):
+        state, fd = _claim(partial)
+        if state == "held":
+            continue  # being recorded right now
         try:
-            meta = read_meta(partial)
-        except MetadataError:
-            continue  # not ours: start() always writes metadata before the rename
-        if meta.content_hash is not None and verify(partial):
-            recovered.append(_move_into_place(partial, meta))  # crashed inside _finalise
-            continue
-        table, dropped = _read_chunks(partial)
-        if table is None:
-            shutil.rmtree(partial)  # died within its first second: no step to keep
-            continue
-        num_steps = table.num_rows
-        for cam, (h, w) in meta.cameras.items():
-            lost = _rewrite_video(partial / VIDEO_DIR / f"{cam}.mp4", meta.fps, h, w, num_steps)
-            meta.dropped_frames[cam] = dropped.get(cam, 0) + lost
-        meta.status = Status.PARTIAL
-        meta.finished_at = None  # unknown: the recorder died
-        meta.info["recovered_at"] = datetime.now(UTC).isoformat()
-        recovered.append(_finalise(partial, meta, table))
+            found = _recover(partial)
+        finally:
+            if fd is not None:
+                os.close(fd)
+        if found is not None:
+            recovered.append(found)
     return recovered
+
+
+def _recover(partial: Path) -> Path | None:
+    try:
+        meta = read_meta(partial)
+    except MetadataError:
+        return None  # not ours: start() always writes metadata before the rename
+    if meta.content_hash is not None and verify(partial):
+        return _move_into_place(partial, meta)  # crashed inside _finalise
+    table, dropped = _read_chunks(partial)
+    if table is None:
+        shutil.rmtree(partial)  # died within its first second: no step to keep
+        return None
+    num_steps = table.num_rows
+    for cam, (h, w) in meta.cameras.items():
+        lost = _rewrite_video(partial / VIDEO_DIR / f"{cam}.mp4", meta.fps, h, w, num_steps)
+        meta.dropped_frames[cam] = dropped.get(cam, 0) + lost
+    meta.status = Status.PARTIAL
+    meta.finished_at = None  # unknown: the recorder died
+    meta.info["recovered_at"] = datetime.now(UTC).isoformat()
+    return _finalise(partial, meta, table)
 
 
 def _rewrite_video(file: Path, fps: int, height: int, width: int, num_frames: int) -> int:

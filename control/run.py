@@ -136,6 +136,26 @@ class SimSession:
         with self._lock:
             self._pending_policy = (policy, policy_id)
 
+    def record_to(self, out: Path, *, operator: str, session_id: str = "local",
+                  round_id: str | None = None) -> list[Path]:
+        """Record every episode from now on under ``out``. Episodes a crash left there
+        half-written are recovered first (kept, marked partial); returns them."""
+        from control.recorder import recover_partials
+        from control.recording import recorder_factory
+
+        recovered = recover_partials(out) if out.is_dir() else []
+        sim = self.env.sim
+        assert sim.leader_robot is not None
+        size = self.config.image_size
+        # The step schema takes the task's object state as it is in this very session.
+        self.sink_factory = recorder_factory(
+            out, self.env.robot, sim.leader_robot, self.env.task.objects(sim),
+            task=self.config.task, session_id=session_id, operator=operator,
+            fps=round(1.0 / self.config.controller.policy_period),
+            cameras={c.name: size for c in self.env.robot.cameras} if size else {},
+            realtime=self.config.realtime, round_id=round_id)
+        return recovered
+
     def attach_view(self, host: str = "127.0.0.1", port: int = 8080) -> RobotView:
         """A Viser view of this session, kept up to date at the policy rate; its buttons
         press this session's handle."""

@@ -69,8 +69,10 @@ class TrainConfig:
 
 
 def small_config(**overrides: Any) -> TrainConfig:
-    """Trains in minutes on a 2-core CPU."""
-    return replace(TrainConfig(), **overrides)
+    """Trains in minutes on a 2-core CPU. A higher learning rate than the paper-size run's:
+    on 10 pick demonstrations, 1500 steps at 1e-4 left the noise-prediction loss at 0.34,
+    at 1e-3 it reached 0.02 (and the paper-size run has 50 000 steps to get there)."""
+    return replace(TrainConfig(lr=1e-3), **overrides)
 
 
 def paper_config(**overrides: Any) -> TrainConfig:

@@ -1,61 +1,30 @@
-"""A checkpoint evaluated in simulation: seeded episodes in parallel processes, summarised
+"""A checkpoint evaluated in simulation: seeded episodes of the policy alone, driven through
+the control process as on the robot (`learning.rollouts`), in parallel processes, summarised
 with a 95 % interval and per-subtask rates (control.tasks.evaluation)."""
 
 from __future__ import annotations
 
-import multiprocessing
-import time
-from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
-from control.tasks.base import Observation, Split
+from control.run import EpisodeSummary
+from control.tasks.base import Split
 from control.tasks.evaluation import EpisodeResult, Summary, summarize
-
-
-def rollout(policy_path: Path, task: str, seeds: list[int], split: Split,
-            num_inference_steps: int | None = None) -> list[EpisodeResult]:
-    """Episodes driven by the policy alone: a chunk every `action_horizon` steps from the
-    newest observations (as the control process's runner replans)."""
-    import control  # noqa: F401  (offscreen GL backend before MuJoCo loads)
-    from control.tasks import make_task
-    from control.tasks.env import EnvConfig, TaskEnv
-    from learning.policy_adapter import load_policy
-
-    policy = load_policy(policy_path, num_inference_steps, device="cpu")
-    config = policy.config
-    env = TaskEnv(make_task(task), EnvConfig(image_size=config.image_size))
-    results = []
-    for seed in seeds:
-        history: deque[Observation] = deque(maxlen=policy.obs_horizon)
-        history.append(env.reset(seed, split))
-        start = time.perf_counter()
-        while True:
-            chunk = policy.infer(list(history))
-            for action in chunk[:config.action_horizon]:
-                result = env.step(action)
-                history.append(result.observation)
-                if result.done:
-                    break
-            if result.done:
-                break
-        results.append(EpisodeResult(seed, result.success, result.subtasks, env.steps,
-                                     env.sim.time, time.perf_counter() - start,
-                                     dict(env.episode)))
-    env.sim.close()
-    return results
+from learning.rollouts import RolloutSpec, run_episodes
 
 
 def evaluate(policy_path: Path, task: str, episodes: int, seed: int = 0, split: Split = "test",
-             workers: int = 2, num_inference_steps: int | None = None) -> Summary:
-    seeds = list(range(seed, seed + episodes))
-    workers = max(1, min(workers, episodes))
-    shares = [seeds[k::workers] for k in range(workers)]
-    if workers == 1:
-        results = rollout(policy_path, task, seeds, split, num_inference_steps)
-    else:
-        # spawn: a fresh interpreter per process (MuJoCo/EGL and torch threads do not fork).
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            parts = pool.starmap(rollout, [(policy_path, task, share, split,
-                                            num_inference_steps) for share in shares])
-        results = sorted((r for part in parts for r in part), key=lambda r: r.seed)
+             workers: int = 2, num_inference_steps: int | None = None,
+             on_episode: Callable[[EpisodeSummary], None] | None = None,
+             episode_seconds: float | None = None) -> Summary:
+    """Episodes ``seed`` … ``seed + episodes - 1`` with nobody at the leader."""
+    spec = RolloutSpec(task, Path(policy_path), split, "none",
+                       num_inference_steps=num_inference_steps,
+                       episode_seconds=episode_seconds)
+    runs = run_episodes(spec, range(seed, seed + episodes), workers, on_episode)
+    # A take-over with nobody at the leader (a grab detected from contact forces) hands
+    # the robot to no one: the episode counts as the failure it then is.
+    results = [EpisodeResult(r.seed, r.success, r.subtasks, r.steps, r.sim_time, r.wall_time,
+                             {"human_steps": r.human_steps, "alerts": list(r.alerts)})
+               for r in runs]
     return summarize(task, split, results)

@@ -34,6 +34,15 @@ class DiffusionPolicy:
     def obs_horizon(self) -> int:
         return self.config.obs_horizon
 
+    def reseed(self, seed: int) -> None:
+        """Restart the sampler's noise (an episode's chunks then depend on its seed alone)."""
+        self.generator.manual_seed(seed)
+
+    @property
+    def action_horizon(self) -> int:
+        """Actions executed from a chunk before replanning (the runner reads this)."""
+        return self.config.action_horizon
+
     @property
     def action_dt(self) -> float:
         return 1.0 / self.checkpoint.layout.fps

@@ -232,9 +232,12 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
 
 def _progress_bar(total: int, completed: int) -> tuple[Any, Any]:
     from rich import progress
+    from rich.console import Console
 
+    # On stderr: stdout carries the commands' results (JSON with --json).
     bar = progress.Progress(progress.TextColumn("{task.description}"), progress.BarColumn(),
-                            progress.MofNCompleteColumn(), progress.TimeRemainingColumn())
+                            progress.MofNCompleteColumn(), progress.TimeRemainingColumn(),
+                            console=Console(stderr=True))
     task = bar.add_task("training", total=total, completed=completed)
     bar.start()
     return bar, task

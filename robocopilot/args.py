@@ -23,8 +23,12 @@ def positive_int(text: str) -> int:
     return _whole_number(text, 1, "be at least 1")
 
 
-def seed(text: str) -> int:
+def non_negative_int(text: str) -> int:
     return _whole_number(text, 0, "not be negative")
+
+
+def seed(text: str) -> int:
+    return non_negative_int(text)
 
 
 def image_size(text: str) -> tuple[int, int]:

@@ -38,8 +38,6 @@ def run(args: argparse.Namespace) -> int:
     import control  # noqa: F401  (chooses the offscreen GL backend before MuJoCo loads)
     from control.controller import ControllerConfig
     from control.inputs import InputBus
-    from control.policy import RunnerConfig
-    from control.recording import recorder_factory
     from control.robot import models
     from control.run import SimRunConfig, SimSession
     from control.scripted_policy import Degradation, ExpertPolicy
@@ -66,28 +64,14 @@ def run(args: argparse.Namespace) -> int:
                           split=args.split, operator=args.operator,
                           realtime=args.realtime or args.operator in ("keyboard", "server"),
                           controller=ControllerConfig(period=1.0 / args.rate),
-                          runner=RunnerConfig(replan_every=1), image_size=args.cameras)
+                          image_size=args.cameras)
     bus = InputBus()
     session = SimSession(config, policy, None, bus)
     if args.server is not None and args.out is None:
         args.out = "data/outbox"  # recordings wait here until the server has them
     if args.out is not None:
-        out = Path(args.out)
-        if out.is_dir():
-            from control.recorder import recover_partials
-
-            for path in recover_partials(out):  # left by a crash: kept, marked partial
-                print(f"recovered partial episode {path.name}", file=sys.stderr)
-        # The step schema takes the task's object state as it is in this very session.
-        objects = session.env.task.objects(session.env.sim)
-        session.sink_factory = recorder_factory(out, models.follower(), models.leader(),
-                                                objects,
-                                   task=args.task, session_id="local", operator=args.operator,
-                                   fps=round(1.0 / config.controller.policy_period),
-                                   cameras=({c.name: args.cameras for c in
-                                             models.follower().cameras}
-                                            if args.cameras else {}),
-                                   realtime=config.realtime)
+        for path in session.record_to(Path(args.out), operator=args.operator):
+            print(f"recovered partial episode {path.name}", file=sys.stderr)
     if args.viser is not None:
         view = session.attach_view(host=args.viser_host, port=args.viser)
         print(f"3D view: http://{args.viser_host}:{view.port}", file=sys.stderr)

@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from robocopilot.args import UsageError, positive_int, seed
+from robocopilot.args import UsageError, non_negative_int, positive_int, seed
 
 
 def add_commands(sub: Any) -> None:
@@ -34,6 +34,28 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--ddim-steps", type=positive_int, help="default: the checkpoint's")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("teach", help="teach a task with the simulated operator in the loop "
+                       "(warm-up demonstrations, BC, Continual DAgger rounds)")
+    p.add_argument("--task", required=True)
+    p.add_argument("--warmup", type=positive_int, default=10, help="K demonstrations first")
+    p.add_argument("--rounds", type=non_negative_int, default=2)
+    p.add_argument("--episodes-per-round", type=positive_int, default=10)
+    p.add_argument("--eval-episodes", type=positive_int, default=20)
+    p.add_argument("--eval-split", choices=("train", "test"), default="train")
+    p.add_argument("--config", choices=("small", "paper"), default="small")
+    p.add_argument("--steps", type=positive_int, help="warm-up and from-scratch training steps")
+    p.add_argument("--finetune-steps", type=positive_int,
+                   help="steps per round (default: a third of --steps)")
+    p.add_argument("--baselines", action="store_true",
+                   help="also Batched DAgger and Offline BC at the same trajectory counts")
+    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--workers", type=positive_int, default=2, help="parallel processes")
+    p.add_argument("--device", default="auto", help="training device: auto, cpu or cuda[:N]")
+    p.add_argument("--out", type=Path, default=Path("runs/teach"),
+                   help="where episodes, checkpoints and results go (a stopped run resumes)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.set_defaults(func=_cmd_teach)
 
     p = sub.add_parser("worker", help="train jobs from the server's queue")
     p.add_argument("--server", required=True, help="e.g. http://127.0.0.1:8420")
@@ -86,6 +108,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     for name, rate in summary.subtask_rates.items():
         print(f"  {name}: {rate:.0%}")
     return 0
+
+
+def _cmd_teach(args: argparse.Namespace) -> int:
+    from control.tasks import TASKS
+    from learning.checkpoint import CheckpointError
+    from learning.dataset import DatasetError
+    from robocopilot import teach_report
+
+    if args.task not in TASKS:
+        raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
+    try:
+        return teach_report.run(args)
+    except (DatasetError, CheckpointError, ValueError) as e:
+        raise UsageError(str(e)) from None
 
 
 def _cmd_worker(args: argparse.Namespace) -> int:

@@ -7,8 +7,6 @@ from pathlib import Path
 
 import torch
 
-from control.recording import recorder_factory
-from control.robot import models
 from control.run import SimRunConfig, SimSession
 from learning.config import PolicyConfig, TrainConfig
 
@@ -31,14 +29,8 @@ def record_demos(root: Path, episodes: int, session_id: str = "test", seconds: f
     """Simulated-operator teleop demonstrations of `pick`, cut to ``seconds``."""
     config = SimRunConfig(task="pick", episodes=episodes, seed=seed, episode_seconds=seconds,
                           image_size=cameras)
-    probe = SimSession(SimRunConfig(task="pick"))
-    objects = probe.env.task.objects(probe.env.sim)
-    probe.close()
-    factory = recorder_factory(root, models.follower(), models.leader(), objects, task="pick",
-                               session_id=session_id, operator="simulated", fps=20,
-                               cameras={c.name: cameras for c in models.follower().cameras}
-                               if cameras else {}, realtime=False)
-    session = SimSession(config, None, factory)
+    session = SimSession(config)
+    session.record_to(root, operator="simulated", session_id=session_id)
     summaries = session.run()
     session.close()
     return [Path(s.saved) for s in summaries if s.saved is not None]

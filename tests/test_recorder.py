@@ -200,7 +200,9 @@ def test_recover_ignores_a_torn_last_chunk_and_gaps(tmp_path: Path) -> None:
         recorder.append(step(i), frames(i))
     chunks = partial / "chunks"
     wait_for(lambda: (chunks / "000002.parquet").exists())
-    # Simulate the crash: the recorder object is abandoned without finish().
+    # Simulate the crash: the recorder is abandoned without finish(), and its lock goes
+    # as the kernel drops a dead process's locks.
+    recorder._unlock()
     good = (chunks / "000002.parquet").read_bytes()
     (chunks / "000002.parquet").write_bytes(good[: len(good) // 2])  # torn
     (chunks / "000004.parquet").write_bytes(good)  # after a gap: never reached
@@ -230,8 +232,32 @@ def test_a_crash_within_the_first_second_leaves_nothing(tmp_path: Path) -> None:
     recorder.start()
     for i in range(3):
         recorder.append(step(i), frames(i))
+    recorder._unlock()  # the process died
     assert recover_partials(tmp_path) == []
     assert list(tmp_path.iterdir()) == []
+
+
+def test_recovery_leaves_episodes_that_live_recorders_write(tmp_path: Path) -> None:
+    # Two control processes (or a pool of rollout workers) sharing one root: one starting
+    # up recovers crash leftovers while the other is mid-episode.
+    live = make_recorder(tmp_path)
+    live.start()
+    for i in range(25):
+        live.append(step(i), frames(i))
+    crashed = make_recorder(tmp_path)
+    crashed.start()
+    for i in range(25):
+        crashed.append(step(i), frames(i))
+    wait_for(lambda: (crashed.path / "chunks" / "000001.parquet").exists())
+    crashed._unlock()  # its process died
+    (recovered,) = recover_partials(tmp_path)
+    assert recovered.name == crashed.meta.episode_id
+    assert live.path.is_dir()
+    for i in range(25, 30):
+        live.append(step(i), frames(i))
+    path = live.finish()
+    assert validate_episode(path) == [] and load_episode(path).meta.num_steps == 30
+    assert not (path / ".writer.lock").exists() and verify(path)
 
 
 def test_finish_refuses_an_empty_episode(tmp_path: Path) -> None:

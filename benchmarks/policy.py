@@ -1,0 +1,220 @@
+"""Diffusion policy speed: inference latency per action chunk and training throughput, for
+the small and the paper-size configuration, with peak memory.
+
+Inference: one chunk (pred horizon 16 × 20 actions) for one observation history of the
+`pick` layout, by DDIM at 1, 5, 10 and 100 steps; the baseline in the same run is DDPM's
+full 100-step reverse chain (how Chi et al. sample), which DDIM's step counts are compared
+against. Training: gradient steps per second at the configuration's batch size on random
+windows of the same layout, times the batch size = samples/s. Each measurement runs in a
+fresh process, so its peak resident memory (CPU) or peak allocated memory (GPU) is its own;
+"added" is the peak less the process's size before the model was built.
+
+Usage: python benchmarks/policy.py [--device auto|cpu|cuda] [--configs small,paper]
+                                   [--images] [--out benchmarks/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import platform
+import resource
+import statistics
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+OBS_DIM = 35  # pick: 17 joints + base pose (3) + bar pose (7) + task type (4) + length + bin (3)
+ACTION_DIM = 20
+CAMERAS = ("wrist_left", "wrist_right")
+IMAGE_SIZE = (96, 96)
+SAMPLERS = (("DDPM", 100), ("DDIM", 100), ("DDIM", 10), ("DDIM", 5), ("DDIM", 1))
+
+
+def _rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _model(config_name: str, images: bool, device: str) -> Any:
+    import torch
+
+    from learning.config import CONFIGS
+    from learning.diffusion import DiffusionPolicyModel
+
+    policy = CONFIGS[config_name]().policy
+    if images:
+        policy = replace(policy, cameras=CAMERAS, image_size=IMAGE_SIZE)
+    torch.manual_seed(0)
+    return DiffusionPolicyModel(policy, OBS_DIM, ACTION_DIM).to(device), policy
+
+
+def _inputs(policy: Any, batch: int, device: str) -> tuple[Any, dict[str, Any]]:
+    import torch
+
+    gen = torch.Generator().manual_seed(1)
+    obs = torch.rand(batch, policy.obs_horizon, OBS_DIM, generator=gen) * 2 - 1
+    images = {c: torch.rand(batch, policy.obs_horizon, 3, *policy.image_size, generator=gen)
+              for c in policy.cameras}
+    return obs.to(device), {c: v.to(device) for c, v in images.items()}
+
+
+def _sync(device: str) -> None:
+    import torch
+
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def measure_inference(config_name: str, images: bool, device: str, sampler: str, steps: int,
+                      repeats: int) -> dict[str, Any]:
+    import torch
+
+    from learning.schedulers import DDPMScheduler
+
+    before = _rss_mib()
+    model, policy = _model(config_name, images, device)
+    model.eval()
+    obs, imgs = _inputs(policy, 1, device)
+    gen = torch.Generator(device=device).manual_seed(0)
+    scheduler = DDPMScheduler(policy.num_train_timesteps) if sampler == "DDPM" else None
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    times = []
+    with torch.inference_mode():
+        model.sample(obs, imgs, gen, steps, scheduler)  # warm-up (allocator, kernels)
+        for _ in range(repeats):
+            _sync(device)
+            start = time.perf_counter()
+            model.sample(obs, imgs, gen, steps, scheduler)
+            _sync(device)
+            times.append((time.perf_counter() - start) * 1000.0)
+    return {"median_ms": statistics.median(times), "p90_ms": sorted(times)[
+        min(len(times) - 1, int(0.9 * len(times)))], "repeats": repeats,
+        **_memory(device, before), "parameters": sum(p.numel() for p in model.parameters())}
+
+
+def measure_training(config_name: str, images: bool, device: str, steps: int
+                     ) -> dict[str, Any]:
+    import torch
+
+    from learning.config import CONFIGS
+
+    before = _rss_mib()
+    model, policy = _model(config_name, images, device)
+    model.train()
+    batch = CONFIGS[config_name]().batch_size
+    obs, imgs = _inputs(policy, batch, device)
+    actions = (torch.rand(batch, policy.pred_horizon, ACTION_DIM) * 2 - 1).to(device)
+    weights = torch.ones(batch, device=device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    gen = torch.Generator(device=device).manual_seed(0)
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+
+    def step() -> None:
+        loss = model.loss(obs, imgs, actions, weights, gen)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    step()  # warm-up: optimizer state allocated, kernels chosen
+    _sync(device)
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    _sync(device)
+    seconds = time.perf_counter() - start
+    return {"batch_size": batch, "steps": steps, "steps_per_s": steps / seconds,
+            "samples_per_s": steps * batch / seconds, **_memory(device, before)}
+
+
+def _memory(device: str, before: float) -> dict[str, float]:
+    import torch
+
+    if device.startswith("cuda"):
+        return {"peak_mib": torch.cuda.max_memory_allocated() / 2**20, "added_mib": float("nan"),
+                "memory": "GPU allocated"}
+    peak = _rss_mib()
+    return {"peak_mib": peak, "added_mib": peak - before, "memory": "CPU resident"}
+
+
+def _in_fresh_process(fn: Any, *args: Any) -> dict[str, Any]:
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        return pool.apply(fn, args)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--configs", default="small,paper")
+    parser.add_argument("--images", action="store_true",
+                        help="also with two 96×96 wrist cameras (the image encoder)")
+    parser.add_argument("--train-steps", type=int, default=10)
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    import torch
+
+    from learning.config import resolve_device
+
+    device = resolve_device(args.device)
+    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+    variants = [(c, False) for c in configs] + ([(c, True) for c in configs] if args.images
+                                                else [])
+    console = Console(width=150)
+    inference, training = [], []
+    for config_name, images in variants:
+        label = f"{config_name}{' + 2 cameras' if images else ''}"
+        for sampler, steps in SAMPLERS:
+            # Long chains of the big network on a CPU: fewer repeats, same median.
+            repeats = 3 if steps >= 100 and (config_name == "paper" or images) else 10
+            console.print(f"inference · {label} · {sampler} {steps} steps …", highlight=False)
+            row = _in_fresh_process(measure_inference, config_name, images, device, sampler,
+                                    steps, repeats)
+            inference.append({"config": config_name, "images": images, "sampler": sampler,
+                              "steps": steps, **row})
+        console.print(f"training · {label} …", highlight=False)
+        row = _in_fresh_process(measure_training, config_name, images, device,
+                                args.train_steps)
+        training.append({"config": config_name, "images": images, **row})
+
+    title = (f"diffusion policy on {device} ({platform.machine()}, {os.cpu_count()} CPUs, "
+             f"torch {torch.__version__}, {torch.get_num_threads()} threads)")
+    table = Table(title=f"inference per action chunk · {title}")
+    for col in ("config", "params", "sampler", "steps", "median ms", "p90 ms",
+                "vs DDPM 100", "chunks/s", "peak MiB", "added MiB"):
+        table.add_column(col, justify="left" if col in ("config", "sampler") else "right")
+    for r in inference:
+        base = next(b for b in inference if b["config"] == r["config"]
+                    and b["images"] == r["images"] and b["sampler"] == "DDPM")
+        table.add_row(f"{r['config']}{' + cams' if r['images'] else ''}",
+                      f"{r['parameters'] / 1e6:.1f} M", r["sampler"], str(r["steps"]),
+                      f"{r['median_ms']:.1f}", f"{r['p90_ms']:.1f}",
+                      f"{base['median_ms'] / r['median_ms']:.1f}×",
+                      f"{1000.0 / r['median_ms']:.1f}", f"{r['peak_mib']:.0f}",
+                      f"{r['added_mib']:.0f}")
+    console.print(table)
+    table = Table(title=f"training · {title}")
+    for col in ("config", "batch", "steps/s", "samples/s", "peak MiB", "added MiB"):
+        table.add_column(col, justify="left" if col == "config" else "right")
+    for r in training:
+        table.add_row(f"{r['config']}{' + cams' if r['images'] else ''}", str(r["batch_size"]),
+                      f"{r['steps_per_s']:.2f}", f"{r['samples_per_s']:.0f}",
+                      f"{r['peak_mib']:.0f}", f"{r['added_mib']:.0f}")
+    console.print(table)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "policy.json").write_text(json.dumps(
+        {"meta": {"machine": platform.machine(), "cpus": os.cpu_count(), "device": device,
+                  "torch": torch.__version__, "python": platform.python_version(),
+                  "obs_dim": OBS_DIM, "action_dim": ACTION_DIM},
+         "inference": inference, "training": training}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

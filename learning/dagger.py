@@ -1,0 +1,261 @@
+"""Teaching a task with the simulated operator in the loop (paper, Algorithm 1).
+
+Continual DAgger: K warm-up demonstrations → behaviour cloning → rounds of (rollouts of the
+current policy in which the simulated operator takes over when it disagrees → aggregate →
+fine-tune the current policy on everything collected). Baselines at the same numbers of
+trajectories, as in the paper's tables: Batched DAgger trains from scratch on the final
+aggregate; Offline BC trains from scratch on that many demonstrations alone.
+
+Every stage leaves its result in the output directory (episode folders with a done mark,
+checkpoints, evaluation JSON), so a teach run that was stopped picks up where it left off.
+All policies are evaluated on the same held-back seeds, none of which was ever collected.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+from control.run import EpisodeSummary
+from control.sim_operator import OperatorConfig
+from control.tasks.base import Split
+from control.tasks.evaluation import Summary
+from learning.config import TrainConfig, small_config
+from learning.rollouts import RolloutSpec, run_episodes
+
+Method = Literal["continual", "batched", "offline"]
+DONE_MARK = ".collected"  # in a collection folder once all its episodes are written
+
+
+@dataclass(frozen=True)
+class TeachConfig:
+    task: str = "pick"
+    warmup: int = 10  # K: demonstrations before the first policy
+    rounds: int = 2  # DAgger rounds after the warm-up
+    episodes_per_round: int = 10  # M: rollouts collected per round
+    eval_episodes: int = 20
+    eval_split: Split = "train"  # placements drawn like training's, on unseen seeds
+    seed: int = 0
+    train: TrainConfig = field(default_factory=small_config)
+    finetune_steps: int | None = None  # gradient steps per round; default a third of train's
+    baselines: bool = False  # also Batched DAgger and Offline BC
+    workers: int = 2  # processes for collection and evaluation
+    episode_seconds: float | None = None  # rollout time limit; default: the task's
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+
+    def seeds(self, stage: str, count: int) -> range:
+        """Disjoint seed ranges per stage: no evaluated placement was ever trained on."""
+        offsets = {"warmup": 0, "offline": 50_000, "eval": 90_000}
+        base = self.seed * 100_000 + (offsets[stage] if stage in offsets
+                                      else 1_000 * int(stage.removeprefix("round")))
+        return range(base, base + count)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One trained policy: the data it was trained on, and how it did on its own."""
+
+    method: Method
+    round: int  # 0: the warm-up policy
+    trajectories: int  # episodes in its training set
+    # Of the episodes collected in this round (with the previous policy; the warm-up's are
+    # all demonstration): the share of steps the person drove, take-overs per episode, and
+    # how often the task got done with the person's help.
+    human_fraction: float
+    interventions_per_episode: float | None
+    collection_success: float
+    human_steps_total: int  # steps the person drove over the whole training set
+    success: float
+    success_ci95: tuple[float, float]
+    subtasks: dict[str, float]
+    checkpoint: str
+    train_seconds: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class TeachResult:
+    config: TeachConfig
+    rows: list[Row]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"config": self.config.to_dict(), "rows": [r.to_dict() for r in self.rows]}
+
+
+Progress = Callable[[str], None]  # one line of news per stage and episode
+
+
+@dataclass(frozen=True)
+class Collected:
+    folder: Path
+    episodes: list[EpisodeSummary]
+
+    @property
+    def steps(self) -> int:
+        return sum(e.steps for e in self.episodes)
+
+    @property
+    def human_steps(self) -> int:
+        return sum(e.human_steps for e in self.episodes)
+
+
+def _summaries_path(folder: Path) -> Path:
+    return folder / DONE_MARK
+
+
+def collect(spec: RolloutSpec, seeds: range, workers: int, say: Progress) -> Collected:
+    """Episodes recorded into ``spec.out``; reused when an earlier run finished them."""
+    assert spec.out is not None
+    folder = spec.out
+    mark = _summaries_path(folder)
+    if mark.is_file():
+        return Collected(folder, [EpisodeSummary(**{**d, "subtasks": tuple(d["subtasks"]),
+                                                    "alerts": tuple(d["alerts"])})
+                                  for d in json.loads(mark.read_text())])
+    if folder.exists():  # a collection cut short: its episodes would skew the round
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    done = 0
+
+    def heard(e: EpisodeSummary) -> None:
+        nonlocal done
+        done += 1
+        say(f"  {folder.name} {done}/{len(seeds)}: seed {e.seed} "
+            f"{'success' if e.success else 'failure'}, {e.human_steps}/{e.steps} steps by "
+            f"the operator, {e.interventions} take-overs")
+
+    episodes = run_episodes(spec, seeds, workers, heard)
+    mark.write_text(json.dumps([asdict(e) for e in episodes]))
+    return Collected(folder, episodes)
+
+
+def _train(folders: list[Path], config: TrainConfig, out: Path, init: Path | None,
+           seed: int, say: Progress) -> tuple[Path, float]:
+    from learning.checkpoint import load_checkpoint
+    from learning.train import train
+
+    if out.is_file():
+        return out, float(load_checkpoint(out).training.get("seconds", 0.0))
+    say(f"  training {out.name} on {len(folders)} folders"
+        + (f", fine-tuning {init.name}" if init else ", from scratch")
+        + f" ({config.steps} steps)")
+    result = train(folders, config, out, init_checkpoint=init, seed=seed, progress_bar=True)
+    return result.checkpoint, result.seconds
+
+
+def _evaluate(checkpoint: Path, c: TeachConfig, say: Progress) -> Summary:
+    from control.tasks.evaluation import Summary
+    from learning.evaluate import evaluate
+
+    cached = checkpoint.with_suffix(".eval.json")
+    if cached.is_file():
+        d = json.loads(cached.read_text())
+        return Summary(**{**d, "success_ci95": tuple(d["success_ci95"])})
+    seeds = c.seeds("eval", c.eval_episodes)
+    done = 0
+
+    def heard(e: EpisodeSummary) -> None:
+        nonlocal done
+        done += 1
+        say(f"  evaluating {checkpoint.name} {done}/{len(seeds)}: seed {e.seed} "
+            f"{'success' if e.success else 'failure'}")
+
+    summary = evaluate(checkpoint, c.task, c.eval_episodes, seeds.start, c.eval_split,
+                       c.workers, on_episode=heard, episode_seconds=c.episode_seconds)
+    cached.write_text(json.dumps(summary.to_dict()))
+    return summary
+
+
+def _row(method: Method, round_: int, data: list[Collected], new: Collected,
+         checkpoint: Path, seconds: float, summary: Summary) -> Row:
+    episodes = new.episodes
+    demos = method == "offline" or round_ == 0
+    return Row(method, round_, sum(len(d.episodes) for d in data),
+               new.human_steps / max(1, new.steps),
+               None if demos else sum(e.interventions for e in episodes) / len(episodes),
+               sum(e.success for e in episodes) / len(episodes),
+               sum(d.human_steps for d in data), summary.success_rate, summary.success_ci95,
+               summary.subtask_rates, str(checkpoint), seconds)
+
+
+def teach(c: TeachConfig, out: Path, say: Progress = print,
+          on_row: Callable[[Row], None] | None = None) -> TeachResult:
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "teach-config.json"
+    if saved.is_file() and json.loads(saved.read_text()) != json.loads(json.dumps(c.to_dict())):
+        raise ValueError(f"{out} holds a teach run with another configuration; choose "
+                         "another --out or delete it")
+    if not saved.is_file():
+        saved.write_text(json.dumps(c.to_dict(), indent=1))
+    rows: list[Row] = []
+
+    def add(row: Row) -> None:
+        rows.append(row)
+        if on_row is not None:
+            on_row(row)
+
+    def demos(folder: str, seeds: range) -> Collected:
+        say(f"{folder}: {len(seeds)} demonstrations by the operator")
+        return collect(RolloutSpec(c.task, None, "train", "simulated", out / folder,
+                                   c.operator, episode_seconds=c.episode_seconds,
+                                   round_id=folder), seeds, c.workers, say)
+
+    finetune = replace(c.train, steps=c.finetune_steps or max(1, c.train.steps // 3))
+    warm = demos("round-00", c.seeds("warmup", c.warmup))
+    data = [warm]
+    policy, seconds = _train([warm.folder], c.train, out / "continual-00.pt", None, c.seed, say)
+    add(_row("continual", 0, data, warm, policy, seconds, _evaluate(policy, c, say)))
+    for r in range(1, c.rounds + 1):
+        name = f"round-{r:02d}"
+        say(f"{name}: {c.episodes_per_round} rollouts of {policy.name} with the operator "
+            "watching")
+        new = collect(RolloutSpec(c.task, policy, "train", "simulated", out / name, c.operator,
+                                  episode_seconds=c.episode_seconds, round_id=name),
+                      c.seeds(f"round{r}", c.episodes_per_round), c.workers, say)
+        data.append(new)
+        policy, seconds = _train([d.folder for d in data], finetune,
+                                 out / f"continual-{r:02d}.pt", policy, c.seed, say)
+        add(_row("continual", r, data, new, policy, seconds, _evaluate(policy, c, say)))
+
+    if c.baselines and c.rounds > 0:
+        batched, seconds = _train([d.folder for d in data], c.train, out / "batched.pt", None,
+                                  c.seed, say)
+        everything = Collected(out, [e for d in data for e in d.episodes])
+        add(_row("batched", c.rounds, data, everything, batched, seconds,
+                 _evaluate(batched, c, say)))
+        # Offline BC at each round's trajectory count: the warm-up plus more demonstrations.
+        extra = demos("offline", c.seeds("offline", c.rounds * c.episodes_per_round))
+        for r in range(1, c.rounds + 1):
+            take = r * c.episodes_per_round
+            folder = out / f"offline-{r:02d}"
+            _subset(extra.folder, folder, take)
+            part = Collected(folder, extra.episodes[:take])
+            offline, seconds = _train([warm.folder, folder], c.train,
+                                      out / f"offline-{r:02d}.pt", None, c.seed, say)
+            add(_row("offline", r, [warm, part], part, offline, seconds,
+                     _evaluate(offline, c, say)))
+    result = TeachResult(c, rows)
+    (out / "teach.json").write_text(json.dumps(result.to_dict(), indent=1))
+    return result
+
+
+def _subset(source: Path, dest: Path, count: int) -> None:
+    """The first ``count`` demonstrations (by seed) of ``source`` as links under ``dest``."""
+    from control.episode import META_FILE, read_meta
+
+    episodes = sorted((p for p in source.iterdir() if (p / META_FILE).is_file()),
+                      key=lambda p: read_meta(p).seed or 0)
+    dest.mkdir(exist_ok=True)
+    for path in episodes[:count]:
+        link = dest / path.name
+        if not link.exists():
+            link.symlink_to(path.resolve(), target_is_directory=True)
