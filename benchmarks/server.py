@@ -160,7 +160,8 @@ def uvicorn_server(settings: Settings) -> Iterator[str]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "uvicorn", "server.app:create_app", "--factory",
          "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
-         "--no-access-log", "--timeout-keep-alive", "120"], cwd=ROOT, env=env)
+         "--no-access-log", "--timeout-keep-alive", "120",
+         "--limit-concurrency", str(settings.max_concurrency)], cwd=ROOT, env=env)
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 30

@@ -60,12 +60,16 @@ class ControllerConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     grab: GrabConfig = field(default_factory=GrabConfig)
     grab_takes_over: bool = True  # a detected grab switches POLICY → TELEOP by itself
+    # The copilot asks for help: while the policy drives and its doubt about the chunk it
+    # runs exceeds this (rad, `learning.doubt.calibrate`), a "help" alert goes to the
+    # operator, once per spell. None: never asks.
+    help_threshold: float | None = None
 
 
 @dataclass(frozen=True)
 class Alert:
     t: float
-    kind: str  # "safe" | "policy_fallback" | "take_over" | "release" | "refused"
+    kind: str  # "safe" | "policy_fallback" | "take_over" | "release" | "refused" | "help"
     message: str
 
 
@@ -81,6 +85,7 @@ class StepRecord:
     proposal: np.ndarray  # what the policy proposed (NaN when it had nothing)
     source: Source
     mode: Mode
+    doubt: float = float("nan")  # the policy's doubt about the chunk it ran (NaN: none)
 
 
 ObjectsFn = Callable[[], dict[str, np.ndarray]]
@@ -137,6 +142,8 @@ class ControlCore:
         self.faults: list[Fault] = []
         self._faults_in_safe: set[Fault] = set()
         self.transitions: list[tuple[float, Transition]] = []
+        self.help_requested = False  # a help request stands (the doubt is above threshold)
+        self.help_requests: list[float] = []  # when each request started
         self.buttons: list[tuple[float, Button]] = []  # episode buttons for the session
         self._hold: np.ndarray | None = None  # follower target while holding still
         self._last_target: np.ndarray | None = None
@@ -425,10 +432,27 @@ class ControlCore:
         if self.runner is not None:
             self.runner.observe(obs)
             proposal = self.runner.proposal(now)
+        doubt = self._ask_for_help(now)
         if self.on_observation is not None:
             self.on_observation(obs, proposal)
         self.last_proposal = (proposal.copy() if proposal is not None
                               else np.full(self.layout.size, np.nan))
         if self.on_step is not None:
             self.on_step(StepRecord(now, obs, f, lead, self.last_action.copy(),
-                                    self.last_proposal.copy(), self.modes.source, self.mode))
+                                    self.last_proposal.copy(), self.modes.source, self.mode,
+                                    doubt))
+
+    def _ask_for_help(self, now: float) -> float:
+        """The running chunk's doubt; raises a help request when it crosses the threshold
+        while the policy drives."""
+        chunk = self.runner.current_chunk() if self.runner is not None else None
+        doubt = chunk.doubt if chunk is not None and chunk.doubt is not None else float("nan")
+        threshold = self.config.help_threshold
+        asking = (threshold is not None and self.mode is Mode.POLICY
+                  and bool(doubt > threshold))
+        if asking and not self.help_requested:
+            self.help_requests.append(now)
+            self.alert(now, "help", f"the policy is unsure (doubt {doubt:.3f} rad > "
+                                    f"{threshold:.3f}): take over?")
+        self.help_requested = asking
+        return doubt

@@ -41,6 +41,9 @@ class ActionChunk:
     t0: float  # time of the newest observation it was computed from
     dt: float
     actions: np.ndarray
+    # The policy's own doubt about this chunk (e.g. the spread of several samples, rad);
+    # None when the policy does not say.
+    doubt: float | None = None
 
     def at(self, t: float) -> np.ndarray:
         """Linear interpolation between the chunk's actions (clamped at its start)."""
@@ -185,6 +188,8 @@ class PolicyRunner:
         t0 = history[-1].time
         try:
             actions = np.asarray(self.policy.infer(history), dtype=float)
+            # Read on the thread that ran infer, before anything else can ask again.
+            doubt = getattr(self.policy, "last_doubt", None)
         except Exception as exc:  # a crashing policy must not take the loop with it
             return None, f"policy raised {type(exc).__name__}: {exc}"
         if actions.ndim != 2 or actions.shape[1] != self.action_size or len(actions) == 0:
@@ -195,7 +200,8 @@ class PolicyRunner:
         m = self.config.limit_margin
         if np.any(joints < self._lower - m) or np.any(joints > self._upper + m):
             return None, "chunk leaves the joint limits"
-        return ActionChunk(t0, self.policy.action_dt, actions), ""
+        return ActionChunk(t0, self.policy.action_dt, actions,
+                           None if doubt is None else float(doubt)), ""
 
     def _accept(self, chunk: ActionChunk | None, error: str, generation: int) -> None:
         with self._lock:

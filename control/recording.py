@@ -34,6 +34,7 @@ def step_schema(robot: RobotDescription, leader: RobotDescription,
         "base_velocity": ("float32", (3,)),
         "action": ("float32", (layout.size,)),
         "proposal": ("float32", (layout.size,)),
+        "policy_doubt": ("float32", (1,)),  # NaN: the policy gave none
     }
     for name, value in objects.items():
         fields[f"object_{name}"] = ("float32", (int(np.asarray(value).size),))
@@ -49,7 +50,7 @@ def step_row(record: StepRecord) -> dict[str, Any]:
         "leader_position": lead.position, "leader_velocity": lead.velocity,
         "leader_torque": lead.torque, "base_pose": obs.base_pose,
         "base_velocity": obs.base_velocity, "action": record.action,
-        "proposal": record.proposal,
+        "proposal": record.proposal, "policy_doubt": np.array([record.doubt]),
     }
     for name, value in obs.objects.items():
         row[f"object_{name}"] = np.asarray(value).ravel()

@@ -10,6 +10,7 @@ episode starts with START, ends with SAVE (kept) or DISCARD, and streams its ste
 from __future__ import annotations
 
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -34,6 +35,13 @@ from control.viser_view import RobotView
 # Who holds the leader: the simulated operator, a person at the keyboard, the console's
 # buttons through the server (nobody's hand in simulation), or nobody.
 OperatorKind = Literal["simulated", "keyboard", "server", "none"]
+
+
+HELP_WINDOW = 1.0  # s: a take-over this soon after a help request answered it
+
+
+class PolicyLoadError(Exception):
+    """The policy a start command names could not be fetched or loaded."""
 
 
 class EpisodeSink(Protocol):
@@ -76,6 +84,9 @@ class EpisodeSummary:
     wall_time: float
     saved: str | None
     alerts: tuple[str, ...]
+    help_requests: int = 0  # times the copilot asked for help
+    # take-overs that came within HELP_WINDOW s after a request: the requests that were right
+    interventions_after_help: int = 0
 
 
 @dataclass
@@ -107,6 +118,9 @@ class SimSession:
         self.viser_url: str | None = None
         self.on_saved: Callable[[Path], None] | None = None  # a finished episode dir
         self.on_status: Callable[[ControlCore], None] | None = None  # at the policy rate
+        # Fetches a policy by the server's id: a start command naming a policy other than
+        # the deployed one gets it (after a restart, too), not whatever happens to be loaded.
+        self.policy_loader: Callable[[str], Policy] | None = None
         self.policy = policy
         self.sink_factory = sink_factory
         self.env = TaskEnv(make_task(config.task), EnvConfig(image_size=config.image_size),
@@ -212,7 +226,13 @@ class SimSession:
                 request = link.starts.get(timeout=0.1)
             except queue.Empty:
                 continue
-            out.append(self.episode(seed, request))
+            try:
+                out.append(self.episode(seed, request))
+            except PolicyLoadError as exc:
+                # Not run at all rather than run with another policy than the one it names.
+                link.last_error = f"start_episode refused: {exc}"
+                print(link.last_error, file=sys.stderr)
+                continue
             seed += 1
         return out
 
@@ -222,6 +242,14 @@ class SimSession:
         if pending is not None:
             self._deploy(pending[0])
             self.policy_id = pending[1]
+        wanted = request.policy_id if request is not None else None
+        if wanted is not None and wanted != self.policy_id and self.policy_loader is not None:
+            try:
+                policy = self.policy_loader(wanted)
+            except Exception as exc:
+                raise PolicyLoadError(f"policy {wanted}: {exc}") from exc
+            self._deploy(policy)
+            self.policy_id = wanted
         cfg, env = self.config, self.env
         sim = env.sim
         env.reset(seed, cfg.split)
@@ -257,7 +285,7 @@ class SimSession:
 
         def on_observation(obs: Observation, proposal: np.ndarray | None) -> None:
             if operator is not None:
-                operator.observe(obs, proposal, core.mode)
+                operator.observe(obs, proposal, core.mode, state.progress, core.help_requested)
             if self.view is not None:
                 self._show(core, obs)
             if self.on_status is not None:
@@ -315,11 +343,14 @@ class SimSession:
                     env.task.subtask_names, progress, strict=True))})
                 if saved is not None and self.on_saved is not None:
                     self.on_saved(Path(saved))
-        interventions = sum(1 for _t, tr in core.transitions
-                            if tr.accepted and tr.before is Mode.POLICY and tr.after is Mode.TELEOP)
-        return EpisodeSummary(seed, tally.steps, tally.human, interventions, success, progress,
+        takeovers = [t for t, tr in core.transitions
+                     if tr.accepted and tr.before is Mode.POLICY and tr.after is Mode.TELEOP]
+        after_help = sum(any(0.0 <= t - h <= HELP_WINDOW for h in core.help_requests)
+                         for t in takeovers)
+        return EpisodeSummary(seed, tally.steps, tally.human, len(takeovers), success, progress,
                               sim.time, wall, saved, tuple(f"{a.kind}: {a.message}"
-                                                           for a in core.alerts))
+                                                           for a in core.alerts),
+                              len(core.help_requests), after_help)
 
 
 def _report(link: ServerLink, core: ControlCore, viser_url: str | None) -> None:

@@ -45,6 +45,10 @@ class OperatorConfig:
     hand_kd: tuple[float, ...] = HAND_KD
     takeover: Literal["button", "grab"] = "button"  # how the person signals a take-over
     hand_speed: float = 3.0  # rad/s: a person moves the handle smoothly, not in steps
+    # s a person lets the policy drive without a subtask getting done before stepping in
+    # (a policy can wander close to the expert's next step and never finish); None: never.
+    patience: float | None = 5.0
+    answer_help: bool = False  # take over when the copilot asks for help
 
 
 def disagreement(layout: ActionLayout, robot: RobotDescription, a: np.ndarray,
@@ -84,22 +88,47 @@ class SimulatedOperator:
         self._above = 0
         self._below = 0
         self.interventions = 0
+        self.stalls = 0  # take-overs because the policy made no progress
+        self.answered = 0  # take-overs because the copilot asked for help
         self.last_disagreement = float("nan")
+        self._progress = 0
+        self._waiting_since: float | None = None  # the policy has had control since
+        self._rescuing = False  # took over a stalled policy: drives to the next subtask
 
-    def observe(self, obs: Observation, proposal: np.ndarray | None, mode: Mode) -> None:
-        """At the policy rate: what the person sees, and what they decide."""
+    def observe(self, obs: Observation, proposal: np.ndarray | None, mode: Mode,
+                progress: tuple[bool, ...] = (), help_requested: bool = False) -> None:
+        """At the policy rate: what the person sees (the observation, the policy's proposal,
+        the subtasks done so far), and what they decide."""
         expert = self.expert.act(obs)
         c = self.config
         if self.teleop_only:
             self._drive(expert)
             return
-        if proposal is None or not np.all(np.isfinite(proposal)):
+        done = sum(progress)
+        if done > self._progress:
+            self._rescuing = False  # the stuck part is done: the usual rules from here
+        if mode is not Mode.POLICY or done > self._progress or self._waiting_since is None:
+            self._waiting_since = obs.time  # it just got control, or just got something done
+        self._progress = done
+        stalled = (c.patience is not None and mode is Mode.POLICY and not self.driving
+                   and obs.time - self._waiting_since > c.patience)
+        if c.answer_help and help_requested and mode is Mode.POLICY and not self.driving:
+            self.answered += 1
+            self._take_over()
+        if proposal is None:
+            # Nothing proposed yet (the first chunk is on its way): a person waits to see
+            # what the robot does; a chunk that is late or refused shows up as an alert.
+            gap = float("nan")
+        elif not np.all(np.isfinite(proposal)):
             gap = float("inf") if mode is Mode.POLICY else 0.0
         else:
             gap = disagreement(self.layout, self.robot, proposal, expert)
         self.last_disagreement = gap
         if c.rule == "paper":
-            wants = gap > c.epsilon
+            wants = gap > c.epsilon if not np.isnan(gap) else self.driving  # no news: as is
+            if stalled and not self.driving:
+                self._take_over(stalled=True)
+            wants = wants or self._rescuing
             if wants and not self.driving:
                 self._take_over()
             elif not wants and self.driving:
@@ -111,16 +140,19 @@ class SimulatedOperator:
             return
         if not self.driving:
             self._above = self._above + 1 if gap > c.epsilon else 0
-            if self._above >= c.takeover_steps:
-                self._take_over()
-        else:
+            if self._above >= c.takeover_steps or stalled:
+                self._take_over(stalled=self._above < c.takeover_steps)
+        elif not self._rescuing:
             self._below = self._below + 1 if gap < c.release_epsilon else 0
             if self._below >= c.release_steps:
                 self._release()
         if self.driving:
             self._drive(expert)
 
-    def _take_over(self) -> None:
+    def _take_over(self, stalled: bool = False) -> None:
+        if stalled:
+            self.stalls += 1
+            self._rescuing = True
         self.driving = True
         self.interventions += 1
         self._above = self._below = 0

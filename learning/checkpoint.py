@@ -50,6 +50,13 @@ class RobotLayout:
         return cls(layout.names, np.array([limits[n].lower for n in layout.joint_names]),
                    np.array([limits[n].upper for n in layout.joint_names]))
 
+    @property
+    def arm_indices(self) -> list[int]:
+        """Action entries of the arm joints (not grippers, torso or base)."""
+        joints = self.action_names[:len(self.joint_lower)]
+        return [i for i, n in enumerate(joints)
+                if not n.endswith("_gripper") and n != "torso_lift"]
+
     def to_dict(self) -> dict[str, Any]:
         return {"action_names": list(self.action_names),
                 "joint_lower": self.joint_lower.tolist(), "joint_upper": self.joint_upper.tolist()}

@@ -45,6 +45,9 @@ class TeachConfig:
     baselines: bool = False  # also Batched DAgger and Offline BC
     workers: int = 2  # processes for collection and evaluation
     episode_seconds: float | None = None  # rollout time limit; default: the task's
+    # > 1: rollouts record the policy's doubt (spread of this many sampled chunks), and the
+    # copilot's help threshold is calibrated from the operator's take-overs at the end.
+    doubt_samples: int = 1
     operator: OperatorConfig = field(default_factory=OperatorConfig)
 
     def seeds(self, stage: str, count: int) -> range:
@@ -86,9 +89,11 @@ class Row:
 class TeachResult:
     config: TeachConfig
     rows: list[Row]
+    help: dict[str, Any] | None = None  # learning.doubt.Calibration over the DAgger rounds
 
     def to_dict(self) -> dict[str, Any]:
-        return {"config": self.config.to_dict(), "rows": [r.to_dict() for r in self.rows]}
+        return {"config": self.config.to_dict(), "rows": [r.to_dict() for r in self.rows],
+                "help": self.help}
 
 
 Progress = Callable[[str], None]  # one line of news per stage and episode
@@ -219,7 +224,8 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
         say(f"{name}: {c.episodes_per_round} rollouts of {policy.name} with the operator "
             "watching")
         new = collect(RolloutSpec(c.task, policy, "train", "simulated", out / name, c.operator,
-                                  episode_seconds=c.episode_seconds, round_id=name),
+                                  episode_seconds=c.episode_seconds, round_id=name,
+                                  doubt_samples=c.doubt_samples),
                       c.seeds(f"round{r}", c.episodes_per_round), c.workers, say)
         data.append(new)
         policy, seconds = _train([d.folder for d in data], finetune,
@@ -243,9 +249,27 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
                                       out / f"offline-{r:02d}.pt", None, c.seed, say)
             add(_row("offline", r, [warm, part], part, offline, seconds,
                      _evaluate(offline, c, say)))
-    result = TeachResult(c, rows)
+    result = TeachResult(c, rows, _calibrate_help(c, data[1:], say))
     (out / "teach.json").write_text(json.dumps(result.to_dict(), indent=1))
     return result
+
+
+def _calibrate_help(c: TeachConfig, rounds: list[Collected], say: Progress
+                    ) -> dict[str, Any] | None:
+    """How well the policy's doubt foretold the operator's take-overs in the rounds."""
+    from learning.doubt import calibrate
+
+    if c.doubt_samples < 2 or not rounds:
+        return None
+    try:
+        cal = calibrate([r.folder for r in rounds])
+    except ValueError as e:  # no take-over at all: nothing to calibrate from
+        say(f"help threshold: {e}")
+        return None
+    say(f"help threshold {cal.threshold:.4f} rad: a request preceded {cal.recall:.0%} of "
+        f"{cal.takeovers} take-overs; false alarms on {cal.false_alarm_rate:.1%} of "
+        f"{cal.policy_steps} policy steps")
+    return cal.to_dict()
 
 
 def _subset(source: Path, dest: Path, count: int) -> None:

@@ -20,7 +20,7 @@ import torch
 from torch.nn import functional as F
 
 from control.episode import META_FILE, EpisodeError, EpisodeMeta, Source, load_episode
-from learning.normalize import MinMax, Normalizer
+from learning.normalize import OBS_MIN_RANGE, MinMax, Normalizer
 
 ROBOT_KEYS = ("follower_position", "base_pose")
 OBJECT_PREFIX = "object_"
@@ -145,7 +145,8 @@ def split_episodes(episodes: Sequence[EpisodeArrays], val_fraction: float, seed:
 
 
 def fit_normalizer(episodes: Sequence[EpisodeArrays]) -> Normalizer:
-    return Normalizer(MinMax.fit(np.concatenate([e.obs for e in episodes])),
+    return Normalizer(MinMax.fit(np.concatenate([e.obs for e in episodes]), OBS_MIN_RANGE,
+                                 "pass"),
                       MinMax.fit(np.concatenate([e.action for e in episodes])))
 
 

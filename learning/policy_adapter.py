@@ -17,7 +17,13 @@ from learning.dataset import OBJECT_PREFIX, resize_frames
 
 class DiffusionPolicy:
     def __init__(self, checkpoint: Checkpoint, num_inference_steps: int | None = None,
-                 device: str = "auto", seed: int = 0) -> None:
+                 device: str = "auto", seed: int = 0, doubt_samples: int = 1) -> None:
+        """``doubt_samples`` > 1: sample that many chunks for each observation (one batch)
+        and report their spread as `last_doubt`; the first is the one executed."""
+        if doubt_samples < 1:
+            raise ValueError(f"doubt_samples must be at least 1, got {doubt_samples}")
+        self.doubt_samples = doubt_samples
+        self.last_doubt: float | None = None
         self.checkpoint = checkpoint
         self.device = resolve_device(device)
         self.model = checkpoint.build_model(self.device)
@@ -81,20 +87,34 @@ class DiffusionPolicy:
             assert size is not None  # a config with cameras has an image size
             frames = resize_frames(np.stack([o.images[cam] for o in steps]), size)
             images[cam] = torch.from_numpy(frames).float().div(255.0)[None].to(self.device)
-        x = torch.from_numpy(obs)[None].to(self.device)
+        k = self.doubt_samples
+        x = torch.from_numpy(obs)[None].to(self.device).expand(k, -1, -1)
+        images = {c: v.expand(k, *v.shape[1:]) for c, v in images.items()}
         with torch.inference_mode():
             sample = self.model.sample(x, images, self.generator, self.num_inference_steps)
-        actions = normalizer.action.denormalize(sample[0].double().cpu().numpy())
+        chunks = normalizer.action.denormalize(sample.double().cpu().numpy())
         joints = len(self._lower)
-        actions[:, :joints] = np.clip(actions[:, :joints], self._lower, self._upper)
-        return actions
+        chunks[..., :joints] = np.clip(chunks[..., :joints], self._lower, self._upper)
+        self.last_doubt = doubt(chunks, self.checkpoint.robot.arm_indices,
+                                self.config.action_horizon) if k > 1 else None
+        return chunks[0]
+
+
+def doubt(chunks: np.ndarray, arm_indices: Sequence[int], horizon: int) -> float:
+    """The spread of several chunks sampled for one observation, (K, H, A): over the
+    actions that will run (the first ``horizon``), the mean of the largest per-joint
+    standard deviation among the arm joints, in rad. Where the demonstrations agreed the
+    samples agree; where the policy has not seen the like, they scatter."""
+    executed = chunks[:, :horizon][..., list(arm_indices)]
+    return float(executed.std(axis=0).max(axis=-1).mean())
 
 
 def load_policy(checkpoint_path: Path, num_inference_steps: int | None = None,
-                device: str = "auto", seed: int = 0) -> DiffusionPolicy:
+                device: str = "auto", seed: int = 0, doubt_samples: int = 1
+                ) -> DiffusionPolicy:
     """The checkpoint as a policy the control process runs (`control.policy.Policy`)."""
     checkpoint = load_checkpoint(checkpoint_path)
     if checkpoint.layout.action_size != len(checkpoint.robot.action_names):
         raise CheckpointError(f"{checkpoint_path}: action size {checkpoint.layout.action_size} "
                               f"does not match its robot layout")
-    return DiffusionPolicy(checkpoint, num_inference_steps, device, seed)
+    return DiffusionPolicy(checkpoint, num_inference_steps, device, seed, doubt_samples)

@@ -30,6 +30,7 @@ class RolloutSpec:
     num_inference_steps: int | None = None  # DDIM steps; default: the checkpoint's
     image_size: tuple[int, int] | None = None  # wrist frames; default: the policy's
     episode_seconds: float | None = None  # default: the task's step limit
+    doubt_samples: int = 1  # > 1: the policy reports its doubt (recorded per step)
     session_id: str = "local"
     round_id: str | None = None
 
@@ -51,7 +52,7 @@ class _Worker:
             if threads is not None:
                 torch.set_num_threads(threads)
             self.policy = policy = load_policy(spec.policy, spec.num_inference_steps,
-                                               device="cpu")
+                                               device="cpu", doubt_samples=spec.doubt_samples)
             image_size = image_size or policy.config.image_size
         if policy is None and spec.operator != "simulated":
             raise ValueError("episodes without a policy need the simulated operator")

@@ -20,7 +20,6 @@ import os
 import signal
 import socket
 import threading
-import time
 from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
@@ -31,15 +30,14 @@ from control.episode import EpisodeError, UnpackError, unpack
 from learning.checkpoint import CheckpointError
 from learning.config import CONFIGS, PolicyConfig, TrainConfig
 from learning.dataset import DatasetError
+from server.client import make_client, request
 
 log = logging.getLogger("robocopilot.worker")
-API = "/api/v1"
 TRAINING_KINDS = ("from_scratch", "finetune")
 # Job params a worker reads; anything else is refused, so a typo does not silently train
 # with defaults.
 TRAIN_PARAMS = frozenset(f.name for f in fields(TrainConfig)) - {"policy", "device"}
 JOB_PARAMS = TRAIN_PARAMS | {"config", "seed", "episode_ids", "policy", "name"}
-RETRIES = 5  # attempts of one request on transport errors and 5xx answers
 MAX_EPISODE_BYTES = 64 << 30
 
 
@@ -84,9 +82,7 @@ class Worker:
         self.name = name or default_name()
         self.workdir = Path(workdir or Path.home() / ".cache" / "robocopilot" / "worker")
         self.poll_seconds = poll_seconds
-        self.client = client or httpx.Client(
-            base_url=server.rstrip("/") + API, timeout=httpx.Timeout(30.0, read=300.0),
-            headers={"Authorization": f"Bearer {token}"})
+        self.client = client or make_client(server, token)
         self._stop = threading.Event()
         self.jobs_done = 0
 
@@ -116,21 +112,7 @@ class Worker:
 
     # -- HTTP -----------------------------------------------------------------------------
     def _request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
-        """One request, retried with backoff on transport errors and 5xx; 4xx raise."""
-        for attempt in range(RETRIES):
-            try:
-                response = self.client.request(method, path, **kwargs)
-            except httpx.TransportError as e:
-                if attempt == RETRIES - 1:
-                    raise
-                log.warning("%s %s: %s; retrying", method, path, e)
-            else:
-                if response.status_code < 500 or attempt == RETRIES - 1:
-                    response.raise_for_status()
-                    return response
-                log.warning("%s %s: HTTP %d; retrying", method, path, response.status_code)
-            time.sleep(min(0.5 * 2**attempt, 10.0))
-        raise AssertionError("unreachable")
+        return request(self.client, method, path, **kwargs)
 
     def _download(self, path: str, target: Path) -> Path:
         """GET to ``target`` (atomically), checking the server's content hash."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -85,7 +86,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
 # `add_commands(sub)` and imports what its commands run only when they run.
 COMMAND_MODULES: tuple[str, ...] = ("robocopilot.learning_commands",
                                      "robocopilot.hardware_commands",
-                                     "robocopilot.lerobot_commands")
+                                     "robocopilot.lerobot_commands",
+                                     "robocopilot.autopilot")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -118,8 +120,16 @@ def build_parser() -> argparse.ArgumentParser:
                      default="simulated",
                      help="who holds the leader: the simulated operator, you (keys), or the "
                           "console's buttons (needs --server)")
-    ctl.add_argument("--policy", help="policy driving the robot: scripted | scripted-degraded;"
-                                      " none: the operator teleoperates (warm-up demos)")
+    ctl.add_argument("--policy", help="policy driving the robot: scripted | scripted-degraded "
+                                      "| a checkpoint file; none: the operator teleoperates "
+                                      "(warm-up demos)")
+    ctl.add_argument("--doubt-samples", type=positive_int, default=1,
+                     help="chunks sampled per observation; their spread is the policy's doubt")
+    ctl.add_argument("--help-threshold", type=float,
+                     help="ask the operator for help above this doubt (robocopilot "
+                          "calibrate-help)")
+    ctl.add_argument("--answer-help", action="store_true",
+                     help="the simulated operator takes over when asked")
     ctl.add_argument("--episodes", type=positive_int, default=1)
     ctl.add_argument("--seed", type=seed, default=0)
     ctl.add_argument("--split", choices=("train", "test"), default="train")
@@ -174,6 +184,21 @@ def build_parser() -> argparse.ArgumentParser:
                                        "(default: ROBOCOPILOT_DATA_DIR or the user data dir)")
     up.add_argument("--exit-after", type=positive_int, metavar="SECONDS",
                     help="stop everything after this long (demos, tests)")
+    up.add_argument("--autopilot", action="store_true",
+                    help="the simulated operator teaches a whole session by itself")
+    up.add_argument("--exit-when-done", action="store_true",
+                    help="with --autopilot: stop when the session is taught, print its table")
+    up.add_argument("--json", action="store_true",
+                    help="with --exit-when-done: the session's results as the last line")
+    up.add_argument("--warmup", type=positive_int, default=10, help="autopilot: K")
+    up.add_argument("--episodes-per-round", type=positive_int, default=10, help="autopilot: M")
+    up.add_argument("--max-rounds", type=positive_int, default=5, help="autopilot")
+    up.add_argument("--session-name", default="autopilot", help="autopilot")
+    up.add_argument("--train-params", type=json.loads, default={"config": "small"},
+                    help="autopilot: training job params (JSON)")
+    up.add_argument("--finetune-steps", type=positive_int, help="autopilot")
+    up.add_argument("--no-batched", action="store_true",
+                    help="autopilot: skip the final from-scratch training on all the data")
     up.set_defaults(func=_cmd_up)
     for module in COMMAND_MODULES:
         importlib.import_module(module).add_commands(sub)

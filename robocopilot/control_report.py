@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 BUILTIN_POLICIES = ("scripted", "scripted-degraded")
 
 
-def _checkpoint_policy(path: Path) -> Policy:
+def _checkpoint_policy(path: Path, doubt_samples: int = 1) -> Policy:
     if not path.is_file():
         raise UsageError(f"--policy {str(path)!r}: no such checkpoint (built-in: "
                          f"{', '.join(BUILTIN_POLICIES)})")
@@ -29,7 +29,7 @@ def _checkpoint_policy(path: Path) -> Policy:
     from learning.policy_adapter import load_policy
 
     try:
-        return load_policy(path)
+        return load_policy(path, doubt_samples=doubt_samples)
     except CheckpointError as exc:
         raise UsageError(f"--policy {str(path)!r}: {exc}") from None
 
@@ -42,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from control.run import SimRunConfig, SimSession
     from control.scripted_policy import Degradation, ExpertPolicy
     from control.server_link import ServerLink
+    from control.sim_operator import OperatorConfig
     from control.tasks import TASKS, make_task
 
     if args.task not in TASKS:
@@ -51,6 +52,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--operator server needs --server URL")
     if args.server is not None and not token:
         raise UsageError("--server needs a control token: --token or ROBOCOPILOT_CONTROL_TOKEN")
+    if args.help_threshold is not None and args.doubt_samples < 2:
+        raise UsageError("--help-threshold needs --doubt-samples 2 or more (the doubt is "
+                         "the spread of several sampled chunks)")
     if not 50 <= args.rate <= 2000:
         raise UsageError(f"--rate {args.rate:g} Hz is outside 50..2000 Hz")
     policy: Policy | None = None
@@ -59,12 +63,14 @@ def run(args: argparse.Namespace) -> int:
         policy = ExpertPolicy(make_task(args.task), models.follower(),
                               degradation=Degradation(spell_probability=spells), seed=args.seed)
     elif args.policy is not None:
-        policy = _checkpoint_policy(Path(args.policy))
+        policy = _checkpoint_policy(Path(args.policy), args.doubt_samples)
     config = SimRunConfig(task=args.task, episodes=args.episodes, seed=args.seed,
                           split=args.split, operator=args.operator,
                           realtime=args.realtime or args.operator in ("keyboard", "server"),
-                          controller=ControllerConfig(period=1.0 / args.rate),
-                          image_size=args.cameras)
+                          controller=ControllerConfig(period=1.0 / args.rate,
+                                                      help_threshold=args.help_threshold),
+                          image_size=args.cameras,
+                          operator_config=OperatorConfig(answer_help=args.answer_help))
     bus = InputBus()
     session = SimSession(config, policy, None, bus)
     if args.server is not None and args.out is None:
@@ -81,12 +87,16 @@ def run(args: argparse.Namespace) -> int:
                           Path(args.out))
         policies_dir = Path(args.out) / ".policies"
 
-        def load_policy(policy_id: str) -> None:
+        def fetch_policy(policy_id: str) -> Policy:
             assert link is not None
-            path = link.download_policy(policy_id, policies_dir)
-            session.request_policy(_checkpoint_policy(path), policy_id)
+            return _checkpoint_policy(link.download_policy(policy_id, policies_dir),
+                                      args.doubt_samples)
+
+        def load_policy(policy_id: str) -> None:
+            session.request_policy(fetch_policy(policy_id), policy_id)
             print(f"policy {policy_id} deployed from the next episode on", file=sys.stderr)
 
+        session.policy_loader = fetch_policy
         link.on_load_policy = load_policy
         link.status.viser_url = session.viser_url  # before the first heartbeat goes out
         link.start()

@@ -51,11 +51,23 @@ def add_commands(sub: Any) -> None:
                    help="also Batched DAgger and Offline BC at the same trajectory counts")
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--workers", type=positive_int, default=2, help="parallel processes")
+    p.add_argument("--doubt-samples", type=positive_int, default=1,
+                   help="record the policy's doubt in the rounds (spread of this many sampled "
+                        "chunks) and calibrate the copilot's help threshold from the take-overs")
     p.add_argument("--device", default="auto", help="training device: auto, cpu or cuda[:N]")
     p.add_argument("--out", type=Path, default=Path("runs/teach"),
                    help="where episodes, checkpoints and results go (a stopped run resumes)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=_cmd_teach)
+
+    p = sub.add_parser("calibrate-help", help="the doubt threshold above which the copilot "
+                       "asks for help, from where operators took over in recorded episodes")
+    p.add_argument("--episodes", type=Path, action="append", required=True,
+                   help="DAgger episodes recorded with the policy's doubt (repeatable)")
+    p.add_argument("--window", type=float, default=1.0,
+                   help="s before a take-over in which a request counts as right")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_calibrate_help)
 
     p = sub.add_parser("worker", help="train jobs from the server's queue")
     p.add_argument("--server", required=True, help="e.g. http://127.0.0.1:8420")
@@ -122,6 +134,25 @@ def _cmd_teach(args: argparse.Namespace) -> int:
         return teach_report.run(args)
     except (DatasetError, CheckpointError, ValueError) as e:
         raise UsageError(str(e)) from None
+
+
+def _cmd_calibrate_help(args: argparse.Namespace) -> int:
+    from learning.dataset import DatasetError
+    from learning.doubt import calibrate
+
+    if not args.window > 0:
+        raise UsageError(f"--window must be positive, got {args.window}")
+    try:
+        c = calibrate(args.episodes, args.window)
+    except (DatasetError, ValueError) as e:
+        raise UsageError(str(e)) from None
+    if args.json:
+        print(json.dumps(c.to_dict()))
+        return 0
+    print(f"help threshold {c.threshold:.4f} rad: {c.recall:.0%} of {c.takeovers} take-overs "
+          f"preceded by a request within {c.window:g} s; requests on {c.false_alarm_rate:.1%} "
+          f"of the other {c.policy_steps} policy steps (robocopilot control --help-threshold)")
+    return 0
 
 
 def _cmd_worker(args: argparse.Namespace) -> int:

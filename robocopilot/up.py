@@ -38,6 +38,8 @@ class Child:
     backoff: float = 1.0
     started_at: float = 0.0
     readers: list[threading.Thread] = field(default_factory=list)
+    once: bool = False  # a job with an end: exit status 0 means done, not restart
+    done: bool = False
 
 
 class Supervisor:
@@ -71,12 +73,22 @@ class Supervisor:
         for line in process.stdout:
             self.say(child.name, line.rstrip())
 
-    def watch(self, until: float | None = None) -> None:
-        """Restart children that exit, until `stop()` (or the ``until`` monotonic time)."""
+    def watch(self, until: float | None = None, stop_when_done: bool = False) -> None:
+        """Restart children that exit, until `stop()` (or the ``until`` monotonic time, or
+        with ``stop_when_done`` once every `once` child has finished)."""
         while not self._stopping and (until is None or time.monotonic() < until):
+            once = [c for c in self.children if c.once]
+            if stop_when_done and once and all(c.done for c in once):
+                return
             now = time.monotonic()
             for child in self.children:
                 p = child.process
+                if child.done:
+                    continue
+                if p is not None and child.once and p.poll() == 0:
+                    child.done = True
+                    self.say(child.name, "finished")
+                    continue
                 if p is None or p.poll() is None:
                     if p is not None and now - child.started_at > 30:
                         child.backoff = 1.0  # stayed up: a later crash restarts quickly
@@ -179,6 +191,16 @@ def run(args: argparse.Namespace) -> int:
     sup.add(Child("worker", [*me, "worker", "--server", url, "--name", "local-worker",
                              "--workdir", str(data_dir / "worker")],
                   {**env, "ROBOCOPILOT_WORKER_TOKEN": tokens["worker"]}))
+    result_file = data_dir / "autopilot" / f"{args.session_name}.json"
+    if args.autopilot:
+        sup.add(Child("autopilot", [
+            *me, "autopilot", "--server", url, "--task", args.task, "--warmup", str(args.warmup),
+            "--episodes-per-round", str(args.episodes_per_round),
+            "--max-rounds", str(args.max_rounds), "--session-name", args.session_name,
+            "--train-params", json.dumps(args.train_params), "--out", str(result_file),
+            "--quiet", *(["--no-batched"] if args.no_batched else []),
+            *(["--finetune-steps", str(args.finetune_steps)] if args.finetune_steps else [])],
+            {**env, "ROBOCOPILOT_OPERATOR_TOKEN": tokens["operator"]}, once=True))
     print(f"console:  {url}/", flush=True)
     print(f"3D view:  http://127.0.0.1:{args.viser_port}", flush=True)
     if fresh_operator is not None:
@@ -187,9 +209,31 @@ def run(args: argparse.Namespace) -> int:
         print(f"operator token: in {data_dir / TOKENS_FILE}", flush=True)
     until = time.monotonic() + args.exit_after if args.exit_after else None
     try:
-        sup.watch(until)
+        sup.watch(until, stop_when_done=args.exit_when_done)
     except KeyboardInterrupt:
         pass
     finally:
         sup.stop()
+    if args.autopilot and args.exit_when_done:
+        return _summary(result_file, args.json)
+    return 0
+
+
+def _summary(result_file: Path, as_json: bool) -> int:
+    """The autopilot's session table (and its JSON as the last line with ``as_json``)."""
+    from rich.console import Console
+
+    from robocopilot.autopilot import AutopilotResult, RoundRow, table
+
+    if not result_file.is_file():
+        print("the autopilot did not finish; nothing to summarise", file=sys.stderr)
+        return 1
+    data = json.loads(result_file.read_text())
+    result = AutopilotResult(data["session_id"], [
+        RoundRow(**{**r, "autonomous_success_ci95": tuple(r["autonomous_success_ci95"])})
+        for r in data["rows"]], data["final_policy_id"], data["stop_reason"])
+    Console(stderr=as_json, width=150).print(table(result))
+    if as_json:
+        sys.stdout.write(json.dumps(data) + "\n")
+        sys.stdout.flush()
     return 0

@@ -47,6 +47,10 @@ def session_factory(engine: Engine) -> sessionmaker[Session]:
 def writing(factory: sessionmaker[Session]) -> Iterator[Session]:
     """A session whose transaction holds the write lock from its start (SQLite); on
     PostgreSQL rows are locked explicitly (FOR UPDATE) where it matters."""
-    with factory() as session:
-        session.connection(execution_options={IMMEDIATE: True})
+    # The lock is taken lazily, by the first statement, on the thread that runs it: taken
+    # in a FastAPI dependency it would be held while the route waits for a worker thread,
+    # and with the thread pool full of requests waiting for the lock, nobody gets it back
+    # before the busy timeout ("database is locked" under load).
+    engine = factory.kw["bind"]
+    with factory(bind=engine.execution_options(**{IMMEDIATE: True})) as session:
         yield session

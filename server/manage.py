@@ -33,4 +33,5 @@ def serve(settings: Settings, access_log: bool = True) -> None:
 
     db_upgrade(settings)
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
-                log_level="debug" if settings.dev_mode else "info", access_log=access_log)
+                log_level="debug" if settings.dev_mode else "info", access_log=access_log,
+                limit_concurrency=settings.max_concurrency)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -34,6 +34,20 @@ class Settings(BaseSettings):
     backoff_max_seconds: float = Field(default=900.0, ge=0)
     sse_queue_size: int = Field(default=256, gt=0, description="events buffered per client")
     dev_mode: bool = Field(default=False, description="echo SQL and log at debug level")
+    # Sync routes run on a thread pool. A request's dependencies, route and teardown each
+    # take a turn on it, so the pool must stay larger than the requests admitted at once,
+    # or a request holding a database connection (or SQLite's write lock) waits for a
+    # thread that requests waiting for that very lock occupy. Beyond max_concurrency the
+    # server answers 503 (the clients retry).
+    worker_threads: int = Field(default=256, ge=8)
+    max_concurrency: int = Field(default=192, ge=1)
+
+    @model_validator(mode="after")
+    def _pool_exceeds_concurrency(self) -> Settings:
+        if self.max_concurrency >= self.worker_threads:
+            raise ValueError(f"max_concurrency ({self.max_concurrency}) must be below "
+                             f"worker_threads ({self.worker_threads})")
+        return self
 
     @property
     def sqlalchemy_url(self) -> str:

@@ -142,7 +142,7 @@ def test_paper_rule_drives_the_blend_and_gated_rule_has_hysteresis() -> None:
 
 
 @pytest.mark.parametrize("bad", ["nan"])
-def test_disagreement_with_no_proposal_counts_as_off_track(bad: str) -> None:
+def test_a_non_finite_proposal_counts_as_off_track(bad: str) -> None:
     session = _session(None, policy=False)
     obs = session.env.reset(0)
     from control.inputs import InputBus
@@ -153,4 +153,59 @@ def test_disagreement_with_no_proposal_counts_as_off_track(bad: str) -> None:
                            OperatorConfig(rule="gated", takeover_steps=1))
     op.observe(obs, np.full(session.env.layout.size, np.nan), Mode.POLICY)
     assert op.driving and op.last_disagreement == float("inf")
+    session.close()
+
+
+@pytest.mark.parametrize("rule", ["gated", "paper"])
+def test_the_operator_waits_for_the_first_proposal(rule: str) -> None:
+    # At an episode's start the first chunk is still being computed: that is no reason to
+    # take over, and for the paper rule no reason to let go either.
+    session = _session(None, policy=False)
+    obs = session.env.reset(0)
+    from control.inputs import InputBus
+    from control.modes import Mode
+
+    op = SimulatedOperator(_FixedExpert(np.zeros(session.env.layout.size)), session.env.robot,
+                           InputBus(), session.env.sim,
+                           OperatorConfig(rule=rule, takeover_steps=1))  # type: ignore[arg-type]
+    for _ in range(3):
+        op.observe(obs, None, Mode.POLICY)
+    assert not op.driving and op.interventions == 0
+    op.observe(obs, np.full(session.env.layout.size, 5.0), Mode.POLICY)
+    assert op.driving
+    op.observe(obs, None, Mode.TELEOP)
+    assert op.driving
+    session.close()
+
+
+@pytest.mark.parametrize("rule", ["gated", "paper"])
+def test_a_policy_that_gets_nothing_done_is_taken_over_after_the_patience(rule: str) -> None:
+    # Wandering right beside the expert's next step (no disagreement) but finishing
+    # nothing: a person gives it `patience` seconds, then drives to the next subtask.
+    from dataclasses import replace
+
+    from control.inputs import InputBus
+    from control.modes import Mode
+
+    session = _session(None, policy=False)
+    obs = session.env.reset(0)
+    action = np.zeros(session.env.layout.size)
+    op = SimulatedOperator(_FixedExpert(action), session.env.robot, InputBus(),
+                           session.env.sim, OperatorConfig(rule=rule, patience=2.0))  # type: ignore[arg-type]
+
+    def at(t: float, progress: tuple[bool, ...], mode: Mode = Mode.POLICY) -> None:
+        op.observe(replace(obs, time=t), action, mode, progress)
+
+    for k in range(40):  # 2 s, and the first subtask done at 1.5 s: the wait starts over
+        at(0.05 * k, (k >= 30, False))
+    assert not op.driving
+    for k in range(40, 72):
+        at(0.05 * k, (True, False))
+    assert op.driving and op.stalls == 1 and op.interventions == 1
+    for k in range(72, 100):  # on track, yet the person finishes the stuck part first
+        at(0.05 * k, (True, False), Mode.TELEOP)
+    assert op.driving
+    for k in range(100, 120):
+        at(0.05 * k, (True, True), Mode.TELEOP)
+    assert not op.driving  # done: handed back under the usual rule
     session.close()

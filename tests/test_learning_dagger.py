@@ -9,6 +9,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_learning_helpers import tiny
 
@@ -27,7 +28,7 @@ def taught(tmp_path_factory: pytest.TempPathFactory) -> Taught:
     out = tmp_path_factory.mktemp("teach")
     config = TeachConfig(task="pick", warmup=2, rounds=1, episodes_per_round=2, eval_episodes=2,
                          train=tiny(steps=16), finetune_steps=8, workers=2,
-                         episode_seconds=EPISODE_S)
+                         episode_seconds=EPISODE_S, doubt_samples=2)
     lines: list[str] = []
     result = teach(config, out, say=lines.append)
     return config, out, result, lines
@@ -62,6 +63,11 @@ def test_teach_aggregates_rounds_and_fine_tunes_the_previous_policy(taught: Taug
         assert 0.0 <= row.success_ci95[0] <= row.success <= row.success_ci95[1] <= 1.0
     evaluated = {json.loads(p.read_text())["episodes"] for p in out.glob("*.eval.json")}
     assert evaluated == {2}
+    # The rounds recorded the policy's doubt; the help threshold came from the take-overs.
+    assert result.help is not None and result.help["takeovers"] >= 1
+    assert 0.0 <= result.help["recall"] <= 1.0 and result.help["threshold"] > 0
+    doubts = one.steps["policy_doubt"].reshape(-1)
+    assert np.isfinite(doubts[one.steps["source"] == Source.POLICY][1:]).all()
     saved = json.loads((out / "teach.json").read_text())
     assert [r["round"] for r in saved["rows"]] == [0, 1]
     assert any("take-overs" in line for line in lines)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from learning.config import PolicyConfig, paper_config
 from learning.diffusion import EMA, DiffusionPolicyModel
@@ -123,3 +125,30 @@ def test_minmax_maps_to_unit_range_and_back() -> None:
     np.testing.assert_allclose(mm.denormalize(y), data, atol=1e-4)
     back = MinMax.from_dict(mm.to_dict())
     np.testing.assert_array_equal(back.low, mm.low)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-5, 5), st.floats(0, 0.009), st.floats(-0.05, 0.05))
+def test_flat_observations_pass_deviations_through_and_flat_actions_stay_constant(
+        centre: float, spread: float, deviation: float) -> None:
+    # A dimension that barely moved in the data (the torso, a task flag never drawn).
+    data = np.array([[centre - spread / 2, 0.0], [centre + spread / 2, 1.0]])
+    obs = MinMax.fit(data, min_range=0.01, flat="pass")
+    y = obs.normalize(np.array([[centre + deviation, 0.5]]))
+    # The deviation reaches the network at its physical size, never amplified.
+    assert abs(float(y[0, 0]) - deviation) < 1e-5
+    assert abs(float(y[0, 1])) < 1e-6  # a varying dimension still maps into [-1, 1]
+    action = MinMax.fit(data[:, :1] * 0 + centre)  # truly constant: squashed
+    out = action.denormalize(np.array([[1.0], [-1.0]]))
+    np.testing.assert_allclose(out, centre, atol=1e-4)
+    for mm in (obs, action):
+        back = MinMax.from_dict(mm.to_dict())
+        assert (back.min_range, back.flat) == (mm.min_range, mm.flat)
+        np.testing.assert_array_equal(back.normalize(data), mm.normalize(data))
+
+
+def test_a_checkpoint_normaliser_from_before_the_flat_rule_loads_as_it_was() -> None:
+    old = MinMax.from_dict({"low": [0.0, 1.0], "high": [0.0, 3.0]})
+    assert (old.min_range, old.flat) == (1e-4, "squash")
+    with pytest.raises(ValueError, match="flat-dimension rule"):
+        MinMax.from_dict({"low": [0.0], "high": [1.0], "flat": "stretch"})

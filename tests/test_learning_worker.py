@@ -165,3 +165,33 @@ def test_a_killed_worker_loses_its_lease_and_the_job_runs_again(server: dict[str
     rescuer._run_job(claimed)
     job = _job(server, job_id)
     assert job["status"] == "succeeded" and job["worker"] == "rescuer"
+
+
+def test_two_workers_share_the_queue_and_stop_cleanly(server: dict[str, Any],
+                                                      tmp_path: Path) -> None:
+    # Scale-out as the README describes it: `robocopilot worker` processes that know only
+    # the server's URL and a token. Each job is long enough that one worker is busy when
+    # the other asks, so both get work; no job runs twice.
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "robocopilot.cli", "worker", "--server", server["url"],
+         "--name", f"scale-{k}", "--workdir", str(tmp_path / f"w{k}"), "--poll", "0.2"],
+        cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1",
+                       "ROBOCOPILOT_WORKER_TOKEN": server["worker_token"]})
+        for k in range(2)]
+    try:
+        jobs = [_enqueue(server, steps=40, seed=10 + k) for k in range(4)]
+        deadline = time.monotonic() + 240
+        while not all(_job(server, j)["status"] == "succeeded" for j in jobs):
+            assert time.monotonic() < deadline, [_job(server, j) for j in jobs]
+            assert all(p.poll() is None for p in procs)
+            time.sleep(0.3)
+        done = [_job(server, j) for j in jobs]
+        assert {j["worker"] for j in done} == {"scale-0", "scale-1"}
+        assert all(j["attempts"] == 1 for j in done)
+        policies = [j["result"]["policy_id"] for j in done]
+        assert len(set(policies)) == 4
+    finally:
+        for p in procs:
+            p.send_signal(signal.SIGTERM)
+        codes = [p.wait(timeout=60) for p in procs]
+    assert codes == [0, 0]

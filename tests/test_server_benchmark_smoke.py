@@ -46,13 +46,10 @@ def test_quick_run_on_sqlite_writes_the_promised_json(bench: ModuleType, tmp_pat
     for name, rows in one["latency"].items():
         assert [r["concurrency"] for r in rows] == list(bench.CONCURRENCY) == [1, 16, 64]
         for r in rows:
-            # Every client is measured at least once. Known issue (issue 4 notes): with
-            # SQLite, 64 concurrent writers on a loaded 2-core machine can exhaust the
-            # server's thread pool while a write transaction waits for its own teardown,
-            # and some heartbeats then fail with "database is locked"; reported, counted.
+            # Every client is measured at least once, and none of 64 concurrent writers
+            # on SQLite is refused (the write lock is taken on the route's own thread).
             assert r["requests"] >= r["concurrency"]
-            assert r["errors"] == 0 or (name == "heartbeat" and r["concurrency"] == 64
-                                        and r["errors"] < r["requests"])
+            assert r["errors"] == 0, (name, r)
             assert 0 < r["p50_ms"] <= r["p99_ms"] and r["rps"] > 0
 
     claims = one["claims"]

@@ -194,6 +194,11 @@ def test_jobs_and_policies_over_http(client: TestClient, tokens: dict[Role, str]
         "name": "p0", "session_id": session_id, "checkpoint_sha256": sha,
         "job_id": job["id"], "episode_ids": episodes})
     assert policy.status_code == 201, policy.text
+    # Registering again (a retry whose first answer was lost) gives the same policy.
+    again = client.post("/api/v1/policies", headers=wrk, json={
+        "name": "p0", "session_id": session_id, "checkpoint_sha256": sha,
+        "job_id": job["id"], "episode_ids": episodes})
+    assert again.status_code == 200 and again.json()["id"] == policy.json()["id"]
     done = client.post(f"/api/v1/jobs/{job['id']}/complete", headers=wrk, json={
         "worker": "w1", "attempt": 1, "result": {"policy_id": policy.json()["id"]}})
     assert done.json()["status"] == "succeeded"

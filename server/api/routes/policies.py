@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, Query, Response, status
 from sqlalchemy import func, select
 
 from server.api.deps import (
@@ -28,7 +28,16 @@ router = APIRouter(tags=["policies"])
 
 @router.post("/policies", status_code=status.HTTP_201_CREATED,
              summary="register a trained checkpoint (upload the artifact first)")
-def create_policy(body: PolicyCreate, session: WriteSessionDep, _: WorkerRole) -> PolicyOut:
+def create_policy(body: PolicyCreate, session: WriteSessionDep, _: WorkerRole,
+                  response: Response) -> PolicyOut:
+    if body.job_id is not None:
+        # A retried registration (its answer lost on the way) is the same policy: one job
+        # attempt's checkpoint is registered once.
+        existing = session.scalar(select(Policy).where(
+            Policy.job_id == body.job_id, Policy.checkpoint_sha256 == body.checkpoint_sha256))
+        if existing is not None:
+            response.status_code = status.HTTP_200_OK
+            return PolicyOut.model_validate(existing)
     if session.get(Artifact, body.checkpoint_sha256) is None:
         raise unprocessable(f"artifact {body.checkpoint_sha256} has not been uploaded")
     for model, ident, what in ((TeachingSession, body.session_id, "session"),

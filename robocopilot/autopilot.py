@@ -1,0 +1,300 @@
+"""`robocopilot autopilot`: the simulated operator teaches a whole session through the server,
+doing what a person at the console does, in the same order (paper, Algorithm 1):
+
+warm-up round: K demonstrations → close → train from scratch (a queue job for the workers)
+→ load the policy on the robot → DAgger round with it: M episodes in which the simulated
+operator takes over where the policy goes wrong → close → ask the stopping rule → not yet:
+fine-tune on everything so far, load, next round; stop (or the round limit): train once more
+from scratch on all the data (Batched DAgger, the policy to deploy) and finish.
+
+Everything it knows it reads back from the server, so a restarted autopilot picks up its
+session where it was: an open round is filled up to its episode count, a round's training
+job is found by name instead of enqueued twice. The episodes themselves come from the
+control process (`robocopilot control --server … --operator simulated`), which runs each
+start command, records, and uploads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from robocopilot.args import UsageError
+from server.client import make_client, request
+
+log = logging.getLogger("robocopilot.autopilot")
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    task: str = "pick"
+    warmup: int = 10  # K
+    episodes_per_round: int = 10  # M
+    max_rounds: int = 5  # DAgger rounds at most; the stopping rule usually ends sooner
+    session_name: str = "autopilot"
+    robot: str = "sim-1"
+    train: dict[str, Any] = field(default_factory=lambda: {"config": "small"})  # job params
+    finetune_steps: int | None = None  # default: the worker's config's steps
+    final_from_scratch: bool = True  # Batched DAgger at the end
+    episode_timeout: float = 300.0  # s without the episode showing up: start it again
+    poll: float = 0.5
+
+
+@dataclass(frozen=True)
+class RoundRow:
+    """A round of the session as the statistics report it (the rows `teach` prints)."""
+
+    index: int
+    kind: str
+    policy_id: str | None  # the policy that drove (None: demonstrations)
+    episodes: int
+    trajectories: int  # episodes in the session up to and including this round
+    human_fraction: float | None
+    interventions_per_episode: float | None
+    success: float | None  # with the operator's help
+    autonomous_success: float | None  # episodes the policy finished without a take-over
+    autonomous_success_ci95: tuple[float, float]
+    trained_policy_id: str | None  # the policy trained after this round
+
+
+@dataclass
+class AutopilotResult:
+    session_id: str
+    rows: list[RoundRow]
+    final_policy_id: str | None
+    stop_reason: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"session_id": self.session_id, "rows": [asdict(r) for r in self.rows],
+                "final_policy_id": self.final_policy_id, "stop_reason": self.stop_reason}
+
+
+class Autopilot:
+    def __init__(self, client: httpx.Client, config: AutopilotConfig,
+                 say: Any = print) -> None:
+        self.client, self.c, self.say = client, config, say
+
+    # -- REST -------------------------------------------------------------------------------
+    def _get(self, path: str, **params: Any) -> Any:
+        return request(self.client, "GET", path, params=params or None).json()
+
+    def _post(self, path: str, body: dict[str, Any] | None = None) -> Any:
+        return request(self.client, "POST", path, json=body or {}).json()
+
+    # -- the session --------------------------------------------------------------------------
+    def session(self) -> dict[str, Any]:
+        for s in self._get("/sessions"):
+            if s["name"] == self.c.session_name and s["task"] == self.c.task:
+                return s
+        # Judge rounds of M episodes (the default ignores rounds under 5).
+        rule = {"min_episodes_per_round": min(5, self.c.episodes_per_round)}
+        return self._post("/sessions", {"name": self.c.session_name, "task": self.c.task,
+                                        "settings": {"autopilot": asdict(self.c)},
+                                        "stopping_rule": rule})
+
+    def robot(self, timeout: float = 120.0) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for r in self._get("/robots"):
+                if r["name"] == self.c.robot and r["last_heartbeat_at"] is not None:
+                    return r
+            time.sleep(self.c.poll)
+        raise TimeoutError(f"robot {self.c.robot!r} has not reported to the server")
+
+    def _episodes(self, round_id: str) -> int:
+        return len(self._get("/episodes", round_id=round_id))
+
+    def fill(self, robot: dict[str, Any], session: dict[str, Any], round_: dict[str, Any],
+             target: int) -> None:
+        """Start episodes one after another until the round holds ``target``."""
+        have = self._episodes(round_["id"])
+        while have < target:
+            self._post(f"/robots/{robot['id']}/commands", {"kind": "start_episode", "payload": {
+                "session_id": session["id"], "round_id": round_["id"],
+                "policy_id": round_["policy_id"]}})
+            deadline = time.monotonic() + self.c.episode_timeout
+            while (now := self._episodes(round_["id"])) == have:
+                if time.monotonic() > deadline:
+                    self.say(f"round {round_['index']}: no episode after "
+                             f"{self.c.episode_timeout:.0f} s; starting it again")
+                    break
+                time.sleep(self.c.poll)
+            if now > have:
+                self.say(f"round {round_['index']} ({round_['kind']}): episode {now}/{target}")
+            have = now
+
+    def train(self, session: dict[str, Any], name: str, base_policy_id: str | None,
+              steps: int | None) -> str:
+        """The policy of the job called ``name`` (enqueued unless it already is)."""
+        job = next((j for j in self._get("/jobs") if j["session_id"] == session["id"]
+                    and j["params"].get("name") == name and j["status"] != "cancelled"), None)
+        if job is None or job["status"] == "failed":
+            params = {**self.c.train, "name": name}
+            if steps is not None:
+                params["steps"] = steps
+            job = self._post("/jobs", {"kind": "finetune" if base_policy_id else "from_scratch",
+                                       "session_id": session["id"],
+                                       "base_policy_id": base_policy_id, "params": params})
+            self.say(f"training {name}: job {job['id'][:8]} queued")
+        shown = -1.0
+        while job["status"] not in ("succeeded", "failed", "cancelled"):
+            if job["progress"] - shown >= 0.25:
+                self.say(f"training {name}: {job['status']}, {job['progress']:.0%}")
+                shown = job["progress"]
+            time.sleep(self.c.poll)
+            job = self._get(f"/jobs/{job['id']}")
+        if job["status"] != "succeeded":
+            raise RuntimeError(f"training job {job['id']} {job['status']}: {job.get('error')}")
+        policy_id = str(job["result"]["policy_id"])
+        self.say(f"training {name}: done, policy {policy_id[:8]}")
+        return policy_id
+
+    def run(self) -> AutopilotResult:
+        c = self.c
+        session = self.session()
+        robot = self.robot()
+        self.say(f"session {session['name']!r} ({session['id'][:8]}) on robot {robot['name']}")
+        trained: dict[int, str] = {}  # round index -> policy trained after it
+        reason = ""
+        while True:
+            rounds = self._get(f"/sessions/{session['id']}/rounds")
+            if not rounds:
+                rounds = [self._post(f"/sessions/{session['id']}/rounds", {"kind": "warmup"})]
+            current = rounds[-1]
+            target = c.warmup if current["kind"] == "warmup" else c.episodes_per_round
+            if current["status"] == "open":
+                self.fill(robot, session, current, target)
+                self._post(f"/rounds/{current['id']}/close")
+            dagger_rounds = sum(r["kind"] == "dagger" for r in rounds)
+            stats = self._get(f"/sessions/{session['id']}/statistics")
+            rec = stats["recommendation"]
+            finished = current["kind"] == "dagger" and (rec["stop"]
+                                                         or dagger_rounds >= c.max_rounds)
+            if finished:
+                reason = rec["reason"] if rec["stop"] else f"{c.max_rounds} DAgger rounds done"
+                self.say(f"stopping: {reason}")
+                break
+            self.say(f"statistics: {rec['reason']}")
+            name = f"{session['name']}-round-{current['index']}"
+            policy_id = self.train(session, name, current["policy_id"],
+                                   c.finetune_steps if current["policy_id"] else None)
+            trained[current["index"]] = policy_id
+            self._post(f"/robots/{robot['id']}/commands",
+                       {"kind": "load_policy", "payload": {"policy_id": policy_id}})
+            self._post(f"/sessions/{session['id']}/rounds",
+                       {"kind": "dagger", "policy_id": policy_id})
+        final = None
+        if c.final_from_scratch:
+            final = self.train(session, f"{session['name']}-batched", None, None)
+        # Policies trained after each round, as recorded by the jobs (also after a restart).
+        for job in self._get("/jobs"):
+            name = str(job["params"].get("name", ""))
+            prefix = f"{session['name']}-round-"
+            if (job["session_id"] == session["id"] and name.startswith(prefix)
+                    and job["status"] == "succeeded"):
+                trained[int(name.removeprefix(prefix))] = str(job["result"]["policy_id"])
+        return AutopilotResult(session["id"], self.rows(session, trained), final, reason)
+
+    def rows(self, session: dict[str, Any], trained: dict[int, str]) -> list[RoundRow]:
+        stats = self._get(f"/sessions/{session['id']}/statistics")
+        rounds = {r["id"]: r for r in self._get(f"/sessions/{session['id']}/rounds")}
+        rows, total = [], 0
+        for r in stats["rounds"]:
+            s = r["stats"]
+            total += s["episodes"]
+            auto = s["autonomous_success"]
+            demos = r["kind"] == "warmup"  # nobody to take over from
+            rows.append(RoundRow(r["index"], r["kind"], rounds[r["round_id"]]["policy_id"],
+                                 s["episodes"], total, s["human_step_fraction"],
+                                 None if demos else s["interventions_per_episode"],
+                                 s["success"]["value"], None if demos else auto["value"],
+                                 (auto["low"], auto["high"]), trained.get(r["index"])))
+        return rows
+
+
+def table(result: AutopilotResult) -> Any:
+    from rich.table import Table
+
+    t = Table(title=f"autopilot session {result.session_id[:8]} · {result.stop_reason}")
+    for col in ("round", "kind", "episodes", "traj.", "op. share", "take-overs/ep",
+                "success w/ op.", "autonomous success [95 % CI]", "trained policy"):
+        t.add_column(col, justify="right")
+
+    def pct(v: float | None) -> str:
+        return "–" if v is None else f"{v:.0%}"
+
+    for r in result.rows:
+        low, high = r.autonomous_success_ci95
+        t.add_row(str(r.index), r.kind, str(r.episodes), str(r.trajectories),
+                  pct(r.human_fraction),
+                  "–" if r.interventions_per_episode is None else
+                  f"{r.interventions_per_episode:.2f}", pct(r.success),
+                  "–" if r.kind == "warmup" else f"{pct(r.autonomous_success)} "
+                                                 f"[{low:.0%}–{high:.0%}]",
+                  (r.trained_policy_id or "–")[:8])
+    return t
+
+
+def add_commands(sub: Any) -> None:
+    from robocopilot.args import positive_int
+
+    p = sub.add_parser("autopilot", help="the simulated operator teaches a whole session "
+                                         "through the server (as the console would)")
+    p.add_argument("--server", required=True)
+    p.add_argument("--token", default=os.environ.get("ROBOCOPILOT_OPERATOR_TOKEN"),
+                   help="an operator token (default: ROBOCOPILOT_OPERATOR_TOKEN)")
+    p.add_argument("--task", default="pick")
+    p.add_argument("--warmup", type=positive_int, default=10)
+    p.add_argument("--episodes-per-round", type=positive_int, default=10)
+    p.add_argument("--max-rounds", type=positive_int, default=5)
+    p.add_argument("--session-name", default="autopilot")
+    p.add_argument("--robot", default="sim-1", help="the control process's robot name")
+    p.add_argument("--train-params", type=json.loads, default={"config": "small"},
+                   help='training job params as JSON, e.g. \'{"config": "small", "steps": 3000}\'')
+    p.add_argument("--finetune-steps", type=positive_int)
+    p.add_argument("--no-batched", action="store_true",
+                   help="skip the final from-scratch training on all the data")
+    p.add_argument("--out", type=Path, help="write the results JSON here")
+    p.add_argument("--quiet", action="store_true", help="no table at the end")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.set_defaults(func=_cmd_autopilot)
+
+
+def _cmd_autopilot(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    if not args.token:
+        raise UsageError("an operator token is needed: --token or ROBOCOPILOT_OPERATOR_TOKEN")
+    if not isinstance(args.train_params, dict):
+        raise UsageError("--train-params must be a JSON object")
+    config = AutopilotConfig(task=args.task, warmup=args.warmup,
+                             episodes_per_round=args.episodes_per_round,
+                             max_rounds=args.max_rounds, session_name=args.session_name,
+                             robot=args.robot, train=args.train_params,
+                             finetune_steps=args.finetune_steps,
+                             final_from_scratch=not args.no_batched)
+    err = Console(stderr=True)
+    with make_client(args.server, args.token) as client:
+        try:
+            result = Autopilot(client, config, lambda m: err.print(m, highlight=False)).run()
+        except httpx.HTTPStatusError as e:
+            raise UsageError(f"the server refused {e.request.method} {e.request.url.path}: "
+                             f"{e.response.status_code} {e.response.text[:200]}") from None
+    data = result.to_dict()
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(data, indent=1))
+    if not args.quiet:
+        (err if args.json else Console()).print(table(result))
+    if args.json:
+        sys.stdout.write(json.dumps(data) + "\n")
+    return 0
