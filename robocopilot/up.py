@@ -61,7 +61,8 @@ class Supervisor:
     def _start(self, child: Child) -> None:
         child.process = subprocess.Popen(
             child.argv, env=child.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL, text=True, bufsize=1, start_new_session=True)
+            stdin=subprocess.DEVNULL, text=True, bufsize=1, start_new_session=True,
+            preexec_fn=_die_with_parent)
         child.started_at = time.monotonic()
         reader = threading.Thread(target=self._pump, args=(child, child.process), daemon=True)
         reader.start()
@@ -121,6 +122,16 @@ class Supervisor:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
             self.say(child.name, f"stopped ({p.returncode})")
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when `up` itself dies, even by SIGKILL (Linux),
+    so no server, control process or worker outlives the supervisor that owned it."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def _tokens(settings: object, data_dir: Path) -> tuple[dict[str, str], str | None]:

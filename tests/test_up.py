@@ -98,3 +98,33 @@ def test_up_runs_the_stack_restarts_a_crashed_child_and_stops_cleanly(tmp_path: 
         capture_output=True, text=True, timeout=120)
     assert again.returncode == 0, again.stdout[-2000:]
     assert "shown once" not in again.stdout
+
+
+def test_children_do_not_outlive_a_killed_up(tmp_path: Path) -> None:
+    # `up` killed hard (SIGKILL: no chance to stop its children) must not leave a server,
+    # control process or worker running on.
+    port, viser = _free_port(), _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir", str(tmp_path / "data"),
+         "--port", str(port), "--viser-port", str(viser), "--exit-after", "120"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+    assert proc.stdout is not None
+    pids: dict[str, int] = {}
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(pids) < 3:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if m := re.search(r"\[\s*(\w+)\] started \(pid (\d+)\)", line):
+            pids[m.group(1)] = int(m.group(2))
+    assert set(pids) == {"server", "control", "worker"}, pids
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 20
+    while any(_alive(p) for p in pids.values()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [name for name, p in pids.items() if _alive(p)]
+    for p in pids.values():  # tidy up whatever a failure left behind
+        if _alive(p):
+            os.kill(p, signal.SIGKILL)
+    assert not left, f"outlived up: {left}"
