@@ -42,6 +42,7 @@ class TeachConfig:
     seed: int = 0
     train: TrainConfig = field(default_factory=small_config)
     finetune_steps: int | None = None  # gradient steps per round; default a third of train's
+    finetune_lr: float | None = None  # learning rate of the rounds' fine-tuning; default train's
     baselines: bool = False  # also Batched DAgger and Offline BC
     workers: int = 2  # processes for collection and evaluation
     episode_seconds: float | None = None  # rollout time limit; default: the task's
@@ -214,7 +215,8 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
                                    c.operator, episode_seconds=c.episode_seconds,
                                    round_id=folder), seeds, c.workers, say)
 
-    finetune = replace(c.train, steps=c.finetune_steps or max(1, c.train.steps // 3))
+    finetune = replace(c.train, steps=c.finetune_steps or max(1, c.train.steps // 3),
+                       lr=c.finetune_lr or c.train.lr)
     warm = demos("round-00", c.seeds("warmup", c.warmup))
     data = [warm]
     policy, seconds = _train([warm.folder], c.train, out / "continual-00.pt", None, c.seed, say)

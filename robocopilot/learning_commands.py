@@ -47,6 +47,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--steps", type=positive_int, help="warm-up and from-scratch training steps")
     p.add_argument("--finetune-steps", type=positive_int,
                    help="steps per round (default: a third of --steps)")
+    p.add_argument("--finetune-lr", type=float, help="default: the training config's")
     p.add_argument("--baselines", action="store_true",
                    help="also Batched DAgger and Offline BC at the same trajectory counts")
     p.add_argument("--seed", type=seed, default=0)
@@ -130,6 +131,8 @@ def _cmd_teach(args: argparse.Namespace) -> int:
 
     if args.task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
+    if args.finetune_lr is not None and not args.finetune_lr > 0:
+        raise UsageError(f"--finetune-lr must be positive, got {args.finetune_lr}")
     try:
         return teach_report.run(args)
     except (DatasetError, CheckpointError, ValueError) as e:

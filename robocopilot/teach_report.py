@@ -89,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
                     episodes_per_round=args.episodes_per_round,
                     eval_episodes=args.eval_episodes, eval_split=args.eval_split, seed=args.seed,
                     train=CONFIGS[args.config](**overrides), finetune_steps=args.finetune_steps,
+                    finetune_lr=args.finetune_lr,
                     baselines=args.baselines, workers=args.workers,
                     doubt_samples=args.doubt_samples)
     err = Console(stderr=True)
