@@ -166,9 +166,12 @@ class WindowDataset:
     """All windows of some episodes, normalised once up front (the data is small)."""
 
     def __init__(self, episodes: Sequence[EpisodeArrays], normalizer: Normalizer,
-                 obs_horizon: int, pred_horizon: int, intervention_weight: float = 1.0) -> None:
+                 obs_horizon: int, pred_horizon: int, intervention_weight: float = 1.0,
+                 policy_step_weight: float = 1.0) -> None:
         if not episodes:
             raise DatasetError("a window dataset needs at least one episode")
+        if intervention_weight < 0 or policy_step_weight < 0:
+            raise DatasetError("window weights cannot be negative")
         self.obs_horizon, self.pred_horizon = obs_horizon, pred_horizon
         self._obs = [normalizer.obs.normalize(e.obs) for e in episodes]
         self._action = [normalizer.action.normalize(e.action) for e in episodes]
@@ -176,11 +179,22 @@ class WindowDataset:
         self._human = [e.human for e in episodes]
         self.cameras = tuple(episodes[0].images)
         self.intervention_weight = intervention_weight
-        self.index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e))],
-                              dtype=np.int64)
+        self.policy_step_weight = policy_step_weight
+        # Windows that would weigh nothing are left out rather than sampled for nothing.
+        self.index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e))
+                               if self._weight(i, t) > 0], dtype=np.int64).reshape(-1, 2)
+        if len(self.index) == 0:
+            raise DatasetError("no window carries weight (no human step, and policy steps "
+                               "weigh 0)")
 
     def __len__(self) -> int:
         return len(self.index)
+
+    def _weight(self, i: int, t: int) -> float:
+        """A window weighs in by the share of its actions a person gave."""
+        _, action_rows = self._rows(t, len(self._action[i]))
+        human = float(self._human[i][action_rows].mean())
+        return human * self.intervention_weight + (1.0 - human) * self.policy_step_weight
 
     def _rows(self, t: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         obs_rows = np.clip(np.arange(t - self.obs_horizon + 1, t + 1), 0, n - 1)
@@ -197,9 +211,7 @@ class WindowDataset:
             actions.append(self._action[i][action_rows])
             for cam in self.cameras:
                 images[cam].append(self._images[i][cam][obs_rows])
-            # Windows weigh in by the share of their actions a person gave.
-            human = float(self._human[i][action_rows].mean())
-            weights.append(1.0 + (self.intervention_weight - 1.0) * human)
+            weights.append(self._weight(int(i), int(t)))
         return Batch(torch.from_numpy(np.stack(obs)),
                      {c: torch.from_numpy(np.stack(v)).float() / 255.0 for c, v in images.items()},
                      torch.from_numpy(np.stack(actions)),

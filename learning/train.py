@@ -140,7 +140,7 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
     train_eps, val_eps = split_episodes(episodes, config.val_fraction, seed)
     normalizer = base.normalizer if base is not None else fit_normalizer(train_eps)
     data = WindowDataset(train_eps, normalizer, policy.obs_horizon, policy.pred_horizon,
-                         config.intervention_weight)
+                         config.intervention_weight, config.policy_step_weight)
     val_data = (WindowDataset(val_eps, normalizer, policy.obs_horizon, policy.pred_horizon)
                 if val_eps else None)
 

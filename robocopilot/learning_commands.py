@@ -48,6 +48,9 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--finetune-steps", type=positive_int,
                    help="steps per round (default: a third of --steps)")
     p.add_argument("--finetune-lr", type=float, help="default: the training config's")
+    p.add_argument("--policy-step-weight", type=float, default=1.0,
+                   help="loss weight of steps the policy drove; 0: the person's labels alone "
+                        "(HG-DAgger)")
     p.add_argument("--baselines", action="store_true",
                    help="also Batched DAgger and Offline BC at the same trajectory counts")
     p.add_argument("--seed", type=seed, default=0)
@@ -131,6 +134,8 @@ def _cmd_teach(args: argparse.Namespace) -> int:
 
     if args.task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
+    if not args.policy_step_weight >= 0:
+        raise UsageError(f"--policy-step-weight cannot be negative, got {args.policy_step_weight}")
     if args.finetune_lr is not None and not args.finetune_lr > 0:
         raise UsageError(f"--finetune-lr must be positive, got {args.finetune_lr}")
     try:

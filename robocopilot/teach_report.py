@@ -82,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
     from learning.config import CONFIGS
     from learning.dagger import TeachConfig, teach
 
-    overrides = {"device": args.device}
+    overrides: dict[str, object] = {"device": args.device,
+                                    "policy_step_weight": args.policy_step_weight}
     if args.steps is not None:
         overrides["steps"] = args.steps
     c = TeachConfig(task=args.task, warmup=args.warmup, rounds=args.rounds,

@@ -170,3 +170,29 @@ def test_images_from_episode_videos(tmp_path: Path) -> None:
     chunk = load_policy(result.checkpoint, num_inference_steps=2).infer([env.reset(0)])
     env.sim.close()
     assert chunk.shape == (16, 20) and np.isfinite(chunk).all()
+
+
+def test_policy_step_weight_zero_trains_on_the_persons_labels_alone() -> None:
+    from learning.dataset import EpisodeArrays
+    from learning.normalize import MinMax, Normalizer
+
+    n = 40
+    human = np.zeros(n, bool)
+    human[25:] = True  # the policy drove 25 steps, then the person took over
+    ep = EpisodeArrays("e", np.random.default_rng(0).normal(size=(n, 3)).astype(np.float32),
+                       np.random.default_rng(1).normal(size=(n, 2)).astype(np.float32),
+                       human, {})
+    norm = Normalizer(MinMax.fit(ep.obs), MinMax.fit(ep.action))
+    every = WindowDataset([ep], norm, obs_horizon=2, pred_horizon=4)
+    assert len(every) == n and torch.all(every.batch(range(n)).weight == 1.0)
+    hg = WindowDataset([ep], norm, obs_horizon=2, pred_horizon=4, policy_step_weight=0.0)
+    # Windows whose actions were all the policy's are gone; the rest weigh by the human share.
+    starts = [int(t) for _, t in hg.index]
+    assert starts == list(range(22, n))
+    w = hg.batch(range(len(hg))).weight
+    assert w[0] == pytest.approx(0.25) and torch.all(w[3:] == 1.0)
+    with pytest.raises(DatasetError, match="negative"):
+        WindowDataset([ep], norm, 2, 4, policy_step_weight=-1.0)
+    all_policy = EpisodeArrays("p", ep.obs, ep.action, np.zeros(n, bool), {})
+    with pytest.raises(DatasetError, match="no window carries weight"):
+        WindowDataset([all_policy], norm, 2, 4, policy_step_weight=0.0)
