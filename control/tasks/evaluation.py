@@ -3,27 +3,16 @@ interval, ordered subtask rates, episode length, simulated-time / wall-time fact
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from control.intervals import wilson_interval
 from control.tasks import make_task
 from control.tasks.base import Split
 from control.tasks.env import EnvConfig, TaskEnv
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval: honest at small n and at 0 % / 100 %, unlike the normal one."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 @dataclass(frozen=True)
