@@ -14,6 +14,8 @@ import anyio.to_thread
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from fastapi import APIRouter, FastAPI, Request, status
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
@@ -24,6 +26,7 @@ from starlette.responses import Response
 from starlette.types import Scope
 
 from server import auth
+from server.api.guards import RefuseNulInUrls
 from server.api.routes import (
     artifacts,
     console,
@@ -36,13 +39,14 @@ from server.api.routes import (
     sessions,
     tokens,
 )
-from server.artifacts import ArtifactStore
+from server.artifacts import ArtifactStore, StoreFull
 from server.db import make_engine, session_factory, writing
 from server.events import Broker
 from server.jobs import JobNotFound, JobStore
 from server.migrate import alembic_config
 from server.models import Role
 from server.queue import QueueError, QueuePolicy
+from server.ratelimit import LoginLimiter
 from server.settings import Settings
 
 log = logging.getLogger("robocopilot.server")
@@ -106,6 +110,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.settings = settings
             app.state.sessions = factory
             app.state.store = ArtifactStore(settings.artifacts_dir)
+            app.state.login_limiter = LoginLimiter(settings.login_max_failures,
+                                                   settings.login_window_seconds)
             app.state.broker = Broker(settings.sse_queue_size, loop=asyncio.get_running_loop())
             app.state.jobs = JobStore(factory, QueuePolicy(
                 lease=timedelta(seconds=settings.lease_seconds),
@@ -119,6 +125,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="Operator console service for human-in-the-loop robot "
                               "learning. Every route but /api/v1/health needs a bearer "
                               "token; mutating routes need a role.")
+    app.add_middleware(RefuseNulInUrls)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["*"], allow_headers=["Authorization",
@@ -138,6 +145,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(JobNotFound)
     async def _job_not_found(_: Request, exc: JobNotFound) -> JSONResponse:
         return JSONResponse({"detail": f"job {exc} not found"}, status.HTTP_404_NOT_FOUND)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's own handler echoes the input back and fails (500) on a body that is
+        # not UTF-8; echo such bytes with replacement characters instead.
+        detail = jsonable_encoder(exc.errors(), custom_encoder={
+            bytes: lambda b: b.decode("utf-8", "replace")})
+        return JSONResponse({"detail": detail}, status.HTTP_422_UNPROCESSABLE_CONTENT)
+
+    @app.exception_handler(StoreFull)
+    async def _store_full(_: Request, exc: StoreFull) -> JSONResponse:
+        log.error("%s", exc)
+        return JSONResponse({"detail": str(exc)}, status.HTTP_507_INSUFFICIENT_STORAGE)
 
     @app.exception_handler(IntegrityError)
     async def _integrity(_: Request, exc: IntegrityError) -> JSONResponse:

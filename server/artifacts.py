@@ -4,11 +4,13 @@ partial file and storing the same bytes twice keeps one copy."""
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
 import tempfile
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +25,25 @@ class ArtifactError(Exception):
 
 class TooLarge(ArtifactError):
     pass
+
+
+class StoreFull(ArtifactError):
+    """The disk under the store has no room; what was being written is gone again."""
+
+
+_NO_ROOM = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+
+
+@contextmanager
+def room_errors(root: Path) -> Iterator[None]:
+    """Turns the kernel's no-room errors into StoreFull, which the API answers with 507."""
+    try:
+        yield
+    except OSError as e:
+        if e.errno not in _NO_ROOM:
+            raise
+        raise StoreFull(f"the artifact store at {root} has no room ({e.strerror}); "
+                        "nothing was stored: free disk space and retry") from e
 
 
 @dataclass
@@ -51,7 +72,7 @@ class ArtifactStore:
         fd, name = tempfile.mkstemp(dir=self.incoming)
         digest, size = hashlib.sha256(), 0
         try:
-            with os.fdopen(fd, "wb") as out:
+            with room_errors(self.root), os.fdopen(fd, "wb") as out:
                 async for chunk in chunks:
                     size += len(chunk)
                     if size > max_bytes:
@@ -70,8 +91,9 @@ class ArtifactStore:
         if target.is_file():
             self.discard(staged)
             return target
-        target.parent.mkdir(exist_ok=True)
-        os.replace(staged.path, target)
+        with room_errors(self.root):
+            target.parent.mkdir(exist_ok=True)
+        os.replace(staged.path, target)  # same file system: a rename needs no room
         return target
 
     @staticmethod

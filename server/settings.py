@@ -33,6 +33,10 @@ class Settings(BaseSettings):
     backoff_seconds: float = Field(default=10.0, ge=0, description="first retry delay")
     backoff_max_seconds: float = Field(default=900.0, ge=0)
     sse_queue_size: int = Field(default=256, gt=0, description="events buffered per client")
+    # Failed logins: an address that presents this many unknown tokens within the window
+    # gets 429 for tokens it has not already used successfully (server/ratelimit.py).
+    login_max_failures: int = Field(default=20, ge=1)
+    login_window_seconds: float = Field(default=60.0, gt=0)
     dev_mode: bool = Field(default=False, description="echo SQL and log at debug level")
     # Sync routes run on a thread pool. A request's dependencies, route and teardown each
     # take a turn on it, so the pool must stay larger than the requests admitted at once,

@@ -7,11 +7,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
+from services import free_port
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
@@ -26,12 +26,6 @@ PER_ROUND = 4
 TRAIN = {"config": "small", "steps": 800, "lr": 0.003, "val_fraction": 0.0}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with path.open("rb") as f:
@@ -44,7 +38,7 @@ def test_autopilot_teaches_a_session_and_the_store_holds_it_all(tmp_path: Path) 
     data = tmp_path / "data"
     proc = subprocess.run(
         [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir", str(data),
-         "--port", str(_free_port()), "--viser-port", str(_free_port()), "--task", "pick",
+         "--port", str(free_port()), "--viser-port", str(free_port()), "--task", "pick",
          "--autopilot", "--exit-when-done", "--json", "--warmup", str(WARMUP),
          "--episodes-per-round", str(PER_ROUND), "--max-rounds", "2",
          "--train-params", json.dumps(TRAIN), "--finetune-steps", "400", "--no-batched"],

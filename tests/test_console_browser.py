@@ -4,8 +4,6 @@ keyboard, statistics, the training queue, live robot status over SSE, and a clea
 
 from __future__ import annotations
 
-import socket
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -14,12 +12,11 @@ from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 from playwright.sync_api import Browser, Page, expect, sync_playwright
+from services import ServerThread
 from test_console_api import record_episode
 
 from server import manage
-from server.app import create_app
 from server.models import Role
 from server.settings import Settings
 
@@ -44,44 +41,25 @@ class Console:
         return response.json() if response.content else None
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 @pytest.fixture(scope="module")
 def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     settings = Settings(data_dir=tmp_path_factory.mktemp("data"))
     manage.db_upgrade(settings)
     tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
                                         operator=f"{role.value}-person") for role in Role}
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1",
-                                           port=_free_port(), log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "uvicorn did not start"
-        time.sleep(0.05)
-    port = server.servers[0].sockets[0].getsockname()[1]
-    c = Console(f"http://127.0.0.1:{port}", tokens, "", "", [])
-    c.session_id = c.api("POST", "/sessions", json={"name": "seeded picking", "task": "pick"}
-                         )["id"]
-    round_id = c.api("POST", f"/sessions/{c.session_id}/rounds", json={"kind": "dagger"})["id"]
-    root = tmp_path_factory.mktemp("episodes")
-    for _ in range(EPISODES):
-        c.episode_ids.append(c.api("POST", "/episodes", Role.CONTROL,
-                                   content=record_episode(root, c.session_id, round_id))["id"])
-    c.robot_id = c.api("POST", "/robots", Role.CONTROL, json={"name": "sim-1", "backend": "sim"}
-                       )["id"]
-    heartbeat(c, mode="policy", in_control="policy")
-    try:
+    with ServerThread(settings) as server:
+        c = Console(server.url, tokens, "", "", [])
+        c.session_id = c.api("POST", "/sessions", json={"name": "seeded picking", "task": "pick"}
+                             )["id"]
+        round_id = c.api("POST", f"/sessions/{c.session_id}/rounds", json={"kind": "dagger"})["id"]
+        root = tmp_path_factory.mktemp("episodes")
+        for _ in range(EPISODES):
+            c.episode_ids.append(c.api("POST", "/episodes", Role.CONTROL,
+                                       content=record_episode(root, c.session_id, round_id))["id"])
+        c.robot_id = c.api("POST", "/robots", Role.CONTROL, json={"name": "sim-1", "backend": "sim"}
+                           )["id"]
+        heartbeat(c, mode="policy", in_control="policy")
         yield c
-    finally:
-        server.should_exit = True
-        thread.join(10)
 
 
 def heartbeat(c: Console, **state: Any) -> None:

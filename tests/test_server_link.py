@@ -3,7 +3,6 @@ episodes, state is reported, and recordings reach the server even when it was do
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -11,7 +10,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
+from services import ServerThread, free_port
 
 from control.inputs import Button, InputBus
 from control.recording import recorder_factory
@@ -23,31 +22,6 @@ from server.models import Role
 from server.settings import Settings
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class _Server:
-    def __init__(self, settings: Settings, port: int) -> None:
-        from server.app import create_app
-
-        self.server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1",
-                                                    port=port, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    def __enter__(self) -> _Server:
-        self.thread.start()
-        while not self.server.started:
-            time.sleep(0.02)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=10)
-
-
 @pytest.fixture
 def stack(tmp_path: Path) -> Iterator[dict]:
     settings = Settings(data_dir=tmp_path / "server", max_upload_bytes=50_000_000)
@@ -55,7 +29,7 @@ def stack(tmp_path: Path) -> Iterator[dict]:
     tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
                                         operator=f"{role.value}-person")
               for role in (Role.OPERATOR, Role.CONTROL)}
-    port = _free_port()
+    port = free_port()
     yield {"settings": settings, "tokens": tokens, "port": port,
            "url": f"http://127.0.0.1:{port}"}
 
@@ -72,7 +46,7 @@ def _session_factory(outbox: Path, task: str = "pick"):
 def test_console_commands_start_episodes_that_land_on_the_server(stack, tmp_path) -> None:
     op = {"Authorization": f"Bearer {stack['tokens'][Role.OPERATOR]}"}
     outbox = tmp_path / "outbox"
-    with _Server(stack["settings"], stack["port"]):
+    with ServerThread(stack["settings"], stack["port"]):
         api = httpx.Client(base_url=stack["url"] + "/api/v1", headers=op, timeout=10)
         session_id = api.post("/sessions", json={"name": "link test", "task": "pick"}).json()[
             "id"]
@@ -118,7 +92,7 @@ def test_a_server_that_was_down_still_gets_every_episode_once(stack, tmp_path) -
     outbox = tmp_path / "outbox"
     op = {"Authorization": f"Bearer {stack['tokens'][Role.OPERATOR]}"}
     # Two episodes recorded while no server is listening.
-    with _Server(stack["settings"], stack["port"]):
+    with ServerThread(stack["settings"], stack["port"]):
         api = httpx.Client(base_url=stack["url"] + "/api/v1", headers=op, timeout=10)
         session_id = api.post("/sessions", json={"name": "offline", "task": "pick"}).json()[
             "id"]
@@ -136,7 +110,7 @@ def test_a_server_that_was_down_still_gets_every_episode_once(stack, tmp_path) -
     link.close()
     assert all(r.saved for r in runs)
     # The server comes back; a new control process finds the outbox and uploads it all.
-    with _Server(stack["settings"], stack["port"]):
+    with ServerThread(stack["settings"], stack["port"]):
         again = ServerLink(stack["url"], stack["tokens"][Role.CONTROL], "sim-off", "sim",
                            InputBus(), outbox, LinkConfig(poll_period=0.05))
         again.start()
@@ -163,7 +137,7 @@ def test_a_server_that_was_down_still_gets_every_episode_once(stack, tmp_path) -
 def test_console_take_over_reaches_the_input_bus(stack, tmp_path) -> None:
     op = {"Authorization": f"Bearer {stack['tokens'][Role.OPERATOR]}"}
     bus = InputBus()
-    with _Server(stack["settings"], stack["port"]):
+    with ServerThread(stack["settings"], stack["port"]):
         link = ServerLink(stack["url"], stack["tokens"][Role.CONTROL], "sim-bus", "sim", bus,
                           tmp_path / "outbox", LinkConfig(poll_period=0.05))
         link.start()

@@ -5,19 +5,13 @@ from __future__ import annotations
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import httpx
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from services import free_port
 
 
 def _alive(pid: int) -> bool:
@@ -31,7 +25,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_up_runs_the_stack_restarts_a_crashed_child_and_stops_cleanly(tmp_path: Path) -> None:
-    port, viser = _free_port(), _free_port()
+    port, viser = free_port(), free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir", str(tmp_path / "data"),
          "--port", str(port), "--viser-port", str(viser), "--exit-after", "120"],
@@ -103,7 +97,7 @@ def test_up_runs_the_stack_restarts_a_crashed_child_and_stops_cleanly(tmp_path: 
 def test_children_do_not_outlive_a_killed_up(tmp_path: Path) -> None:
     # `up` killed hard (SIGKILL: no chance to stop its children) must not leave a server,
     # control process or worker running on.
-    port, viser = _free_port(), _free_port()
+    port, viser = free_port(), free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir", str(tmp_path / "data"),
          "--port", str(port), "--viser-port", str(viser), "--exit-after", "120"],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Annotated
@@ -16,6 +17,7 @@ from server.db import writing
 from server.events import Broker
 from server.jobs import JobStore
 from server.models import Role
+from server.ratelimit import LoginLimiter, retry_after_header
 from server.settings import Settings
 
 
@@ -80,31 +82,43 @@ def _unauthorized(detail: str) -> HTTPException:
                          headers={"WWW-Authenticate": "Bearer"})
 
 
-def _principal(factory: sessionmaker[Session], secret: str | None) -> Principal:
+def _principal(request: Request, factory: sessionmaker[Session], secret: str | None
+               ) -> Principal:
     if not secret:
         raise _unauthorized("missing bearer token")
+    limiter: LoginLimiter = request.app.state.login_limiter
+    address = request.client.host if request.client else "unknown"
+    digest, now = auth.hash_token(secret), time.monotonic()
+    wait = limiter.retry_after(address, digest, now)
+    if wait > 0:
+        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
+                            f"too many unknown tokens from {address}; try again in "
+                            f"{wait:.0f} s", headers={"Retry-After": retry_after_header(wait)})
     # A short session of its own, closed before the route's transaction begins.
     with factory() as session:
         token = auth.find_token(session, secret)
         if token is None:
+            limiter.failed(address, now)
             raise _unauthorized("unknown or revoked token")
+        limiter.succeeded(address, digest, now)
         name = token.operator.name if token.operator is not None else token.name
         return Principal(token.id, Role(token.role), name)
 
 
-def get_principal(factory: FactoryDep,
+def get_principal(request: Request, factory: FactoryDep,
                   credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
                   ) -> Principal:
-    return _principal(factory, credentials.credentials if credentials else None)
+    return _principal(request, factory, credentials.credentials if credentials else None)
 
 
 def get_stream_principal(
+        request: Request,
         factory: FactoryDep,
         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
         token: Annotated[str | None, Query(description="for EventSource, which cannot "
                                                        "send headers")] = None,
 ) -> Principal:
-    return _principal(factory, credentials.credentials if credentials else token)
+    return _principal(request, factory, credentials.credentials if credentials else token)
 
 
 def require(*roles: Role) -> Callable[[Principal], Principal]:

@@ -5,8 +5,9 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from server.api.guards import NUL_REFUSED, has_nul
 from server.models import CommandKind, CommandStatus, JobKind, JobStatus, Role, RoundKind
 from server.stopping import StoppingRule
 
@@ -16,6 +17,14 @@ Id = Field(min_length=1, max_length=36)
 
 class Body(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_nul(cls, data: Any) -> Any:
+        # See server.api.guards.RefuseNulInUrls: PostgreSQL cannot store it, SQLite would.
+        if has_nul(data):
+            raise ValueError(NUL_REFUSED)
+        return data
 
 
 class Out(BaseModel):

@@ -14,7 +14,9 @@ import pytest
 from fastapi.testclient import TestClient
 from srvtest import auth, episode_archive
 
+from server.api.guards import has_nul
 from server.models import Role
+from server.settings import Settings
 
 ANY = frozenset(Role)
 A = {Role.ADMIN}
@@ -118,6 +120,25 @@ def test_revoked_token_is_refused(client: TestClient, tokens: dict[Role, str]) -
     assert client.get("/api/v1/whoami", headers=auth(created["token"])).status_code == 200
     client.delete(f"/api/v1/tokens/{created['id']}", headers=auth(tokens[Role.ADMIN]))
     assert client.get("/api/v1/whoami", headers=auth(created["token"])).status_code == 401
+
+
+def test_login_attempts_are_rate_limited(settings: Settings, tokens: dict[Role, str]) -> None:
+    from server.app import create_app
+
+    limited = settings.model_copy(update={"login_max_failures": 5, "login_window_seconds": 60})
+    with TestClient(create_app(limited)) as c:
+        # The control process authenticated before the guessing started.
+        assert c.get("/api/v1/whoami", headers=auth(tokens[Role.CONTROL])).status_code == 200
+        answers = [c.get("/api/v1/whoami", headers=auth(f"rcp_guess{i}")).status_code
+                   for i in range(8)]
+        assert answers == [401] * 5 + [429] * 3
+        locked = c.get("/api/v1/whoami", headers=auth(tokens[Role.OPERATOR]))
+        assert locked.status_code == 429 and int(locked.headers["retry-after"]) >= 1
+        assert "too many unknown tokens" in locked.json()["detail"]
+        # A token already used from this address keeps the robot's own processes working.
+        assert c.get("/api/v1/whoami", headers=auth(tokens[Role.CONTROL])).status_code == 200
+        # The event stream's query-string token is limited the same way.
+        assert c.get("/api/v1/events", params={"token": "rcp_guess"}).status_code == 429
 
 
 @pytest.fixture(scope="module")
@@ -284,11 +305,23 @@ def test_bad_requests_get_clear_4xx(client: TestClient, tokens: dict[Role, str],
         ("POST", f"/api/v1/robots/{X}/commands", {"kind": "dance"}, 422),
         ("GET", f"/api/v1/artifacts/{'z' * 64}", None, 422),
         ("GET", "/api/v1/jobs?status=bogus", None, 422),
+        ("GET", "/api/v1/episodes?offset=99999999999999999999", None, 422),
+    ]
+    # NUL: PostgreSQL cannot store it and SQLite would, so both refuse it up front.
+    cases += [
+        ("GET", "/api/v1/episodes?session_id=a%00b", None, 422),
+        ("GET", f"/api/v1/sessions/{X}%00", None, 422),
+        ("POST", "/api/v1/sessions", {"name": "x", "task": "pick",
+                                      "settings": {"note": "a\x00b"}}, 422),
+        ("POST", "/api/v1/jobs", {"kind": "from_scratch", "session_id": session_id,
+                                  "params": {"note\x00": 1}}, 422),
     ]
     for method, path, body, expected in cases:
         response = client.request(method, path, json=body, headers=op)
         assert response.status_code == expected, (path, body, response.text)
         assert response.json()["detail"]
+        if "%00" in path or has_nul(body):
+            assert "NUL" in response.text, response.text
     for body in ({"name": "p", "checkpoint_sha256": SHA},
                  {"name": "p", "checkpoint_sha256": "xyz"}):
         assert client.post("/api/v1/policies", json=body, headers=wrk).status_code == 422
@@ -296,6 +329,10 @@ def test_bad_requests_get_clear_4xx(client: TestClient, tokens: dict[Role, str],
                        json={"worker": "w", "attempt": 1}).status_code == 404
     assert client.post("/api/v1/sessions", content=b"{not json", headers={
         **op, "Content-Type": "application/json"}).status_code == 422
+    # Not UTF-8 under a content type that is not JSON: echoed back with replacements.
+    odd = client.post("/api/v1/sessions", content=b'"v\xa18\xff', headers={
+        **op, "Content-Type": "text/odd"})
+    assert odd.status_code == 422 and "\ufffd" in odd.json()["detail"][0]["input"]
     assert client.get("/api/v1/jobs", headers=op).json() == jobs_before
 
 

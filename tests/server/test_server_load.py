@@ -6,7 +6,6 @@ timeout and failed with "database is locked".)"""
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+from services import free_port
 
 from server import manage
 from server.models import Role
@@ -27,17 +27,11 @@ THREADS, CONCURRENCY = 8, 6
 CLIENTS, BEATS = 40, 5
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(params=["admission limit", "no admission limit"])
 def server(settings: Settings, request: pytest.FixtureRequest) -> Iterator[str]:
     """Either way no writer may fail: without uvicorn's limit the requests outnumber the
     threads, which only the lock being taken on the route's own thread survives."""
-    port = _free_port()
+    port = free_port()
     limit = (["--limit-concurrency", str(CONCURRENCY)] if request.param == "admission limit"
              else [])
     env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(settings.data_dir),

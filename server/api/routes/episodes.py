@@ -35,7 +35,7 @@ from server.api.deps import (
 )
 from server.api.routes.artifacts import receive, record
 from server.api.schemas import EpisodeOut, LabelsUpdate
-from server.artifacts import ArtifactStore, Staged
+from server.artifacts import ArtifactStore, Staged, room_errors
 from server.db import writing
 from server.models import Episode, Policy, Round, TeachingSession, utcnow
 
@@ -47,7 +47,8 @@ def _read_archive(store: ArtifactStore, staged: Staged, limit: int) -> EpisodeMe
     size) and validate in a scratch dir that is always removed."""
     scratch = FsPath(tempfile.mkdtemp(dir=store.incoming))
     try:
-        episode_dir = unpack_file(staged.path, scratch / "episode", limit)
+        with room_errors(store.root):
+            episode_dir = unpack_file(staged.path, scratch / "episode", limit)
         if problems := validate_episode(episode_dir):
             raise unprocessable("invalid episode: " + "; ".join(problems))
         return read_meta(episode_dir)
@@ -137,7 +138,8 @@ def list_episodes(session: SessionDep, _: Reader,
                   session_id: Annotated[str | None, Query(max_length=36)] = None,
                   round_id: Annotated[str | None, Query(max_length=36)] = None,
                   limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
-                  offset: Annotated[int, Query(ge=0)] = 0) -> list[EpisodeOut]:
+                  offset: Annotated[int, Query(ge=0, le=1_000_000_000)] = 0
+                  ) -> list[EpisodeOut]:
     query = select(Episode).order_by(Episode.recorded_at, Episode.id)
     if session_id is not None:
         query = query.where(Episode.session_id == session_id)

@@ -1,4 +1,4 @@
-"""Helpers shared by the server tests (importable: tests/server is on sys.path)."""
+"""Helpers shared by the server tests (importable: tests/ is on sys.path)."""
 
 from __future__ import annotations
 
