@@ -172,6 +172,10 @@ class ControlCore:
     def alert(self, t: float, kind: str, message: str) -> None:
         self.alerts.append(Alert(t, kind, message))
 
+    def fault(self, now: float, fault: Fault) -> None:
+        """A fault found outside the loop (the server link gone): SAFE, as from a device."""
+        self._fault(now, fault)
+
     # -- the cycle ----------------------------------------------------------------------------
     def cycle(self, now: float) -> None:
         states = self._read(now)

@@ -20,11 +20,13 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from control.comms import CommsWatch
 from control.controller import ControlCore, ControllerConfig, StepRecord
 from control.inputs import Button, InputBus
 from control.loop import FixedRateLoop, LoopMetrics
 from control.modes import Event, Mode, Source
 from control.policy import Policy, PolicyRunner, RunnerConfig
+from control.safety import Fault
 from control.server_link import RobotStatus, ServerLink, StartRequest
 from control.sim_operator import OperatorConfig, SimulatedOperator
 from control.tasks import make_task
@@ -117,7 +119,8 @@ class SimSession:
         self.view: RobotView | None = None
         self.viser_url: str | None = None
         self.on_saved: Callable[[Path], None] | None = None  # a finished episode dir
-        self.on_status: Callable[[ControlCore], None] | None = None  # at the policy rate
+        # At the policy rate, with the episode's time.
+        self.on_status: Callable[[ControlCore, float], None] | None = None
         # Fetches a policy by the server's id: a start command naming a policy other than
         # the deployed one gets it (after a restart, too), not whatever happens to be loaded.
         self.policy_loader: Callable[[str], Policy] | None = None
@@ -219,7 +222,8 @@ class SimSession:
         out = []
         seed = first_seed
         self.on_saved = link.submit_episode
-        self.on_status = lambda core: _report(link, core, self.viser_url)
+        watch = CommsWatch(link.config.comms_timeout, self.config.operator == "server")
+        self.on_status = lambda core, t: _report(link, core, t, watch, self.viser_url)
         link.status = RobotStatus(viser_url=self.viser_url)  # idle until the first command
         while not stop.is_set():
             try:
@@ -289,7 +293,7 @@ class SimSession:
             if self.view is not None:
                 self._show(core, obs)
             if self.on_status is not None:
-                self.on_status(core)
+                self.on_status(core, obs.time)
             state.progress = env.update_progress()
             if state.end:
                 return
@@ -353,7 +357,16 @@ class SimSession:
                               len(core.help_requests), after_help)
 
 
-def _report(link: ServerLink, core: ControlCore, viser_url: str | None) -> None:
+def _report(link: ServerLink, core: ControlCore, t: float, watch: CommsWatch,
+            viser_url: str | None) -> None:
+    lost = link.unreachable_for()
+    action = watch.check(lost, core.mode)
+    if action == "fault":
+        core.fault(t, Fault("comms", "server", f"no answer for {lost:.1f} s: the console "
+                                               "can no longer take over or stop the robot"))
+    elif action == "alert":
+        core.alert(t, "comms", f"server unreachable for {lost:.1f} s: recording goes on, "
+                               "uploads wait in the outbox")
     link.status = RobotStatus(core.mode.name.lower(), core.modes.source.name.lower(), None,
                               None, tuple(f"{a.kind}: {a.message}" for a in core.alerts[-5:]),
                               viser_url)

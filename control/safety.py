@@ -17,7 +17,8 @@ from control.robot.description import JointLimit
 
 @dataclass(frozen=True)
 class Fault:
-    kind: str  # "position_limit" | "velocity_limit" | "torque_limit" | "watchdog" | "device"
+    # "position_limit" | "velocity_limit" | "torque_limit" | "watchdog" | "device" | "comms"
+    kind: str
     device: str
     detail: str
 

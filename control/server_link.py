@@ -59,6 +59,7 @@ class LinkConfig:
     retry_min: float = 0.5  # s: first retry after the server failed to answer
     retry_max: float = 10.0  # s: backoff cap while the server stays away
     timeout: float = 5.0  # s per request (uploads stream for longer: see `upload_timeout`)
+    comms_timeout: float = 2.0  # s without an answer: the server counts as gone (comms.py)
     upload_timeout: float = 120.0
 
 
@@ -79,11 +80,14 @@ class ServerLink:
         self.starts: queue.SimpleQueue[StartRequest] = queue.SimpleQueue()
         self.on_load_policy: Callable[[str], None] | None = None
         self.connected = False
+        self._last_answer = time.monotonic()  # of the state link (heartbeat, commands)
         self.last_error = ""
         self.uploaded: list[str] = []
         self._stop = threading.Event()
-        self._pending_uploads: queue.SimpleQueue[Path] = queue.SimpleQueue()
-        self._thread: threading.Thread | None = None
+        # A Queue, not a SimpleQueue: its count of unfinished tasks covers the upload in
+        # flight too, which is what close() waits for.
+        self._pending_uploads: queue.Queue[Path] = queue.Queue()
+        self._threads: list[threading.Thread] = []
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -91,17 +95,23 @@ class ServerLink:
             done = (path / UPLOADED_MARK).exists() or (path / REJECTED_MARK).exists()
             if path.is_dir() and not path.name.startswith(".") and not done:
                 self._pending_uploads.put(path)  # left by an earlier run: still to upload
-        self._thread = threading.Thread(target=self._run, name="server-link", daemon=True)
-        self._thread.start()
+        self._last_answer = time.monotonic()
+        # Uploads have a thread of their own: streaming a long episode must never hold up
+        # the heartbeat or a take-over / e-stop pressed in the console.
+        self._threads = [threading.Thread(target=self._run, name="server-link", daemon=True),
+                         threading.Thread(target=self._upload_run, name="server-uploads",
+                                          daemon=True)]
+        for thread in self._threads:
+            thread.start()
 
     def close(self, drain_seconds: float = 0.0) -> None:
         """Stop; with ``drain_seconds``, first give pending uploads that long to land."""
         deadline = time.monotonic() + drain_seconds
-        while not self._pending_uploads.empty() and time.monotonic() < deadline:
+        while self._pending_uploads.unfinished_tasks and time.monotonic() < deadline:
             time.sleep(0.05)
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=self.config.upload_timeout)
+        for thread in self._threads:
+            thread.join(timeout=self.config.upload_timeout)
         self._client.close()
 
     def download_policy(self, policy_id: str, dest_dir: Path) -> Path:
@@ -128,6 +138,12 @@ class ServerLink:
         partial.replace(target)
         return target
 
+    def unreachable_for(self) -> float:
+        """Seconds since the server last answered the state link (heartbeat and command
+        poll, answered every poll period while all is well); grows during a request that
+        hangs, not only after it failed."""
+        return time.monotonic() - self._last_answer
+
     def submit_episode(self, episode_dir: Path) -> None:
         """Queue a finished episode (already in the outbox) for upload."""
         self._pending_uploads.put(episode_dir)
@@ -146,14 +162,33 @@ class ServerLink:
                     self._heartbeat()
                     next_beat = now + c.heartbeat_period
                 self._take_commands()
-                self._upload_one()
                 self.connected, backoff = True, c.retry_min
+                self._last_answer = time.monotonic()
                 self._stop.wait(c.poll_period)
             except (httpx.HTTPError, ServerError) as exc:
                 self.connected = False
                 self.last_error = f"{type(exc).__name__}: {exc}"
                 self._stop.wait(backoff)
                 backoff = min(c.retry_max, backoff * 2)
+
+    def _upload_run(self) -> None:
+        c = self.config
+        backoff = c.retry_min
+        while not self._stop.is_set():
+            try:
+                path = self._pending_uploads.get(timeout=c.poll_period)
+            except queue.Empty:
+                continue
+            try:
+                self._upload(path)
+                backoff = c.retry_min
+            except (httpx.HTTPError, ServerError) as exc:
+                self._pending_uploads.put(path)  # try again after the backoff
+                self.last_error = f"upload: {type(exc).__name__}: {exc}"
+                self._stop.wait(backoff)
+                backoff = min(c.retry_max, backoff * 2)
+            finally:
+                self._pending_uploads.task_done()
 
     def _call(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
         response = self._client.request(method, path, **kwargs)
@@ -191,13 +226,14 @@ class ServerLink:
             elif kind in _BUTTONS:
                 self.bus.press(_BUTTONS[kind], "server", command.get("issued_by", ""))
 
-    def _upload_one(self) -> None:
-        try:
-            path = self._pending_uploads.get_nowait()
-        except queue.Empty:
-            return
+    def _upload(self, path: Path) -> None:
         try:
             data = pack(path)
+        except Exception as exc:  # a recording broken on disk: kept, marked, not retried
+            (path / REJECTED_MARK).write_text(f"could not pack: {exc!r}")
+            self.last_error = f"upload of {path.name}: could not pack: {exc!r}"
+            return
+        try:
             digest = hashlib.sha256(data).hexdigest()
             self._call("POST", "/episodes", params={"sha256": digest}, content=data,
                        headers={"Content-Type": "application/x-tar"},
@@ -208,9 +244,6 @@ class ServerLink:
             (path / REJECTED_MARK).write_text(str(exc))
             self.last_error = str(exc)
             return
-        except BaseException:
-            self._pending_uploads.put(path)  # try again after the backoff
-            raise
         (path / UPLOADED_MARK).write_text(digest)
         self.uploaded.append(path.name)
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -209,6 +210,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
+    # SIGTERM (docker stop, systemd, a supervisor) stops a command as Ctrl-C does: the
+    # control process finishes cleanly, drains its uploads and leaves the robot safe.
+    # Commands with their own handling (server, worker) install theirs over this one.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         return func(args)
     except UsageError as exc:

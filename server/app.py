@@ -20,7 +20,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.responses import Response
 from starlette.types import Scope
@@ -158,6 +158,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _store_full(_: Request, exc: StoreFull) -> JSONResponse:
         log.error("%s", exc)
         return JSONResponse({"detail": str(exc)}, status.HTTP_507_INSUFFICIENT_STORAGE)
+
+    async def _database_unavailable(_: Request, exc: Exception) -> JSONResponse:
+        # The database restarting or unreachable (or SQLite busy past its timeout): nothing
+        # was committed, so the client may simply retry, which server.client does on 5xx.
+        log.error("database unavailable: %s", getattr(exc, "orig", exc))
+        return JSONResponse({"detail": "the database is unavailable; retry shortly"},
+                            status.HTTP_503_SERVICE_UNAVAILABLE, headers={"Retry-After": "2"})
+
+    app.add_exception_handler(OperationalError, _database_unavailable)
+    app.add_exception_handler(InterfaceError, _database_unavailable)
 
     @app.exception_handler(IntegrityError)
     async def _integrity(_: Request, exc: IntegrityError) -> JSONResponse:

@@ -175,3 +175,20 @@ def test_fixed_rate_loop_keeps_the_period_and_counts_overruns() -> None:
     metrics = slow.run(cycle, max_cycles=40)
     assert metrics.overruns >= 4
     assert metrics.compute_max_frac > 2.0
+
+
+def test_comms_watch_stops_a_robot_only_the_console_could_stop() -> None:
+    from control.comms import CommsWatch
+
+    console = CommsWatch(timeout_s=2.0, console_is_operator=True)
+    assert console.check(1.0, Mode.POLICY) is None
+    assert console.check(2.5, Mode.POLICY) == "fault"
+    assert console.check(3.0, Mode.SAFE) is None  # reported once, and nothing moves now
+    assert console.check(0.1, Mode.SAFE) is None
+    assert console.check(2.5, Mode.IDLE) == "alert"  # idle: only reported
+    assert console.check(9.0, Mode.TELEOP) == "fault"  # but it must not start moving
+    leader = CommsWatch(timeout_s=2.0, console_is_operator=False)
+    assert leader.check(2.5, Mode.POLICY) == "alert"  # the person at the leader can stop it
+    assert leader.check(5.0, Mode.POLICY) is None
+    assert leader.check(0.0, Mode.POLICY) is None
+    assert leader.check(2.5, Mode.TELEOP) == "alert"  # a new outage is a new alert

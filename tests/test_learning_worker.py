@@ -165,6 +165,33 @@ def test_a_killed_worker_loses_its_lease_and_the_job_runs_again(server: dict[str
     rescuer._run_job(claimed)
     job = _job(server, job_id)
     assert job["status"] == "succeeded" and job["worker"] == "rescuer"
+    # One result: the doomed attempt registered nothing, the rescue exactly one policy.
+    policies = server["operator"].get("/policies").json()
+    assert [p["job_id"] for p in policies].count(job_id) == 1
+
+
+def test_sigterm_mid_job_gives_the_job_back_to_the_queue(server: dict[str, Any],
+                                                        tmp_path: Path) -> None:
+    job_id = _enqueue(server, steps=2000, seed=3)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "robocopilot.cli", "worker", "--server", server["url"],
+         "--name", "stopping", "--workdir", str(tmp_path / "w"), "--poll", "0.2"],
+        cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1",
+                       "ROBOCOPILOT_WORKER_TOKEN": server["worker_token"]})
+    try:
+        deadline = time.monotonic() + 60
+        while _job(server, job_id)["progress"] == 0.0:
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGTERM)  # docker stop, systemd: the job must not be lost
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    job = _job(server, job_id)
+    assert job["status"] == "queued" and job["attempts"] == 1, job
+    assert "returned to the queue" in job["error"]
+    assert [p["job_id"] for p in server["operator"].get("/policies").json()].count(job_id) == 0
 
 
 def test_two_workers_share_the_queue_and_stop_cleanly(server: dict[str, Any],
@@ -179,7 +206,7 @@ def test_two_workers_share_the_queue_and_stop_cleanly(server: dict[str, Any],
                        "ROBOCOPILOT_WORKER_TOKEN": server["worker_token"]})
         for k in range(2)]
     try:
-        jobs = [_enqueue(server, steps=40, seed=10 + k) for k in range(4)]
+        jobs = [_enqueue(server, steps=200, seed=10 + k) for k in range(4)]
         deadline = time.monotonic() + 240
         while not all(_job(server, j)["status"] == "succeeded" for j in jobs):
             assert time.monotonic() < deadline, [_job(server, j) for j in jobs]

@@ -157,3 +157,60 @@ def test_console_take_over_reaches_the_input_bus(stack, tmp_path) -> None:
     assert [e.button for e in events] == [Button.TAKE_OVER, Button.RELEASE, Button.ESTOP]
     assert {e.source for e in events} == {"server"}
     assert {e.operator for e in events} == {"operator-person"}
+
+
+@pytest.mark.parametrize("operator", ["server", "simulated"])
+def test_losing_the_server_mid_episode_stops_a_console_driven_robot(stack, tmp_path,
+                                                                     operator: str) -> None:
+    """With the console as the only way to stop it, the robot goes to SAFE when the server
+    goes away; with a person (here the simulated one) at the leader it is only reported.
+    Either way the episode is recorded."""
+    from control.scripted_policy import ExpertPolicy
+    from control.tasks import make_task
+
+    op = {"Authorization": f"Bearer {stack['tokens'][Role.OPERATOR]}"}
+    outbox = tmp_path / "outbox"
+    bus = InputBus()
+    link = ServerLink(stack["url"], stack["tokens"][Role.CONTROL], "sim-comms", "sim", bus,
+                      outbox, LinkConfig(poll_period=0.05, retry_min=0.05, retry_max=0.2,
+                                         comms_timeout=1.0))
+    policy = ExpertPolicy(make_task("pick"), models.follower())
+    session = SimSession(SimRunConfig(task="pick", seed=1, operator=operator, realtime=True,
+                                      episode_seconds=6.0),
+                         policy, _session_factory(outbox), bus)
+    stop = threading.Event()
+    runs: list = []
+    worker = threading.Thread(target=lambda: runs.extend(session.serve(link, stop)))
+    try:
+        with ServerThread(stack["settings"], stack["port"]):
+            api = httpx.Client(base_url=stack["url"] + "/api/v1", headers=op, timeout=10)
+            session_id = api.post("/sessions", json={"name": "comms", "task": "pick"}
+                                  ).json()["id"]
+            link.start()
+            deadline = time.monotonic() + 20
+            while link.robot_id is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            api.post(f"/robots/{link.robot_id}/commands",
+                     json={"kind": "start_episode", "payload": {"session_id": session_id}})
+            worker.start()
+            while link.status.mode not in ("policy", "teleop") and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert link.status.mode in ("policy", "teleop")
+        # The server is gone; the episode goes on being recorded.
+        deadline = time.monotonic() + 10
+        while not any("comms" in a for a in link.status.alerts) and \
+                time.monotonic() < deadline:
+            time.sleep(0.05)
+        alerts, mode = link.status.alerts, link.status.mode
+        stop.set()
+        worker.join(timeout=60)
+    finally:
+        link.close()
+        session.close()
+    if operator == "server":
+        assert mode == "safe", (mode, alerts)
+        assert any("comms" in a and "can no longer take over" in a for a in alerts), alerts
+    else:
+        assert mode in ("policy", "teleop"), (mode, alerts)
+        assert any(a.startswith("comms:") and "uploads wait" in a for a in alerts), alerts
+    assert runs and runs[0].saved is not None and Path(runs[0].saved).is_dir()

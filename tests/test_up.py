@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import httpx
-from services import free_port
+from services import free_port, listening_addresses
 
 
 def _alive(pid: int) -> bool:
@@ -65,6 +65,10 @@ def test_up_runs_the_stack_restarts_a_crashed_child_and_stops_cleanly(tmp_path: 
         [robot] = robots()
         assert robot["name"] == "sim-1" and robot["state"]["mode"] == "idle"
         assert robot["state"]["viser_url"] == f"http://127.0.0.1:{viser}"
+        # Nothing is reachable from other machines unless configured so.
+        assert listening_addresses(port) == {"127.0.0.1"}
+        assert listening_addresses(viser) <= {"127.0.0.1", "::1"}
+        assert listening_addresses(viser)
         # The server crashes: the supervisor brings it back, and the robot reconnects.
         os.kill(pids["server"], signal.SIGKILL)
         deadline = time.monotonic() + 60

@@ -64,13 +64,17 @@ def test_no_input_gets_a_server_error(label: str, fuzzed: dict[str, Any]) -> Non
     """Valid and schema-violating requests alike: the answer is never a 5xx."""
     operation = OPERATIONS[label]
     strategy = st.one_of(*(operation.as_strategy(mode) for mode in MODES))
+    sent = []
 
     @given(strategy)
     @settings(max_examples=EXAMPLES_PER_OPERATION, deadline=None, database=None,
               suppress_health_check=list(HealthCheck))
     def check(case: Any) -> None:
         # The admin token reaches every route, so inputs get past authentication.
-        case.call_and_validate(base_url=fuzzed["url"], headers=fuzzed["headers"],
-                               checks=[schemathesis.checks.not_a_server_error])
+        response = case.call_and_validate(base_url=fuzzed["url"], headers=fuzzed["headers"],
+                                          checks=[schemathesis.checks.not_a_server_error])
+        sent.append(response.status_code)
 
     check()
+    assert sent, "no request was generated"
+    print(f"fuzzed {label}: {len(sent)} requests, answers {sorted(set(sent))}")
