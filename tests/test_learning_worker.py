@@ -1,4 +1,4 @@
-"""The training worker against a real server (uvicorn on a loopback port, SQLite): a queued
+"""The training worker against a real server (uvicorn on a loopback port, PostgreSQL): a queued
 job is claimed, trained, uploaded and completed; a worker killed mid-job loses its lease
 and the job runs again on another worker."""
 
@@ -6,10 +6,8 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,7 +16,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-import uvicorn
+from services import ServerThread, new_pg_database
 from test_learning_helpers import TINY_POLICY, record_demos
 
 from control.episode import pack
@@ -39,50 +37,33 @@ TINY_PARAMS: dict[str, Any] = {
                         "lowdim_feature_dim")}}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    from server.app import create_app
-
+def server(tmp_path_factory: pytest.TempPathFactory, pg_server: str
+           ) -> Iterator[dict[str, Any]]:
+    # PostgreSQL, as a lab scales out (the compose file); `up`'s SQLite has the autopilot test.
     data = tmp_path_factory.mktemp("server")
-    settings = Settings(data_dir=data, database_url=f"sqlite:///{data / 'db.sqlite'}",
+    settings = Settings(data_dir=data, database_url=new_pg_database(pg_server),
                         lease_seconds=2.0, backoff_seconds=0.0)
     manage.db_upgrade(settings)
     tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
                                         operator=f"{role.value}-person")
               for role in (Role.OPERATOR, Role.WORKER)}
-    port = _free_port()
-    srv = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port,
-                                        log_level="warning"))
-    thread = threading.Thread(target=srv.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not srv.started:
-        assert time.monotonic() < deadline, "server did not start"
-        time.sleep(0.05)
-    url = f"http://127.0.0.1:{port}"
-    operator = httpx.Client(base_url=url + "/api/v1",
-                            headers={"Authorization": f"Bearer {tokens[Role.OPERATOR]}"})
-    sid = operator.post("/sessions", json={"name": "worker test", "task": "pick"}).json()["id"]
-    episodes = record_demos(tmp_path_factory.mktemp("episodes"), 3, session_id=sid,
-                            seconds=1.0)
-    for ep in episodes:
-        assert operator.post("/episodes", content=pack(ep)).status_code == 201
-    # The operator discards one: the worker must follow the server's label.
-    discarded = episodes[-1].name
-    assert operator.patch(f"/episodes/{discarded}/labels",
-                          json={"discarded": True}).status_code == 200
-    yield {"url": url, "worker_token": tokens[Role.WORKER], "operator": operator,
-           "session": sid, "discarded": discarded}
-    operator.close()
-    srv.should_exit = True
-    thread.join(timeout=10)
+    with ServerThread(settings) as srv:
+        url = srv.url
+        operator = httpx.Client(base_url=url + "/api/v1",
+                                headers={"Authorization": f"Bearer {tokens[Role.OPERATOR]}"})
+        sid = operator.post("/sessions", json={"name": "worker test", "task": "pick"}).json()["id"]
+        episodes = record_demos(tmp_path_factory.mktemp("episodes"), 3, session_id=sid,
+                                seconds=1.0)
+        for ep in episodes:
+            assert operator.post("/episodes", content=pack(ep)).status_code == 201
+        # The operator discards one: the worker must follow the server's label.
+        discarded = episodes[-1].name
+        assert operator.patch(f"/episodes/{discarded}/labels",
+                              json={"discarded": True}).status_code == 200
+        yield {"url": url, "worker_token": tokens[Role.WORKER], "operator": operator,
+               "session": sid, "discarded": discarded}
+        operator.close()
 
 
 def _enqueue(server: dict[str, Any], **params: Any) -> str:
@@ -192,6 +173,8 @@ def test_sigterm_mid_job_gives_the_job_back_to_the_queue(server: dict[str, Any],
     assert job["status"] == "queued" and job["attempts"] == 1, job
     assert "returned to the queue" in job["error"]
     assert [p["job_id"] for p in server["operator"].get("/policies").json()].count(job_id) == 0
+    # Not left in the module's queue for the next test's workers.
+    assert server["operator"].post(f"/jobs/{job_id}/cancel").status_code == 200
 
 
 def test_two_workers_share_the_queue_and_stop_cleanly(server: dict[str, Any],
