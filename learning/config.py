@@ -53,9 +53,11 @@ class TrainConfig:
     val_every: int = 250  # steps between validation losses
     checkpoint_every: int = 250  # steps between resumable training-state saves
     intervention_weight: float = 1.0  # loss weight of windows whose action was a human's
-    # Loss weight of windows whose actions the policy gave (and the operator let pass);
-    # 0 trains on the person's labels alone, as HG-DAgger aggregates.
-    policy_step_weight: float = 1.0
+    # Loss weight of windows whose actions the policy gave (and the operator let pass).
+    # 0 (the default) trains on the person's labels alone, as HG-DAgger aggregates: on
+    # `pick` (small config, 10 + 2 × 10 trajectories) weight 1 let the rounds reinforce the
+    # policy's own slow habits (success 35 → 25 → 20 %), weight 0 gave 28 → 42 → 52 %.
+    policy_step_weight: float = 0.0
     device: str = "auto"  # auto: cuda if present, else cpu
 
     def to_dict(self) -> dict[str, Any]:

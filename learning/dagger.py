@@ -3,8 +3,8 @@
 Continual DAgger: K warm-up demonstrations → behaviour cloning → rounds of (rollouts of the
 current policy in which the simulated operator takes over when it disagrees → aggregate →
 fine-tune the current policy on everything collected). Baselines at the same numbers of
-trajectories, as in the paper's tables: Batched DAgger trains from scratch on the final
-aggregate; Offline BC trains from scratch on that many demonstrations alone.
+trajectories, as in the paper's tables: Batched DAgger trains from scratch on the aggregate
+of each round; Offline BC trains from scratch on that many demonstrations alone.
 
 Every stage leaves its result in the output directory (episode folders with a done mark,
 checkpoints, evaluation JSON), so a teach run that was stopped picks up where it left off.
@@ -37,6 +37,9 @@ class TeachConfig:
     warmup: int = 10  # K: demonstrations before the first policy
     rounds: int = 2  # DAgger rounds after the warm-up
     episodes_per_round: int = 10  # M: rollouts collected per round
+    # Rollouts per round, one entry per round, where rounds differ (the paper's budgets
+    # 10, 15, 20, 30, 40: warm-up 10, then 5, 5, 10, 10); overrides rounds × M.
+    round_sizes: tuple[int, ...] | None = None
     eval_episodes: int = 20
     eval_split: Split = "train"  # placements drawn like training's, on unseen seeds
     seed: int = 0
@@ -50,6 +53,12 @@ class TeachConfig:
     # copilot's help threshold is calibrated from the operator's take-overs at the end.
     doubt_samples: int = 1
     operator: OperatorConfig = field(default_factory=OperatorConfig)
+
+    def sizes(self) -> list[int]:
+        """Rollouts collected in each round."""
+        if self.round_sizes is not None:
+            return list(self.round_sizes)
+        return [self.episodes_per_round] * self.rounds
 
     def seeds(self, stage: str, count: int) -> range:
         """Disjoint seed ranges per stage: no evaluated placement was ever trained on."""
@@ -76,6 +85,7 @@ class Row:
     interventions_per_episode: float | None
     collection_success: float
     human_steps_total: int  # steps the person drove over the whole training set
+    transitions: int  # steps in the whole training set
     success: float
     success_ci95: tuple[float, float]
     subtasks: dict[str, float]
@@ -189,19 +199,25 @@ def _row(method: Method, round_: int, data: list[Collected], new: Collected,
                new.human_steps / max(1, new.steps),
                None if demos else sum(e.interventions for e in episodes) / len(episodes),
                sum(e.success for e in episodes) / len(episodes),
-               sum(d.human_steps for d in data), summary.success_rate, summary.success_ci95,
-               summary.subtask_rates, str(checkpoint), seconds)
+               sum(d.human_steps for d in data), sum(d.steps for d in data),
+               summary.success_rate, summary.success_ci95, summary.subtask_rates,
+               str(checkpoint), seconds)
 
 
 def teach(c: TeachConfig, out: Path, say: Progress = print,
           on_row: Callable[[Row], None] | None = None) -> TeachResult:
     out.mkdir(parents=True, exist_ok=True)
     saved = out / "teach-config.json"
-    if saved.is_file() and json.loads(saved.read_text()) != json.loads(json.dumps(c.to_dict())):
-        raise ValueError(f"{out} holds a teach run with another configuration; choose "
-                         "another --out or delete it")
-    if not saved.is_file():
-        saved.write_text(json.dumps(c.to_dict(), indent=1))
+    current = json.loads(json.dumps(c.to_dict()))
+    if saved.is_file():
+        # Settings added since the run began count as their defaults, so an older run
+        # still resumes; any setting that differs does not.
+        defaults = json.loads(json.dumps(TeachConfig().to_dict()))
+        if _with_defaults(json.loads(saved.read_text()), defaults) != current:
+            raise ValueError(f"{out} holds a teach run with another configuration; choose "
+                             "another --out or delete it")
+    else:
+        saved.write_text(json.dumps(current, indent=1))
     rows: list[Row] = []
 
     def add(row: Row) -> None:
@@ -221,32 +237,35 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
     data = [warm]
     policy, seconds = _train([warm.folder], c.train, out / "continual-00.pt", None, c.seed, say)
     add(_row("continual", 0, data, warm, policy, seconds, _evaluate(policy, c, say)))
-    for r in range(1, c.rounds + 1):
+    sizes = c.sizes()
+    for r, size in enumerate(sizes, start=1):
         name = f"round-{r:02d}"
-        say(f"{name}: {c.episodes_per_round} rollouts of {policy.name} with the operator "
-            "watching")
+        say(f"{name}: {size} rollouts of {policy.name} with the operator watching")
         new = collect(RolloutSpec(c.task, policy, "train", "simulated", out / name, c.operator,
                                   episode_seconds=c.episode_seconds, round_id=name,
                                   doubt_samples=c.doubt_samples),
-                      c.seeds(f"round{r}", c.episodes_per_round), c.workers, say)
+                      c.seeds(f"round{r}", size), c.workers, say)
         data.append(new)
         policy, seconds = _train([d.folder for d in data], finetune,
                                  out / f"continual-{r:02d}.pt", policy, c.seed, say)
         add(_row("continual", r, data, new, policy, seconds, _evaluate(policy, c, say)))
 
-    if c.baselines and c.rounds > 0:
-        batched, seconds = _train([d.folder for d in data], c.train, out / "batched.pt", None,
-                                  c.seed, say)
-        everything = Collected(out, [e for d in data for e in d.episodes])
-        add(_row("batched", c.rounds, data, everything, batched, seconds,
-                 _evaluate(batched, c, say)))
+    if c.baselines and sizes:
+        # Batched DAgger: from scratch on each round's aggregate.
+        for r in range(1, len(sizes) + 1):
+            batched, seconds = _train([d.folder for d in data[:r + 1]], c.train,
+                                      out / f"batched-{r:02d}.pt", None, c.seed, say)
+            everything = Collected(out, [e for d in data[:r + 1] for e in d.episodes])
+            add(_row("batched", r, data[:r + 1], everything, batched, seconds,
+                     _evaluate(batched, c, say)))
         # Offline BC at each round's trajectory count: the warm-up plus more demonstrations.
-        extra = demos("offline", c.seeds("offline", c.rounds * c.episodes_per_round))
-        for r in range(1, c.rounds + 1):
-            take = r * c.episodes_per_round
+        extra = demos("offline", c.seeds("offline", sum(sizes)))
+        by_seed = sorted(extra.episodes, key=lambda e: e.seed)  # as _subset picks them
+        for r in range(1, len(sizes) + 1):
+            take = sum(sizes[:r])
             folder = out / f"offline-{r:02d}"
             _subset(extra.folder, folder, take)
-            part = Collected(folder, extra.episodes[:take])
+            part = Collected(folder, by_seed[:take])
             offline, seconds = _train([warm.folder, folder], c.train,
                                       out / f"offline-{r:02d}.pt", None, c.seed, say)
             add(_row("offline", r, [warm, part], part, offline, seconds,
@@ -254,6 +273,13 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
     result = TeachResult(c, rows, _calibrate_help(c, data[1:], say))
     (out / "teach.json").write_text(json.dumps(result.to_dict(), indent=1))
     return result
+
+
+def _with_defaults(stored: Any, defaults: Any) -> Any:
+    """``stored`` with the keys it lacks taken from ``defaults``, recursively."""
+    if not isinstance(stored, dict) or not isinstance(defaults, dict):
+        return stored
+    return {**defaults, **{k: _with_defaults(v, defaults.get(k)) for k, v in stored.items()}}
 
 
 def _calibrate_help(c: TeachConfig, rounds: list[Collected], say: Progress

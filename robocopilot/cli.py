@@ -88,7 +88,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
 COMMAND_MODULES: tuple[str, ...] = ("robocopilot.learning_commands",
                                      "robocopilot.hardware_commands",
                                      "robocopilot.lerobot_commands",
-                                     "robocopilot.autopilot")
+                                     "robocopilot.autopilot",
+                                     "robocopilot.experiment_report")
 
 
 def build_parser() -> argparse.ArgumentParser:

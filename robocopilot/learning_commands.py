@@ -48,9 +48,9 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--finetune-steps", type=positive_int,
                    help="steps per round (default: a third of --steps)")
     p.add_argument("--finetune-lr", type=float, help="default: the training config's")
-    p.add_argument("--policy-step-weight", type=float, default=1.0,
-                   help="loss weight of steps the policy drove; 0: the person's labels alone "
-                        "(HG-DAgger)")
+    p.add_argument("--policy-step-weight", type=float, default=0.0,
+                   help="loss weight of steps the policy drove (default 0: the person's "
+                        "labels alone, as HG-DAgger)")
     p.add_argument("--baselines", action="store_true",
                    help="also Batched DAgger and Offline BC at the same trajectory counts")
     p.add_argument("--seed", type=seed, default=0)

@@ -37,8 +37,8 @@ COLUMNS = ("method", "round", "traj.", "op. share", "take-overs/ep", "success w/
 
 def table(result: TeachResult) -> Table:
     c = result.config
-    t = Table(title=f"robocopilot teach · {c.task} · warm-up {c.warmup} · "
-                    f"{c.episodes_per_round} per round · evaluated on {c.eval_episodes} "
+    t = Table(title=f"robocopilot teach · {c.task} · warm-up {c.warmup} · rounds of "
+                    f"{', '.join(map(str, c.sizes()))} · evaluated on {c.eval_episodes} "
                     f"{c.eval_split} seeds")
     for col in COLUMNS:
         t.add_column(col, justify="right")

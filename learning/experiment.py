@@ -1,0 +1,149 @@
+"""The paper's simulation experiment: Offline BC, Continual DAgger and Batched DAgger at
+the same trajectory budgets (10 warm-up demonstrations, then 15, 20, 30, 40), over several
+seeds, every policy evaluated on held-out placements.
+
+One `teach` run per seed does all the work (warm-up, rounds sized to reach each budget,
+both baselines at every budget) in its own folder, so a stopped experiment resumes where it
+was. This module only plans those runs and reduces their rows to mean ± standard error.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from itertools import pairwise
+from pathlib import Path
+from typing import Any
+
+from learning.config import TrainConfig, small_config
+from learning.dagger import Method, Progress, Row, TeachConfig, TeachResult, teach
+
+PAPER_BUDGETS = (10, 15, 20, 30, 40)
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    task: str
+    seeds: int = 3
+    budgets: tuple[int, ...] = PAPER_BUDGETS  # trajectories; the first is the warm-up
+    eval_episodes: int = 50  # per policy, on held-out ("test") placements
+    train: TrainConfig = field(default_factory=small_config)
+    finetune_steps: int | None = None
+    workers: int = 2
+    episode_seconds: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.seeds < 1:
+            raise ValueError("seeds must be at least 1")
+        if len(self.budgets) < 2 or any(b <= a for a, b in pairwise(self.budgets)):
+            raise ValueError(f"budgets must rise, warm-up first: {self.budgets}")
+        if self.budgets[0] < 1:
+            raise ValueError("the warm-up budget must be at least 1")
+
+    def teach_config(self, seed: int) -> TeachConfig:
+        b = self.budgets
+        return TeachConfig(task=self.task, warmup=b[0], rounds=len(b) - 1,
+                           round_sizes=tuple(y - x for x, y in pairwise(b)),
+                           eval_episodes=self.eval_episodes, eval_split="test", seed=seed,
+                           train=self.train, finetune_steps=self.finetune_steps,
+                           baselines=True, workers=self.workers,
+                           episode_seconds=self.episode_seconds)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One method at one budget, over the seeds."""
+
+    method: Method
+    trajectories: int
+    seeds: int
+    success_mean: float
+    success_stderr: float  # of the mean over seeds (0 with one seed)
+    human_fraction: float  # of the steps in the training set, mean over seeds
+    transitions: float  # steps in the training set, mean over seeds
+    subtasks: dict[str, float]  # success per subtask, mean over seeds
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _stderr(values: list[float]) -> float:
+    if len(values) < 2:
+        return 0.0
+    mean = sum(values) / len(values)
+    var = sum((v - mean) ** 2 for v in values) / (len(values) - 1)
+    return math.sqrt(var / len(values))
+
+
+def _at_budgets(result: TeachResult) -> dict[tuple[Method, int], Row]:
+    """Each method's row per budget. At the warm-up budget all three are one policy (the
+    warm-up's), so it stands for each of them there."""
+    rows: dict[tuple[Method, int], Row] = {}
+    for row in result.rows:
+        rows[(row.method, row.trajectories)] = row
+        if row.round == 0:
+            for method in ("batched", "offline"):
+                rows[(method, row.trajectories)] = replace(row, method=method)
+    return rows
+
+
+def aggregate(results: list[TeachResult]) -> list[Cell]:
+    """Mean ± standard error over the seeds, per method and budget."""
+    per_seed = [_at_budgets(r) for r in results]
+    keys = sorted({k for rows in per_seed for k in rows},
+                  key=lambda k: (("offline", "continual", "batched").index(k[0]), k[1]))
+    cells = []
+    for method, budget in keys:
+        rows = [rows[(method, budget)] for rows in per_seed if (method, budget) in rows]
+        success = [r.success for r in rows]
+        subtasks = sorted({name for r in rows for name in r.subtasks})
+        cells.append(Cell(
+            method, budget, len(rows), sum(success) / len(rows), _stderr(success),
+            sum(r.human_steps_total / max(1, r.transitions) for r in rows) / len(rows),
+            sum(r.transitions for r in rows) / len(rows),
+            {name: sum(r.subtasks.get(name, 0.0) for r in rows) / len(rows)
+             for name in subtasks}))
+    return cells
+
+
+@dataclass
+class ExperimentResult:
+    config: ExperimentConfig
+    cells: list[Cell]
+    runs: list[TeachResult]
+    wall_seconds: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"config": self.config.to_dict(), "wall_seconds": self.wall_seconds,
+                "cells": [c.to_dict() for c in self.cells],
+                "runs": [r.to_dict() for r in self.runs]}
+
+
+def run(c: ExperimentConfig, out: Path, say: Progress = print,
+        on_seed: Callable[[int, TeachResult], None] | None = None) -> ExperimentResult:
+    """Every seed's teach run (reused where finished), then the reduction."""
+    import time
+
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "experiment-config.json"
+    current = json.loads(json.dumps(c.to_dict()))
+    if saved.is_file() and json.loads(saved.read_text()) != current:
+        raise ValueError(f"{out} holds an experiment with another configuration; choose "
+                         "another --out or delete it")
+    saved.write_text(json.dumps(current, indent=1))
+    start = time.monotonic()
+    runs = []
+    for seed in range(c.seeds):
+        def tagged(line: str, seed: int = seed) -> None:
+            say(f"[seed {seed + 1}/{c.seeds}] {line}")
+
+        result = teach(c.teach_config(seed), out / f"seed-{seed}", say=tagged)
+        runs.append(result)
+        if on_seed is not None:
+            on_seed(seed, result)
+    return ExperimentResult(c, aggregate(runs), runs, time.monotonic() - start)
