@@ -183,8 +183,9 @@ def main() -> None:
                                 args.train_steps)
         training.append({"config": config_name, "images": images, **row})
 
-    title = (f"diffusion policy on {device} ({platform.machine()}, {os.cpu_count()} CPUs, "
-             f"torch {torch.__version__}, {torch.get_num_threads()} threads)")
+    gpu = torch.cuda.get_device_name(device) if device.startswith("cuda") else None
+    title = (f"diffusion policy on {gpu or device} ({platform.machine()}, {os.cpu_count()} "
+             f"CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads)")
     table = Table(title=f"inference per action chunk · {title}")
     for col in ("config", "params", "sampler", "steps", "median ms", "p90 ms",
                 "vs DDPM 100", "chunks/s", "peak MiB", "added MiB"):
@@ -211,6 +212,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "policy.json").write_text(json.dumps(
         {"meta": {"machine": platform.machine(), "cpus": os.cpu_count(), "device": device,
+                  "gpu": gpu,
                   "torch": torch.__version__, "python": platform.python_version(),
                   "obs_dim": OBS_DIM, "action_dim": ACTION_DIM},
          "inference": inference, "training": training}, indent=2) + "\n")
