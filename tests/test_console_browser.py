@@ -144,10 +144,21 @@ def test_operator_teaches_through_the_session_page(page: Page, console: Console,
     expect(page.locator("#recommendation-reason")).to_have_text(reason)
     expect(page.locator("#statistics svg.plot")).to_have_count(3)
 
-    heartbeat(console, mode="teleop", in_control="human", alerts=["help"])
+    # The copilot asks for help (alerts come as "kind: detail", as the control process sends
+    # them): a banner of its own while the policy drives, gone once a person holds it.
+    asking = "help: the policy is unsure (doubt 0.210 rad > 0.150)"
+    heartbeat(console, mode="policy", in_control="policy", alerts=[asking])
+    expect(page.locator("#help-request")).to_be_visible()
+    expect(page.locator("#help-request")).to_contain_text("doubt 0.210 rad")
+    expect(page.locator("#robot-alerts li.alert-help")).to_have_count(0)  # shown once
+    page.screenshot(path=str(tmp_path / "help-request.png"), full_page=True)
+    heartbeat(console, mode="teleop", in_control="human",
+              alerts=[asking, "take_over: operator grabbed the leader"])
     expect(page.locator("#robot-mode")).to_have_text("teleop")
     expect(page.locator("#robot-in-control")).to_have_text("human")
-    expect(page.locator("#robot-alerts")).to_contain_text("asking for help")
+    expect(page.locator("#help-request")).to_be_hidden()
+    expect(page.locator("#robot-alerts li.alert-help")).to_contain_text("asking for help")
+    expect(page.locator("#robot-alerts")).to_contain_text("Operator took over")
     page.click("#cmd-take_over")
     expect(page.locator("#cmd-take_over")).to_be_enabled()
     kinds = [c["kind"] for c in console.api("GET", f"/robots/{console.robot_id}/commands")]

@@ -22,14 +22,27 @@ export async function sendCommand(robot, kind, payload = {}) {
   return api(`/robots/${robot.id}/commands`, { method: "POST", body: { kind, payload } });
 }
 
-function describeAlert(alert) {
-  const known = {
-    comms_loss: "Communication with the robot lost",
-    safe: "Robot in SAFE mode",
-    policy_fallback: "Policy fell back to a safe action",
-    help: "The policy is asking for help",
-  };
-  return known[alert] ?? alert;
+// The control process reports alerts as "kind: detail" (control/controller.py).
+const ALERT_TITLES = {
+  comms: "The control process cannot reach the server",
+  safe: "Robot in SAFE mode",
+  policy_fallback: "Policy fell back to holding position",
+  help: "The policy is asking for help",
+  take_over: "Operator took over",
+  release: "Control handed back to the policy",
+  refused: "Command refused",
+  error: "Error",
+};
+
+function parseAlert(text) {
+  const at = text.indexOf(": ");
+  const kind = at > 0 ? text.slice(0, at) : text;
+  return { kind, title: ALERT_TITLES[kind] ?? kind, detail: at > 0 ? text.slice(at + 2) : "" };
+}
+
+function alertItem({ kind, title, detail }) {
+  return h("li", { class: `alert alert-${kind.replace(/[^a-z_]/g, "")}` },
+    h("strong", {}, title), detail ? ` — ${detail}` : "");
 }
 
 export async function robotPanel(onLeave, { onRobot } = {}) {
@@ -38,6 +51,8 @@ export async function robotPanel(onLeave, { onRobot } = {}) {
   let deployed = null;
   const status = h("div", { class: "status" });
   const alerts = h("ul", { class: "alerts", id: "robot-alerts" });
+  // The copilot's help request stands apart from the other alerts: it asks for a person.
+  const helpBanner = h("div", { class: "help-banner", id: "help-request", hidden: true });
   const message = h("div");
 
   const button = (kind, label, cls) => h("button", {
@@ -77,9 +92,21 @@ export async function robotPanel(onLeave, { onRobot } = {}) {
           silent ? `silent since ${fmtTime(robot.last_heartbeat_at)}` : "live"),
         h("dt", {}, "Deployed policy"), h("dd", { id: "deployed-policy" },
           deployed ? shortId(deployed) : "none sent")));
-    const items = [...(st.alerts ?? []).map(describeAlert)];
-    if (silent && robot.last_heartbeat_at) items.unshift("No heartbeat from the control process");
-    alerts.replaceChildren(...items.map((a) => h("li", {}, a)));
+    const items = (st.alerts ?? []).map(parseAlert);
+    if (silent && robot.last_heartbeat_at) {
+      items.unshift({ kind: "silent", title: "No heartbeat from the control process", detail: "" });
+    }
+    // Asking while the policy still drives: once a person holds the robot, it is answered.
+    const asking = st.mode === "policy" && items.some((a) => a.kind === "help");
+    // While the banner shows the request, the list keeps the other alerts.
+    alerts.replaceChildren(...items.filter((a) => !asking || a.kind !== "help").map(alertItem));
+    helpBanner.hidden = !asking;
+    if (asking) {
+      const help = items.filter((a) => a.kind === "help").at(-1);
+      helpBanner.replaceChildren(h("strong", {}, "The copilot asks for help"),
+        h("span", {}, help.detail ? ` — ${help.detail}. ` : ". "),
+        auth.canAct ? "Take over at the leader arm or with the button below." : "");
+    }
   };
 
   const loadDeployed = async () => {
@@ -100,7 +127,8 @@ export async function robotPanel(onLeave, { onRobot } = {}) {
   }, ...robots.map((r) => h("option", { value: r.id, selected: r.id === robot?.id }, r.name)))
     : null;
 
-  card.append(h("div", { class: "card-head" }, h("h2", {}, "Robot"), picker), status, alerts,
+  card.append(h("div", { class: "card-head" }, h("h2", {}, "Robot"), picker), helpBanner,
+    status, alerts,
     h("div", { class: "buttons" },
       button("take_over", "Take over", ""), button("release", "Release to policy", ""),
       button("estop", "E-STOP", "danger")),
