@@ -25,6 +25,7 @@ from control.controller import ControlCore, ControllerConfig, StepRecord
 from control.inputs import Button, InputBus
 from control.loop import FixedRateLoop, LoopMetrics
 from control.modes import Event, Mode, Source
+from control.mouse_operator import MouseOperator
 from control.policy import Policy, PolicyRunner, RunnerConfig
 from control.safety import Fault
 from control.server_link import RobotStatus, ServerLink, StartRequest
@@ -117,6 +118,7 @@ class SimSession:
         already feed one."""
         self.config = config
         self.view: RobotView | None = None
+        self.mouse: MouseOperator | None = None  # the view's gizmos, with a person at it
         self.viser_url: str | None = None
         self.on_saved: Callable[[Path], None] | None = None  # a finished episode dir
         # At the policy rate, with the episode's time.
@@ -177,6 +179,10 @@ class SimSession:
         """A Viser view of this session, kept up to date at the policy rate; its buttons
         press this session's handle."""
         self.view = RobotView(self.bus, self.env.robot, host, port)
+        if self.config.operator != "simulated":
+            # A person at the console: the view's gizmos teleoperate with the mouse.
+            self.mouse = MouseOperator(self.env.robot, self.bus, self.env.sim)
+            self.view.add_gizmos(self.mouse)
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         self.viser_url = f"http://{shown}:{self.view.port}"
         return self.view
@@ -287,9 +293,15 @@ class SimSession:
         state = _EpisodeState(tuple(False for _ in env.task.subtask_names))
         limit = cfg.episode_seconds or env.task.max_steps * env.config.control_dt
 
+        mouse = self.mouse
+        if mouse is not None:
+            mouse.let_go(press=False)  # a new episode starts with hands off
+
         def on_observation(obs: Observation, proposal: np.ndarray | None) -> None:
             if operator is not None:
                 operator.observe(obs, proposal, core.mode, state.progress, core.help_requested)
+            if mouse is not None:
+                mouse.observe(obs, core.mode)
             if self.view is not None:
                 self._show(core, obs)
             if self.on_status is not None:
@@ -328,6 +340,8 @@ class SimSession:
                 return False
             if operator is not None:
                 operator.apply()
+            if mouse is not None:
+                mouse.apply()
             sim.step(1)
             return True
 

@@ -51,6 +51,48 @@ class OperatorConfig:
     answer_help: bool = False  # take over when the copilot asks for help
 
 
+class LeaderHand:
+    """A person's hand on the simulated leader's handles: an impedance pulling the leader's
+    joints toward a target, which the hand approaches smoothly rather than in steps; with no
+    target the hand is off the handles. Used by every simulated person (the expert-driven
+    operator, and someone dragging the 3D view's gizmos)."""
+
+    def __init__(self, sim: SimBackend, kp: tuple[float, ...] = HAND_KP,
+                 kd: tuple[float, ...] = HAND_KD, speed: float = 3.0) -> None:
+        if sim.leader is None or sim.hand is None:
+            raise ValueError("a hand needs a simulated leader")
+        self.sim = sim
+        self.device = sim.hand
+        self.joint_names = sim.leader.joint_names
+        self._kp = np.tile(kp, len(ARM_SIDES))
+        self._kd = np.tile(kd, len(ARM_SIDES))
+        self.speed = speed
+        limits = sim.leader_robot.joint_limits() if sim.leader_robot else {}
+        self._lower = np.array([limits[n].lower for n in self.joint_names])
+        self._upper = np.array([limits[n].upper for n in self.joint_names])
+        self.target: np.ndarray | None = None  # leader joint target while holding on
+        self._at: np.ndarray | None = None  # where the hand is heading right now
+
+    def hold(self, joints: np.ndarray) -> None:
+        # Nobody pushes an arm through its mechanical stops.
+        self.target = np.clip(joints, self._lower, self._upper)
+
+    def let_go(self) -> None:
+        self.target = None
+
+    def apply(self) -> None:
+        """Every physics step: the hand's push on the leader (nothing when off)."""
+        if self.target is None:
+            self.device.write(MotorCommand.torques(np.zeros(len(self._kp))))
+            self._at = None
+            return
+        if self._at is None:
+            self._at = self.device.read().position
+        step = self.speed * self.sim.timestep
+        self._at = self._at + np.clip(self.target - self._at, -step, step)
+        self.device.write(MotorCommand.pd(self._at, self._kp, self._kd))
+
+
 def disagreement(layout: ActionLayout, robot: RobotDescription, a: np.ndarray,
                  b: np.ndarray) -> float:
     """|pi_i(s) − pi*(s)|: the largest arm-joint difference between two actions (rad)."""
@@ -71,19 +113,11 @@ class SimulatedOperator:
         self.config = c = config or OperatorConfig()
         self.teleop_only = teleop_only
         self.layout = ActionLayout.for_robot(robot)
-        names = sim.leader.joint_names
-        self.hand = sim.hand
-        self._arm = np.array([self.layout.index(n) for n in names])
+        self.hand = LeaderHand(sim, c.hand_kp, c.hand_kd, c.hand_speed)
+        self._arm = np.array([self.layout.index(n) for n in self.hand.joint_names])
         self._grip = [self.layout.index(robot.gripper_joint_name(s)) for s in ARM_SIDES]
         self._torso = self.layout.index("torso_lift")
-        self._kp = np.tile(c.hand_kp, len(ARM_SIDES))
-        self._kd = np.tile(c.hand_kd, len(ARM_SIDES))
         self._open = GRIPPER_OPEN
-        self.target: np.ndarray | None = None  # leader joint target while driving
-        self._hand: np.ndarray | None = None  # where the hand is heading right now
-        limits = sim.leader_robot.joint_limits() if sim.leader_robot else {}
-        self._lower = np.array([limits[n].lower for n in names])
-        self._upper = np.array([limits[n].upper for n in names])
         self.driving = teleop_only
         self._above = 0
         self._below = 0
@@ -159,27 +193,23 @@ class SimulatedOperator:
         if self.config.takeover == "button":
             self.bus.press(Button.TAKE_OVER, "simulated")
 
+    @property
+    def target(self) -> np.ndarray | None:
+        """The leader joints the hand is driving toward (None: hands off)."""
+        return self.hand.target
+
     def _release(self) -> None:
         self.driving = False
-        self.target = None
+        self.hand.let_go()
         self._above = self._below = 0
         self.bus.press(Button.RELEASE, "simulated")
 
     def _drive(self, action: np.ndarray) -> None:
-        # Nobody pushes an arm through its mechanical stops.
-        self.target = np.clip(action[self._arm], self._lower, self._upper)
+        self.hand.hold(action[self._arm])
         trigger = 1.0 - np.clip(action[self._grip] / self._open, 0.0, 1.0)
         self.bus.set_axes(gripper=trigger, base=self.layout.base(action),
                           torso=float(action[self._torso]))
 
     def apply(self) -> None:
         """Every physics step: the hand's push on the leader (nothing when hands are off)."""
-        if self.target is None:
-            self.hand.write(MotorCommand.torques(np.zeros(len(self._kp))))
-            self._hand = None
-            return
-        if self._hand is None:
-            self._hand = self.hand.read().position
-        step = self.config.hand_speed * self.sim.timestep
-        self._hand = self._hand + np.clip(self.target - self._hand, -step, step)
-        self.hand.write(MotorCommand.pd(self._hand, self._kp, self._kd))
+        self.hand.apply()

@@ -1,6 +1,8 @@
 """Viser 3D view of the robot: the follower live, the leader's command as a translucent
 ghost, the policy's proposal as a second ghost with the hands' paths over its action chunk,
-and the handle's buttons, which push into the same `InputBus` as every other input.
+and the handle's buttons, which push into the same `InputBus` as every other input. In
+simulation with a person at the console, a gizmo per hand teleoperates with the mouse
+(`control.mouse_operator`).
 
 Updated from the control process at the policy rate (never from the joint loop). Binds to
 127.0.0.1 unless told otherwise.
@@ -9,15 +11,19 @@ Updated from the control process at the policy rate (never from the joint loop).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pinocchio as pin
 
 from control.inputs import Button, InputBus
 from control.robot import models
 from control.robot.description import ARM_SIDES, RobotDescription
 from control.robot.dynamics import RobotModel
 from control.tasks.base import ActionLayout
+
+if TYPE_CHECKING:
+    from control.mouse_operator import MouseOperator
 
 BUTTONS = (("Start", Button.START), ("Take over", Button.TAKE_OVER),
            ("Release", Button.RELEASE), ("Save", Button.SAVE), ("Discard", Button.DISCARD),
@@ -51,11 +57,44 @@ class RobotView:
             handle.on_click(self._press_cb(bus, button))
             self.buttons[button] = handle
         self._images: dict[str, object] = {}
+        self.bus = bus
+        self.gizmos: dict[str, Any] = {}
+        self._mouse: MouseOperator | None = None
 
     @staticmethod
     def _press_cb(bus: InputBus, button: Button) -> Callable[[object], None]:
         def cb(_event: object) -> None:
             bus.press(button, "viser")
+
+        return cb
+
+    def add_gizmos(self, operator: MouseOperator) -> None:
+        """A transform gizmo per hand and a trigger slider per gripper, for ``operator``.
+        The gizmos sit on the hands until dragged; Release lets go of them."""
+        self._mouse = operator
+        for side in ARM_SIDES:
+            handle = self.server.scene.add_transform_controls(
+                f"/hands/{side}", scale=0.15, disable_sliders=True)
+            handle.on_update(self._drag_cb(operator, side, handle))
+            self.gizmos[side] = handle
+            slider = self.server.gui.add_slider(f"{side} gripper (closed →)", 0.0, 1.0, 0.05,
+                                                0.0)
+            slider.on_update(self._trigger_cb(operator, side, slider))
+        release = self.buttons[Button.RELEASE]
+        release.on_click(lambda _event: operator.let_go(press=False))
+
+    @staticmethod
+    def _drag_cb(operator: MouseOperator, side: str, handle: Any) -> Callable[[object], None]:
+        def cb(_event: object) -> None:
+            operator.drag(side, np.asarray(handle.position), np.asarray(handle.wxyz))
+
+        return cb
+
+    @staticmethod
+    def _trigger_cb(operator: MouseOperator, side: str, slider: Any
+                    ) -> Callable[[object], None]:
+        def cb(_event: object) -> None:
+            operator.set_trigger(side, float(slider.value))
 
         return cb
 
@@ -86,6 +125,12 @@ class RobotView:
             end = np.asarray(proposal_chunk[-1])[:joints]
             self.proposal_ghost.update_cfg(self._cfg(end, base_pose))
             self._paths(proposal_chunk, base_pose)
+        if self._mouse is not None and not self._mouse.holding:
+            q = np.concatenate([follower, base_pose])
+            for side, handle in self.gizmos.items():  # on the hands until grabbed
+                pose = self._kin.frame_pose(q, self.robot.tcp_frame(side))
+                handle.position = pose.translation
+                handle.wxyz = pin.Quaternion(pose.rotation).coeffs()[[3, 0, 1, 2]]
         self.status.content = status
         for name, image in (images or {}).items():
             handle = self._images.get(name)

@@ -121,7 +121,8 @@ def test_paper_rule_drives_the_blend_and_gated_rule_has_hysteresis() -> None:
     paper.observe(obs, proposal, Mode.POLICY)
     assert paper.driving and paper.interventions == 1
     assert paper.target is not None
-    np.testing.assert_allclose(paper.target, np.clip(0.75 * 0.4, paper._lower, paper._upper))
+    np.testing.assert_allclose(paper.target, np.clip(0.75 * 0.4, paper.hand._lower,
+                                                     paper.hand._upper))
     paper.observe(obs, expert_action + 0.1, Mode.TELEOP)  # back within eps: hands off
     assert not paper.driving and paper.target is None
 

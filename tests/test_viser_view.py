@@ -57,3 +57,47 @@ def test_a_session_keeps_the_view_live_with_wrist_images() -> None:
         assert "drives" in view.status.content
     finally:
         session.close()
+
+
+def test_dragging_a_hand_gizmo_takes_over_and_the_follower_follows() -> None:
+    """A person at the console, no leader arm: the 3D view's gizmo teleoperates. Dragging the
+    left hand 8 cm up takes over from the policy; IK on the leader and the bilateral law
+    bring the follower's hand there; the right hand holds its place."""
+    from control.robot.dynamics import RobotModel
+    from control.run import SimRunConfig, SimSession
+    from control.scripted_policy import ExpertPolicy
+    from control.tasks import make_task
+
+    robot = models.follower()
+    session = SimSession(SimRunConfig(task="pick", operator="server", episode_seconds=3.0),
+                         ExpertPolicy(make_task("pick"), robot))
+    view = session.attach_view(port=0)
+    kin = RobotModel(robot)
+    start: dict[str, np.ndarray] = {}
+    target: dict[str, np.ndarray] = {}
+
+    def tcp(side: str) -> np.ndarray:
+        sim = session.env.sim
+        q = np.concatenate([sim.follower.read().position, sim.base.read().pose])
+        return kin.frame_pose(q, robot.tcp_frame(side)).translation
+
+    def person(core, t: float) -> None:  # at the policy rate, from the control loop
+        if t >= 0.5 and not target:
+            assert session.mouse is not None
+            start.update(left=tcp("left"), right=tcp("right"))
+            target["left"] = start["left"] + np.array([0.0, 0.0, 0.08])
+            # Where the view put the gizmo: on the hand, with its orientation.
+            gizmo = view.gizmos["left"]
+            assert np.allclose(gizmo.position, start["left"], atol=0.03)
+            session.mouse.drag("left", target["left"], np.asarray(gizmo.wxyz))
+
+    session.on_status = person
+    try:
+        assert set(view.gizmos) == {"left", "right"}
+        [summary] = session.run()
+        assert session.mouse is not None and session.mouse.grabs == 1
+        assert summary.interventions == 1 and summary.human_steps > 0
+        assert np.linalg.norm(tcp("left") - target["left"]) < 0.02
+        assert np.linalg.norm(tcp("right") - start["right"]) < 0.03
+    finally:
+        session.close()
