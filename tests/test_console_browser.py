@@ -218,3 +218,34 @@ def test_training_queue_is_live_and_cancellable(page: Page, console: Console,
     page.locator(f"#jobs tr[data-id='{running['id']}'] button.retry").click()
     expect(jobs).to_have_count(3)
     page.screenshot(path=str(tmp_path / "training.png"), full_page=True)
+
+
+def test_a_policy_is_deployed_to_the_robot_from_the_browser(page: Page, console: Console,
+                                                             tmp_path: Path) -> None:
+    import hashlib
+
+    blob = b"a checkpoint's bytes"
+    sha = hashlib.sha256(blob).hexdigest()
+    response = httpx.put(f"{console.url}/api/v1/artifacts/{sha}", content=blob, timeout=10,
+                         headers={"Authorization": f"Bearer {console.tokens[Role.WORKER]}"})
+    assert response.status_code in (200, 201), response.text
+    policy = console.api("POST", "/policies", Role.WORKER,
+                         json={"name": "pick-deployable", "checkpoint_sha256": sha,
+                               "metrics": {"train_loss": 0.02}})
+    login(page, console, Role.OPERATOR)
+    page.goto(f"{console.url}/#/training")
+    row = page.locator("#policies tbody tr", has_text="pick-deployable")
+    expect(row).to_have_count(1)
+    row.locator("button.deploy").click()
+    deadline = time.monotonic() + 10
+    sent: list = []
+    while not sent and time.monotonic() < deadline:
+        sent = [c for c in console.api("GET", f"/robots/{console.robot_id}/commands")
+                if c["kind"] == "load_policy"]
+        time.sleep(0.1)
+    assert sent and sent[0]["payload"] == {"policy_id": policy["id"]}
+    assert sent[0]["issued_by"] == "operator-person"
+    # The session page's robot panel shows what was sent.
+    page.goto(f"{console.url}/#/sessions/{console.session_id}")
+    expect(page.locator("#deployed-policy")).to_have_text(policy["id"][:8])
+    page.screenshot(path=str(tmp_path / "deployed.png"), full_page=True)
