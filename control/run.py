@@ -238,6 +238,10 @@ class SimSession:
                 continue
             try:
                 out.append(self.episode(seed, request))
+                # Between episodes the robot idles: say so, not the last episode's mode.
+                link.status = RobotStatus(alerts=link.status.alerts, viser_url=self.viser_url)
+                if self.view is not None:
+                    self.view.status.content = "**IDLE** · waiting for the next episode"
             except PolicyLoadError as exc:
                 # Not run at all rather than run with another policy than the one it names.
                 link.last_error = f"start_episode refused: {exc}"

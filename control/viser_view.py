@@ -40,6 +40,10 @@ class RobotView:
         self.robot = robot or models.follower()
         self.layout = ActionLayout.for_robot(self.robot)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        # The robot and its workspace from the front left, z up, left of the view's panel.
+        self.server.initial_camera.up = (0.0, 0.0, 1.0)
+        self.server.initial_camera.position = (2.8, 0.9, 1.7)
+        self.server.initial_camera.look_at = (0.4, 0.9, 0.8)
         urdf = models.yourdfpy_urdf(self.robot)
         self.follower = ViserUrdf(self.server, urdf, root_node_name="/follower")
         self.leader_ghost = ViserUrdf(self.server, models.yourdfpy_urdf(self.robot),

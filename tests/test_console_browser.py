@@ -12,7 +12,7 @@ from typing import Any
 
 import httpx
 import pytest
-from playwright.sync_api import Browser, Page, expect, sync_playwright
+from playwright.sync_api import Page, expect
 from services import ServerThread
 from test_console_api import record_episode
 
@@ -20,9 +20,6 @@ from server import manage
 from server.models import Role
 from server.settings import Settings
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 EPISODES = 6
 
 
@@ -65,26 +62,6 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
 def heartbeat(c: Console, **state: Any) -> None:
     c.api("POST", f"/robots/{c.robot_id}/heartbeat", Role.CONTROL,
           json={"loop_hz": 500.0, "alerts": [], **state})
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
-
-
-@pytest.fixture
-def page(browser: Browser) -> Iterator[Page]:
-    context = browser.new_context(viewport={"width": 1400, "height": 1000})
-    pg = context.new_page()
-    errors: list[str] = []
-    pg.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    yield pg
-    context.close()
-    assert errors == [], errors
 
 
 def login(page: Page, console: Console, role: Role) -> None:
@@ -158,7 +135,7 @@ def test_operator_teaches_through_the_session_page(page: Page, console: Console,
     expect(page.locator("#robot-in-control")).to_have_text("human")
     expect(page.locator("#help-request")).to_be_hidden()
     expect(page.locator("#robot-alerts li.alert-help")).to_contain_text("asking for help")
-    expect(page.locator("#robot-alerts")).to_contain_text("Operator took over")
+    expect(page.locator("#robot-alerts")).to_contain_text("Operator grabbed the leader")
     page.click("#cmd-take_over")
     expect(page.locator("#cmd-take_over")).to_be_enabled()
     kinds = [c["kind"] for c in console.api("GET", f"/robots/{console.robot_id}/commands")]

@@ -28,8 +28,9 @@ const ALERT_TITLES = {
   safe: "Robot in SAFE mode",
   policy_fallback: "Policy fell back to holding position",
   help: "The policy is asking for help",
-  take_over: "Operator took over",
-  release: "Control handed back to the policy",
+  // These say it all in their detail ("operator grabbed the leader").
+  take_over: "",
+  release: "",
   refused: "Command refused",
   error: "Error",
 };
@@ -37,12 +38,15 @@ const ALERT_TITLES = {
 function parseAlert(text) {
   const at = text.indexOf(": ");
   const kind = at > 0 ? text.slice(0, at) : text;
-  return { kind, title: ALERT_TITLES[kind] ?? kind, detail: at > 0 ? text.slice(at + 2) : "" };
+  const detail = at > 0 ? text.slice(at + 2) : "";
+  const title = ALERT_TITLES[kind] ?? kind;
+  return { kind, title: title || detail ? title : kind, detail };
 }
 
 function alertItem({ kind, title, detail }) {
-  return h("li", { class: `alert alert-${kind.replace(/[^a-z_]/g, "")}` },
-    h("strong", {}, title), detail ? ` — ${detail}` : "");
+  const cls = `alert alert-${kind.replace(/[^a-z_]/g, "")}`;
+  if (!title) return h("li", { class: cls }, detail.charAt(0).toUpperCase() + detail.slice(1));
+  return h("li", { class: cls }, h("strong", {}, title), detail ? ` — ${detail}` : "");
 }
 
 export async function robotPanel(onLeave, { onRobot } = {}) {

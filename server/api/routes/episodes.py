@@ -128,6 +128,8 @@ async def upload_episode(
     out = EpisodeOut.model_validate(row)
     if created:
         broker.publish("episode", out.model_dump(mode="json"))
+        # A new episode changes its session's statistics as much as a label does.
+        broker.publish("statistics", {"session_id": row.session_id})
     else:
         response.status_code = status.HTTP_200_OK
     return out
