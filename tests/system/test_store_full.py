@@ -37,8 +37,19 @@ def _in_namespace_with_tmpfs(mount_point: Path, command: list[str]) -> list[str]
     return ["unshare", "-m", *userns, "--propagation", "private", "sh", "-c", script]
 
 
+def _namespaces_allowed(probe_dir: Path) -> bool:
+    probe = subprocess.run(_in_namespace_with_tmpfs(probe_dir, ["true"]), capture_output=True)
+    return probe.returncode == 0
+
+
 @pytest.fixture
 def full_server(tmp_path: Path) -> Iterator[dict[str, Any]]:
+    probe = tmp_path / "probe"
+    probe.mkdir()
+    if not _namespaces_allowed(probe):
+        # A container without CAP_SYS_ADMIN and without user namespaces cannot mount a
+        # small disk for the server; say so rather than pass without testing anything.
+        pytest.skip("mount namespaces are not permitted on this machine (unshare -m)")
     data = tmp_path / "data"
     settings = Settings(data_dir=data, max_upload_bytes=8 << 20)
     manage.db_upgrade(settings)
