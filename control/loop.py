@@ -59,6 +59,11 @@ class LoopStats:
             self._first = start
         self._last = start
 
+    def rate(self) -> float:
+        """Achieved cycles per second so far (cheap: for status reports)."""
+        span = self._last - (self._first or self._last)
+        return (self._n - 1) / span if span > 0 else 0.0
+
     def metrics(self) -> LoopMetrics:
         n = min(self._n, len(self._late))
         if n == 0:

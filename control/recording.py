@@ -64,6 +64,10 @@ class RecorderSink:
         self.recorder = recorder
         self.recorder.start()
 
+    @property
+    def episode_id(self) -> str:
+        return self.recorder.meta.episode_id
+
     def append(self, record: StepRecord, frames: dict[str, np.ndarray] | None) -> None:
         self.recorder.append(step_row(record), frames)
 

@@ -119,6 +119,7 @@ class SimSession:
         self.config = config
         self.view: RobotView | None = None
         self.mouse: MouseOperator | None = None  # the view's gizmos, with a person at it
+        self.episode_id: str | None = None  # of the episode being recorded
         self.viser_url: str | None = None
         self.on_saved: Callable[[Path], None] | None = None  # a finished episode dir
         # At the policy rate, with the episode's time.
@@ -229,7 +230,8 @@ class SimSession:
         seed = first_seed
         self.on_saved = link.submit_episode
         watch = CommsWatch(link.config.comms_timeout, self.config.operator == "server")
-        self.on_status = lambda core, t: _report(link, core, t, watch, self.viser_url)
+        self.on_status = lambda core, t: _report(link, core, t, watch, self.viser_url,
+                                                 self.episode_id, self.loop.stats.rate())
         link.status = RobotStatus(viser_url=self.viser_url)  # idle until the first command
         while not stop.is_set():
             try:
@@ -294,6 +296,8 @@ class SimSession:
             if request.policy_id is not None:
                 info["policy_id"] = request.policy_id
         sink = self.sink_factory(seed, info) if self.sink_factory is not None else None
+        # What the console shows as the running episode (None while nothing records).
+        self.episode_id = getattr(sink, "episode_id", None)
         state = _EpisodeState(tuple(False for _ in env.task.subtask_names))
         limit = cfg.episode_seconds or env.task.max_steps * env.config.control_dt
 
@@ -365,6 +369,7 @@ class SimSession:
                     env.task.subtask_names, progress, strict=True))})
                 if saved is not None and self.on_saved is not None:
                     self.on_saved(Path(saved))
+        self.episode_id = None
         takeovers = [t for t, tr in core.transitions
                      if tr.accepted and tr.before is Mode.POLICY and tr.after is Mode.TELEOP]
         after_help = sum(any(0.0 <= t - h <= HELP_WINDOW for h in core.help_requests)
@@ -376,7 +381,7 @@ class SimSession:
 
 
 def _report(link: ServerLink, core: ControlCore, t: float, watch: CommsWatch,
-            viser_url: str | None) -> None:
+            viser_url: str | None, episode_id: str | None, loop_hz: float) -> None:
     lost = link.unreachable_for()
     action = watch.check(lost, core.mode)
     if action == "fault":
@@ -385,6 +390,7 @@ def _report(link: ServerLink, core: ControlCore, t: float, watch: CommsWatch,
     elif action == "alert":
         core.alert(t, "comms", f"server unreachable for {lost:.1f} s: recording goes on, "
                                "uploads wait in the outbox")
-    link.status = RobotStatus(core.mode.name.lower(), core.modes.source.name.lower(), None,
-                              None, tuple(f"{a.kind}: {a.message}" for a in core.alerts[-5:]),
+    link.status = RobotStatus(core.mode.name.lower(), core.modes.source.name.lower(),
+                              episode_id, loop_hz or None,
+                              tuple(f"{a.kind}: {a.message}" for a in core.alerts[-5:]),
                               viser_url)

@@ -153,6 +153,9 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     # proposing either way, and the view draws it.
     expect(page.locator("#robot-mode")).to_have_text(re.compile("policy|teleop"),
                                                      timeout=60_000)
+    [robot] = api.get("/robots").json()
+    running = robot["state"]
+    assert running["episode_id"] and running["loop_hz"] > 50, running  # the panel shows both
     # Frames of the view until the drawn proposal has changed (a loaded machine runs the
     # robot's loop and the view slowly, so allow some time).
     first = _view(page)
