@@ -24,12 +24,17 @@ def _alive(pid: int) -> bool:
     return not (status.exists() and "zombie" in status.read_text())
 
 
-def test_up_runs_the_stack_restarts_a_crashed_child_and_stops_cleanly(tmp_path: Path) -> None:
-    port, viser = free_port(), free_port()
-    proc = subprocess.Popen(
+def _start_up(tmp_path: Path, port: int, viser: int) -> subprocess.Popen[str]:
+    """`robocopilot up` on ``tmp_path``, its output readable line by line."""
+    return subprocess.Popen(
         [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir", str(tmp_path / "data"),
          "--port", str(port), "--viser-port", str(viser), "--exit-after", "120"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+
+
+def test_up_runs_the_stack_restarts_a_crashed_child_and_stops_cleanly(tmp_path: Path) -> None:
+    port, viser = free_port(), free_port()
+    proc = _start_up(tmp_path, port, viser)
     assert proc.stdout is not None
     lines: list[str] = []
     token = None
@@ -102,10 +107,7 @@ def test_children_do_not_outlive_a_killed_up(tmp_path: Path) -> None:
     # `up` killed hard (SIGKILL: no chance to stop its children) must not leave a server,
     # control process or worker running on.
     port, viser = free_port(), free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir", str(tmp_path / "data"),
-         "--port", str(port), "--viser-port", str(viser), "--exit-after", "120"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+    proc = _start_up(tmp_path, port, viser)
     assert proc.stdout is not None
     pids: dict[str, int] = {}
     deadline = time.monotonic() + 60
