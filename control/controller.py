@@ -136,7 +136,8 @@ class ControlCore:
         self._accel_leader = bilateral.AccelerationEstimate(len(self.arm_names))
         self.observer = MomentumObserver(len(self.arm_names), c.grab.observer_gain)
         self._watchdogs = {name: Watchdog(name, c.period, c.safety)
-                           for name in ("follower", "leader", "base")}
+                           for name in ("follower", "leader")}
+        self._watchdogs["base"] = Watchdog("base", c.period, c.safety, c.safety.base_watchdog)
         self._fresh: dict[str, bool] = {}
         self.alerts: list[Alert] = []
         self.faults: list[Fault] = []
@@ -145,6 +146,8 @@ class ControlCore:
         self.help_requested = False  # a help request stands (the doubt is above threshold)
         self.help_requests: list[float] = []  # when each request started
         self.buttons: list[tuple[float, Button]] = []  # episode buttons for the session
+        self.accepts_start = True  # False: START is ignored (the robot held between episodes)
+        self.last_leader: JointState | None = None  # the leader's latest reading
         self._hold: np.ndarray | None = None  # follower target while holding still
         self._last_target: np.ndarray | None = None
         self._blend_from: np.ndarray | None = None
@@ -222,6 +225,7 @@ class ControlCore:
             self._fresh[name] = fault is None and bool(np.all(np.isfinite(position)))
             if fault is not None:
                 self._fault(now, fault)
+        self.last_leader = lead
         return f, lead, b
 
     def _fault(self, now: float, fault: Fault) -> None:
@@ -266,7 +270,7 @@ class ControlCore:
         elif button is Button.RELEASE:
             if self._transition(now, Event.RELEASE).changed:
                 self.alert(now, "release", "control handed back to the policy")
-        elif button is Button.START:
+        elif button is Button.START and self.accepts_start:
             self.start(now, f, lead)
         elif button is Button.STOP:
             self._transition(now, Event.STOP)

@@ -1,10 +1,12 @@
-"""Run episodes of the control process on the simulation backend.
+"""Run episodes of the control process on a plant: the simulation, or the robot's buses.
 
-Wires the pieces the way the control process does on the robot: devices from the sim
-backend (follower, leader, base), the input bus, an optional policy runner, the control
-core at the joint rate, and an operator (simulated, or a person at the keyboard). Each
-episode starts with START, ends with SAVE (kept) or DISCARD, and streams its steps to a sink
-(the recorder). Headless runs go as fast as the CPU allows; with a person they are paced.
+Wires the pieces the way the control process does on the robot: devices from the plant
+(follower, leader, base; `control.plant`), the input bus, an optional policy runner, the
+control core at the joint rate, and an operator (simulated, or a person at the keyboard).
+Each episode starts with START, ends with SAVE (kept) or DISCARD, and streams its steps to a
+sink (the recorder). Headless simulation goes as fast as the CPU allows; with a person, or
+on the buses, the loop keeps the wall clock, and on the buses it holds the robot between
+episodes too.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Literal, Protocol, TypeVar
 
 import numpy as np
 
@@ -26,6 +28,7 @@ from control.inputs import Button, InputBus
 from control.loop import FixedRateLoop, LoopMetrics
 from control.modes import Event, Mode, Source
 from control.mouse_operator import MouseOperator
+from control.plant import Plant, SimPlant
 from control.policy import Policy, PolicyRunner, RunnerConfig
 from control.safety import Fault
 from control.server_link import RobotStatus, ServerLink, StartRequest
@@ -39,6 +42,8 @@ from control.viser_view import RobotView
 # buttons through the server (nobody's hand in simulation), or nobody.
 OperatorKind = Literal["simulated", "keyboard", "server", "none"]
 
+
+_T = TypeVar("_T")
 
 HELP_WINDOW = 1.0  # s: a take-over this soon after a help request answered it
 
@@ -108,14 +113,14 @@ class _EpisodeState:
     end: str = ""  # the button that ended the episode
 
 
-class SimSession:
-    """A control process on the simulation backend, reused across episodes."""
+class ControlSession:
+    """A control process on one plant, reused across episodes."""
 
     def __init__(self, config: SimRunConfig, policy: Policy | None = None,
-                 sink_factory: SinkFactory | None = None, bus: InputBus | None = None
-                 ) -> None:
+                 sink_factory: SinkFactory | None = None, bus: InputBus | None = None,
+                 plant: Plant | None = None) -> None:
         """``bus``: the handle's input bus, when other inputs (server link, keyboard)
-        already feed one."""
+        already feed one; ``plant``: default, the task in simulation."""
         self.config = config
         self.view: RobotView | None = None
         self.mouse: MouseOperator | None = None  # the view's gizmos, with a person at it
@@ -129,12 +134,20 @@ class SimSession:
         self.policy_loader: Callable[[str], Policy] | None = None
         self.policy = policy
         self.sink_factory = sink_factory
-        self.env = TaskEnv(make_task(config.task), EnvConfig(image_size=config.image_size),
-                           with_leader=True)
+        if plant is None:
+            env = TaskEnv(make_task(config.task), EnvConfig(image_size=config.image_size),
+                          with_leader=True)
+            plant = SimPlant(env, realtime=config.realtime, image_size=config.image_size)
+        if config.operator == "simulated" and plant.sim is None:
+            raise ValueError("the simulated operator needs a simulated world (a person holds "
+                             "the real leader: operator keyboard or server)")
+        self.plant: Plant = plant
+        self.env = plant.env
         self.bus = bus or InputBus()
-        self.loop = FixedRateLoop(config.controller.period, realtime=config.realtime)
-        sim = self.env.sim
-        assert sim.leader is not None
+        self.loop = FixedRateLoop(config.controller.period,
+                                  realtime=config.realtime or plant.realtime)
+        self._idle_core: ControlCore | None = None  # holds a continuous plant between episodes
+        self._powered = False  # the plant's devices started (the first cycle ran)
         self.runner: PolicyRunner | None = None
         self.policy_id: str | None = None  # the server's id of the deployed policy, if any
         self._pending_policy: tuple[Policy, str | None] | None = None
@@ -164,25 +177,24 @@ class SimSession:
         from control.recording import recorder_factory
 
         recovered = recover_partials(out) if out.is_dir() else []
-        sim = self.env.sim
-        assert sim.leader_robot is not None
-        size = self.config.image_size
+        leader = self.env.sim.leader_robot
+        assert leader is not None
         # The step schema takes the task's object state as it is in this very session.
         self.sink_factory = recorder_factory(
-            out, self.env.robot, sim.leader_robot, self.env.task.objects(sim),
+            out, self.env.robot, leader, self.plant.objects(),
             task=self.config.task, session_id=session_id, operator=operator,
             fps=round(1.0 / self.config.controller.policy_period),
-            cameras={c.name: size for c in self.env.robot.cameras} if size else {},
-            realtime=self.config.realtime, round_id=round_id)
+            cameras=self.plant.camera_sizes(),
+            realtime=self.config.realtime or self.plant.realtime, round_id=round_id)
         return recovered
 
     def attach_view(self, host: str = "127.0.0.1", port: int = 8080) -> RobotView:
         """A Viser view of this session, kept up to date at the policy rate; its buttons
         press this session's handle."""
         self.view = RobotView(self.bus, self.env.robot, host, port)
-        if self.config.operator != "simulated":
-            # A person at the console: the view's gizmos teleoperate with the mouse.
-            self.mouse = MouseOperator(self.env.robot, self.bus, self.env.sim)
+        if self.config.operator != "simulated" and self.plant.sim is not None:
+            # A person at the console: the view's gizmos teleoperate the simulated leader.
+            self.mouse = MouseOperator(self.env.robot, self.bus, self.plant.sim)
             self.view.add_gizmos(self.mouse)
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         self.viser_url = f"http://{shown}:{self.view.port}"
@@ -194,20 +206,17 @@ class SimSession:
             self.view = None
         if self.runner is not None:
             self.runner.close()
-        self.env.sim.close()
+        self.plant.close()
 
     def metrics(self) -> LoopMetrics:
         return self.loop.stats.metrics()
 
     def _show(self, core: ControlCore, obs: Observation) -> None:
-        assert self.view is not None and self.env.sim.leader is not None
+        assert self.view is not None and core.last_leader is not None
         chunk = self.runner.current_chunk() if self.runner is not None else None
         alerts = " · ".join(f"{a.kind}: {a.message}" for a in core.alerts[-3:])
-        images = None
-        if self.config.image_size is not None:  # the wrist cameras, as they are recorded
-            h, w = self.config.image_size
-            images = {c.name: self.env.sim.render(c.name, h, w) for c in self.env.robot.cameras}
-        self.view.update(obs.joint_position, obs.base_pose, self.env.sim.leader.read().position,
+        images = self.plant.frames() or None  # the wrist cameras, as they are recorded
+        self.view.update(obs.joint_position, obs.base_pose, core.last_leader.position,
                          list(chunk.actions) if chunk is not None else None,
                          f"**{core.mode.name}** · {core.modes.source.name.lower()} drives"
                          + (f"  \n{alerts}" if alerts else ""), images)
@@ -234,9 +243,17 @@ class SimSession:
                                                  self.episode_id, self.loop.stats.rate())
         link.status = RobotStatus(viser_url=self.viser_url)  # idle until the first command
         while not stop.is_set():
+            if self.plant.continuous and self._powered:
+                # The motors need commands all the time: hold the robot while waiting.
+                self.hold(lambda: stop.is_set() or not link.starts.empty())
             try:
                 request = link.starts.get(timeout=0.1)
             except queue.Empty:
+                continue
+            if self.in_safe:
+                link.last_error = ("start_episode refused: the robot is in SAFE; reset it "
+                                   "first")
+                print(link.last_error, file=sys.stderr)
                 continue
             try:
                 out.append(self.episode(seed, request))
@@ -253,41 +270,24 @@ class SimSession:
         return out
 
     def episode(self, seed: int, request: StartRequest | None = None) -> EpisodeSummary:
-        with self._lock:
-            pending, self._pending_policy = self._pending_policy, None
-        if pending is not None:
-            self._deploy(pending[0])
-            self.policy_id = pending[1]
-        wanted = request.policy_id if request is not None else None
-        if wanted is not None and wanted != self.policy_id and self.policy_loader is not None:
-            try:
-                policy = self.policy_loader(wanted)
-            except Exception as exc:
-                raise PolicyLoadError(f"policy {wanted}: {exc}") from exc
-            self._deploy(policy)
-            self.policy_id = wanted
-        cfg, env = self.config, self.env
-        sim = env.sim
-        env.reset(seed, cfg.split)
-        assert sim.leader is not None
-        # The leader starts where the follower is (on hardware: the safe-start ramp does it).
-        follower = sim.follower.read()
-        arm = [env.layout.index(n) for n in sim.leader.joint_names]
-        sim.set_leader_positions(dict(zip(sim.leader.joint_names, follower.position[arm],
-                                          strict=True)))
-        sim.forward()
+        self._hold_during(lambda: self._prepare_policy(request))
+        cfg, env, plant = self.config, self.env, self.plant
+        episode_info = plant.reset(seed, cfg.split)
+        self._idle_core = None  # it held the robot in the last episode's clock
         if self.runner is not None:
             self.runner.reset()
-        assert sim.leader_robot is not None
-        core = ControlCore(env.robot, sim.leader_robot, sim.follower, sim.leader,
-                           sim.base, self.bus, self.runner, lambda: env.task.objects(sim),
-                           cfg.controller)
+        leader_robot = env.sim.leader_robot
+        assert leader_robot is not None
+        core = ControlCore(env.robot, leader_robot, plant.follower, plant.leader, plant.base,
+                           self.bus, self.runner, plant.objects, cfg.controller)
         operator = None
         if cfg.operator == "simulated":
-            operator = SimulatedOperator(env.task.expert(env.robot), env.robot, self.bus, sim,
-                                         cfg.operator_config, teleop_only=self.runner is None)
+            assert plant.sim is not None
+            operator = SimulatedOperator(env.task.expert(env.robot), env.robot, self.bus,
+                                         plant.sim, cfg.operator_config,
+                                         teleop_only=self.runner is None)
         tally = _Tally()
-        info: dict[str, object] = {"task": cfg.task, "seed": seed, **env.episode}
+        info: dict[str, object] = {"task": cfg.task, "seed": seed, **episode_info}
         if self.policy_id is not None:
             info["policy_id"] = self.policy_id
         if request is not None:
@@ -306,15 +306,17 @@ class SimSession:
             mouse.let_go(press=False)  # a new episode starts with hands off
 
         def on_observation(obs: Observation, proposal: np.ndarray | None) -> None:
-            if operator is not None:
-                operator.observe(obs, proposal, core.mode, state.progress, core.help_requested)
-            if mouse is not None:
-                mouse.observe(obs, core.mode)
+            with plant.world():
+                if operator is not None:
+                    operator.observe(obs, proposal, core.mode, state.progress,
+                                     core.help_requested)
+                if mouse is not None:
+                    mouse.observe(obs, core.mode)
             if self.view is not None:
                 self._show(core, obs)
             if self.on_status is not None:
                 self.on_status(core, obs.time)
-            state.progress = env.update_progress()
+            state.progress = plant.progress()
             if state.end:
                 return
             finished = all(state.progress) or obs.time >= limit
@@ -324,20 +326,17 @@ class SimSession:
         def on_step(record: StepRecord) -> None:
             tally.add(record)
             if sink is not None:
-                frames = None
-                if cfg.image_size is not None:
-                    h, w = cfg.image_size
-                    frames = {c.name: sim.render(c.name, h, w) for c in env.robot.cameras}
-                sink.append(record, frames)
+                sink.append(record, plant.frames() or None)
 
         core.on_observation = on_observation
         core.on_step = on_step
         self.bus.drain()
         self.bus.reset_axes()
         self.bus.press(Button.START, "simulated" if operator else "auto")
+        self._power()
 
         def cycle(_: int) -> bool:
-            core.cycle(sim.time)
+            core.cycle(plant.now())
             for _t, button in core.buttons:
                 # RESET outside SAFE resets the scene: the episode so far is dropped.
                 if button in (Button.SAVE, Button.DISCARD) or (
@@ -346,11 +345,13 @@ class SimSession:
             core.buttons.clear()
             if state.end:
                 return False
-            if operator is not None:
-                operator.apply()
-            if mouse is not None:
-                mouse.apply()
-            sim.step(1)
+            if operator is not None or mouse is not None:
+                with plant.world():
+                    if operator is not None:
+                        operator.apply()
+                    if mouse is not None:
+                        mouse.apply()
+            plant.advance()
             return True
 
         start = time.perf_counter()
@@ -358,15 +359,17 @@ class SimSession:
         wall = time.perf_counter() - start
         if core.mode is not Mode.IDLE and core.mode is not Mode.SAFE:
             core.modes.handle(Event.STOP)
-        progress = env.update_progress()
+        progress = plant.progress()
         success = bool(all(progress))
+        end_time = plant.now()
         saved = None
         if sink is not None:
             if state.end in (Button.DISCARD.value, Button.RESET.value):
-                sink.discard()
+                self._hold_during(sink.discard)
             else:
-                saved = sink.finish({"success": success, "subtasks": dict(zip(
-                    env.task.subtask_names, progress, strict=True))})
+                outcome = {"success": success, "subtasks": dict(zip(
+                    env.task.subtask_names, progress, strict=True))}
+                saved = self._hold_during(lambda: sink.finish(outcome))
                 if saved is not None and self.on_saved is not None:
                     self.on_saved(Path(saved))
         self.episode_id = None
@@ -375,9 +378,81 @@ class SimSession:
         after_help = sum(any(0.0 <= t - h <= HELP_WINDOW for h in core.help_requests)
                          for t in takeovers)
         return EpisodeSummary(seed, tally.steps, tally.human, len(takeovers), success, progress,
-                              sim.time, wall, saved, tuple(f"{a.kind}: {a.message}"
+                              end_time, wall, saved, tuple(f"{a.kind}: {a.message}"
                                                            for a in core.alerts),
                               len(core.help_requests), after_help)
+
+    def _prepare_policy(self, request: StartRequest | None) -> None:
+        """The policy the episode runs: a pending deployment, or the one the command names."""
+        with self._lock:
+            pending, self._pending_policy = self._pending_policy, None
+        if pending is not None:
+            self._deploy(pending[0])
+            self.policy_id = pending[1]
+        wanted = request.policy_id if request is not None else None
+        if wanted is not None and wanted != self.policy_id and self.policy_loader is not None:
+            try:
+                policy = self.policy_loader(wanted)
+            except Exception as exc:
+                raise PolicyLoadError(f"policy {wanted}: {exc}") from exc
+            self._deploy(policy)
+            self.policy_id = wanted
+
+    # -- between episodes on a continuous plant -----------------------------------------
+    def _power(self) -> None:
+        if not self._powered:
+            self.plant.start()
+            self._powered = True
+
+    def _idle(self) -> ControlCore:
+        if self._idle_core is None:
+            leader_robot = self.env.sim.leader_robot
+            assert leader_robot is not None
+            p = self.plant
+            self._idle_core = ControlCore(self.env.robot, leader_robot, p.follower, p.leader,
+                                          p.base, self.bus, None, p.objects,
+                                          self.config.controller)
+            self._idle_core.accepts_start = False  # only an episode starts the robot
+        return self._idle_core
+
+    def hold(self, done: Callable[[], bool]) -> None:
+        """Hold the robot still (IDLE: the follower keeps its pose, the leader floats) until
+        ``done()``; a continuous plant's motors go limp 25 ms after their last command."""
+        self._power()
+        core = self._idle()
+
+        def cycle(_: int) -> bool:
+            core.cycle(self.plant.now())
+            self.plant.advance()
+            return not done()
+
+        self.loop.run(cycle)
+
+    def _hold_during(self, work: Callable[[], _T]) -> _T:
+        """``work()``, with the robot held meanwhile where the plant needs it."""
+        if not (self.plant.continuous and self._powered):
+            return work()
+        result: list[_T] = []
+        error: list[BaseException] = []
+
+        def run() -> None:
+            try:
+                result.append(work())
+            except BaseException as exc:  # re-raised on the session's thread
+                error.append(exc)
+
+        worker = threading.Thread(target=run, name="between-episodes", daemon=True)
+        worker.start()
+        self.hold(lambda: not worker.is_alive())
+        worker.join()
+        if error:
+            raise error[0]
+        return result[0]
+
+    @property
+    def in_safe(self) -> bool:
+        """The robot was stopped (e-stop, fault) while held between episodes."""
+        return self._idle_core is not None and self._idle_core.mode is Mode.SAFE
 
 
 def _report(link: ServerLink, core: ControlCore, t: float, watch: CommsWatch,

@@ -49,6 +49,9 @@ class SafetyConfig:
     gripper_velocity_factor: float = 10.0
     torque_factor: float = 1.05  # measured torque above the rating: a stuck or runaway motor
     watchdog_periods: float = 1.0  # a device silent for longer than this many periods faults
+    # The base reports at 50 Hz (its own driver faults after its feedback timeout): a
+    # reading that has not moved on for this long is a silent base.
+    base_watchdog: float = 0.1  # s
     safe_kd_arm: float = 4.0  # N·m·s/rad damping in SAFE: the arm sinks slowly, never drops
     safe_kd_gripper: float = 20.0  # N·s/m
     max_alignment_error: float = 0.6  # rad: refuse to enable teleop farther apart than this
@@ -83,9 +86,11 @@ def check_limits(device: str, state: JointState, limits: JointLimits,
 class Watchdog:
     """A device whose readings stop advancing (missed replies) faults within one period."""
 
-    def __init__(self, device: str, period: float, config: SafetyConfig) -> None:
+    def __init__(self, device: str, period: float, config: SafetyConfig,
+                 timeout: float | None = None) -> None:
+        """``timeout``: seconds instead of ``config.watchdog_periods`` periods."""
         self.device = device
-        self.timeout = period * config.watchdog_periods + 1e-9
+        self.timeout = (period * config.watchdog_periods if timeout is None else timeout) + 1e-9
         self._last_stamp: float | None = None
         self._last_fresh: float | None = None
 

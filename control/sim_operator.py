@@ -72,6 +72,7 @@ class LeaderHand:
         self._upper = np.array([limits[n].upper for n in self.joint_names])
         self.target: np.ndarray | None = None  # leader joint target while holding on
         self._at: np.ndarray | None = None  # where the hand is heading right now
+        self._t: float | None = None  # simulated time of the last push
 
     def hold(self, joints: np.ndarray) -> None:
         # Nobody pushes an arm through its mechanical stops.
@@ -81,14 +82,18 @@ class LeaderHand:
         self.target = None
 
     def apply(self) -> None:
-        """Every physics step: the hand's push on the leader (nothing when off)."""
+        """Every physics step, or every joint cycle where physics runs on its own thread
+        (the CAN emulators' coupling): the hand's push on the leader (nothing when off)."""
+        t = self.sim.time
+        dt = self.sim.timestep if self._t is None or t <= self._t else t - self._t
+        self._t = t
         if self.target is None:
             self.device.write(MotorCommand.torques(np.zeros(len(self._kp))))
             self._at = None
             return
         if self._at is None:
             self._at = self.device.read().position
-        step = self.speed * self.sim.timestep
+        step = self.speed * dt
         self._at = self._at + np.clip(self.target - self._at, -step, step)
         self.device.write(MotorCommand.pd(self._at, self._kp, self._kd))
 

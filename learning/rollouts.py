@@ -1,6 +1,6 @@
 """Episodes of the control process on the simulation backend, spread over processes.
 
-The same path the robot runs (`control.run.SimSession`: the control core at the joint rate,
+The same path the robot runs (`control.run.ControlSession`: the control core at the joint rate,
 the bilateral controller, the policy runner replanning every action horizon), so what is
 measured here is what the operator would see: the policy alone for evaluation, or the
 simulated operator watching it, taking over and recording for DAgger's data collection.
@@ -40,7 +40,7 @@ class _Worker:
 
     def __init__(self, spec: RolloutSpec, threads: int | None) -> None:
         import control  # noqa: F401  (offscreen GL backend before MuJoCo loads)
-        from control.run import SimRunConfig, SimSession
+        from control.run import ControlSession, SimRunConfig
 
         self.policy = policy = None
         image_size = spec.image_size
@@ -56,7 +56,7 @@ class _Worker:
             image_size = image_size or policy.config.image_size
         if policy is None and spec.operator != "simulated":
             raise ValueError("episodes without a policy need the simulated operator")
-        self.session = SimSession(SimRunConfig(
+        self.session = ControlSession(SimRunConfig(
             task=spec.task, split=spec.split, operator=spec.operator,
             operator_config=spec.operator_config, image_size=image_size,
             episode_seconds=spec.episode_seconds), policy)

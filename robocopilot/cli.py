@@ -114,9 +114,20 @@ def build_parser() -> argparse.ArgumentParser:
     expert.add_argument("--json", action="store_true", help="print one JSON object last")
     expert.set_defaults(func=_cmd_expert)
 
-    ctl = sub.add_parser("control", help="run the control process headless (simulation)")
-    ctl.add_argument("--backend", choices=("sim",), default="sim",
-                     help="sim: the MuJoCo robot and leader")
+    ctl = sub.add_parser("control", help="run the control process headless (simulation or "
+                                         "the robot's CAN buses)")
+    ctl.add_argument("--backend", choices=("sim", "can"), default="sim",
+                     help="sim: the MuJoCo robot and leader; can: the motors and base on the "
+                          "buses of --config (interfaces all 'virtual': emulated motors with "
+                          "the simulation behind them)")
+    ctl.add_argument("--config", help="robot config (TOML) for --backend can")
+    ctl.add_argument("--log-can", metavar="FILE",
+                     help="write every CAN frame in candump format (--backend can)")
+    ctl.add_argument("--emulate", action="store_true",
+                     help="--backend can on emulated motors and base, with the simulation "
+                          "behind them: the config's buses switched to 'virtual'")
+    ctl.add_argument("--emulator-timing", action="store_true",
+                     help="emulated buses model 1 Mbit/s frame times (--backend can, virtual)")
     ctl.add_argument("--task", required=True, help="pick, transport or kitchen")
     ctl.add_argument("--operator", choices=("simulated", "keyboard", "server"),
                      default="simulated",

@@ -1,4 +1,4 @@
-"""`robocopilot control`: the control process headless on the simulation backend."""
+"""`robocopilot control`: the control process headless, on the simulation or the CAN buses."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import json
 import os
 import sys
 import threading
+import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -16,6 +17,7 @@ from rich.table import Table
 from robocopilot.args import UsageError
 
 if TYPE_CHECKING:
+    from control.plant import Plant
     from control.policy import Policy
 
 BUILTIN_POLICIES = ("scripted", "scripted-degraded")
@@ -34,12 +36,53 @@ def _checkpoint_policy(path: Path, doubt_samples: int = 1) -> Policy:
         raise UsageError(f"--policy {str(path)!r}: {exc}") from None
 
 
+def _can_plant(args: argparse.Namespace) -> Plant:
+    from control.hardware.bus import BusFault
+    from control.hardware.config import ConfigError, as_virtual, load_config
+    from control.hardware.plant import CanPlant, is_emulated
+    from control.tasks import make_task
+    from control.tasks.env import EnvConfig, TaskEnv
+
+    try:
+        robot = load_config(args.config)
+        # The log names the buses as the config does, so that `can decode --config` reads it.
+        log_channels = {b.name: b.channel for b in robot.buses}
+        if robot.base is not None:
+            log_channels["base"] = robot.base.channel
+        if args.emulate:  # channels tagged per process: two emulated robots never meet
+            robot = as_virtual(robot, f"{os.getpid()}-{uuid.uuid4().hex[:8]}")
+        emulated = is_emulated(robot)
+    except ConfigError as exc:
+        raise UsageError(f"--config {args.config}: {exc}") from None
+    if args.operator == "simulated" and not emulated:
+        raise UsageError("--operator simulated needs the emulated robot (every interface "
+                         "'virtual'); on the real robot a person holds the leader: "
+                         "--operator keyboard or server")
+    if args.emulator_timing and not emulated:
+        raise UsageError("--emulator-timing is for the emulated robot (interfaces 'virtual')")
+    env = TaskEnv(make_task(args.task), EnvConfig(image_size=args.cameras if emulated
+                                                  else None), with_leader=True)
+    log = Path(args.log_can) if args.log_can else None
+    if log is not None and not log.parent.is_dir():
+        raise UsageError(f"--log-can {log}: no such directory {log.parent}")
+    try:
+        # Emulated motors answer from threads of this interpreter, not from their own
+        # firmware: give them most of the cycle rather than real hardware's 3 ms.
+        return CanPlant(env, robot, log_can=log, log_channels=log_channels,
+                        timing=args.emulator_timing,
+                        reply_timeout=0.6 / args.rate if emulated else 0.003)
+    except (ConfigError, BusFault, OSError) as exc:
+        env.sim.close()
+        raise UsageError(f"--backend can: {exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     import control  # noqa: F401  (chooses the offscreen GL backend before MuJoCo loads)
     from control.controller import ControllerConfig
     from control.inputs import InputBus
     from control.robot import models
-    from control.run import SimRunConfig, SimSession
+    from control.run import ControlSession, SimRunConfig
+    from control.safety import SafetyConfig
     from control.scripted_policy import Degradation, ExpertPolicy
     from control.server_link import ServerLink
     from control.sim_operator import OperatorConfig
@@ -57,6 +100,13 @@ def run(args: argparse.Namespace) -> int:
                          "the spread of several sampled chunks)")
     if not 50 <= args.rate <= 2000:
         raise UsageError(f"--rate {args.rate:g} Hz is outside 50..2000 Hz")
+    if args.backend == "can" and args.config is None:
+        raise UsageError("--backend can needs --config FILE (config/robocopilot.example.toml "
+                         "shows the paper's robot)")
+    if args.backend == "sim" and (args.config or args.log_can or args.emulate
+                                  or args.emulator_timing):
+        raise UsageError("--config, --log-can, --emulate and --emulator-timing are for "
+                         "--backend can")
     policy: Policy | None = None
     if args.policy in BUILTIN_POLICIES:
         spells = 0.05 if args.policy == "scripted-degraded" else 0.0
@@ -64,15 +114,28 @@ def run(args: argparse.Namespace) -> int:
                               degradation=Degradation(spell_probability=spells), seed=args.seed)
     elif args.policy is not None:
         policy = _checkpoint_policy(Path(args.policy), args.doubt_samples)
+    safety = SafetyConfig()
+    plant = _can_plant(args) if args.backend == "can" else None
+    if plant is not None:
+        # A reply lost on a loaded bus is not yet a silent motor: stale readings for 5 cycles
+        # (10 ms at 500 Hz) stop the arm, well before the firmware's 25 ms watchdog lets go.
+        # The emulated robot shares this interpreter with the host: allow it more.
+        safety = SafetyConfig(watchdog_periods=10.0 if plant.sim is not None else 5.0)
     config = SimRunConfig(task=args.task, episodes=args.episodes, seed=args.seed,
                           split=args.split, operator=args.operator,
                           realtime=args.realtime or args.operator in ("keyboard", "server"),
                           controller=ControllerConfig(period=1.0 / args.rate,
-                                                      help_threshold=args.help_threshold),
+                                                      help_threshold=args.help_threshold,
+                                                      safety=safety),
                           image_size=args.cameras,
                           operator_config=OperatorConfig(answer_help=args.answer_help))
     bus = InputBus()
-    session = SimSession(config, policy, None, bus)
+    try:
+        session = ControlSession(config, policy, None, bus, plant)
+    except ValueError as exc:
+        if plant is not None:
+            plant.close()
+        raise UsageError(str(exc)) from None
     if args.server is not None and args.out is None:
         args.out = "data/outbox"  # recordings wait here until the server has them
     if args.out is not None:
@@ -106,7 +169,8 @@ def run(args: argparse.Namespace) -> int:
         keyboard_thread(session.bus)
         print("keys: g start · t take over · r release · s save · d discard · x reset · "
               "space e-stop", file=sys.stderr)
-    table = Table(title=f"robocopilot control · {args.task} · sim · operator {args.operator}"
+    table = Table(title=f"robocopilot control · {args.task} · {args.backend} · operator "
+                        f"{args.operator}"
                         + (f" · policy {args.policy}" if args.policy else " · teleoperation"))
     for col in ("seed", "steps", "human steps", "interventions", "success", "subtasks",
                 "sim s", "wall s"):

@@ -16,7 +16,7 @@ from control.controller import ControllerConfig
 from control.episode import Source, load_episode
 from control.policy import RunnerConfig
 from control.robot import models
-from control.run import SimRunConfig, SimSession
+from control.run import ControlSession, SimRunConfig
 from control.scripted_policy import ExpertPolicy
 from control.sim_operator import OperatorConfig
 from control.tasks import make_task
@@ -95,7 +95,7 @@ def test_the_copilot_asks_the_operator_answers_and_the_threshold_is_learned(
         controller=ControllerConfig(help_threshold=0.1),
         # Never disagrees with itself, never loses patience: only the request makes it act.
         operator_config=OperatorConfig(answer_help=True, patience=None, epsilon=10.0))
-    session = SimSession(config, UnsureAfter(after=1.0))  # type: ignore[arg-type]
+    session = ControlSession(config, UnsureAfter(after=1.0))  # type: ignore[arg-type]
     session.record_to(tmp_path, operator="simulated")
     summaries = session.run()
     session.close()

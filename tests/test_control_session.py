@@ -12,7 +12,7 @@ from control.episode import Source, load_episode, validate_episode
 from control.policy import RunnerConfig
 from control.recording import recorder_factory
 from control.robot import models
-from control.run import SimRunConfig, SimSession
+from control.run import ControlSession, SimRunConfig
 from control.scripted_policy import Degradation, ExpertPolicy
 from control.sim_operator import OperatorConfig, SimulatedOperator
 from control.tasks import make_task
@@ -20,7 +20,7 @@ from control.tasks.base import ActionLayout
 
 
 def _session(tmp_path: Path | None, seed: int = 1, policy: bool = True,
-             operator: OperatorConfig | None = None) -> SimSession:
+             operator: OperatorConfig | None = None) -> ControlSession:
     config = SimRunConfig(task="pick", episodes=1, seed=seed,
                           runner=RunnerConfig(replan_every=1),
                           operator_config=operator or OperatorConfig())
@@ -30,13 +30,13 @@ def _session(tmp_path: Path | None, seed: int = 1, policy: bool = True,
                            degradation=Degradation(spell_probability=0.08), seed=seed)
     factory = None
     if tmp_path is not None:
-        env_probe = SimSession(config, None)
+        env_probe = ControlSession(config, None)
         objects = env_probe.env.task.objects(env_probe.env.sim)
         env_probe.close()
         factory = recorder_factory(tmp_path, models.follower(), models.leader(), objects,
                                    task="pick", session_id="test", operator="simulated",
                                    fps=20, cameras={}, realtime=False)
-    return SimSession(config, pol, factory)
+    return ControlSession(config, pol, factory)
 
 
 def test_a_simulated_dagger_episode_records_who_drove_and_what_the_policy_proposed(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from control.run import SimRunConfig, SimSession
+from control.run import ControlSession, SimRunConfig
 from learning.config import PolicyConfig, TrainConfig
 
 # One thread per test process: pytest-xdist already runs one process per core, and
@@ -29,7 +29,7 @@ def record_demos(root: Path, episodes: int, session_id: str = "test", seconds: f
     """Simulated-operator teleop demonstrations of `pick`, cut to ``seconds``."""
     config = SimRunConfig(task="pick", episodes=episodes, seed=seed, episode_seconds=seconds,
                           image_size=cameras)
-    session = SimSession(config)
+    session = ControlSession(config)
     session.record_to(root, operator="simulated", session_id=session_id)
     summaries = session.run()
     session.close()

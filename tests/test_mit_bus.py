@@ -243,3 +243,29 @@ def test_physics_callback_sees_clamped_control_torque():
         assert state.torque == pytest.approx(expected, abs=0.05)
         assert eventually(lambda: [torques.get(i) for i in range(1, 9)]
                           == pytest.approx(expected, abs=0.05))
+
+
+def test_replies_read_after_the_deadline_count_as_on_time_if_they_came_before_it():
+    """The control core reads a cycle after it writes: at a slow loop the deadline has
+    passed by then, but replies that were already queued were on time, not late."""
+    with rig(reply_timeout=0.01) as (bus, emu):
+        bus.enable()
+        command = MotorCommand.damping(8, 0.5)
+        for _ in range(5):
+            bus.write(command)
+            assert eventually(lambda: all(emu.snapshot(i + 1).last_command is not None
+                                          for i in range(8)))
+            time.sleep(0.05)  # past the deadline: the replies wait in the queue
+            state = bus.read()
+        assert bus.stats.missing == 0 and bus.stats.late == 0
+        assert np.all(np.isfinite(state.position))
+
+
+def test_a_reply_that_comes_after_the_deadline_is_late_even_when_read_later():
+    with rig(reply_timeout=0.005) as (bus, emu):
+        bus.enable()
+        emu.inject(3, delay=0.03)
+        bus.write(MotorCommand.damping(8, 0.5))
+        time.sleep(0.1)  # the delayed reply is queued by now, but it came after the deadline
+        bus.read()
+        assert bus.stats.missing == 1 and bus.stats.late == 1

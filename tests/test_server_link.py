@@ -15,7 +15,7 @@ from services import ServerThread, free_port
 from control.inputs import Button, InputBus
 from control.recording import recorder_factory
 from control.robot import models
-from control.run import SimRunConfig, SimSession
+from control.run import ControlSession, SimRunConfig
 from control.server_link import UPLOADED_MARK, LinkConfig, ServerLink
 from server import manage
 from server.models import Role
@@ -35,7 +35,7 @@ def stack(tmp_path: Path) -> Iterator[dict]:
 
 
 def _session_factory(outbox: Path, task: str = "pick"):
-    probe = SimSession(SimRunConfig(task=task))
+    probe = ControlSession(SimRunConfig(task=task))
     objects = probe.env.task.objects(probe.env.sim)
     probe.close()
     return recorder_factory(outbox, models.follower(), models.leader(), objects, task=task,
@@ -53,7 +53,7 @@ def test_console_commands_start_episodes_that_land_on_the_server(stack, tmp_path
         bus = InputBus()
         link = ServerLink(stack["url"], stack["tokens"][Role.CONTROL], "sim-test", "sim", bus,
                           outbox, LinkConfig(heartbeat_period=0.05, poll_period=0.05))
-        session = SimSession(SimRunConfig(task="pick", seed=1), None, _session_factory(outbox),
+        session = ControlSession(SimRunConfig(task="pick", seed=1), None, _session_factory(outbox),
                              bus)
         link.start()
         try:
@@ -100,7 +100,7 @@ def test_a_server_that_was_down_still_gets_every_episode_once(stack, tmp_path) -
                       InputBus(), outbox, LinkConfig(retry_min=0.05, retry_max=0.2))
     link.start()
     factory = _session_factory(outbox)
-    session = SimSession(SimRunConfig(task="pick", episodes=2, seed=1), None,
+    session = ControlSession(SimRunConfig(task="pick", episodes=2, seed=1), None,
                          lambda seed, info: factory(seed, {**info, "session_id": session_id}))
     session.on_saved = link.submit_episode
     runs = session.run()
@@ -175,7 +175,7 @@ def test_losing_the_server_mid_episode_stops_a_console_driven_robot(stack, tmp_p
                       outbox, LinkConfig(poll_period=0.05, retry_min=0.05, retry_max=0.2,
                                          comms_timeout=1.0))
     policy = ExpertPolicy(make_task("pick"), models.follower())
-    session = SimSession(SimRunConfig(task="pick", seed=1, operator=operator, realtime=True,
+    session = ControlSession(SimRunConfig(task="pick", seed=1, operator=operator, realtime=True,
                                       episode_seconds=6.0),
                          policy, _session_factory(outbox), bus)
     stop = threading.Event()

@@ -25,7 +25,7 @@ from control.hardware.config import (
     leader_joints,
     motor_position,
 )
-from control.hardware.emulator import EmulatedMotor, MotorEmulator
+from control.hardware.emulator import EmulatedMotor, MotorEmulator, Physics
 from control.hardware.ranger import RangerBase
 from control.hardware.ranger_emulator import RangerEmulator
 from control.safety import Fault
@@ -173,11 +173,13 @@ class Emulators:
 
 
 def start_emulators(config: RobotConfig, *, timing: bool = False,
-                    worst_case_stuffing: bool = False) -> Emulators:
+                    worst_case_stuffing: bool = False,
+                    physics: Callable[[BusConfig], Physics] | None = None) -> Emulators:
     """Emulated motors on every bus and an emulated base, for a config whose interfaces are
     all ``virtual``. Each motor starts where its joint reads zero (or just inside the nearest
     limit), so that ``enable``'s range check passes as it would on a calibrated arm at rest.
-    ``timing`` turns on the emulators' bus timing model at each bus's bitrate."""
+    ``timing`` turns on the emulators' bus timing model at each bus's bitrate; ``physics``
+    gives each bus's motors a simulator to stand behind them instead of their own inertia."""
     interfaces = [(f"bus[{b.name}].interface", b.interface) for b in config.buses]
     if config.base is not None:
         interfaces.append(("base.interface", config.base.interface))
@@ -199,7 +201,8 @@ def start_emulators(config: RobotConfig, *, timing: bool = False,
             emulators.motors[b.name] = MotorEmulator(
                 b.channel, motors, master_id=b.master_id,
                 bitrate=float(b.bitrate) if timing else None,
-                worst_case_stuffing=worst_case_stuffing)
+                worst_case_stuffing=worst_case_stuffing,
+                physics=None if physics is None else physics(b))
             emulators.motors[b.name].start()
         if config.base is not None:
             emulators.base = RangerEmulator(config.base.channel)

@@ -98,6 +98,7 @@ class MitMotorBus:
         self._pending: set[int] = set()
         self._missed: set[int] = set()
         self._deadline = 0.0
+        self._deadline_wall = 0.0
         self._sent_at = -np.inf
         try:
             bus = can.Bus(channel=channel, interface=interface)
@@ -216,6 +217,9 @@ class MitMotorBus:
         # where the previous reading put it.
         self._sent_at = self._clock()
         self._deadline = self._sent_at + timeout
+        # Received frames carry their arrival time on the wall clock (the kernel's, on
+        # socketcan): a reply read after the deadline is on time if it arrived before it.
+        self._deadline_wall = time.time() + timeout
 
     def _send(self, motor_id: int, data: bytes) -> None:
         try:
@@ -236,13 +240,17 @@ class MitMotorBus:
         return msg
 
     def _collect(self) -> None:
+        """The replies to the last write; the control core reads a cycle after it writes,
+        so most are already queued, and only those that came after the deadline are late."""
         while self._pending:
             remaining = self._deadline - self._clock()
-            if remaining <= 0:
-                break
-            msg = self._recv(remaining)
-            if msg is not None:
-                self._accept(bytes(msg.data), fresh=True)
+            msg = self._recv(max(0.0, remaining))
+            if msg is None:
+                if remaining <= 0:
+                    break
+                continue
+            on_time = remaining > 0 or 0.0 < msg.timestamp <= self._deadline_wall
+            self._accept(bytes(msg.data), fresh=on_time)
         self._missed = set(self._pending)
         self.stats.missing += len(self._pending)
         self._pending = set()

@@ -33,8 +33,10 @@ WATCHDOG_S = 0.025
 _IDLE = MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
 
 # Physics callback: applied torque per motor id and a time step in, the new absolute
-# (position, velocity) per motor id out, in the motors' own frames.
-Physics = Callable[[Mapping[int, float], float], Mapping[int, tuple[float, float]]]
+# (position, velocity) per motor id out, in the motors' own frames; or (position, velocity,
+# torque) where a simulator applies the control law itself and knows the torque it applied.
+Physics = Callable[[Mapping[int, float], float],
+                   Mapping[int, tuple[float, float] | tuple[float, float, float]]]
 
 
 @dataclass
@@ -62,6 +64,7 @@ class EmulatedMotor:
     applied_torque: float = 0.0
     last_command: float | None = None  # emulator clock of the last command frame
     watchdog_tripped: bool = False
+    longest_silence: float = 0.0  # s: the longest gap between commands in motor mode
     faults: MotorFaults = field(default_factory=MotorFaults)
 
     @property
@@ -100,6 +103,7 @@ class MotorEmulator:
         self._bus = can.Bus(channel=channel, interface=interface)
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._simulated_torque: dict[int, float] = {}  # by motor id, from the physics
         self._outbox: list[tuple[float, int, bytes]] = []  # (due, sequence, data) heap
         self._sequence = 0
         self._bus_free_at = 0.0
@@ -137,6 +141,24 @@ class MotorEmulator:
                     raise TypeError(f"unknown fault {key!r}")
                 setattr(self.motors[motor_id].faults, key, value)
 
+    def commands(self) -> dict[int, tuple[MitCommand | None, float]]:
+        """Per motor id: the command its control law runs now (None out of motor mode: the
+        shaft is free) and its zero, read at one instant; a simulator standing behind the
+        emulator (``control.hardware.coupling``) applies these itself."""
+        with self._lock:
+            return {i: (m.command if m.enabled else None, m.zero)
+                    for i, m in self.motors.items()}
+
+    def teleport(self, angles: Mapping[int, float]) -> None:
+        """Shafts put at absolute angles, at rest, each motor's command retargeted there: a
+        simulator's reset must not leave the gains pulling the joints back to where they
+        were (which no real arm can be asked to do in one step)."""
+        with self._lock:
+            for i, angle in angles.items():
+                m = self.motors[i]
+                m.angle, m.velocity = angle, 0.0
+                m.command = replace(m.command, position=m.position, velocity=0.0)
+
     def move(self, motor_id: int, angle: float, velocity: float = 0.0) -> None:
         """Put a motor's output somewhere by hand (an operator moving a limp arm)."""
         with self._lock:
@@ -154,11 +176,18 @@ class MotorEmulator:
             if self._outbox:
                 timeout = max(0.0, min(timeout, self._outbox[0][0] - time.monotonic()))
             msg = self._bus.recv(timeout=timeout)
+            # A cycle's frames come in a burst: take every one already queued at once, so the
+            # physics and the lock are paid once per burst, not per frame.
+            burst = []
+            while msg is not None:
+                burst.append(msg)
+                msg = self._bus.recv(timeout=0.0)
             now = time.monotonic()
             with self._lock:
                 self._advance(now)
-                if msg is not None and not msg.is_error_frame:
-                    self._receive(msg, now)
+                for m in burst:
+                    if not m.is_error_frame:
+                        self._receive(m, now)
                 due = self._due(now)
             for data in due:
                 self._bus.send(can.Message(arbitration_id=self.master_id, data=data,
@@ -177,8 +206,11 @@ class MotorEmulator:
                 m.applied_torque = m.control_torque()
             if self.physics is not None:
                 states = self.physics({i: m.applied_torque for i, m in self.motors.items()}, dt)
-                for i, (angle, velocity) in states.items():
-                    self.motors[i].angle, self.motors[i].velocity = angle, velocity
+                for i, state in states.items():
+                    m = self.motors[i]
+                    m.angle, m.velocity = state[0], state[1]
+                    if len(state) > 2:
+                        m.applied_torque = self._simulated_torque[i] = state[2]
             else:
                 for m in self.motors.values():
                     m.velocity += dt * (m.applied_torque - m.damping * m.velocity) / m.inertia
@@ -202,12 +234,15 @@ class MotorEmulator:
                 command = unpack_command(data, m.model)
             except MitError:
                 return  # the firmware ignores frames it cannot parse, and does not answer
+            if m.enabled and m.last_command is not None:
+                m.longest_silence = max(m.longest_silence, now - m.last_command)
             m.last_command, m.watchdog_tripped = now, False
             if m.enabled:
                 m.command = command
         # The firmware's current loop runs at tens of kHz: by the time it answers, the new
-        # command already sets the torque it reports.
-        m.applied_torque = m.control_torque()
+        # command already sets the torque it reports (unless a simulator applies the law).
+        if m.motor_id not in self._simulated_torque:
+            m.applied_torque = m.control_torque()
         self._reply(m, len(data), now)
 
     def _reply(self, m: EmulatedMotor, request_dlc: int, now: float) -> None:

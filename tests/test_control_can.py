@@ -1,0 +1,141 @@
+"""The whole control process on the CAN backend: the example robot's buses switched to
+python-can's virtual interface, emulated motors and base with MuJoCo behind them."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from control.hardware.canlog import Decoder, parse_line
+from control.hardware.config import ConfigError, as_virtual, load_config
+from control.hardware.plant import CanPlant, is_emulated
+from control.run import ControlSession, SimRunConfig
+from control.tasks import make_task
+from control.tasks.env import TaskEnv
+from tests.test_hardware_backend import EXAMPLE
+
+RATE = 100.0  # Hz: the emulators share this interpreter with the host (see issue notes)
+
+
+def emulated_plant(**kwargs) -> CanPlant:
+    config = as_virtual(load_config(EXAMPLE), uuid.uuid4().hex)
+    return CanPlant(TaskEnv(make_task("pick"), with_leader=True), config,
+                    reply_timeout=0.6 / RATE, **kwargs)
+
+
+class SlowSink:
+    """A recorder whose finish takes a second (video encoding, a slow disk)."""
+
+    def __init__(self) -> None:
+        self.steps = 0
+
+    def append(self, record, frames) -> None:
+        self.steps += 1
+
+    def finish(self, outcome) -> str | None:
+        time.sleep(1.0)
+        return None
+
+    def discard(self) -> None:
+        pass
+
+
+def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
+    from control.controller import ControllerConfig
+    from control.safety import SafetyConfig
+
+    plant = emulated_plant()
+    sinks: list[SlowSink] = []
+
+    def sink(seed, info):
+        sinks.append(SlowSink())
+        return sinks[-1]
+
+    config = SimRunConfig("pick", episodes=2, controller=ControllerConfig(
+        period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0)))
+    session = ControlSession(config, None, sink, plant=plant)
+    assert plant.coupling is not None
+    try:
+        summaries = session.run()
+        emulators = plant.coupling.emulators.motors
+        silences = [emu.snapshot(i).longest_silence for emu in emulators.values()
+                    for i in emu.motors]
+        enabled = [emu.snapshot(i).enabled for emu in emulators.values() for i in emu.motors]
+    finally:
+        session.close()
+    for s in summaries:
+        # The simulated operator picked the cube up with the real protocol in between.
+        assert s.success, s
+        assert not any(a.startswith("safe") for a in s.alerts), s.alerts
+        assert s.steps == s.human_steps > 20
+    assert [k.steps for k in sinks] == [s.steps for s in summaries]
+    assert all(enabled)
+    # Each episode's recording took a second to finish: the robot was held meanwhile (no
+    # motor was left without a command long enough for its 25 ms watchdog, bar scheduling).
+    assert max(silences) < 0.5
+    after = [emu.snapshot(i) for emu in plant.coupling.emulators.motors.values()
+             for i in emu.motors]
+    # On close the motors leave motor mode (after sinking under damping).
+    assert not any(m.enabled for m in after)
+
+
+def test_control_command_on_the_emulated_robot_records_and_logs_every_frame(tmp_path):
+    out, log = tmp_path / "episodes", tmp_path / "bus.log"
+    result = subprocess.run(
+        [sys.executable, "-m", "robocopilot.cli", "control", "--backend", "can", "--config",
+         str(EXAMPLE), "--emulate", "--task", "pick", "--rate", str(int(RATE)),
+         "--out", str(out), "--log-can", str(log), "--json"],
+        capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    episode = report["episodes"][0]
+    assert episode["saved"] and Path(episode["saved"]).is_dir()
+    assert episode["steps"] > 20
+    lines = log.read_text().splitlines()
+    decoder = Decoder.for_config(load_config(EXAMPLE))  # the real robot's channel names
+    decoded = [decoder.decode(parse_line(line)) for line in lines]
+    kinds = {d["kind"] for d in decoded}
+    assert {"special", "command", "reply"} <= kinds
+    specials = [d for d in decoded if d["kind"] == "special"]
+    # Motor mode on at the start and off at the end, on every one of the 31 motors; never a
+    # set-zero (that would re-zero a calibrated arm).
+    assert sum(d["special"] == "enter_motor_mode" for d in specials) == 31
+    assert sum(d["special"] == "exit_motor_mode" for d in specials) == 31
+    assert not any(d["special"] == "set_zero" for d in specials)
+    commands = [d for d in decoded if d["kind"] == "command"]
+    assert len(commands) > 31 * 100 and all(np.isfinite(d["position"]) for d in commands)
+    assert any(d["kind"] == "base" and d["frame"] == "motion_command" for d in decoded)
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--backend", "can"], "--backend can needs --config"),
+    (["--backend", "can", "--config", str(EXAMPLE)], "--operator simulated needs the "
+                                                     "emulated robot"),
+    (["--config", str(EXAMPLE)], "are for --backend can"),
+    (["--backend", "can", "--config", "no/such.toml", "--emulate"], "no/such.toml"),
+    (["--backend", "can", "--config", str(EXAMPLE), "--emulate", "--log-can",
+      "no/such/dir/bus.log"], "no such directory"),
+])
+def test_can_backend_usage_errors(extra, message, capsys):
+    from robocopilot.cli import main
+
+    assert main(["control", "--task", "pick", *extra]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_interfaces_are_all_virtual_or_none():
+    config = load_config(EXAMPLE)
+    assert not is_emulated(config)
+    assert is_emulated(as_virtual(config, "x"))
+    half = as_virtual(config, "x")
+    mixed = type(half)(buses=(*half.buses[:-1], config.buses[-1]), base=half.base,
+                       cameras=half.cameras)
+    with pytest.raises(ConfigError, match="either all virtual"):
+        is_emulated(mixed)
