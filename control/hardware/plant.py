@@ -20,6 +20,7 @@ import numpy as np
 
 from control.devices import MotorCommand
 from control.hardware.backend import BusWrapper, build_devices
+from control.hardware.cameras import CameraSet, open_cameras
 from control.hardware.canlog import CandumpWriter, LoggedBus
 from control.hardware.config import ConfigError, RobotConfig
 from control.hardware.coupling import SimCoupling
@@ -60,6 +61,7 @@ class CanPlant:
         self.env = env
         self.config = config
         self.coupling: SimCoupling | None = None
+        self.cameras: CameraSet | None = None  # the config's cameras, on the real robot
         self._log: IO[str] | None = None
         wrap: BusWrapper | None = None
         if log_can is not None:
@@ -76,10 +78,14 @@ class CanPlant:
                 self.coupling = SimCoupling(env.sim, config, timing=timing)
                 # Start where an episode would, so the motors' first readings are in range.
                 self.coupling.world(lambda: self._place(0, "train"))
+            else:
+                self.cameras = open_cameras(config.cameras)
             self.follower, self.leader, self.base = build_devices(
                 config, reply_timeout=reply_timeout, enable_timeout=enable_timeout, wrap=wrap)
         except BaseException:
             self._close_log()
+            if self.cameras is not None:
+                self.cameras.close()
             if self.coupling is not None:
                 self.coupling.stop()
             raise
@@ -94,6 +100,8 @@ class CanPlant:
             return
         if self.coupling is not None:
             self.coupling.start()
+        if self.cameras is not None:
+            self.cameras.start()
         self.follower.enable()
         self.leader.enable()
         self.base.start()
@@ -136,12 +144,17 @@ class CanPlant:
             return self.env.task.objects(self.env.sim)
 
     def camera_sizes(self) -> dict[str, tuple[int, int]]:
+        if self.cameras is not None:
+            return self.cameras.sizes()
         size = self.env.config.image_size
-        if self.coupling is not None and size is not None:
+        if size is not None:
             return {c.name: size for c in self.env.robot.cameras}  # rendered, as in sim
         return {}
 
     def frames(self) -> dict[str, np.ndarray]:
+        """Each camera's newest frame captured by now (the step being recorded)."""
+        if self.cameras is not None:
+            return self.cameras.frames_at(time.monotonic())
         sizes = self.camera_sizes()
         if self.coupling is None or not sizes:
             return {}
@@ -168,6 +181,8 @@ class CanPlant:
                     device.close()
             if self.coupling is not None:
                 self.coupling.stop()
+            if self.cameras is not None:
+                self.cameras.close()
             self._close_log()
 
     def _damp(self, seconds: float, cycles: int = 0) -> None:
