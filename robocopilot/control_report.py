@@ -146,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"3D view: http://{args.viser_host}:{view.port}", file=sys.stderr)
     link = None
     if args.server is not None:
-        link = ServerLink(args.server, token or "", args.robot_name, "sim", bus,
+        link = ServerLink(args.server, token or "", args.robot_name,
+                          "hardware" if args.backend == "can" else "sim", bus,
                           Path(args.out))
         policies_dir = Path(args.out) / ".policies"
 

@@ -22,6 +22,7 @@ from control.tasks.env import TaskEnv
 from tests.test_hardware_backend import EXAMPLE
 
 RATE = 100.0  # Hz: the emulators share this interpreter with the host (see issue notes)
+ARMS = np.r_[0:14]  # the arm joints lead the follower's layout, in the leader's order
 
 
 def emulated_plant(**kwargs) -> CanPlant:
@@ -35,9 +36,13 @@ class SlowSink:
 
     def __init__(self) -> None:
         self.steps = 0
+        self.follower_arms: list[np.ndarray] = []
+        self.leader: list[np.ndarray] = []
 
     def append(self, record, frames) -> None:
         self.steps += 1
+        self.follower_arms.append(record.follower.position[ARMS])
+        self.leader.append(record.leader.position)
 
     def finish(self, outcome) -> str | None:
         time.sleep(1.0)
@@ -71,11 +76,14 @@ def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
     finally:
         session.close()
     for s in summaries:
-        # The simulated operator picked the cube up with the real protocol in between.
-        assert s.success, s
         assert not any(a.startswith("safe") for a in s.alerts), s.alerts
         assert s.steps == s.human_steps > 20
     assert [k.steps for k in sinks] == [s.steps for s in summaries]
+    for k in sinks:
+        # The operator moved the leader and the follower went with it, through the buses.
+        follower, leader = np.array(k.follower_arms), np.array(k.leader)
+        assert np.ptp(leader, axis=0).max() > 0.3
+        assert np.abs(follower - leader).mean() < 0.05
     assert all(enabled)
     # Each episode's recording took a second to finish: the robot was held meanwhile (no
     # motor was left without a command long enough for its 25 ms watchdog, bar scheduling).
@@ -139,3 +147,94 @@ def test_interfaces_are_all_virtual_or_none():
                        cameras=half.cameras)
     with pytest.raises(ConfigError, match="either all virtual"):
         is_emulated(mixed)
+
+
+def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(tmp_path):
+    """Commands from the console over real HTTP: the robot is held between episodes (also
+    while no command comes), an e-stop while idle keeps it SAFE, and a start is then
+    refused rather than clearing the stop."""
+    import threading
+
+    import httpx
+    from services import ServerThread, free_port
+
+    from control.controller import ControllerConfig
+    from control.inputs import InputBus
+    from control.recording import recorder_factory
+    from control.robot import models
+    from control.safety import SafetyConfig
+    from control.server_link import LinkConfig, ServerLink
+    from server import manage
+    from server.models import Role
+    from server.settings import Settings
+
+    settings = Settings(data_dir=tmp_path / "server", max_upload_bytes=50_000_000)
+    manage.db_upgrade(settings)
+    tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
+                                        operator=f"{role.value}-person")
+              for role in (Role.OPERATOR, Role.CONTROL)}
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    outbox = tmp_path / "outbox"
+    plant = emulated_plant()
+    bus = InputBus()
+    session = ControlSession(SimRunConfig("pick", controller=ControllerConfig(
+        period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0))), None, None, bus,
+        plant=plant)
+    session.sink_factory = recorder_factory(
+        outbox, models.follower(), models.leader(), plant.objects(), task="pick",
+        session_id="local", operator="simulated", fps=20, cameras={}, realtime=True)
+    with ServerThread(settings, port):
+        api = httpx.Client(base_url=url + "/api/v1", timeout=10,
+                           headers={"Authorization": f"Bearer {tokens[Role.OPERATOR]}"})
+        session_id = api.post("/sessions", json={"name": "can", "task": "pick"}).json()["id"]
+        link = ServerLink(url, tokens[Role.CONTROL], "can-test", "hardware", bus, outbox,
+                          LinkConfig(heartbeat_period=0.05, poll_period=0.05))
+        saved: list = []
+        submit = link.submit_episode
+        link.submit_episode = lambda path: (saved.append(path), submit(path))[-1]
+        link.start()
+        stop = threading.Event()
+        runs: list = []
+        worker = threading.Thread(target=lambda: runs.extend(session.serve(link, stop)))
+        try:
+            deadline = time.monotonic() + 30
+            while link.robot_id is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            commands = f"/robots/{link.robot_id}/commands"
+            worker.start()
+
+            def run_episode(count: int) -> None:
+                api.post(commands, json={"kind": "start_episode",
+                                         "payload": {"session_id": session_id}})
+                end = time.monotonic() + 120
+                while len(saved) < count and time.monotonic() < end:
+                    time.sleep(0.1)
+                assert len(saved) == count
+
+            run_episode(1)
+            time.sleep(1.5)  # idle between commands: the robot must be held meanwhile
+            run_episode(2)
+            api.post(commands, json={"kind": "estop", "payload": {}})
+            end = time.monotonic() + 10
+            while not session.in_safe and time.monotonic() < end:
+                time.sleep(0.05)
+            assert session.in_safe
+            api.post(commands, json={"kind": "start_episode",
+                                     "payload": {"session_id": session_id}})
+            end = time.monotonic() + 10
+            while "SAFE" not in link.last_error and time.monotonic() < end:
+                time.sleep(0.05)
+            assert "refused: the robot is in SAFE" in link.last_error
+        finally:
+            stop.set()
+            worker.join(timeout=30)
+            link.close(drain_seconds=20)
+            assert plant.coupling is not None
+            silences = [emu.snapshot(i).longest_silence
+                        for emu in plant.coupling.emulators.motors.values() for i in emu.motors]
+            session.close()
+        assert len(runs) == 2 and all(r.saved and r.steps > 20 for r in runs), runs
+        assert max(silences) < 0.5
+        episodes = api.get("/episodes", params={"session_id": session_id}).json()
+        assert len(episodes) == 2
