@@ -251,8 +251,10 @@ class ControlSession:
             except queue.Empty:
                 continue
             if self.in_safe:
-                link.last_error = ("start_episode refused: the robot is in SAFE; reset it "
-                                   "first")
+                assert self._idle_core is not None
+                why = self._idle_core.alerts[-1].message if self._idle_core.alerts else "?"
+                link.last_error = (f"start_episode refused: the robot is in SAFE ({why}); "
+                                   "reset it first")
                 print(link.last_error, file=sys.stderr)
                 continue
             try:

@@ -6,6 +6,7 @@ into SAFE (damping, never limp) and an operator alert.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -124,27 +125,44 @@ class MomentumObserver:
         self.gain = gain
         self.r = np.zeros(n)
         self._integral = np.zeros(n)
+        self._impulse = np.zeros(n)  # the external impulse so far: p − p0 − ∫(τ + Cᵀq̇ − g)
+        self._known = np.zeros(n)  # τ + Cᵀq̇ − g at the last sample
         self._p0: np.ndarray | None = None
         self._last_t: float | None = None
 
     def reset(self) -> None:
         self.r[:] = 0.0
         self._integral[:] = 0.0
+        self._impulse[:] = 0.0
         self._p0 = None
         self._last_t = None
 
     def update(self, t: float, mass: np.ndarray, coriolis: np.ndarray, gravity: np.ndarray,
                velocity: np.ndarray, torque: np.ndarray) -> np.ndarray:
         p = mass @ velocity
-        if self._p0 is None or self._last_t is None or t <= self._last_t:
+        if self._last_t is not None and t == self._last_t:
+            return self.r  # no time has passed (a clock that advances in physics steps)
+        if self._p0 is None or self._last_t is None or t < self._last_t:
             self._p0, self._last_t = p, t
+            self._known = torque + coriolis.T @ velocity - gravity
             self._integral[:] = 0.0
+            self._impulse[:] = 0.0
             self.r[:] = 0.0
             return self.r
         dt = t - self._last_t
         self._last_t = t
-        self._integral += (torque + coriolis.T @ velocity - gravity + self.r) * dt
-        self.r = self.gain * (p - self._p0 - self._integral)
+        # ṙ = K·(τ_ext − r), integrated exactly over the step: the same as the textbook
+        # r = K·(p − p0 − ∫(τ + Cᵀq̇ − g + r)) at the 500 Hz loop, and still stable when a
+        # cycle comes late or the loop runs slower (K·dt ≥ 2 makes the Euler form diverge).
+        known = torque + coriolis.T @ velocity - gravity
+        # Trapezoidal: the motor torque changes within a slow cycle (the PD law reacting to
+        # the push), and holding the first sample over it would book that as the hand's.
+        self._integral += 0.5 * (known + self._known) * dt
+        self._known = known
+        impulse = p - self._p0 - self._integral
+        decay = math.exp(-self.gain * dt)
+        self.r = decay * self.r + (1.0 - decay) * (impulse - self._impulse) / dt
+        self._impulse = impulse
         return self.r
 
 

@@ -7,6 +7,9 @@ state draws exactly what the uninterrupted run would have, and on CPU the loss c
 bit-identical. The training state (raw and EMA weights, optimizer, learning-rate schedule,
 loss curve) is saved beside the output every ``checkpoint_every`` steps as
 ``<out>.state``, and removed when the checkpoint is written.
+
+Started by torchrun, the same call trains data-parallel on several GPUs
+(`learning.distributed`): each rank takes its slice of the step's global batch.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from learning import distributed
 from learning.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -77,11 +81,15 @@ def state_path(out: Path) -> Path:
     return Path(out).with_name(Path(out).name + ".state")
 
 
-def _step_generators(seed: int, step: int, device: str) -> tuple[np.random.Generator,
-                                                                 torch.Generator]:
+def _step_generators(seed: int, step: int, device: str, rank: int = 0
+                     ) -> tuple[np.random.Generator, torch.Generator]:
+    """The step's batch indices come from ``rng`` (the same on every rank); its noise from
+    ``gen``, which differs by rank so that the ranks' slices get independent noise."""
     rng = np.random.default_rng([seed, step])
     gen = torch.Generator(device=device)
-    gen.manual_seed(int(rng.integers(2**62)))
+    noise_seed = int(rng.integers(2**62))
+    gen.manual_seed(noise_seed if rank == 0 else
+                    int(np.random.default_rng([noise_seed, rank]).integers(2**62)))
     return rng, gen
 
 
@@ -129,7 +137,11 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
         base = load_checkpoint(init_checkpoint)
         config = replace(config, policy=base.policy_config)
     policy = config.policy
-    device = resolve_device(config.device)
+    group, device = distributed.join(resolve_device(config.device))
+    main = group is None or group.main
+    if group is not None and config.batch_size % group.world:
+        raise ValueError(f"batch size {config.batch_size} does not split over {group.world} "
+                         "ranks")
     episodes, layout = load_episodes(episode_dirs, policy.cameras, policy.image_size)
     if base is not None and layout != base.layout:
         raise DatasetError(f"episodes have layout {layout}, the checkpoint {base.layout}")
@@ -149,6 +161,7 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
     if base is not None:
         model.load_state_dict(base.state_dict)
     ema = EMA(model, config.ema_max_decay)
+    trainable = distributed.wrap(model, group, device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr,
                                   weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(config))
@@ -179,6 +192,8 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
             start_step = len(losses)
 
     def save_state() -> None:
+        if not main:
+            return
         atomic_torch_save({"fingerprint": fingerprint, "model": model.state_dict(),
                            "ema": ema.model.state_dict(), "ema_updates": ema.updates,
                            "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
@@ -186,21 +201,25 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
                            "seconds": elapsed + time.perf_counter() - started}, saved_state)
 
     started = time.perf_counter()
-    bar = _progress_bar(config.steps, start_step) if progress_bar else None
+    bar = _progress_bar(config.steps, start_step) if progress_bar and main else None
+    rank, world = (group.rank, group.world) if group is not None else (0, 1)
     try:
         model.train()
         for step in range(start_step, config.steps):
-            rng, gen = _step_generators(seed, step, device)
-            batch = data.batch(rng.integers(0, len(data), config.batch_size)).to(device)
-            loss = model.loss(batch.obs, batch.images, batch.action, batch.weight, gen)
+            rng, gen = _step_generators(seed, step, device, rank)
+            indices = rng.integers(0, len(data), config.batch_size)[rank::world]
+            batch = data.batch(indices).to(device)
+            loss = trainable(batch.obs, batch.images, batch.action, batch.weight, gen)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             schedule.step()
             ema.update(model)
-            losses.append(loss.item())
+            losses.append(distributed.mean(loss.item(), group, device))
             done = step + 1
             val = None
+            if not main:
+                continue
             if val_data is not None and (done % config.val_every == 0 or done == config.steps):
                 val = validation_loss(ema.model, val_data, seed, device, VAL_BATCH)
                 val_losses.append((done, val))
@@ -223,10 +242,15 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
                     k: v for k, v in base.training.items()
                     if k not in ("losses", "val_losses", "init_checkpoint")},
                 "finished_at": datetime.now(UTC).isoformat()}
-    checkpoint = Checkpoint(policy, config, ema.model.state_dict(), normalizer, layout, robot,
-                            training)
-    save_checkpoint(checkpoint, out)
-    saved_state.unlink(missing_ok=True)
+    if group is not None:
+        training["distributed"] = {"world_size": group.world, "global_batch":
+                                   config.batch_size}
+    if main:
+        checkpoint = Checkpoint(policy, config, ema.model.state_dict(), normalizer, layout,
+                                robot, training)
+        save_checkpoint(checkpoint, out)
+        saved_state.unlink(missing_ok=True)
+    distributed.leave(group)
     return TrainResult(Path(out), losses, val_losses, ids, val_ids, seconds, start_step)
 
 

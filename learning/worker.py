@@ -10,16 +10,25 @@ current job's attempt so it goes back to the queue, and the loop exits.
 
 What is downloaded is cached under the work directory by content hash; nothing there is
 needed for correctness, so any number of workers may run anywhere.
+
+On a machine with several GPUs the worker trains each job data-parallel over all of them
+(``ranks``): it starts ``torchrun ... robocopilot.cli train`` as a process group of its
+own, reads rank 0's progress lines, and ends the group on a cancel or a stop.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
+import shutil
 import signal
 import socket
+import subprocess
+import sys
 import threading
+from collections.abc import Callable
 from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
@@ -57,6 +66,12 @@ def default_name() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
+def default_ranks() -> int:
+    import torch
+
+    return max(1, torch.cuda.device_count())
+
+
 def train_config(params: dict[str, Any]) -> tuple[TrainConfig, int]:
     """A job's params as a training config and seed."""
     if unknown := set(params) - JOB_PARAMS:
@@ -78,8 +93,10 @@ def train_config(params: dict[str, Any]) -> tuple[TrainConfig, int]:
 class Worker:
     def __init__(self, server: str, token: str, name: str | None = None,
                  workdir: Path | None = None, poll_seconds: float = 5.0,
-                 client: httpx.Client | None = None) -> None:
+                 client: httpx.Client | None = None, ranks: int | None = None) -> None:
+        """``ranks``: training processes per job (default: one per GPU, one without)."""
         self.name = name or default_name()
+        self.ranks = ranks if ranks is not None else default_ranks()
         self.workdir = Path(workdir or Path.home() / ".cache" / "robocopilot" / "worker")
         self.poll_seconds = poll_seconds
         self.client = client or make_client(server, token)
@@ -216,22 +233,83 @@ class Worker:
             lease.check()
 
         out = self.workdir / "jobs" / job["id"] / "policy.pt"
-        result = train(dirs, config, out, init_checkpoint=init, seed=seed,
-                       progress_callback=on_progress)
+        if self.ranks > 1:
+            metrics, episode_ids = self._train_ranks(dirs, config, out, init, seed,
+                                                     on_progress)
+        else:
+            result = train(dirs, config, out, init_checkpoint=init, seed=seed,
+                           progress_callback=on_progress)
+            metrics, episode_ids = result.metrics(), result.episode_ids + result.val_episode_ids
         lease.check()
         data = out.read_bytes()
         sha = hashlib.sha256(data).hexdigest()
         self._request("PUT", f"/artifacts/{sha}", content=data,
                       headers={"Content-Type": "application/octet-stream"})
-        metrics = result.metrics()
         policy = self._request("POST", "/policies", json={
             "name": job["params"].get("name", f"{job['kind']}-{job['id'][:8]}"),
             "session_id": job["session_id"], "checkpoint_sha256": sha,
             "parent_id": job["base_policy_id"], "job_id": job["id"],
-            "episode_ids": result.episode_ids + result.val_episode_ids,
-            "metrics": metrics}).json()
+            "episode_ids": episode_ids, "metrics": metrics}).json()
         out.unlink()
         return {"policy_id": policy["id"], "checkpoint_sha256": sha, "metrics": metrics}
+
+
+    def _train_ranks(self, dirs: list[Path], config: TrainConfig, out: Path,
+                     init: Path | None, seed: int, on_progress: Callable[[Any], None]
+                     ) -> tuple[dict[str, Any], list[str]]:
+        """The job trained by ``self.ranks`` processes under torchrun."""
+        from learning.checkpoint import load_checkpoint
+        from learning.train import Progress
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        spec = out.with_name("train-config.json")
+        spec.write_text(json.dumps(config.to_dict()))
+        torchrun = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
+        command = [torchrun, "--standalone", f"--nproc-per-node={self.ranks}", "-m",
+                   "robocopilot.cli", "train", "--out", str(out), "--seed", str(seed),
+                   "--config-file", str(spec), "--progress-lines",
+                   *(a for d in dirs for a in ("--episodes", str(d))),
+                   *(("--init", str(init)) if init is not None else ())]
+        # A group of its own: a cancel or a stop ends every rank, not only torchrun.
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                   text=True, start_new_session=True)
+        errors: list[str] = []
+        drain = threading.Thread(target=lambda: errors.extend(process.stderr or ()),
+                                 daemon=True)
+        drain.start()
+        final: dict[str, Any] = {}
+        try:
+            for text in process.stdout or ():
+                if not text.startswith("{"):
+                    continue
+                message = json.loads(text)
+                if "progress" in message:
+                    p = message["progress"]
+                    on_progress(Progress(p["step"], p["total"], p["loss"], p["val_loss"]))
+                else:
+                    final = message
+            if process.wait() != 0:
+                raise RuntimeError(f"torchrun exited with {process.returncode}: "
+                                   + "".join(errors[-20:])[-4000:])
+        finally:
+            if process.poll() is None:
+                _end_group(process)
+            drain.join(timeout=5)
+        training = load_checkpoint(out).training
+        metrics = {k: v for k, v in final.items() if k not in ("checkpoint",)}
+        return metrics, training["episode_ids"] + training["val_episode_ids"]
+
+
+def _end_group(process: subprocess.Popen[str]) -> None:
+    """SIGTERM to every rank, SIGKILL to what is left after 10 s."""
+    try:
+        os.killpg(process.pid, signal.SIGTERM)
+        process.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+    except ProcessLookupError:
+        pass
 
 
 class _Lease:
@@ -311,9 +389,9 @@ def _heartbeat_interval(job: dict[str, Any]) -> float:
 
 
 def serve(server: str, token: str, name: str | None = None, workdir: Path | None = None,
-          poll_seconds: float = 5.0) -> int:
+          poll_seconds: float = 5.0, ranks: int | None = None) -> int:
     """Run a worker until SIGTERM or SIGINT; returns the number of jobs it handled."""
-    worker = Worker(server, token, name, workdir, poll_seconds)
+    worker = Worker(server, token, name, workdir, poll_seconds, ranks=ranks)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: worker.stop())
     try:

@@ -12,7 +12,10 @@ from robocopilot.args import UsageError, non_negative_int, positive_int, seed
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("train", help="train a diffusion policy on recorded episodes")
+    p = sub.add_parser("train", help="train a diffusion policy on recorded episodes",
+                       epilog="On several GPUs: torchrun --standalone --nproc-per-node N -m "
+                              "robocopilot.cli train ... (data-parallel; the global batch "
+                              "stays --batch-size)")
     p.add_argument("--episodes", type=Path, action="append", required=True,
                    help="an episode directory or a directory of them (repeatable)")
     p.add_argument("--out", type=Path, required=True, help="checkpoint to write")
@@ -22,6 +25,11 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--batch-size", type=positive_int)
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
+    p.add_argument("--config-file", type=Path,
+                   help="a whole training config as JSON (overrides --config, --steps, "
+                        "--batch-size, --device)")
+    p.add_argument("--progress-lines", action="store_true",
+                   help="one JSON line per step on stdout instead of a progress bar")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate", help="run a checkpoint in simulation")
@@ -80,24 +88,42 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--name", help="default: host-pid")
     p.add_argument("--workdir", type=Path, help="download cache and job scratch")
     p.add_argument("--poll", type=float, default=5.0, help="seconds between empty claims")
+    p.add_argument("--ranks", type=positive_int,
+                   help="training processes per job, data-parallel under torchrun (default: "
+                        "one per GPU; on CPU, gloo processes)")
     p.set_defaults(func=_cmd_worker)
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from learning.checkpoint import CheckpointError
-    from learning.config import CONFIGS
+    from learning.config import CONFIGS, TrainConfig
     from learning.dataset import DatasetError
-    from learning.train import train
+    from learning.distributed import world_size
+    from learning.train import Progress, train
 
     overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size))
                  if v is not None}
     config = CONFIGS[args.config](device=args.device, **overrides)
+    if args.config_file is not None:
+        try:
+            config = TrainConfig.from_dict(json.loads(args.config_file.read_text()))
+        except (OSError, ValueError, TypeError, KeyError) as e:
+            raise UsageError(f"--config-file {args.config_file}: {e}") from None
+    main = os.environ.get("RANK", "0") == "0"  # under torchrun, rank 0 speaks for the run
+
+    def line(p: Progress) -> None:
+        print(json.dumps({"progress": {"step": p.step, "total": p.total, "loss": p.loss,
+                                       "val_loss": p.val_loss}}), flush=True)
+
     try:
         result = train(args.episodes, config, args.out, init_checkpoint=args.init,
-                       seed=args.seed, progress_bar=True)
-    except (DatasetError, CheckpointError) as e:
+                       seed=args.seed, progress_bar=not args.progress_lines,
+                       progress_callback=line if args.progress_lines and main else None)
+    except (DatasetError, CheckpointError, ValueError) as e:
         raise UsageError(str(e)) from None
-    print(json.dumps({"checkpoint": str(result.checkpoint), **result.metrics()}))
+    if main:
+        print(json.dumps({"checkpoint": str(result.checkpoint), "world_size": world_size(),
+                          **result.metrics()}))
     return 0
 
 
@@ -168,5 +194,5 @@ def _cmd_worker(args: argparse.Namespace) -> int:
 
     if not args.token:
         raise UsageError("a worker token is needed: --token or ROBOCOPILOT_WORKER_TOKEN")
-    serve(args.server, args.token, args.name, args.workdir, args.poll)
+    serve(args.server, args.token, args.name, args.workdir, args.poll, args.ranks)
     return 0

@@ -1,9 +1,10 @@
 import os
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from playwright.sync_api import Browser, Page, sync_playwright
-from services import cluster
+from services import cluster, free_port
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -18,6 +19,24 @@ def pg_server() -> Iterator[str]:
     """Base URL (no database) of a throwaway PostgreSQL cluster, one per xdist worker."""
     with cluster() as c:
         yield c.url
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[dict]:
+    """A migrated server data directory (SQLite) with an operator's and a control
+    process's token, and a free port to serve it on (`services.ServerThread`)."""
+    from server import manage
+    from server.models import Role
+    from server.settings import Settings
+
+    settings = Settings(data_dir=tmp_path / "server", max_upload_bytes=50_000_000)
+    manage.db_upgrade(settings)
+    tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
+                                        operator=f"{role.value}-person")
+              for role in (Role.OPERATOR, Role.CONTROL)}
+    port = free_port()
+    yield {"settings": settings, "tokens": tokens, "port": port,
+           "url": f"http://127.0.0.1:{port}"}
 
 
 @pytest.fixture(scope="module")

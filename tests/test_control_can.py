@@ -76,7 +76,7 @@ def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
     finally:
         session.close()
     for s in summaries:
-        assert not any(a.startswith("safe") for a in s.alerts), s.alerts
+        assert not any(a.startswith(("safe", "refused")) for a in s.alerts), s.alerts
         assert s.steps == s.human_steps > 20
     assert [k.steps for k in sinks] == [s.steps for s in summaries]
     for k in sinks:
@@ -149,14 +149,14 @@ def test_interfaces_are_all_virtual_or_none():
         is_emulated(mixed)
 
 
-def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(tmp_path):
+def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(stack, tmp_path):
     """Commands from the console over real HTTP: the robot is held between episodes (also
     while no command comes), an e-stop while idle keeps it SAFE, and a start is then
     refused rather than clearing the stop."""
     import threading
 
     import httpx
-    from services import ServerThread, free_port
+    from services import ServerThread
 
     from control.controller import ControllerConfig
     from control.inputs import InputBus
@@ -164,27 +164,21 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(tmp
     from control.robot import models
     from control.safety import SafetyConfig
     from control.server_link import LinkConfig, ServerLink
-    from server import manage
     from server.models import Role
-    from server.settings import Settings
 
-    settings = Settings(data_dir=tmp_path / "server", max_upload_bytes=50_000_000)
-    manage.db_upgrade(settings)
-    tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
-                                        operator=f"{role.value}-person")
-              for role in (Role.OPERATOR, Role.CONTROL)}
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
+    tokens, url = stack["tokens"], stack["url"]
     outbox = tmp_path / "outbox"
     plant = emulated_plant()
     bus = InputBus()
+    # A lenient watchdog: this test is about holding and the console, and a loaded machine
+    # (pytest -n) must not stop the robot by starving the loop for 100 ms.
     session = ControlSession(SimRunConfig("pick", controller=ControllerConfig(
-        period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0))), None, None, bus,
+        period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0))), None, None, bus,
         plant=plant)
     session.sink_factory = recorder_factory(
         outbox, models.follower(), models.leader(), plant.objects(), task="pick",
         session_id="local", operator="simulated", fps=20, cameras={}, realtime=True)
-    with ServerThread(settings, port):
+    with ServerThread(stack["settings"], stack["port"]):
         api = httpx.Client(base_url=url + "/api/v1", timeout=10,
                            headers={"Authorization": f"Bearer {tokens[Role.OPERATOR]}"})
         session_id = api.post("/sessions", json={"name": "can", "task": "pick"}).json()["id"]
@@ -210,7 +204,7 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(tmp
                 end = time.monotonic() + 120
                 while len(saved) < count and time.monotonic() < end:
                     time.sleep(0.1)
-                assert len(saved) == count
+                assert len(saved) == count, link.last_error
 
             run_episode(1)
             time.sleep(1.5)  # idle between commands: the robot must be held meanwhile
@@ -225,7 +219,7 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(tmp
             end = time.monotonic() + 10
             while "SAFE" not in link.last_error and time.monotonic() < end:
                 time.sleep(0.05)
-            assert "refused: the robot is in SAFE" in link.last_error
+            assert "refused: the robot is in SAFE (e-stop)" in link.last_error
         finally:
             stop.set()
             worker.join(timeout=30)

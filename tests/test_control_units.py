@@ -192,3 +192,33 @@ def test_comms_watch_stops_a_robot_only_the_console_could_stop() -> None:
     assert leader.check(5.0, Mode.POLICY) is None
     assert leader.check(0.0, Mode.POLICY) is None
     assert leader.check(2.5, Mode.TELEOP) == "alert"  # a new outage is a new alert
+
+
+def _observer_on_a_pendulum(dt: float, seconds: float, external: float) -> list[float]:
+    """A 1-DOF arm (inertia 0.05 kg·m², no gravity), held by a PD law, with a constant
+    hand torque from t = 0, integrated finely and sampled by the observer every ``dt``."""
+    from control.safety import MomentumObserver
+
+    inertia, kp, kd, h = 0.05, 20.0, 1.0, 1e-4
+    q = v = 0.0
+    observer = MomentumObserver(1, gain=60.0)
+    out, t, next_sample = [], 0.0, 0.0
+    while t < seconds:
+        tau = -kp * q - kd * v  # what the motor applies and reports
+        if t >= next_sample - 1e-12:
+            out.append(float(observer.update(t, np.array([[inertia]]), np.zeros((1, 1)),
+                                             np.zeros(1), np.array([v]), np.array([tau]))[0]))
+            next_sample += dt
+        v += h * (tau + external) / inertia
+        q += h * v
+        t += h
+    return out
+
+
+@pytest.mark.parametrize("dt", [0.002, 0.01, 0.04])
+def test_momentum_observer_reads_a_hand_at_any_loop_rate_without_overshoot(dt: float) -> None:
+    """At the 500 Hz loop and at a loop of 25 Hz (a slow emulated robot, a stalled cycle,
+    K·dt = 2.4 where the Euler form diverges) it settles on the hand's torque."""
+    r = _observer_on_a_pendulum(dt, seconds=1.0, external=1.5)
+    assert r[-1] == pytest.approx(1.5, rel=0.05)
+    assert max(r) < 1.5 * 1.1  # never reads a bigger hand than there is

@@ -196,3 +196,39 @@ def test_policy_step_weight_zero_trains_on_the_persons_labels_alone() -> None:
     all_policy = EpisodeArrays("p", ep.obs, ep.action, np.zeros(n, bool), {})
     with pytest.raises(DatasetError, match="no window carries weight"):
         WindowDataset([all_policy], norm, 2, 4, policy_step_weight=0.0)
+
+
+def test_data_parallel_training_under_torchrun_matches_one_process(demos: Path,
+                                                                   tmp_path: Path) -> None:
+    """`robocopilot train` started by torchrun on two CPU processes (gloo): each rank takes
+    half of every step's global batch, the gradients are averaged, rank 0 alone writes."""
+    import json
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    torchrun = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
+    args = ["-m", "robocopilot.cli", "train", "--episodes", str(demos), "--steps", "30",
+            "--batch-size", "8", "--device", "cpu", "--seed", "2"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    two = subprocess.run([torchrun, "--standalone", "--nproc-per-node", "2", *args,
+                          "--out", str(tmp_path / "two.pt")],
+                         capture_output=True, text=True, timeout=600, env=env)
+    assert two.returncode == 0, two.stderr[-3000:]
+    reports = [json.loads(line) for line in two.stdout.splitlines() if line.startswith("{")]
+    assert len(reports) == 1 and reports[0]["world_size"] == 2  # rank 0 speaks alone
+    one = subprocess.run([sys.executable, *args, "--out", str(tmp_path / "one.pt")],
+                         capture_output=True, text=True, timeout=600, env=env)
+    assert one.returncode == 0, one.stderr[-3000:]
+    single = json.loads(one.stdout.strip().splitlines()[-1])
+    assert single["world_size"] == 1
+    a, b = load_checkpoint(tmp_path / "one.pt"), load_checkpoint(tmp_path / "two.pt")
+    assert b.training["distributed"] == {"world_size": 2, "global_batch": 8}
+    assert "distributed" not in a.training
+    assert not state_path(tmp_path / "two.pt").exists()
+    # The same global batches, other noise: the two curves fall alike.
+    la, lb = np.array(a.training["losses"]), np.array(b.training["losses"])
+    assert len(la) == len(lb) == 30
+    assert lb[-10:].mean() < lb[:5].mean()
+    assert abs(lb[-10:].mean() - la[-10:].mean()) < 0.35 * la[-10:].mean()

@@ -80,6 +80,19 @@ def _job(server: dict[str, Any], job_id: str) -> dict[str, Any]:
     return job
 
 
+def _finetune(server: dict[str, Any], worker: Worker, base_policy_id: str) -> dict[str, Any]:
+    """A short fine-tune job of a policy, run by ``worker``; the policy it registered."""
+    body = {"kind": "finetune", "session_id": server["session"],
+            "base_policy_id": base_policy_id, "params": {"steps": 3, "batch_size": 4}}
+    tune_id = server["operator"].post("/jobs", json=body).json()["id"]
+    assert worker.run_once()
+    tuned = _job(server, tune_id)
+    assert tuned["status"] == "succeeded", tuned
+    policy: dict[str, Any] = server["operator"].get(
+        f"/policies/{tuned['result']['policy_id']}").json()
+    return policy
+
+
 def test_worker_claims_trains_uploads_and_completes(server: dict[str, Any],
                                                     tmp_path: Path) -> None:
     job_id = _enqueue(server, seed=1)
@@ -102,13 +115,7 @@ def test_worker_claims_trains_uploads_and_completes(server: dict[str, Any],
     assert not worker.run_once()
 
     # A fine-tune of that policy names it as parent.
-    body = {"kind": "finetune", "session_id": server["session"],
-            "base_policy_id": policy["id"], "params": {"steps": 3, "batch_size": 4}}
-    tune_id = server["operator"].post("/jobs", json=body).json()["id"]
-    assert worker.run_once()
-    tuned = _job(server, tune_id)
-    assert tuned["status"] == "succeeded", tuned
-    child = server["operator"].get(f"/policies/{tuned['result']['policy_id']}").json()
+    child = _finetune(server, worker, policy["id"])
     assert child["parent_id"] == policy["id"]
 
 
@@ -205,3 +212,47 @@ def test_two_workers_share_the_queue_and_stop_cleanly(server: dict[str, Any],
             p.send_signal(signal.SIGTERM)
         codes = [p.wait(timeout=60) for p in procs]
     assert codes == [0, 0]
+
+
+def test_a_worker_with_two_ranks_trains_data_parallel_under_torchrun(
+        server: dict[str, Any], tmp_path: Path) -> None:
+    """Two training processes per job (gloo on CPU, as NCCL on two GPUs): the job's
+    progress comes from rank 0, one checkpoint is registered, a fine-tune works too."""
+    job_id = _enqueue(server, seed=2)
+    worker = Worker(server["url"], server["worker_token"], name="w-ranks", workdir=tmp_path,
+                    ranks=2)
+    assert worker.run_once()
+    job = _job(server, job_id)
+    assert job["status"] == "succeeded", job
+    assert job["progress"] == 1.0 and "loss" in job["log_tail"]
+    policy = server["operator"].get(f"/policies/{job['result']['policy_id']}").json()
+    assert len(policy["episode_ids"]) == 2 and server["discarded"] not in policy["episode_ids"]
+    assert policy["metrics"]["world_size"] == 2 and policy["metrics"]["steps"] == 8
+    path = tmp_path / "downloaded.pt"
+    path.write_bytes(server["operator"].get(f"/artifacts/{policy['checkpoint_sha256']}").content)
+    from learning.checkpoint import load_checkpoint
+
+    assert load_checkpoint(path).training["distributed"]["world_size"] == 2
+    assert _finetune(server, worker, policy["id"])["parent_id"] == policy["id"]
+
+
+def test_cancelling_a_data_parallel_job_ends_every_rank(server: dict[str, Any],
+                                                        tmp_path: Path) -> None:
+    import threading
+
+    job_id = _enqueue(server, steps=100_000, checkpoint_every=100_000, val_every=100_000)
+    worker = Worker(server["url"], server["worker_token"], name="w-cancel", workdir=tmp_path,
+                    ranks=2)
+    runner = threading.Thread(target=worker.run_once)
+    runner.start()
+    deadline = time.monotonic() + 120
+    while (_job(server, job_id)["progress"] or 0) <= 0 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert (_job(server, job_id)["progress"] or 0) > 0  # the ranks are training
+    assert server["operator"].post(f"/jobs/{job_id}/cancel").status_code == 200
+    runner.join(timeout=60)
+    assert not runner.is_alive()
+    assert _job(server, job_id)["status"] == "cancelled"
+    # No rank outlives the job: nothing runs from this job's scratch directory any more.
+    left = subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True, text=True)
+    assert left.stdout.strip() == "", left.stdout

@@ -5,33 +5,18 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
-from services import ServerThread, free_port
+from services import ServerThread
 
 from control.inputs import Button, InputBus
 from control.recording import recorder_factory
 from control.robot import models
 from control.run import ControlSession, SimRunConfig
 from control.server_link import UPLOADED_MARK, LinkConfig, ServerLink
-from server import manage
 from server.models import Role
-from server.settings import Settings
-
-
-@pytest.fixture
-def stack(tmp_path: Path) -> Iterator[dict]:
-    settings = Settings(data_dir=tmp_path / "server", max_upload_bytes=50_000_000)
-    manage.db_upgrade(settings)
-    tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
-                                        operator=f"{role.value}-person")
-              for role in (Role.OPERATOR, Role.CONTROL)}
-    port = free_port()
-    yield {"settings": settings, "tokens": tokens, "port": port,
-           "url": f"http://127.0.0.1:{port}"}
 
 
 def _session_factory(outbox: Path, task: str = "pick"):

@@ -55,6 +55,7 @@ class JointGroup:
         self._slices = np.cumsum([0] + [len(b.joint_names) for b in self.buses])
         ratio = np.concatenate([np.asarray(r, float) for r in ratios])
         self._ratio = ratio[self._perm]
+        self.last_command: MotorCommand | None = None  # what the motors were last told
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -63,6 +64,7 @@ class JointGroup:
     def write(self, command: MotorCommand) -> None:
         if len(command) != len(self._names):
             raise ValueError(f"{len(command)} commands for {len(self._names)} joints")
+        self.last_command = command
         r = self._ratio
         fields = [command.position / r, command.velocity / r, command.kp * r * r,
                   command.kd * r * r, command.torque * r]

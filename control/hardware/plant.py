@@ -34,6 +34,7 @@ from control.tasks.env import TaskEnv
 # this long before the motors leave motor mode and go limp: they come down slowly instead of
 # dropping from wherever they were.
 SHUTDOWN_DAMPING_S = 1.0
+RESET_EXCHANGES = 20  # tries for one exchange in which every motor answers in time
 TORSO_SINK_KD = 3000.0  # N·s/m: the gantry comes down at a few cm/s under its own weight
 
 
@@ -115,10 +116,34 @@ class CanPlant:
         info = self.coupling.world(lambda: self._place(seed, split))
         assert isinstance(info, dict)
         if self._started:
-            # The readings in hand answer commands sent before the teleport: one exchange
-            # brings the new pose, so the episode's first hold is where the arms now are.
-            self._damp(0.0, cycles=1)
+            self._exchange_at_new_pose()
         return {**info, "backend": "can-emulated"}
+
+    def _exchange_at_new_pose(self) -> None:
+        """The readings in hand answer commands sent before the reset's teleport: one
+        exchange brings the new pose, so the episode's first hold is where the arms now
+        are. It repeats the last command (its gains and feed-forward) at the new pose, as
+        the emulators already do, so no joint feels a step."""
+        with self.world():
+            poses = [self.env.sim.follower.read().position]
+            assert self.env.sim.leader is not None
+            poses.append(self.env.sim.leader.read().position)
+        # Until every motor has answered one exchange in time: on a loaded host a reply can
+        # miss its deadline, and a stale leader against a fresh follower refuses the start.
+        for _ in range(RESET_EXCHANGES):
+            missing = self.follower.stats.missing + self.leader.stats.missing
+            for group, q in zip((self.follower, self.leader), poses, strict=True):
+                last = group.last_command
+                if last is None:
+                    continue
+                with contextlib.suppress(Exception):
+                    group.write(MotorCommand(q, np.zeros(len(q)), last.kp, last.kd,
+                                             last.torque))
+            for group in (self.follower, self.leader):
+                with contextlib.suppress(Exception):
+                    group.read()
+            if self.follower.stats.missing + self.leader.stats.missing == missing:
+                return
 
     def _place(self, seed: int, split: Split) -> dict[str, object]:
         self.env.reset(seed, split)
@@ -126,6 +151,11 @@ class CanPlant:
         return dict(self.env.episode)
 
     def now(self) -> float:
+        """Wall time since the reset on the robot; on the emulated robot the simulation's
+        own time, so that the episode's length, the policy's rate and the recording follow
+        what the world did even when the physics thread falls behind the wall clock."""
+        if self.coupling is not None:
+            return self.env.sim.time
         return time.monotonic() - self._t0
 
     def advance(self) -> None:
@@ -185,7 +215,7 @@ class CanPlant:
                 self.cameras.close()
             self._close_log()
 
-    def _damp(self, seconds: float, cycles: int = 0) -> None:
+    def _damp(self, seconds: float) -> None:
         """Damping only, as in SAFE: an arm let go of mid-air sinks instead of dropping."""
         s = SafetyConfig()
         kd_f = np.array([s.safe_kd_gripper if n.endswith("_gripper") else
@@ -194,15 +224,13 @@ class CanPlant:
         kd_l = np.full(len(self.leader.joint_names), s.safe_kd_arm)
         end = time.monotonic() + seconds
         self.base.stop()
-        while time.monotonic() < end or cycles > 0:
-            cycles -= 1
+        while time.monotonic() < end:
             with contextlib.suppress(Exception):
                 self.follower.write(MotorCommand.damping(len(kd_f), kd_f))
                 self.leader.write(MotorCommand.damping(len(kd_l), kd_l))
                 self.follower.read()
                 self.leader.read()
-            if cycles <= 0:
-                time.sleep(0.002)
+            time.sleep(0.002)
 
     def _close_log(self) -> None:
         if self._log is not None:
