@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The GPU figures in one command, on a machine with an NVIDIA GPU:
 #   1. the policy benchmark on CUDA, both configs, with and without the two wrist cameras;
-#   2. a paper-size training run on 10 recorded `pick` demonstrations (timed).
+#   2. a paper-size training run on 10 recorded `pick` demonstrations (timed), and the
+#      same run data-parallel over every GPU when there are several (torchrun).
 # Everything lands in benchmarks/results/gpu/, each file with the card's name.
 # The project's own setup pins torch's CPU build, so this uses an environment of its own
 # (.venv-gpu) with the CUDA build from the package index.
@@ -28,17 +29,28 @@ if [ ! -d "$demos" ] || [ -z "$(ls -A "$demos")" ]; then
   $py -m robocopilot.cli control --task pick --policy none --episodes 10 --out "$demos" \
     --json > "$out/demos.json"
 fi
-start=$(date +%s)
-$py -m robocopilot.cli train --episodes "$demos" --config paper --device cuda \
-  --steps "$steps" --out runs/gpu-paper.pt | tail -1 > "$out/train-paper.json"
-end=$(date +%s)
-$py - "$out/train-paper.json" "$gpu" "$((end - start))" <<'PY'
+annotate() {  # annotate FILE WALL_SECONDS LABEL: the card, the wall time, steps per second
+  $py - "$1" "$gpu" "$2" "$3" <<'PY'
 import json, sys
-path, gpu, wall = sys.argv[1], sys.argv[2], int(sys.argv[3])
+path, gpu, wall, label = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
 result = json.loads(open(path).read())
 result.update(gpu=gpu, wall_seconds=wall,
               steps_per_second=result["steps"] / max(result["seconds"], 1e-9))
 open(path, "w").write(json.dumps(result, indent=1) + "\n")
-print(f"paper config, {result['steps']} steps on {gpu}: {result['seconds']:.0f} s "
+print(f"{label}, {result['steps']} steps on {gpu}: {result['seconds']:.0f} s "
       f"({result['steps_per_second']:.1f} steps/s), final loss {result['train_loss']:.4f}")
 PY
+}
+start=$(date +%s)
+$py -m robocopilot.cli train --episodes "$demos" --config paper --device cuda \
+  --steps "$steps" --out runs/gpu-paper.pt | tail -1 > "$out/train-paper.json"
+annotate "$out/train-paper.json" "$(($(date +%s) - start))" "paper config, 1 GPU"
+# Several GPUs: the same training data-parallel over all of them (the same global batch).
+gpus=$($py -c "import torch; print(torch.cuda.device_count())")
+if [ "$gpus" -gt 1 ]; then
+  start=$(date +%s)
+  .venv-gpu/bin/torchrun --standalone --nproc-per-node "$gpus" -m robocopilot.cli train \
+    --episodes "$demos" --config paper --device cuda --steps "$steps" \
+    --out runs/gpu-paper-ddp.pt | grep '^{' | tail -1 > "$out/train-paper-ddp.json"
+  annotate "$out/train-paper-ddp.json" "$(($(date +%s) - start))" "paper config, $gpus GPUs"
+fi
