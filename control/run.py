@@ -148,6 +148,7 @@ class ControlSession:
                                   realtime=config.realtime or plant.realtime)
         self._idle_core: ControlCore | None = None  # holds a continuous plant between episodes
         self._powered = False  # the plant's devices started (the first cycle ran)
+        self._stopped_by: str | None = None  # why the last episode ended in SAFE, if it did
         self.runner: PolicyRunner | None = None
         self.policy_id: str | None = None  # the server's id of the deployed policy, if any
         self._pending_policy: tuple[Policy, str | None] | None = None
@@ -278,10 +279,7 @@ class ControlSession:
         self._idle_core = None  # it held the robot in the last episode's clock
         if self.runner is not None:
             self.runner.reset()
-        leader_robot = env.sim.leader_robot
-        assert leader_robot is not None
-        core = ControlCore(env.robot, leader_robot, plant.follower, plant.leader, plant.base,
-                           self.bus, self.runner, plant.objects, cfg.controller)
+        core = self._core(self.runner)
         operator = None
         if cfg.operator == "simulated":
             assert plant.sim is not None
@@ -361,6 +359,11 @@ class ControlSession:
         wall = time.perf_counter() - start
         if core.mode is not Mode.IDLE and core.mode is not Mode.SAFE:
             core.modes.handle(Event.STOP)
+        # A robot stopped during the episode stays stopped while it is held after it.
+        self._stopped_by = None
+        if core.mode is Mode.SAFE:
+            self._stopped_by = next((a.message for a in reversed(core.alerts)
+                                     if a.kind == "safe"), "stopped")
         progress = plant.progress()
         success = bool(all(progress))
         end_time = plant.now()
@@ -406,15 +409,22 @@ class ControlSession:
             self.plant.start()
             self._powered = True
 
+    def _core(self, runner: PolicyRunner | None) -> ControlCore:
+        leader_robot = self.env.sim.leader_robot
+        assert leader_robot is not None
+        p = self.plant
+        return ControlCore(self.env.robot, leader_robot, p.follower, p.leader, p.base,
+                           self.bus, runner, p.objects, self.config.controller)
+
     def _idle(self) -> ControlCore:
         if self._idle_core is None:
-            leader_robot = self.env.sim.leader_robot
-            assert leader_robot is not None
-            p = self.plant
-            self._idle_core = ControlCore(self.env.robot, leader_robot, p.follower, p.leader,
-                                          p.base, self.bus, None, p.objects,
-                                          self.config.controller)
+            self._idle_core = self._core(None)
             self._idle_core.accepts_start = False  # only an episode starts the robot
+            if self._stopped_by is not None:
+                # SAFE (damping only) must not turn into a stiff hold by the episode
+                # ending: the hold starts in SAFE, and a reset is needed as after an e-stop.
+                self._idle_core.modes.handle(Event.ESTOP)
+                self._idle_core.alert(self.plant.now(), "safe", self._stopped_by)
         return self._idle_core
 
     def hold(self, done: Callable[[], bool]) -> None:

@@ -236,3 +236,27 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
         assert max(silences) < 0.5
         episodes = api.get("/episodes", params={"session_id": session_id}).json()
         assert len(episodes) == 2
+
+
+def test_a_robot_stopped_during_an_episode_stays_stopped_while_held_after_it():
+    """SAFE is damping only: the episode ending must not turn it into a stiff hold."""
+    from control.controller import ControllerConfig
+    from control.inputs import Button
+    from control.safety import SafetyConfig
+
+    plant = emulated_plant()
+    config = SimRunConfig("pick", episode_seconds=2.0, controller=ControllerConfig(
+        period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0)))
+    session = ControlSession(config, None, plant=plant)
+    session.on_status = lambda core, t: (session.bus.press(Button.ESTOP, "test")
+                                         if t > 0.5 and core.mode.name != "SAFE" else None)
+    try:
+        summary = session.episode(0)
+        assert "safe: e-stop" in summary.alerts
+        session.on_status = None
+        session.hold(lambda: True)  # one held cycle after the episode
+        assert session.in_safe
+        held = plant.follower.last_command
+        assert held is not None and not np.any(held.kp)  # damping, no stiffness
+    finally:
+        session.close()

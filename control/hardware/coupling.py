@@ -4,12 +4,14 @@ Every emulated motor's shaft is one joint of the simulation (follower or leader)
 emulators answer the host's frames as the firmware would (motor mode, watchdog, set zero,
 timing), while a physics thread steps MuJoCo on the wall clock with the control law each
 motor runs at that instant, mapped from the motor's frame to the joint's (direction, zero
-offset, gear ratio), and publishes the joints back as shaft angles. The base's emulator
-drives the simulated base with the motion it was last commanded.
+offset, gear ratio), and publishes the joints back as shaft angles, velocities and the
+torque the simulation applied, which the motors report. The base's emulator drives the
+simulated base with the motion it was last commanded.
 
 MuJoCo integrates the MIT law implicitly (as `SimJointDevice` does), so gains stiff enough
-to be unstable as explicit torques stay stable; the motor's torque limit is not applied on
-this path (the emulator still clamps the torque it reports).
+to be unstable as explicit torques stay stable. The motor model's torque limit is not
+applied to the simulated joint (its actuator's force range is); a reply encodes the torque
+within the model's range, as the firmware's would.
 """
 
 from __future__ import annotations

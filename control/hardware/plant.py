@@ -10,7 +10,6 @@ included, drives simulated physics, and the task's progress and objects are know
 from __future__ import annotations
 
 import contextlib
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -93,7 +92,6 @@ class CanPlant:
         self.sim: SimBackend | None = env.sim if self.coupling is not None else None
         self._started = False
         self._t0 = time.monotonic()
-        self._lock = threading.Lock()
 
     # -- the session's side --------------------------------------------------------------
     def start(self) -> None:
