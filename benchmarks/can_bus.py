@@ -1,10 +1,13 @@
 """The full bimanual joint cycle on CAN: 4 buses × 8 MIT motors (two arms, two leaders)
 against the motor emulators, at the highest rate it sustains.
 
-Each cycle sends all 32 commands (8 per bus) before collecting any reply, so the buses
-work in parallel, as control.hardware.backend.JointGroup does. The emulators' 1 Mbit/s
-timing model serializes every command and reply at its frame's bit time, so a reply
-comes no earlier than on real hardware.
+Each cycle does what the control core does (control/controller.py): it reads the replies
+to the previous cycle's commands, then sends all 32 new commands, 8 per bus and a frame
+per bus in turn (control.hardware.bus.write_buses, as control.hardware.backend.JointGroup
+does), so the four buses work in parallel and the replies travel while the loop sleeps.
+The emulators' 1 Mbit/s timing model serializes every command and reply at its frame's
+bit time from the moment the host sent it, so a reply comes no earlier than on real
+hardware.
 
 Baselines, same run: the computed bus limit (DESIGN §6: 206–250 µs per motor per cycle,
 here with the 8-byte replies the emulators send) and the same cycle with the timing model
@@ -32,7 +35,7 @@ from rich.console import Console
 from rich.table import Table
 
 from control.devices import MotorCommand
-from control.hardware.bus import MitMotorBus, MotorSpec
+from control.hardware.bus import MitMotorBus, MotorSpec, write_buses
 from control.hardware.emulator import EmulatedMotor, MotorEmulator
 from control.hardware.mit import frame_bits, model_named
 from control.loop import FixedRateLoop
@@ -41,7 +44,7 @@ BUSES = ("left_arm", "right_arm", "left_leader", "right_leader")
 MODELS = ["qdd_20nm_9to1"] * 2 + ["qdd_12nm_40to1"] * 2 + ["qdd_3nm_10to1"] * 4
 BITRATE = 1_000_000
 REPLY_BYTES = 8
-RATES = (600, 560, 500, 450, 400, 350, 300, 250, 200, 150, 100)
+RATES = (560, 500, 460, 430, 400, 375, 350, 325, 300, 250, 200, 150, 100)
 
 
 def bus_limit_hz(motors: int, worst_case_stuffing: bool) -> float:
@@ -57,7 +60,8 @@ def run_rate(rate: float, seconds: float, timing: bool) -> dict[str, float]:
                                bitrate=BITRATE if timing else None) for name in BUSES]
     for e in emulators:
         e.start()
-    # The deadline: a period, so that a slow reply is counted late rather than stalling.
+    # The deadline: a period, so that a reply that needs longer than the bus allows at this
+    # rate is counted late (or missing) rather than stalling the loop.
     buses = [MitMotorBus(f"{name}-{tag}", "virtual",
                          [MotorSpec(i + 1, m, f"{name}_{i + 1}") for i, m in enumerate(MODELS)],
                          reply_timeout=1.0 / rate, enable_timeout=0.2)
@@ -70,15 +74,17 @@ def run_rate(rate: float, seconds: float, timing: bool) -> dict[str, float]:
 
         def cycle(k: int) -> bool:
             t0 = time.thread_time()
-            for b in buses:
-                b.write(command)
-            for b in buses:
-                b.read()
+            if k > 0:
+                for b in buses:
+                    b.read()
+            write_buses([(b, command) for b in buses])
             cpu[k] = time.thread_time() - t0
             return True
 
         loop = FixedRateLoop(1.0 / rate, realtime=True)
         m = loop.run(cycle, max_cycles=len(cpu))
+        for b in buses:
+            b.read()  # the last cycle's replies
         replies = sum(b.stats.cycles for b in buses) * 8
         missing = sum(b.stats.missing for b in buses)
         late = sum(b.stats.late for b in buses)

@@ -7,13 +7,20 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+import can
 import numpy as np
 import pytest
 
 from control.devices import MotorCommand
-from control.hardware.bus import BusFault, CalibrationError, MitMotorBus, MotorSpec
+from control.hardware.bus import BusFault, CalibrationError, MitMotorBus, MotorSpec, write_buses
 from control.hardware.emulator import EmulatedMotor, MotorEmulator
-from control.hardware.mit import MotorError, model_from_config, model_named
+from control.hardware.mit import (
+    MitCommand,
+    MotorError,
+    model_from_config,
+    model_named,
+    pack_command,
+)
 from control.safety import SafetyConfig, Watchdog
 
 # One follower arm, shoulder to gripper (DESIGN §4).
@@ -225,6 +232,72 @@ def test_timing_model_serializes_the_bus():
             cycle(bus, command)
             assert time.monotonic() - start >= 8 * 206e-6
         assert bus.stats.missing == 0
+
+
+def test_timing_model_starts_when_the_frame_was_sent():
+    """The bus carries a frame from the moment the host sent it: an emulator thread that
+    gets to the frame late (another thread held the interpreter) must not add its own
+    delay to the modelled bus time. At 10 kbit/s one exchange takes (111 + 111) bits =
+    22.2 ms."""
+    channel = f"mit-{uuid.uuid4().hex}"
+    model = model_named("ak80-9")
+    frame = pack_command(MitCommand(0.0, 0.0, 0.0, 0.0, 0.0), model)
+    with MotorEmulator(channel, [EmulatedMotor(1, model)], bitrate=10_000), \
+            can.Bus(channel=channel, interface="virtual", preserve_timestamps=True) as host:
+        def exchange(sent_ago: float) -> float:
+            start = time.monotonic()
+            host.send(can.Message(arbitration_id=1, data=frame, is_extended_id=False,
+                                  timestamp=time.time() - sent_ago))
+            assert host.recv(timeout=1.0) is not None
+            return time.monotonic() - start
+
+        assert exchange(0.0) >= 0.0222 - 1e-3  # a frame sent now: the whole bus time
+        time.sleep(0.3)
+        # One sent 0.2 s ago, when the bus was already free again, was answered long ago.
+        assert exchange(0.2) < 0.015
+
+
+class _SendOrder:
+    """A bus wrapper that notes which bus each frame went out on, in order."""
+
+    def __init__(self, bus: can.BusABC, name: str, order: list[tuple[str, int]]) -> None:
+        self._bus, self._name, self._order = bus, name, order
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._order.append((self._name, msg.arbitration_id))
+        self._bus.send(msg, timeout)
+
+    def __getattr__(self, name: str):
+        return getattr(self._bus, name)
+
+
+def test_write_buses_puts_a_frame_on_every_bus_in_turn():
+    """Three buses of 8 motors: every bus has its first frame out within the first three
+    sends, instead of the third waiting for the first two buses' sixteen."""
+    order: list[tuple[str, int]] = []
+    names = ("a", "b", "c")
+    channels = {n: f"mit-{n}-{uuid.uuid4().hex}" for n in names}
+    emulators = [MotorEmulator(channels[n], [EmulatedMotor(i + 1, model_named(m))
+                                            for i, m in enumerate(ARM)]) for n in names]
+    buses = [MitMotorBus(channels[n], "virtual", arm_specs(), reply_timeout=TIMEOUT,
+                         enable_timeout=5 * TIMEOUT,
+                         wrap_bus=lambda b, n=n: _SendOrder(b, n, order)) for n in names]
+    for e in emulators:
+        e.start()
+    try:
+        for b in buses:
+            b.enable()
+        order.clear()
+        write_buses([(b, MotorCommand.damping(8, 0.5)) for b in buses])
+        assert order == [(n, i) for i in range(1, 9) for n in names]
+        states = [b.read() for b in buses]
+        assert all(b.stats.cycles == 1 and b.stats.missing == 0 for b in buses)
+        assert all(np.all(np.isfinite(s.position)) for s in states)
+    finally:
+        for b in buses:
+            b.close()
+        for e in emulators:
+            e.stop()
 
 
 def test_physics_callback_sees_clamped_control_torque():

@@ -15,7 +15,7 @@ import can
 import numpy as np
 
 from control.devices import JointState, MotorCommand
-from control.hardware.bus import BusStats, MitMotorBus, MotorSpec
+from control.hardware.bus import BusStats, MitMotorBus, MotorSpec, write_buses
 from control.hardware.config import (
     BusConfig,
     ConfigError,
@@ -36,8 +36,9 @@ BusWrapper = Callable[[can.BusABC, str], can.BusABC]  # (bus, bus name) -> logge
 class JointGroup:
     """Several motor buses as one JointDevice, in a given joint order.
 
-    ``write`` sends every bus's commands before ``read`` collects any reply, so the buses
-    work in parallel and a cycle costs one bus's time, not the sum. Each joint's ``ratio``
+    ``write`` sends every bus's commands, a frame per bus in turn (``write_buses``), before
+    ``read`` collects any reply, so the buses work in parallel and a cycle costs one bus's
+    time, not the sum. Each joint's ``ratio``
     (joint unit per motor rad: a gripper rack, the torso drum) is applied here, so the buses
     and the motors work in radians.
     """
@@ -71,8 +72,8 @@ class JointGroup:
         bus_order = [np.empty(len(self._perm)) for _ in fields]
         for out, value in zip(bus_order, fields, strict=True):
             out[self._perm] = value
-        for bus, lo, hi in zip(self.buses, self._slices[:-1], self._slices[1:], strict=True):
-            bus.write(MotorCommand(*(f[lo:hi] for f in bus_order)))
+        write_buses([(bus, MotorCommand(*(f[lo:hi] for f in bus_order))) for bus, lo, hi
+                     in zip(self.buses, self._slices[:-1], self._slices[1:], strict=True)])
 
     def read(self) -> JointState:
         states = [bus.read() for bus in self.buses]

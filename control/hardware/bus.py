@@ -115,19 +115,7 @@ class MitMotorBus:
         return self._names
 
     def write(self, command: MotorCommand) -> None:
-        if len(command) != len(self._ids):
-            raise ValueError(f"{len(command)} commands for {len(self._ids)} motors")
-        self._collect_late()
-        d, o = self._direction, self._offset
-        position = d * command.position + o
-        velocity, torque = d * command.velocity, d * command.torque
-        for i, motor_id in enumerate(self._ids):
-            frame = pack_command(MitCommand(float(position[i]), float(velocity[i]),
-                                            float(command.kp[i]), float(command.kd[i]),
-                                            float(torque[i])), self._models[motor_id])
-            self._send(motor_id, frame)
-        self._expect(self.reply_timeout)
-        self.stats.cycles += 1
+        write_buses([(self, command)])
 
     def read(self) -> JointState:
         self._collect()
@@ -198,6 +186,24 @@ class MitMotorBus:
         self.close()
 
     # Internals ------------------------------------------------------------------------
+
+    def _frames(self, command: MotorCommand) -> list[tuple[int, bytes]]:
+        """A cycle's command frames, (motor id, data) in motor order; the replies still
+        queued from the previous cycle are drained first (late by now)."""
+        if len(command) != len(self._ids):
+            raise ValueError(f"{len(command)} commands for {len(self._ids)} motors")
+        self._collect_late()
+        d, o = self._direction, self._offset
+        position = d * command.position + o
+        velocity, torque = d * command.velocity, d * command.torque
+        return [(motor_id, pack_command(MitCommand(float(position[i]), float(velocity[i]),
+                                                   float(command.kp[i]), float(command.kd[i]),
+                                                   float(torque[i])), self._models[motor_id]))
+                for i, motor_id in enumerate(self._ids)]
+
+    def _sent(self) -> None:
+        self._expect(self.reply_timeout)
+        self.stats.cycles += 1
 
     def _special(self, kind: Special, require_all: bool) -> None:
         self._collect_late()
@@ -282,3 +288,16 @@ class MitMotorBus:
         self._torque[i] = reply.torque
         self._errors[i] = reply.error
         self._stamps[i] = self._sent_at
+
+
+def write_buses(commands: Sequence[tuple[MitMotorBus, MotorCommand]]) -> None:
+    """One cycle's commands to several buses, one frame per bus in turn, so that every bus
+    has a frame on the wire after as many sends as there are buses, not after all the
+    frames of the buses before it: the buses then finish their exchanges together."""
+    frames = [bus._frames(command) for bus, command in commands]
+    for k in range(max((len(f) for f in frames), default=0)):
+        for (bus, _), bus_frames in zip(commands, frames, strict=True):
+            if k < len(bus_frames):
+                bus._send(*bus_frames[k])
+    for bus, _ in commands:
+        bus._sent()

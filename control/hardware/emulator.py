@@ -183,19 +183,25 @@ class MotorEmulator:
                 burst.append(msg)
                 msg = self._bus.recv(timeout=0.0)
             now = time.monotonic()
+            # A frame is on the wire from the moment it was sent, not from when this thread
+            # got round to it: the bus timing starts at the frame's own (wall-clock) stamp.
+            wall_to_monotonic = now - time.time()
             with self._lock:
                 self._advance(now)
                 for m in burst:
                     if not m.is_error_frame:
-                        self._receive(m, now)
+                        sent = m.timestamp + wall_to_monotonic if m.timestamp else now
+                        self._receive(m, now, min(now, sent))
                 due = self._due(now)
             for data in due:
                 self._bus.send(can.Message(arbitration_id=self.master_id, data=data,
                                            is_extended_id=False))
 
     def _advance(self, now: float) -> None:
-        while self._now < now:
-            dt = min(self.step, now - self._now)
+        # Whole steps only: a wake-up for each reply of a burst (every ~0.25 ms with the
+        # timing model) must not pay a physics step of its own.
+        while now - self._now >= self.step:
+            dt = self.step
             self._now += dt
             for m in self.motors.values():
                 if (m.enabled and m.last_command is not None and not m.watchdog_tripped
@@ -216,7 +222,7 @@ class MotorEmulator:
                     m.velocity += dt * (m.applied_torque - m.damping * m.velocity) / m.inertia
                     m.angle += dt * m.velocity
 
-    def _receive(self, msg: can.Message, now: float) -> None:
+    def _receive(self, msg: can.Message, now: float, sent: float) -> None:
         m = self.motors.get(msg.arbitration_id)
         if m is None or msg.is_remote_frame:
             return
@@ -243,13 +249,13 @@ class MotorEmulator:
         # command already sets the torque it reports (unless a simulator applies the law).
         if m.motor_id not in self._simulated_torque:
             m.applied_torque = m.control_torque()
-        self._reply(m, len(data), now)
+        self._reply(m, len(data), now, sent)
 
-    def _reply(self, m: EmulatedMotor, request_dlc: int, now: float) -> None:
+    def _reply(self, m: EmulatedMotor, request_dlc: int, now: float, sent: float) -> None:
         due = now
         if self.bitrate is not None:
             stuffing = self.worst_case_stuffing
-            start = max(now, self._bus_free_at)
+            start = max(sent, self._bus_free_at)
             due = start + (frame_bits(request_dlc, stuffing)
                            + frame_bits(m.reply_length, stuffing)) / self.bitrate
             self._bus_free_at = due
