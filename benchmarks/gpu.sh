@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The GPU figures in one command, on a machine with an NVIDIA GPU:
-#   1. the policy benchmark on CUDA, both configs, with and without the two wrist cameras;
+#   1. the policy benchmark on CUDA, both configs, with and without the two wrist cameras,
+#      and beside it LeRobot's DiffusionPolicy at the same architecture (LEROBOT=0 skips
+#      making LeRobot's environment, benchmarks/setup-lerobot.sh);
 #   2. a paper-size training run on 10 recorded `pick` demonstrations (timed), and the
 #      same run data-parallel over every GPU when there are several (torchrun).
 # Everything lands in benchmarks/results/gpu/, each file with the card's name.
@@ -23,6 +25,9 @@ print(torch.cuda.get_device_name(0))")
 echo "GPU: $gpu"
 out=benchmarks/results/gpu
 mkdir -p "$out"
+if [ "${LEROBOT:-1}" = 1 ] && [ ! -x .venv-lerobot/bin/python ]; then
+  benchmarks/setup-lerobot.sh
+fi
 $py benchmarks/policy.py --device cuda --images --out "$out"
 demos=runs/gpu-demos
 if [ ! -d "$demos" ] || [ -z "$(ls -A "$demos")" ]; then

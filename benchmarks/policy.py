@@ -9,8 +9,13 @@ windows of the same layout, times the batch size = samples/s. Each measurement r
 fresh process, so its peak resident memory (CPU) or peak allocated memory (GPU) is its own;
 "added" is the peak less the process's size before the model was built.
 
+The LeRobot baseline: where LeRobot's environment exists (benchmarks/setup-lerobot.sh),
+the same run goes on with benchmarks/policy_lerobot.py in it, which measures ours and
+LeRobot's DiffusionPolicy at the same architecture side by side in that one torch build.
+
 Usage: python benchmarks/policy.py [--device auto|cpu|cuda] [--configs small,paper]
-                                   [--images] [--out benchmarks/results]
+                                   [--images] [--lerobot PYTHON | --no-lerobot]
+                                   [--out benchmarks/results]
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ import os
 import platform
 import resource
 import statistics
+import subprocess
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -157,6 +164,10 @@ def main() -> None:
                         help="also with two 96×96 wrist cameras (the image encoder)")
     parser.add_argument("--train-steps", type=int, default=10)
     parser.add_argument("--out", default="benchmarks/results")
+    parser.add_argument("--lerobot", default=".venv-lerobot/bin/python", metavar="PYTHON",
+                        help="the interpreter of LeRobot's environment (benchmarks/"
+                             "setup-lerobot.sh); the baseline runs where it exists")
+    parser.add_argument("--no-lerobot", action="store_true", help="skip the LeRobot baseline")
     args = parser.parse_args()
     import torch
 
@@ -216,6 +227,17 @@ def main() -> None:
                   "torch": torch.__version__, "python": platform.python_version(),
                   "obs_dim": OBS_DIM, "action_dim": ACTION_DIM},
          "inference": inference, "training": training}, indent=2) + "\n")
+    if args.no_lerobot:
+        return
+    if not Path(args.lerobot).exists():
+        console.print(f"LeRobot baseline skipped: no {args.lerobot} (benchmarks/"
+                      "setup-lerobot.sh makes it)", highlight=False)
+        return
+    baseline = [args.lerobot, str(Path(__file__).with_name("policy_lerobot.py")), "--device",
+                args.device, "--configs", args.configs, "--train-steps",
+                str(args.train_steps), "--out", args.out] + (["--images"] if args.images
+                                                             else [])
+    sys.exit(subprocess.run(baseline).returncode)
 
 
 if __name__ == "__main__":
