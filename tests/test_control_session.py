@@ -96,6 +96,19 @@ def test_warm_up_demonstrations_through_the_leader_succeed(tmp_path: Path) -> No
     assert np.isnan(episode.steps["proposal"]).all()  # no policy, no proposal
 
 
+@pytest.mark.parametrize("seed", [100003, 100007])
+def test_one_handed_demonstrations_to_the_far_end_of_the_bin_succeed(seed: int) -> None:
+    """A short bar for the left hand, the bin at its right-most place: through the leader
+    the left arm holds the bar 1.5-2.5 cm off the drop spot at the edge of its reach. With a
+    1.5 cm tolerance the operator hovered there until the time ran out (8 of 40 warm-up
+    demonstrations failed this way); these seeds are two of them."""
+    session = _session(None, seed=seed, policy=False)
+    [summary] = session.run()
+    session.close()
+    assert session.env.episode["task_type"] == "short_left"
+    assert summary.success and summary.steps < 150
+
+
 class _FixedExpert:
     def __init__(self, action: np.ndarray) -> None:
         self.action = action

@@ -248,7 +248,11 @@ class PickExpert:
             drop_xy = np.array([bin_pos[0], np.clip(bar[1], bin_pos[1] - slack,
                                                     bin_pos[1] + slack)])
             xy_err = np.linalg.norm(bar[:2] - drop_xy)
-            aligned = xy_err < 0.015 and abs(np.sin(yaw - goal_yaw)) < 0.12
+            # 2.5 cm: the bin leaves the bar 6 cm each way across and 3 cm at its ends, and
+            # an arm at the edge of its reach (one hand, the far end of the bin) holds the
+            # bar no closer through the leader than 1.5-2.5 cm, where 1.5 cm left it
+            # hovering until the time ran out.
+            aligned = xy_err < 0.025 and abs(np.sin(yaw - goal_yaw)) < 0.12
             if aligned and bar[2] < bin_pos[2] + self.release_height + 0.01:
                 for s in hands:
                     grippers[s] = GRIPPER_OPEN
