@@ -111,6 +111,11 @@ class Watchdog:
 class GrabConfig:
     threshold: float = 1.0  # N·m of external torque on any leader arm joint
     hold_time: float = 0.006  # s above threshold before it counts (a few ms: not a bump)
+    # Readings in a row above the threshold, whatever the rate. On the emulated robot at
+    # 100 Hz, late cycles put 1-3 readings in a row above 1 N·m, which hold_time alone (two
+    # readings there) took for a hand; a hand stays for hundreds of ms. 5 readings: 50 ms
+    # at 100 Hz, 8 ms at 500 Hz.
+    min_readings: int = 5
     observer_gain: float = 60.0  # 1/s: bandwidth of the external-torque estimate
 
 
@@ -168,23 +173,27 @@ class MomentumObserver:
 
 class GrabDetector:
     """The operator grabbing the leader in POLICY mode: the observer's external torque
-    above a threshold for a few milliseconds."""
+    above a threshold for a few milliseconds and over several readings in a row."""
 
     def __init__(self, config: GrabConfig | None = None) -> None:
         self.config = config or GrabConfig()
         self._since: float | None = None
+        self._readings = 0
 
     def reset(self) -> None:
         self._since = None
+        self._readings = 0
 
     def update(self, residual: np.ndarray, now: float) -> bool:
         # A non-finite residual is a sensor fault (check_limits reports it), not a hand.
         if not np.all(np.isfinite(residual)) or np.max(np.abs(residual)) < self.config.threshold:
-            self._since = None
+            self.reset()
             return False
         if self._since is None:
             self._since = now
-        return now - self._since >= self.config.hold_time - 1e-9
+        self._readings += 1
+        return (now - self._since >= self.config.hold_time - 1e-9
+                and self._readings >= self.config.min_readings)
 
 
 def alignment_error(leader: np.ndarray, follower: np.ndarray) -> float:

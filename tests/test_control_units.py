@@ -128,13 +128,26 @@ def test_watchdog_faults_within_one_period_of_silence() -> None:
 
 
 def test_grab_needs_the_residual_for_a_few_milliseconds() -> None:
-    grab = GrabDetector(GrabConfig(threshold=1.0, hold_time=0.006))
+    grab = GrabDetector(GrabConfig(threshold=1.0, hold_time=0.006, min_readings=3))
     big = np.array([0.0, 1.5])
     assert not grab.update(big, 0.000)
     assert not grab.update(np.array([0.2, 0.1]), 0.002)  # a bump, then quiet: restart
     assert not grab.update(big, 0.004)
     assert not grab.update(big, 0.008)
     assert grab.update(-big, 0.010)  # either sign counts
+
+
+def test_at_a_slow_rate_a_grab_needs_several_readings_not_just_the_hold_time() -> None:
+    """At 100 Hz two readings already span the 6 ms hold time; a late cycle's transient
+    is one to three readings, a hand many more."""
+    grab = GrabDetector(GrabConfig(threshold=1.0, hold_time=0.006, min_readings=5))
+    big, quiet = np.array([1.6, 0.0]), np.zeros(2)
+    t = iter(np.arange(0.0, 1.0, 0.01))
+    for _ in range(3):  # transients of 1-3 readings never count
+        assert not any([grab.update(big, next(t)) for _ in range(3)])
+        assert not grab.update(quiet, next(t))
+    held = [grab.update(big, next(t)) for _ in range(6)]
+    assert held == [False] * 4 + [True, True]  # the fifth reading in a row, 40 ms on
 
 
 def test_ramp_toward_is_bounded() -> None:
