@@ -92,18 +92,42 @@ def measure_inference(config_name: str, images: bool, device: str, sampler: str,
     scheduler = DDPMScheduler(policy.num_train_timesteps) if sampler == "DDPM" else None
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
+    latency = time_chunks(lambda: model.sample(obs, imgs, gen, steps, scheduler), repeats,
+                          device)
+    return {**latency, **_memory(device, before),
+            "parameters": sum(p.numel() for p in model.parameters())}
+
+
+def time_chunks(sample: Any, repeats: int, device: str) -> dict[str, float]:
+    """Median and p90 wall time (ms) of ``sample()`` over ``repeats`` calls after one
+    warm-up call (allocator, kernels), without autograd."""
+    import torch
+
     times = []
     with torch.inference_mode():
-        model.sample(obs, imgs, gen, steps, scheduler)  # warm-up (allocator, kernels)
+        sample()
         for _ in range(repeats):
             _sync(device)
             start = time.perf_counter()
-            model.sample(obs, imgs, gen, steps, scheduler)
+            sample()
             _sync(device)
             times.append((time.perf_counter() - start) * 1000.0)
     return {"median_ms": statistics.median(times), "p90_ms": sorted(times)[
-        min(len(times) - 1, int(0.9 * len(times)))], "repeats": repeats,
-        **_memory(device, before), "parameters": sum(p.numel() for p in model.parameters())}
+        min(len(times) - 1, int(0.9 * len(times)))], "repeats": repeats}
+
+
+def time_steps(step: Any, steps: int, batch: int, device: str) -> dict[str, float]:
+    """Throughput of ``step()`` (one gradient step at ``batch``) over ``steps`` calls
+    after one warm-up step (optimizer state allocated, kernels chosen)."""
+    step()
+    _sync(device)
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    _sync(device)
+    seconds = time.perf_counter() - start
+    return {"batch_size": batch, "steps": steps, "steps_per_s": steps / seconds,
+            "samples_per_s": steps * batch / seconds}
 
 
 def measure_training(config_name: str, images: bool, device: str, steps: int
@@ -130,15 +154,7 @@ def measure_training(config_name: str, images: bool, device: str, steps: int
         loss.backward()
         optimizer.step()
 
-    step()  # warm-up: optimizer state allocated, kernels chosen
-    _sync(device)
-    start = time.perf_counter()
-    for _ in range(steps):
-        step()
-    _sync(device)
-    seconds = time.perf_counter() - start
-    return {"batch_size": batch, "steps": steps, "steps_per_s": steps / seconds,
-            "samples_per_s": steps * batch / seconds, **_memory(device, before)}
+    return {**time_steps(step, steps, batch, device), **_memory(device, before)}
 
 
 def _memory(device: str, before: float) -> dict[str, float]:

@@ -30,9 +30,7 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -47,9 +45,10 @@ from policy import (  # noqa: E402  (the path above makes the repository importa
     _in_fresh_process,
     _memory,
     _rss_mib,
-    _sync,
     measure_inference,
     measure_training,
+    time_chunks,
+    time_steps,
 )
 
 STATE_DIM = 17  # the joints; the rest of the observation is the environment's state
@@ -112,18 +111,9 @@ def lerobot_inference(config_name: str, images: bool, device: str, sampler: str,
     model = policy.diffusion
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
-    times = []
-    with torch.inference_mode():
-        model.generate_actions(batch)  # warm-up
-        for _ in range(repeats):
-            _sync(device)
-            start = time.perf_counter()
-            model.generate_actions(batch)
-            _sync(device)
-            times.append((time.perf_counter() - start) * 1000.0)
-    return {"median_ms": statistics.median(times), "p90_ms": sorted(times)[
-        min(len(times) - 1, int(0.9 * len(times)))], "repeats": repeats,
-        **_memory(device, before), "parameters": sum(p.numel() for p in policy.parameters())}
+    latency = time_chunks(lambda: model.generate_actions(batch), repeats, device)
+    return {**latency, **_memory(device, before),
+            "parameters": sum(p.numel() for p in policy.parameters())}
 
 
 def lerobot_training(config_name: str, images: bool, device: str, steps: int
@@ -155,15 +145,7 @@ def lerobot_training(config_name: str, images: bool, device: str, steps: int
         loss.backward()
         optimizer.step()
 
-    step()
-    _sync(device)
-    start = time.perf_counter()
-    for _ in range(steps):
-        step()
-    _sync(device)
-    seconds = time.perf_counter() - start
-    return {"batch_size": size, "steps": steps, "steps_per_s": steps / seconds,
-            "samples_per_s": steps * size / seconds, **_memory(device, before)}
+    return {**time_steps(step, steps, size, device), **_memory(device, before)}
 
 
 def _mib(row: dict[str, Any]) -> float:

@@ -38,9 +38,8 @@ class JointGroup:
 
     ``write`` sends every bus's commands, a frame per bus in turn (``write_buses``), before
     ``read`` collects any reply, so the buses work in parallel and a cycle costs one bus's
-    time, not the sum. Each joint's ``ratio``
-    (joint unit per motor rad: a gripper rack, the torso drum) is applied here, so the buses
-    and the motors work in radians.
+    time, not the sum. Each joint's ``ratio`` (joint unit per motor rad: a gripper rack,
+    the torso drum) is applied here, so the buses and the motors work in radians.
     """
 
     def __init__(self, buses: Sequence[MitMotorBus], ratios: Sequence[Sequence[float]],
