@@ -109,6 +109,20 @@ def test_one_handed_demonstrations_to_the_far_end_of_the_bin_succeed(seed: int) 
     assert summary.success and summary.steps < 150
 
 
+def test_a_demonstration_through_the_leader_reaches_a_tomato_at_the_back_of_the_cabinet(
+        ) -> None:
+    """The tomato at the back of its region: on the reach line to its centre the palm
+    caught the cabinet top's front edge and the hand on the leader stopped 12 cm short,
+    where the direct expert's stiff arm slid past; the expert now grasps 1 cm lower."""
+    config = SimRunConfig(task="kitchen", episodes=1, seed=100018,
+                          runner=RunnerConfig(replan_every=1))
+    session = ControlSession(config, None)
+    [summary] = session.run()
+    session.close()
+    assert session.env.episode["tomato"][0] > 0.735
+    assert summary.success
+
+
 class _FixedExpert:
     def __init__(self, action: np.ndarray) -> None:
         self.action = action
@@ -223,3 +237,4 @@ def test_a_policy_that_gets_nothing_done_is_taken_over_after_the_patience(rule: 
         at(0.05 * k, (True, True), Mode.TELEOP)
     assert not op.driving  # done: handed back under the usual rule
     session.close()
+

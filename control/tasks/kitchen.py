@@ -341,6 +341,10 @@ class KitchenExpert:
     reach_yaw = 0.1  # heading of the right hand into the cabinet: nearly square to its front
     reach_pitch = 0.7  # rad below horizontal: fingers reach the floor, wrist clears the ceiling
     entry_distance = 0.20  # m back along the reach line: fingertips outside the cabinet
+    # Grasp point below the tomato's centre (m): the reach line runs that much lower, so the
+    # palm clears the cabinet top's front edge for a tomato at the back of its region (it
+    # grazed it: the direct expert's stiff arm slid past, a hand on the leader stopped).
+    grasp_below = 0.01
     carry_clearance = 0.05  # tomato bottom above the pot rim while carrying (m)
     release_height = 0.015  # tomato centre above the pot rim when it is let go (m)
     approach_height = 0.05  # top-down pre-grasp above a handle or dial: the handle is high (m)
@@ -455,14 +459,15 @@ class KitchenExpert:
         if opening < r - 0.008:
             # Closed on nothing: open, and back off along the reach line.
             return pin.SE3(self.reach_rot, here - 0.02 * self.reach_dir), wide
-        entry = tomato - self.entry_distance * self.reach_dir
+        grasp = tomato - np.array([0.0, 0.0, self.grasp_below])
+        entry = grasp - self.entry_distance * self.reach_dir
         # Distance of the hand from the reach line, and how far along it the hand is.
         along = float(np.dot(here - entry, self.reach_dir))
         off_line = np.linalg.norm(here - entry - along * self.reach_dir)
         turned = np.linalg.norm(pin.log3(self.reach_rot.T @ tcp.rotation))
         if off_line < 0.012 and turned < 0.15 and along > -0.02:
-            near = np.linalg.norm(here - tomato) < 0.012
-            return pin.SE3(self.reach_rot, tomato), GRIPPER_CLOSED if near else wide
+            near = np.linalg.norm(here - grasp) < 0.012
+            return pin.SE3(self.reach_rot, grasp), GRIPPER_CLOSED if near else wide
         if inside and off_line > 0.03:
             # Off the line inside the cabinet: straight back out before lining up.
             return pin.SE3(self.reach_rot, here - 0.05 * self.reach_dir), wide
