@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from control.tasks.base import set_free_body
 from control.tasks.env import TaskEnv
+from control.tasks.motion import top_down
 from control.tasks.pick import TASK_TYPES, PickTask, default_config
 
 
@@ -128,3 +131,23 @@ def test_low_dim_observation_layout(env: TaskEnv) -> None:
     obs = env.reset(0)
     # 17 joints + 3 base pose + bar pose 7 + length 1 + task type 4 + bin position 3
     assert obs.low_dim().shape == (17 + 3 + 7 + 1 + len(TASK_TYPES) + 3,)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3),
+       st.sampled_from([None, "home"]), st.booleans())
+def test_top_down_is_a_rotation_pointing_down_for_any_finger_axis(
+        axis: list[float], reference: str | None, vertical: bool) -> None:
+    """Every finger axis, a vertical one included (the y axis of a bar rolled onto its side,
+    which made the expert's action NaN): a proper rotation, pointing straight down, its
+    fingers closing along the axis' level direction where it has one."""
+    finger = np.array([0.0, 0.0, 1.0]) if vertical else np.array(axis)
+    ref = top_down(np.array([1.0, 0.0, 0.0])) if reference else None
+    rot = top_down(finger, ref)
+    assert np.all(np.isfinite(rot))
+    np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-9)
+    assert np.linalg.det(rot) == pytest.approx(1.0)
+    np.testing.assert_allclose(rot[:, 2], [0.0, 0.0, 1.0], atol=1e-9)
+    level = np.array([finger[0], finger[1], 0.0])
+    if np.linalg.norm(level) > 1e-6:
+        assert abs(rot[:, 1] @ level) == pytest.approx(np.linalg.norm(level))

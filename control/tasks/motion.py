@@ -30,8 +30,15 @@ class MotionLimits:
 
 def top_down(finger_axis: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
     """Rotation of a TCP pointing straight down with its fingers closing along
-    ``finger_axis`` (horizontal). Of the two such rotations, the one nearer ``reference``."""
+    ``finger_axis`` (horizontal). Of the two such rotations, the one nearer ``reference``.
+    A vertical ``finger_axis`` has no level direction to close along (the y axis of a bar
+    rolled onto its side: it made the pick expert's action NaN); the fingers then keep the
+    reference's level direction, or world y."""
     y = np.array([finger_axis[0], finger_axis[1], 0.0])
+    if np.linalg.norm(y) < 1e-9 and reference is not None:
+        y = np.array([reference[0, 1], reference[1, 1], 0.0])
+    if np.linalg.norm(y) < 1e-9:
+        y = np.array([0.0, 1.0, 0.0])
     y /= np.linalg.norm(y)
     z = np.array([0.0, 0.0, 1.0])  # the gripper points along its -z
     candidates = [np.column_stack([np.cross(s * y, z), s * y, z]) for s in (1.0, -1.0)]
