@@ -95,6 +95,7 @@ class EpisodeSummary:
     help_requests: int = 0  # times the copilot asked for help
     # take-overs that came within HELP_WINDOW s after a request: the requests that were right
     interventions_after_help: int = 0
+    gave_up: bool = False  # the simulated operator ended it, stuck (OperatorConfig.give_up)
 
 
 @dataclass
@@ -385,7 +386,8 @@ class ControlSession:
         return EpisodeSummary(seed, tally.steps, tally.human, len(takeovers), success, progress,
                               end_time, wall, saved, tuple(f"{a.kind}: {a.message}"
                                                            for a in core.alerts),
-                              len(core.help_requests), after_help)
+                              len(core.help_requests), after_help,
+                              operator is not None and operator.gave_up)
 
     def _prepare_policy(self, request: StartRequest | None) -> None:
         """The policy the episode runs: a pending deployment, or the one the command names."""

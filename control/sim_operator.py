@@ -6,6 +6,8 @@ It watches the policy the way a person would and decides when to step in:
 - `gated` rule (HG-DAgger style): take over once the disagreement has stayed above eps for a
   few policy steps, drive the expert's action, release once it has stayed below a smaller
   release threshold.
+Either way it takes over a policy that gets nothing done for a while (its patience), and
+gives up, ending the episode as a failure, when it is stuck itself.
 It drives like a person: its hand pushes the leader (joint torques from a hand impedance
 toward the target) through the same bilateral path, sets the trigger, the joystick and
 the gantry, and presses take-over / release / save on the handle's input bus.
@@ -48,7 +50,20 @@ class OperatorConfig:
     # s a person lets the policy drive without a subtask getting done before stepping in
     # (a policy can wander close to the expert's next step and never finish); None: never.
     patience: float | None = 5.0
+    # When a person driving gives up and ends the episode (kept, as a failure) rather than
+    # stand by to the step limit, as the simulated one did: those steps went into the
+    # dataset as the person's labels. Stuck states the expert cannot get out of: a bar hung
+    # on the bin's wall (it holds still), a grasp wedged across the fingers (it re-grasps in
+    # a loop), a goal out of reach. None: never.
+    give_up_still: float | None = 3.0  # s their commands stand still, a subtask left
+    give_up: float | None = 10.0  # s driving without getting a subtask done (the longest
+    # subtask through the leader takes 7 s: transport's lift and drive)
     answer_help: bool = False  # take over when the copilot asks for help
+
+
+# How far (rad, m, m/s ÷ 10) the person's commands may wander while standing still: the
+# expert's jitter against a contact. A hand moving at its 0.3 m/s leaves it in 2-3 steps.
+STILL = 0.05
 
 
 class LeaderHand:
@@ -133,6 +148,10 @@ class SimulatedOperator:
         self._progress = 0
         self._waiting_since: float | None = None  # the policy has had control since
         self._rescuing = False  # took over a stalled policy: drives to the next subtask
+        self.gave_up = False  # ended the episode, stuck
+        self._still_at: np.ndarray | None = None  # the commands standing still since...
+        self._still_since: float | None = None  # ...this time
+        self._working_since: float | None = None  # driving with nothing done since
 
     def observe(self, obs: Observation, proposal: np.ndarray | None, mode: Mode,
                 progress: tuple[bool, ...] = (), help_requested: bool = False) -> None:
@@ -140,13 +159,15 @@ class SimulatedOperator:
         the subtasks done so far), and what they decide."""
         expert = self.expert.act(obs)
         c = self.config
-        if self.teleop_only:
-            self._drive(expert)
-            return
         done = sum(progress)
-        if done > self._progress:
+        if self.teleop_only:
+            self._drive(expert, obs.time, done > self._progress)
+            self._progress = done
+            return
+        advanced = done > self._progress
+        if advanced:
             self._rescuing = False  # the stuck part is done: the usual rules from here
-        if mode is not Mode.POLICY or done > self._progress or self._waiting_since is None:
+        if mode is not Mode.POLICY or advanced or self._waiting_since is None:
             self._waiting_since = obs.time  # it just got control, or just got something done
         self._progress = done
         stalled = (c.patience is not None and mode is Mode.POLICY and not self.driving
@@ -175,7 +196,7 @@ class SimulatedOperator:
             if self.driving:
                 blend = expert if proposal is None or not np.all(np.isfinite(proposal)) else (
                     (1 - c.beta) * proposal + c.beta * expert)
-                self._drive(blend)
+                self._drive(blend, obs.time, advanced)
             return
         if not self.driving:
             self._above = self._above + 1 if gap > c.epsilon else 0
@@ -186,7 +207,7 @@ class SimulatedOperator:
             if self._below >= c.release_steps:
                 self._release()
         if self.driving:
-            self._drive(expert)
+            self._drive(expert, obs.time, advanced)
 
     def _take_over(self, stalled: bool = False) -> None:
         if stalled:
@@ -195,6 +216,7 @@ class SimulatedOperator:
         self.driving = True
         self.interventions += 1
         self._above = self._below = 0
+        self._still_at = self._still_since = self._working_since = None
         if self.config.takeover == "button":
             self.bus.press(Button.TAKE_OVER, "simulated")
 
@@ -209,11 +231,33 @@ class SimulatedOperator:
         self._above = self._below = 0
         self.bus.press(Button.RELEASE, "simulated")
 
-    def _drive(self, action: np.ndarray) -> None:
+    def _drive(self, action: np.ndarray, now: float, advanced: bool) -> None:
+        self._check_stuck(action, now, advanced)
         self.hand.hold(action[self._arm])
         trigger = 1.0 - np.clip(action[self._grip] / self._open, 0.0, 1.0)
         self.bus.set_axes(gripper=trigger, base=self.layout.base(action),
                           torso=float(action[self._torso]))
+
+    def _check_stuck(self, action: np.ndarray, now: float, advanced: bool) -> None:
+        """Ends the episode when the person is stuck (``give_up_still``, ``give_up``)."""
+        c = self.config
+        if self.gave_up:
+            return
+        if advanced or self._working_since is None:
+            self._working_since = now
+        commands = np.concatenate([action[self._arm], action[self._grip],
+                                   [action[self._torso]], 10.0 * self.layout.base(action)])
+        # Standing still: every command within STILL of where it stood when it stopped
+        # (a base command moving at all counts as moving).
+        if (advanced or self._still_at is None
+                or np.max(np.abs(commands - self._still_at)) > STILL):
+            self._still_at, self._still_since = commands, now
+        assert self._still_since is not None
+        stuck = ((c.give_up_still is not None and now - self._still_since > c.give_up_still)
+                 or (c.give_up is not None and now - self._working_since > c.give_up))
+        if stuck:
+            self.gave_up = True
+            self.bus.press(Button.SAVE, "simulated")
 
     def apply(self) -> None:
         """Every physics step: the hand's push on the leader (nothing when hands are off)."""

@@ -147,7 +147,8 @@ def collect(spec: RolloutSpec, seeds: range, workers: int, say: Progress) -> Col
         done += 1
         say(f"  {folder.name} {done}/{len(seeds)}: seed {e.seed} "
             f"{'success' if e.success else 'failure'}, {e.human_steps}/{e.steps} steps by "
-            f"the operator, {e.interventions} take-overs")
+            f"the operator, {e.interventions} take-overs"
+            f"{', gave up stuck' if e.gave_up else ''}")
 
     episodes = run_episodes(spec, seeds, workers, heard)
     mark.write_text(json.dumps([asdict(e) for e in episodes]))

@@ -238,3 +238,97 @@ def test_a_policy_that_gets_nothing_done_is_taken_over_after_the_patience(rule: 
     assert not op.driving  # done: handed back under the usual rule
     session.close()
 
+
+class _SteppingExpert:
+    """An expert whose arm targets move by ``step`` rad per call, from a base action."""
+
+    def __init__(self, action: np.ndarray, step: float) -> None:
+        self.action = action.copy()
+        self.step = step
+
+    def act(self, obs):
+        self.action[:7] += self.step
+        return self.action.copy()
+
+
+def _stuck_operator(session: ControlSession, expert: object, config: OperatorConfig,
+                    teleop_only: bool):
+    from control.inputs import InputBus
+
+    bus = InputBus()
+    op = SimulatedOperator(expert, session.env.robot, bus, session.env.sim, config,  # type: ignore[arg-type]
+                           teleop_only=teleop_only)
+    if not teleop_only:
+        op._take_over()
+    bus.drain()
+    return op, bus
+
+
+@pytest.mark.parametrize("teleop_only", [False, True])
+def test_a_person_whose_commands_stand_still_with_a_subtask_left_gives_up(
+        teleop_only: bool) -> None:
+    # Stuck: their own commands standing still, a subtask left. After `give_up_still` s
+    # they press save (kept as a failure) rather than stand by to the step limit; commands
+    # that move, or a subtask getting done, restart the wait.
+    from dataclasses import replace
+
+    from control.inputs import Button
+    from control.modes import Mode
+
+    session = _session(None, policy=False)
+    obs = session.env.reset(0)
+    action = np.zeros(session.env.layout.size)
+    expert = _SteppingExpert(action, 0.02)
+    op, bus = _stuck_operator(session, expert, OperatorConfig(give_up_still=1.0, give_up=None,
+                                                              patience=None), teleop_only)
+
+    def at(t: float, progress: tuple[bool, bool] = (False, False)) -> None:
+        op.observe(replace(obs, time=t), action, Mode.TELEOP, progress)
+
+    for k in range(40):  # 2 s of moving commands
+        at(0.05 * k)
+    expert.step = 0.005  # jitter: 0.045 rad in all over the next 0.45 s, then still
+    for k in range(40, 49):
+        at(0.05 * k)
+    expert.step = 0.0
+    for k in range(49, 59):
+        at(0.05 * k)
+    for k in range(59, 78):  # a subtask done at 2.95 s: the wait starts over
+        at(0.05 * k, (True, False))
+    assert not op.gave_up and not any(e.button is Button.SAVE for e in bus.drain())
+    for k in range(78, 82):  # 1.1 s after the subtask, still: gives up
+        at(0.05 * k, (True, False))
+    assert op.gave_up
+    assert [e.button for e in bus.drain()].count(Button.SAVE) == 1
+    at(4.5, (True, False))
+    assert not any(e.button is Button.SAVE for e in bus.drain())  # once
+    session.close()
+
+
+def test_a_person_driving_without_getting_anything_done_gives_up() -> None:
+    # Busy but going nowhere (the expert re-grasping a wedged bar in a loop): after
+    # `give_up` s of driving with no subtask done since they took over, they end it.
+    from dataclasses import replace
+
+    from control.inputs import Button
+    from control.modes import Mode
+
+    session = _session(None, policy=False)
+    obs = session.env.reset(0)
+    action = np.zeros(session.env.layout.size)
+    op, bus = _stuck_operator(session, _SteppingExpert(action, 0.02),
+                              OperatorConfig(give_up_still=None, give_up=2.0, patience=None),
+                              teleop_only=False)
+
+    def at(t: float, progress: tuple[bool, bool]) -> None:
+        op.observe(replace(obs, time=t), action, Mode.TELEOP, progress)
+
+    for k in range(30):  # 1.5 s, then the first subtask done: the wait starts over
+        at(0.05 * k, (False, False))
+    for k in range(30, 68):  # 1.85 s more
+        at(0.05 * k, (True, False))
+    assert not op.gave_up
+    for k in range(68, 74):
+        at(0.05 * k, (True, False))
+    assert op.gave_up and [e.button for e in bus.drain()].count(Button.SAVE) == 1
+    session.close()
