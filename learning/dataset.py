@@ -99,8 +99,12 @@ def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 def load_episodes(paths: Iterable[Path], cameras: Sequence[str] = (),
                   image_size: tuple[int, int] | None = None
                   ) -> tuple[list[EpisodeArrays], Layout]:
-    """Every non-discarded episode under ``paths``, sorted by id, on one common layout."""
-    episodes, layout = [], None
+    """Every non-discarded episode under ``paths``, on one common layout, in a fixed order:
+    by reset seed, then id. Not by id alone: ids are random, so the same episodes collected
+    again (simulated rollouts are deterministic) trained in another order, and a seeded
+    training came out different."""
+    keyed: list[tuple[tuple[bool, int, str], EpisodeArrays]] = []
+    layout = None
     for path in find_episode_dirs(paths):
         try:
             episode = load_episode(path)
@@ -124,12 +128,13 @@ def load_episodes(paths: Iterable[Path], cameras: Sequence[str] = (),
             if image_size is None:
                 raise DatasetError("cameras given without an image size")
             images[cam] = resize_frames(np.stack(list(episode.video(cam))), image_size)
-        episodes.append(EpisodeArrays(meta.episode_id, obs, steps[ACTION_KEY].astype(np.float32),
-                                      steps["source"] == Source.HUMAN, images))
+        arrays = EpisodeArrays(meta.episode_id, obs, steps[ACTION_KEY].astype(np.float32),
+                               steps["source"] == Source.HUMAN, images)
+        keyed.append(((meta.seed is None, meta.seed or 0, meta.episode_id), arrays))
     if layout is None:
         raise DatasetError("no episodes to train on (none found, or all discarded)")
-    episodes.sort(key=lambda e: e.episode_id)
-    return episodes, layout
+    keyed.sort(key=lambda pair: pair[0])
+    return [arrays for _, arrays in keyed], layout
 
 
 def split_episodes(episodes: Sequence[EpisodeArrays], val_fraction: float, seed: int

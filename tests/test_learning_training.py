@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import uuid
 from dataclasses import replace
 from pathlib import Path
 
@@ -57,6 +58,30 @@ def test_dataset_excludes_discarded_and_builds_padded_windows(demos: Path) -> No
     # Last window: the last action repeated past the episode's end.
     assert torch.equal(b.action[1, 0], b.action[1, -1])
     assert b.obs.abs().max() <= 1 + 1e-5 and b.action.abs().max() <= 1 + 1e-5
+
+
+def test_the_same_episodes_collected_again_load_in_the_same_order(demos: Path,
+                                                                  tmp_path: Path) -> None:
+    """Simulated rollouts are deterministic, but every recording gets a new random id:
+    ordered by id, a teach round collected again (identical steps) trained in another
+    order, and its seeded fine-tune came out different (38 % against 40 % success).
+    Ordered by seed, the order is the same."""
+    again = tmp_path / "again"
+    dirs = record_demos(again, 4, seconds=1.5)
+    # New ids whose order runs against the seeds', so that an order by id shows.
+    by_seed = sorted(dirs, key=lambda d: read_meta(d).seed or 0)
+    ids = sorted((str(uuid.uuid4()) for _ in dirs), reverse=True)
+    for d, new_id in zip(by_seed, ids, strict=True):
+        meta = read_meta(d)
+        meta.episode_id = new_id
+        write_meta(d, meta)
+    first, _ = load_episodes([demos])
+    second, _ = load_episodes([again])
+    assert [e.episode_id for e in second] == sorted(ids, reverse=True)
+    # The fixture discarded one of its four; the second recording keeps all four.
+    by_content = {e.obs.tobytes(): i for i, e in enumerate(second)}
+    order = [by_content[e.obs.tobytes()] for e in first]
+    assert order == sorted(order)
 
 
 def test_intervention_weighting_and_split_by_episode(demos: Path) -> None:
