@@ -50,11 +50,11 @@ class OperatorConfig:
     # s a person lets the policy drive without a subtask getting done before stepping in
     # (a policy can wander close to the expert's next step and never finish); None: never.
     patience: float | None = 5.0
-    # When a person driving gives up and ends the episode (kept, as a failure) rather than
-    # stand by to the step limit, as the simulated one did: those steps went into the
-    # dataset as the person's labels. Stuck states the expert cannot get out of: a bar hung
-    # on the bin's wall (it holds still), a grasp wedged across the fingers (it re-grasps in
-    # a loop), a goal out of reach. None: never.
+    # When a person who is driving gives up and ends the episode (kept, as a failure), in a
+    # state the expert cannot get out of: a bar hung on the bin's wall (it holds still), a
+    # grasp wedged across the fingers (it re-grasps in a loop), a goal out of reach. Before,
+    # the simulated person stood by to the step limit, and those steps went into the
+    # dataset as the person's labels. None: never.
     give_up_still: float | None = 3.0  # s their commands stand still, a subtask left
     give_up: float | None = 10.0  # s driving without getting a subtask done (the longest
     # subtask through the leader takes 7 s: transport's lift and drive)
@@ -247,8 +247,8 @@ class SimulatedOperator:
             self._working_since = now
         commands = np.concatenate([action[self._arm], action[self._grip],
                                    [action[self._torso]], 10.0 * self.layout.base(action)])
-        # Standing still: every command within STILL of where it stood when it stopped
-        # (a base command moving at all counts as moving).
+        # Standing still: every command within STILL of where it stood when it stopped (the
+        # base's velocity scaled so that 5 mm/s counts as moving).
         if (advanced or self._still_at is None
                 or np.max(np.abs(commands - self._still_at)) > STILL):
             self._still_at, self._still_since = commands, now
