@@ -172,14 +172,30 @@ def _in_fresh_process(fn: Any, *args: Any) -> dict[str, Any]:
         return pool.apply(fn, args)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    """The options this benchmark and its LeRobot baseline (policy_lerobot.py) share."""
     parser.add_argument("--device", default="auto")
     parser.add_argument("--configs", default="small,paper")
     parser.add_argument("--images", action="store_true",
                         help="also with two 96×96 wrist cameras (the image encoder)")
     parser.add_argument("--train-steps", type=int, default=10)
     parser.add_argument("--out", default="benchmarks/results")
+
+
+def variants(args: argparse.Namespace) -> list[tuple[str, bool]]:
+    """(config name, with cameras) to measure: every config, then every config with images."""
+    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+    return [(c, False) for c in configs] + ([(c, True) for c in configs] if args.images else [])
+
+
+def repeats_for(config_name: str, images: bool, steps: int) -> int:
+    """Long chains of the big network on a CPU: fewer repeats, same median."""
+    return 3 if steps >= 100 and (config_name == "paper" or images) else 10
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_common_args(parser)
     parser.add_argument("--lerobot", default=".venv-lerobot/bin/python", metavar="PYTHON",
                         help="the interpreter of LeRobot's environment (benchmarks/"
                              "setup-lerobot.sh); the baseline runs where it exists")
@@ -190,16 +206,12 @@ def main() -> None:
     from learning.config import resolve_device
 
     device = resolve_device(args.device)
-    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
-    variants = [(c, False) for c in configs] + ([(c, True) for c in configs] if args.images
-                                                else [])
     console = Console(width=150)
     inference, training = [], []
-    for config_name, images in variants:
+    for config_name, images in variants(args):
         label = f"{config_name}{' + 2 cameras' if images else ''}"
         for sampler, steps in SAMPLERS:
-            # Long chains of the big network on a CPU: fewer repeats, same median.
-            repeats = 3 if steps >= 100 and (config_name == "paper" or images) else 10
+            repeats = repeats_for(config_name, images, steps)
             console.print(f"inference · {label} · {sampler} {steps} steps …", highlight=False)
             row = _in_fresh_process(measure_inference, config_name, images, device, sampler,
                                     steps, repeats)

@@ -45,10 +45,13 @@ from policy import (  # noqa: E402  (the path above makes the repository importa
     _in_fresh_process,
     _memory,
     _rss_mib,
+    add_common_args,
     measure_inference,
     measure_training,
+    repeats_for,
     time_chunks,
     time_steps,
+    variants,
 )
 
 STATE_DIM = 17  # the joints; the rest of the observation is the environment's state
@@ -155,11 +158,7 @@ def _mib(row: dict[str, Any]) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--configs", default="small,paper")
-    parser.add_argument("--images", action="store_true")
-    parser.add_argument("--train-steps", type=int, default=10)
-    parser.add_argument("--out", default="benchmarks/results")
+    add_common_args(parser)
     args = parser.parse_args()
     import lerobot
     import torch
@@ -169,17 +168,14 @@ def main() -> None:
     from learning.config import resolve_device
 
     device = resolve_device(args.device)
-    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
-    variants = [(c, False) for c in configs] + ([(c, True) for c in configs] if args.images
-                                                else [])
     console = Console(width=150)
     implementations = (("ours", measure_inference, measure_training),
                        ("LeRobot", lerobot_inference, lerobot_training))
     inference, training = [], []
-    for config_name, images in variants:
+    for config_name, images in variants(args):
         label = f"{config_name}{' + 2 cameras' if images else ''}"
         for sampler, steps in SAMPLERS:
-            repeats = 3 if steps >= 100 and (config_name == "paper" or images) else 10
+            repeats = repeats_for(config_name, images, steps)
             for name, infer, _ in implementations:
                 console.print(f"inference · {name} · {label} · {sampler} {steps} …",
                               highlight=False)
