@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from control.tasks.base import set_free_body
 from control.tasks.env import TaskEnv
 from control.tasks.motion import top_down
-from control.tasks.pick import TASK_TYPES, PickTask, default_config
+from control.tasks.pick import TASK_TYPES, PickTask, default_config, finger_room
 
 
 @pytest.fixture(scope="module")
@@ -107,6 +107,67 @@ def test_expert_recovers_when_the_bar_is_knocked_out_of_its_hands() -> None:
         obs = result.observation
     assert result.success
     assert env.steps > lifted_at + 20  # it really had to go back for the bar
+
+
+def _expert_from(task_type: str, seed: int, pose: list[float]):
+    """The expert from home arms, with the bar where a policy left it (``pose``: position
+    and quaternion, w x y z); the episode's reset seed places the bin."""
+    env = TaskEnv(PickTask(task_type=task_type))
+    expert = env.task.expert(env.robot)
+    env.reset(seed)
+    bar = "long_bar" if task_type == "long_both" else "short_bar"
+    set_free_body(env.sim, bar, np.array(pose[:3]), quat=np.array(pose[3:]))
+    env.sim.forward()
+    obs = env.observe()
+    while True:
+        result = env.step(expert.act(obs))
+        obs = result.observation
+        if result.done:
+            return result
+
+
+# States a policy left in teach rounds, where the operator's expert used to get stuck.
+def test_expert_grasps_a_bar_lying_beside_the_bin_without_landing_on_its_wall() -> None:
+    # Its far edge 2.5 cm from the bin's near wall: fully opened fingers land on the rim.
+    result = _expert_from("short_middle", 202019, [0.604, 0.11, 0.765, 0.739, 0, 0, 0.673])
+    assert result.success, result.subtasks
+
+
+def test_expert_slides_its_grasp_along_a_bar_whose_end_lies_by_the_bin() -> None:
+    # A long bar on its side, its right end 4 cm from the wall: the right hand's grasp has
+    # too little room there even for narrowly opened fingers.
+    result = _expert_from("long_both", 202003,
+                           [0.565, 0.087, 0.765, 0.439, 0.439, 0.554, 0.554])
+    assert result.success, result.subtasks
+
+
+def test_expert_places_again_a_bar_perched_on_the_bins_wall() -> None:
+    # "In the bin" (its centre inside the walls, below the rim) but up on the end wall.
+    result = _expert_from("short_left", 202000,
+                           [0.715, 0.15, 0.814, 0.704, 0.255, 0.053, 0.661])
+    assert result.success, result.subtasks
+    assert all(result.subtasks)  # lifted off the wall, then put down on the floor
+
+
+def test_finger_room_stops_at_the_bins_wall() -> None:
+    c = default_config()
+    bin_pos = np.array([0.725, 0.0, c.table_height])
+    near_face = bin_pos[0] - c.bin_inner_half[0] - c.bin_wall
+    along_y = np.array([0.0, 1.0, 0.0])
+    across_x = np.array([1.0, 0.0, 0.0])
+    room = finger_room(np.array([near_face - 0.025, 0.0, 0.76]), across_x, along_y, bin_pos, c)
+    assert 0.022 <= room <= 0.026
+    # Inside the bin, the walls bound it from within; far from it, nothing does.
+    inner_face = bin_pos[0] - c.bin_inner_half[0]
+    inside = finger_room(np.array([inner_face + 0.03, 0.0, 0.76]), across_x, along_y, bin_pos, c)
+    assert inside == pytest.approx(0.03, abs=0.003)
+    free = finger_room(np.array([0.45, 0.0, 0.76]), across_x, along_y, bin_pos, c)
+    assert free == pytest.approx(0.07, abs=0.002)
+    # A finger's width reaches the wall's corner from beside the bin's end.
+    end = bin_pos[1] + c.bin_inner_half[1] + c.bin_wall
+    corner = finger_room(np.array([near_face - 0.025, end + 0.008, 0.76]), across_x, along_y,
+                         bin_pos, c)
+    assert corner < 0.03
 
 
 def test_expert_survives_a_random_push(env: TaskEnv) -> None:

@@ -122,12 +122,16 @@ def body_pose(sim: SimBackend, name: str) -> np.ndarray:
     return np.concatenate([body.xpos, body.xquat])
 
 
-def set_free_body(sim: SimBackend, name: str, pos: np.ndarray, yaw: float) -> None:
-    """Place a body with a free joint at ``pos`` rotated ``yaw`` about z, at rest."""
+def set_free_body(sim: SimBackend, name: str, pos: np.ndarray, yaw: float = 0.0,
+                  quat: np.ndarray | None = None) -> None:
+    """Place a body with a free joint at ``pos`` rotated ``yaw`` about z (or to the
+    quaternion ``quat``, w x y z), at rest."""
     joint = sim.model.body(name).jntadr[0]
     qadr, dadr = sim.model.jnt_qposadr[joint], sim.model.jnt_dofadr[joint]
     sim.data.qpos[qadr:qadr + 3] = pos
-    sim.data.qpos[qadr + 3:qadr + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+    q = (np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]) if quat is None
+         else np.asarray(quat, dtype=float) / np.linalg.norm(quat))
+    sim.data.qpos[qadr + 3:qadr + 7] = q
     sim.data.qvel[dadr:dadr + 6] = 0.0
 
 

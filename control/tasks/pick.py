@@ -178,17 +178,108 @@ def _resting_in_bin(bar: np.ndarray, bin_pos: np.ndarray, c: PickConfig) -> bool
     return _in_bin(bar, bin_pos, c) and bar[2] - bin_pos[2] < c.bin_wall + c.bar_half_section * 1.6
 
 
+def _in_bin_wall(points: np.ndarray, bin_pos: np.ndarray, c: PickConfig) -> np.ndarray:
+    """Which of the (…, 2) table points lie over the bin's walls (the ring between the inner
+    and the outer outline; the bin stands square to the world)."""
+    rel = np.abs(points - bin_pos[:2])
+    inner = np.asarray(c.bin_inner_half)
+    outer = inner + c.bin_wall
+    return np.all(rel <= outer, axis=-1) & ~np.all(rel < inner, axis=-1)
+
+
+def finger_room(centre: np.ndarray, finger_axis: np.ndarray, along: np.ndarray,
+                bin_pos: np.ndarray, c: PickConfig, reach: float = GRIPPER_OPEN + 0.03,
+                finger_width: float = 0.012) -> float:
+    """How far (m) each finger can open from ``centre`` along ±``finger_axis`` before its
+    outer face, ``finger_width`` wide along ``along``, would land on the bin's wall.
+    Fingers reach down past the rim wherever the bar lies beside the bin, so this is a
+    footprint test on the table."""
+    u = np.array([finger_axis[0], finger_axis[1]])
+    u /= np.linalg.norm(u)
+    a = np.array([along[0], along[1]])
+    a /= max(np.linalg.norm(a), 1e-9)
+    step = 0.002
+    t = np.arange(0.0, reach, step)
+    room = reach
+    for sign in (1.0, -1.0):
+        for w in (-finger_width, 0.0, finger_width):
+            ray = centre[:2] + w * a + sign * t[:, None] * u
+            hit = np.flatnonzero(_in_bin_wall(ray, bin_pos, c))
+            if hit.size:
+                room = min(room, max(0.0, float(t[hit[0]]) - step))  # the last free sample
+    return room
+
+
 class PickExpert:
     """Grasp points → pre-grasp above → descend → close → lift → carry over the bin →
-    lower → release → retreat, chosen afresh from the observation at every step."""
+    lower → release → retreat, chosen afresh from the observation at every step.
+
+    Two things a policy leaves behind that a fixed grasp could not get out of:
+    - a bar beside the bin, where opened fingers land on its wall: the fingers open only
+      as far as the wall leaves room, and the grasp slides along the bar when that is too
+      little for the bar's section;
+    - a bar perched on the bin's wall, "in the bin" but not down on its floor: once it has
+      lain still there for ``perched_after`` seconds, it is grasped and placed again. The
+      wait (the one thing remembered between steps, and learnt again from any state) keeps
+      a bar still falling from a release from being caught again.
+    """
 
     approach_height = 0.10  # pre-grasp above the grasp point (m)
     carry_clearance = 0.10  # bar bottom above the bin rim while carrying (m)
     release_height = 0.035  # bar centre above the bin floor when it is let go (m)
+    perched_after = 0.5  # s a bar lies still in the bin, off its floor, before a re-grasp
+    wall_margin = 0.006  # between a finger's outer face and the bin's wall (m)
+    grasp_slide = 0.01  # step along the bar when looking for room between bar and wall (m)
 
     def __init__(self, robot: RobotDescription, config: PickConfig) -> None:
         self.config = config
         self.driver = ArmDriver(robot, MotionLimits(speed=0.30))
+        self._still_since: tuple[float, np.ndarray] | None = None  # (time, bar position)
+
+    def _perched(self, obs: Observation, bar: np.ndarray, bin_pos: np.ndarray) -> bool:
+        """In the bin, off its floor, and still for ``perched_after`` s."""
+        c = self.config
+        if not _in_bin(bar, bin_pos, c) or _resting_in_bin(bar, bin_pos, c):
+            self._still_since = None
+            return False
+        if self._still_since is None or np.linalg.norm(bar - self._still_since[1]) > 0.002:
+            self._still_since = (obs.time, bar.copy())
+        return obs.time - self._still_since[0] >= self.perched_after
+
+    def _grasp_offsets(self, task_type: str, nominal: float, length: float) -> list[float]:
+        """Offsets along the bar to try, nominal first, then toward the bar's middle (the
+        two hands keep 12 cm apart) or, for one hand, either way (3 cm from the ends)."""
+        steps = np.arange(1, 9) * self.grasp_slide
+        if nominal == 0.0:
+            limit = length / 2 - 0.03
+            out = [0.0]
+            for d in steps[steps <= limit]:
+                out += [float(d), float(-d)]
+            return out
+        sign = np.sign(nominal)
+        return [nominal] + [float(nominal - sign * d) for d in steps if abs(nominal) - d >= 0.06]
+
+    def _grasp_plan(self, bar_pose: pin.SE3, offsets: list[float], finger_axis: np.ndarray,
+                    bin_pos: np.ndarray) -> tuple[float, float]:
+        """(offset along the bar, finger opening): the first offset whose fingers can open
+        ``wall_margin`` clear of the bin's wall with room for the bar's section to spare,
+        else the one with the most room."""
+        c = self.config
+        half = c.bar_half_section
+        axis = bar_pose.rotation[:, 0]
+        best = (offsets[0], -np.inf)
+        rim = bin_pos[2] + c.bin_height
+        for o in offsets:
+            point = bar_pose.translation + o * axis
+            if point[2] - half - self.wall_margin > rim:
+                return o, GRIPPER_OPEN  # fingertips stay above the walls
+            room = finger_room(point, finger_axis, axis, bin_pos, c) - 0.012 - self.wall_margin
+            opening = min(GRIPPER_OPEN, room)
+            if opening >= half + 0.008:
+                return o, opening
+            if opening > best[1]:
+                best = (o, opening)
+        return best[0], max(best[1], half + 0.004)
 
     def _hands(self, task_type: str, length: float) -> dict[str, float]:
         """Hand → grasp offset along the bar (its local x)."""
@@ -213,17 +304,19 @@ class PickExpert:
         if axis[1] < 0:
             hands = {s: -o for s, o in hands.items()}
         tcp = {s: d.tcp(obs, s) for s in ARM_SIDES}
-        # TCP a little above the bar's centre line, so the fingertips clear the table.
-        lift = np.array([0.0, 0.0, 0.004])
-        grasp = {s: bar_pose.translation + o * axis + lift for s, o in hands.items()}
         across = bar_rot[:, 1]
         half = c.bar_half_section
+        length = float(obs.objects["bar_length"][0])
+        # Held: closed on the bar's section with the TCP on its centre line (wherever along
+        # it the grasp slid to).
         held = {s: (half - 0.008 < d.gripper(obs, s) < half + 0.004
-                    and np.linalg.norm(tcp[s].translation - grasp[s]) < 0.03) for s in hands}
+                    and _off_centre_line(tcp[s].translation, bar_pose, length) < 0.03)
+                for s in hands}
         goals: dict[str, pin.SE3 | None] = {s: None for s in ARM_SIDES}
         grippers = {s: GRIPPER_OPEN for s in ARM_SIDES}
+        perched = self._perched(obs, bar[:3], bin_pos)
 
-        if _in_bin(bar[:3], bin_pos, c):
+        if _in_bin(bar[:3], bin_pos, c) and not perched:
             for s in hands:
                 grippers[s] = GRIPPER_OPEN
                 if d.gripper(obs, s) > half + 0.01:  # released: lift clear, then rest
@@ -243,7 +336,6 @@ class PickExpert:
             # Lie along the bin's long axis (world y): the bar yaw nearest to ±pi/2.
             goal_yaw = np.pi / 2 if np.cos(yaw - np.pi / 2) >= 0 else -np.pi / 2
             # Anywhere along the bin's long axis will do: the nearest spot saves reach.
-            length = float(obs.objects["bar_length"][0])
             slack = max(0.0, c.bin_inner_half[1] - length / 2 - 0.03)
             drop_xy = np.array([bin_pos[0], np.clip(bar[1], bin_pos[1] - slack,
                                                     bin_pos[1] + slack)])
@@ -273,9 +365,13 @@ class PickExpert:
             return d.act(obs, goals, grippers, torso=c.torso_height,
                          hand_limits=MotionLimits(speed=1.0, turn_rate=3.0))
 
-        for s in hands:
-            g = grasp[s]
+        # TCP a little above the bar's centre line, so the fingertips clear the table.
+        lift = np.array([0.0, 0.0, 0.004])
+        for s, nominal in hands.items():
             rot = top_down(across, d.home_rotation(s))
+            offset, open_to = self._grasp_plan(
+                bar_pose, self._grasp_offsets(task_type, nominal, length), rot[:, 1], bin_pos)
+            g = bar_pose.translation + offset * axis + lift
             pre = g + np.array([0, 0, self.approach_height])
             here = tcp[s].translation
             xy_off = np.linalg.norm(here[:2] - g[:2])
@@ -287,17 +383,27 @@ class PickExpert:
                 goals[s] = tcp[s]
             elif opening < half - 0.008:
                 # Closed on nothing: open and back off upward.
-                grippers[s] = GRIPPER_OPEN
+                grippers[s] = open_to
                 goals[s] = pin.SE3(rot, np.array([*here[:2], max(here[2], pre[2])]))
             elif xy_off < 0.012 and turned < 0.15:
                 near = np.linalg.norm(here - g) < 0.012
-                grippers[s] = GRIPPER_CLOSED if near else GRIPPER_OPEN
+                grippers[s] = GRIPPER_CLOSED if near else open_to
                 goals[s] = pin.SE3(rot, g)
             elif here[2] < pre[2] - 0.03 and xy_off > 0.03:
+                grippers[s] = open_to
                 goals[s] = pin.SE3(rot, np.array([*here[:2], pre[2]]))  # up before across
             else:
+                grippers[s] = open_to
                 goals[s] = pin.SE3(rot, pre)
         return d.act(obs, goals, grippers, torso=c.torso_height)
+
+
+def _off_centre_line(point: np.ndarray, bar_pose: pin.SE3, length: float) -> float:
+    """Distance (m) from ``point`` to the bar's centre line, between its ends."""
+    axis = bar_pose.rotation[:, 0]
+    rel = point - bar_pose.translation
+    along = float(np.clip(rel @ axis, -length / 2, length / 2))
+    return float(np.linalg.norm(rel - along * axis))
 
 
 def _tilt(rot: np.ndarray) -> np.ndarray:
