@@ -141,6 +141,32 @@ def test_expert_slides_its_grasp_along_a_bar_whose_end_lies_by_the_bin() -> None
     assert result.success, result.subtasks
 
 
+def test_a_hand_that_holds_drags_the_bar_clear_for_the_hand_that_has_no_room() -> None:
+    # Yawed so its left end lies 1.5 cm from the bin's wall and its right end 5 cm: the
+    # right hand grasps, and drags the bar away until the left one's fingers fit.
+    cfg = default_config()
+    env = TaskEnv(PickTask(task_type="short_middle"))
+    expert = env.task.expert(env.robot)
+    env.reset(202019)  # bin at (0.725, 0.1)
+    set_free_body(env.sim, "short_bar", np.array([0.605, 0.11, cfg.table_height + 0.015]),
+                  np.pi / 2 - 0.2)
+    env.sim.forward()
+    obs = env.observe()
+    while True:
+        result = env.step(expert.act(obs))
+        obs = result.observation
+        if result.done:
+            break
+    assert result.success, result.subtasks
+
+
+def test_expert_grasps_a_bar_rolled_onto_its_side_square_to_its_length() -> None:
+    # Its own y axis points up: the fingers must still close across the bar, not along it.
+    result = _expert_from("short_right", 101004,
+                          [0.493, -0.098, 0.765, 0.638, -0.638, -0.305, 0.305])
+    assert result.success, result.subtasks
+
+
 def test_expert_places_again_a_bar_perched_on_the_bins_wall() -> None:
     # "In the bin" (its centre inside the walls, below the rim) but up on the end wall.
     result = _expert_from("short_left", 202000,

@@ -260,26 +260,28 @@ class PickExpert:
         return [nominal] + [float(nominal - sign * d) for d in steps if abs(nominal) - d >= 0.06]
 
     def _grasp_plan(self, bar_pose: pin.SE3, offsets: list[float], finger_axis: np.ndarray,
-                    bin_pos: np.ndarray) -> tuple[float, float]:
-        """(offset along the bar, finger opening): the first offset whose fingers can open
-        ``wall_margin`` clear of the bin's wall with room for the bar's section to spare,
-        else the one with the most room."""
+                    bin_pos: np.ndarray) -> tuple[float, float, bool]:
+        """(offset along the bar, finger opening, room): the first offset whose fingers can
+        open ``wall_margin`` clear of the bin's wall with room for the bar's section to
+        spare; else, with ``room`` False, the one with the most room (the nearest to nominal
+        of those within a millimetre of it, so the choice does not flicker)."""
         c = self.config
         half = c.bar_half_section
         axis = bar_pose.rotation[:, 0]
-        best = (offsets[0], -np.inf)
         rim = bin_pos[2] + c.bin_height
+        tried: list[tuple[float, float]] = []
         for o in offsets:
             point = bar_pose.translation + o * axis
             if point[2] - half - self.wall_margin > rim:
-                return o, GRIPPER_OPEN  # fingertips stay above the walls
+                return o, GRIPPER_OPEN, True  # fingertips stay above the walls
             room = finger_room(point, finger_axis, axis, bin_pos, c) - 0.012 - self.wall_margin
             opening = min(GRIPPER_OPEN, room)
             if opening >= half + 0.008:
-                return o, opening
-            if opening > best[1]:
-                best = (o, opening)
-        return best[0], max(best[1], half + 0.004)
+                return o, opening, True
+            tried.append((o, opening))
+        most = max(opening for _, opening in tried)
+        o, opening = next(t for t in tried if t[1] >= most - 0.001)
+        return o, max(opening, half + 0.004), False
 
     def _hands(self, task_type: str, length: float) -> dict[str, float]:
         """Hand → grasp offset along the bar (its local x)."""
@@ -304,7 +306,11 @@ class PickExpert:
         if axis[1] < 0:
             hands = {s: -o for s, o in hands.items()}
         tcp = {s: d.tcp(obs, s) for s in ARM_SIDES}
-        across = bar_rot[:, 1]
+        # Fingers close level and square to the bar's length, whichever face is up (a bar
+        # rolled onto its side has its own y axis pointing up).
+        across = np.cross([0.0, 0.0, 1.0], axis)
+        if np.linalg.norm(across) < 0.2:  # standing on end: its y axis is level
+            across = bar_rot[:, 1]
         half = c.bar_half_section
         length = float(obs.objects["bar_length"][0])
         # Held: closed on the bar's section with the TCP on its centre line (wherever along
@@ -367,24 +373,39 @@ class PickExpert:
 
         # TCP a little above the bar's centre line, so the fingertips clear the table.
         lift = np.array([0.0, 0.0, 0.004])
+        plans = {}
         for s, nominal in hands.items():
             rot = top_down(across, d.home_rotation(s))
-            offset, open_to = self._grasp_plan(
+            offset, open_to, room = self._grasp_plan(
                 bar_pose, self._grasp_offsets(task_type, nominal, length), rot[:, 1], bin_pos)
-            g = bar_pose.translation + offset * axis + lift
+            plans[s] = (rot, bar_pose.translation + offset * axis + lift, open_to, room)
+        # A hand with no room beside the bin's wall waits above while the hands that hold
+        # drag the bar clear of the wall, low over the table.
+        cramped = [s for s in hands if not plans[s][3] and not held[s]]
+        drag_to = None
+        if cramped and any(held.values()) and not _in_bin(bar[:3], bin_pos, c):
+            away = _away_from_bin(plans[cramped[0]][1], bin_pos, c)
+            drag_to = step_toward(bar_pose, pin.SE3(bar_rot, np.array(
+                [*(bar[:2] + 0.05 * away), c.table_height + half + 0.01])), d.limits)
+        for s in hands:
+            rot, g, open_to, _room = plans[s]
             pre = g + np.array([0, 0, self.approach_height])
             here = tcp[s].translation
             xy_off = np.linalg.norm(here[:2] - g[:2])
             turned = np.linalg.norm(pin.log3(rot.T @ tcp[s].rotation))
             opening = d.gripper(obs, s)
             if held[s]:
-                # Hold still until the other hand has its grasp too.
+                # Hold still until the other hand has its grasp too (or drag the bar clear).
                 grippers[s] = GRIPPER_CLOSED
-                goals[s] = tcp[s]
+                goals[s] = tcp[s] if drag_to is None else drag_to.act(bar_pose.actInv(tcp[s]))
             elif opening < half - 0.008:
                 # Closed on nothing: open and back off upward.
                 grippers[s] = open_to
                 goals[s] = pin.SE3(rot, np.array([*here[:2], max(here[2], pre[2])]))
+            elif drag_to is not None and s in cramped:
+                grippers[s] = open_to
+                goals[s] = pin.SE3(rot, np.array([*here[:2], pre[2]]) if here[2] < pre[2] - 0.03
+                                   else pre)
             elif xy_off < 0.012 and turned < 0.15:
                 near = np.linalg.norm(here - g) < 0.012
                 grippers[s] = GRIPPER_CLOSED if near else open_to
@@ -396,6 +417,16 @@ class PickExpert:
                 grippers[s] = open_to
                 goals[s] = pin.SE3(rot, pre)
         return d.act(obs, goals, grippers, torso=c.torso_height)
+
+
+def _away_from_bin(point: np.ndarray, bin_pos: np.ndarray, c: PickConfig) -> np.ndarray:
+    """Unit table direction from the bin's wall nearest ``point`` (outside the bin) out."""
+    rel = point[:2] - bin_pos[:2]
+    beyond = np.abs(rel) - (np.asarray(c.bin_inner_half) + c.bin_wall)
+    k = int(np.argmax(beyond))
+    out = np.zeros(2)
+    out[k] = 1.0 if rel[k] >= 0 else -1.0
+    return out
 
 
 def _off_centre_line(point: np.ndarray, bar_pose: pin.SE3, length: float) -> float:
