@@ -72,6 +72,8 @@ class Gripper:
     tcp_offset: float  # flange to the grasp point between the fingertips (m)
     grip_force: float  # N, continuous (paper: 25 N)
     max_speed: float  # finger speed (m/s): full stroke in well under 1 s
+    finger_width: float = 0.024  # across the closing direction (m)
+    finger_thickness: float = 0.012  # along the closing direction (m)
 
 
 @dataclass(frozen=True)

@@ -140,7 +140,7 @@ def _add_arm(b: _Builder, robot: RobotDescription, side: str, mount_parent: str,
                                                                           g.palm_size))
     b.shape(link, _box(g.palm_size), xyz=(0, 0, -g.palm_size[2]))
     b.joint(f"{side}_flange_fixed", "fixed", parent, base, xyz=(0, 0, -g.flange_offset))
-    finger_half = (0.012, 0.006, g.finger_length / 2)
+    finger_half = (g.finger_width / 2, g.finger_thickness / 2, g.finger_length / 2)
     finger_inertia = _box_inertia(g.finger_mass, finger_half)
     z_finger = -2 * g.palm_size[2] - g.finger_length / 2
     for name, sign, mimic in (("a", 1.0, None), ("b", -1.0, robot.gripper_joint_name(side))):

@@ -189,11 +189,11 @@ def _in_bin_wall(points: np.ndarray, bin_pos: np.ndarray, c: PickConfig) -> np.n
 
 def finger_room(centre: np.ndarray, finger_axis: np.ndarray, along: np.ndarray,
                 bin_pos: np.ndarray, c: PickConfig, reach: float = GRIPPER_OPEN + 0.03,
-                finger_width: float = 0.012) -> float:
-    """How far (m) each finger can open from ``centre`` along ±``finger_axis`` before its
-    outer face, ``finger_width`` wide along ``along``, would land on the bin's wall.
-    Fingers reach down past the rim wherever the bar lies beside the bin, so this is a
-    footprint test on the table."""
+                half_width: float = 0.012) -> float:
+    """Distance (m) from ``centre`` along ±``finger_axis`` to the bin's wall, over a
+    finger's footprint ``half_width`` either side of that line along ``along``: how far a
+    finger's outer face can open. Fingers reach down past the rim wherever the bar lies
+    beside the bin, so this is a footprint test on the table."""
     u = np.array([finger_axis[0], finger_axis[1]])
     u /= np.linalg.norm(u)
     a = np.array([along[0], along[1]])
@@ -202,7 +202,7 @@ def finger_room(centre: np.ndarray, finger_axis: np.ndarray, along: np.ndarray,
     t = np.arange(0.0, reach, step)
     room = reach
     for sign in (1.0, -1.0):
-        for w in (-finger_width, 0.0, finger_width):
+        for w in (-half_width, 0.0, half_width):
             ray = centre[:2] + w * a + sign * t[:, None] * u
             hit = np.flatnonzero(_in_bin_wall(ray, bin_pos, c))
             if hit.size:
@@ -214,10 +214,14 @@ class PickExpert:
     """Grasp points → pre-grasp above → descend → close → lift → carry over the bin →
     lower → release → retreat, chosen afresh from the observation at every step.
 
-    Two things a policy leaves behind that a fixed grasp could not get out of:
+    States a policy leaves behind that a grasp planned as for a demonstration could not get
+    out of:
     - a bar beside the bin, where opened fingers land on its wall: the fingers open only
-      as far as the wall leaves room, and the grasp slides along the bar when that is too
-      little for the bar's section;
+      as far as the wall leaves room, the grasp slides along the bar when that is too
+      little for the bar's section, and where one hand still has no room, a hand that holds
+      drags the bar clear;
+    - a bar rolled onto its side: the fingers close square to its length, not along its
+      own y axis (which then points up);
     - a bar perched on the bin's wall, "in the bin" but not down on its floor: once it has
       lain still there for ``perched_after`` seconds, it is grasped and placed again. The
       wait (the one thing remembered between steps, and learnt again from any state) keeps
@@ -234,6 +238,9 @@ class PickExpert:
     def __init__(self, robot: RobotDescription, config: PickConfig) -> None:
         self.config = config
         self.driver = ArmDriver(robot, MotionLimits(speed=0.30))
+        gripper = robot.arm.gripper
+        assert gripper is not None, "the pick expert drives a robot with grippers"
+        self.finger = (gripper.finger_width, gripper.finger_thickness)
         self._still_since: tuple[float, np.ndarray] | None = None  # (time, bar position)
 
     def _perched(self, obs: Observation, bar: np.ndarray, bin_pos: np.ndarray) -> bool:
@@ -274,7 +281,9 @@ class PickExpert:
             point = bar_pose.translation + o * axis
             if point[2] - half - self.wall_margin > rim:
                 return o, GRIPPER_OPEN, True  # fingertips stay above the walls
-            room = finger_room(point, finger_axis, axis, bin_pos, c) - 0.012 - self.wall_margin
+            width, thickness = self.finger
+            room = (finger_room(point, finger_axis, axis, bin_pos, c, half_width=width / 2)
+                    - thickness - self.wall_margin)
             opening = min(GRIPPER_OPEN, room)
             if opening >= half + 0.008:
                 return o, opening, True
