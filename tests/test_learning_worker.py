@@ -4,6 +4,7 @@ and the job runs again on another worker."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -24,6 +25,7 @@ from control.tasks import make_task
 from control.tasks.env import TaskEnv
 from learning.policy_adapter import load_policy
 from learning.worker import Worker
+from robocopilot.cli import main
 from server import manage
 from server.models import Role
 from server.settings import Settings
@@ -93,8 +95,8 @@ def _finetune(server: dict[str, Any], worker: Worker, base_policy_id: str) -> di
     return policy
 
 
-def test_worker_claims_trains_uploads_and_completes(server: dict[str, Any],
-                                                    tmp_path: Path) -> None:
+def test_worker_claims_trains_uploads_and_completes(server: dict[str, Any], tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
     job_id = _enqueue(server, seed=1)
     worker = Worker(server["url"], server["worker_token"], name="w-1", workdir=tmp_path)
     assert worker.run_once()
@@ -111,6 +113,12 @@ def test_worker_claims_trains_uploads_and_completes(server: dict[str, Any],
     chunk = load_policy(path, num_inference_steps=2).infer([env.reset(0)])
     env.sim.close()
     assert chunk.shape == (16, 20) and np.isfinite(chunk).all()
+    # `robocopilot control --policy` loads it and drives the simulated robot with it (the
+    # tiny policy is poor: the simulated operator takes over after its first steps).
+    capsys.readouterr()
+    assert main(["control", "--task", "pick", "--policy", str(path), "--json"]) == 0
+    [episode] = json.loads(capsys.readouterr().out.splitlines()[-1])["episodes"]
+    assert episode["steps"] > episode["human_steps"], episode
     # Nothing else waits: the next claim is empty.
     assert not worker.run_once()
 
