@@ -109,9 +109,11 @@ def test_expert_recovers_when_the_bar_is_knocked_out_of_its_hands() -> None:
     assert env.steps > lifted_at + 20  # it really had to go back for the bar
 
 
-def _expert_from(task_type: str, seed: int, pose: list[float]):
+def _expert_from(task_type: str, seed: int, pose: list[float],
+                 bar_path: list[np.ndarray] | None = None):
     """The expert from home arms, with the bar where a policy left it (``pose``: position
-    and quaternion, w x y z); the episode's reset seed places the bin."""
+    and quaternion, w x y z); the episode's reset seed places the bin. ``bar_path`` gets
+    the bar's position at every step."""
     env = TaskEnv(PickTask(task_type=task_type))
     expert = env.task.expert(env.robot)
     env.reset(seed)
@@ -122,6 +124,8 @@ def _expert_from(task_type: str, seed: int, pose: list[float]):
     while True:
         result = env.step(expert.act(obs))
         obs = result.observation
+        if bar_path is not None:
+            bar_path.append(obs.objects["bar_pose"][:3].copy())
         if result.done:
             return result
 
@@ -144,20 +148,15 @@ def test_expert_slides_its_grasp_along_a_bar_whose_end_lies_by_the_bin() -> None
 def test_a_hand_that_holds_drags_the_bar_clear_for_the_hand_that_has_no_room() -> None:
     # Yawed so its left end lies 1.5 cm from the bin's wall and its right end 5 cm: the
     # right hand grasps, and drags the bar away until the left one's fingers fit.
-    cfg = default_config()
-    env = TaskEnv(PickTask(task_type="short_middle"))
-    expert = env.task.expert(env.robot)
-    env.reset(202019)  # bin at (0.725, 0.1)
-    set_free_body(env.sim, "short_bar", np.array([0.605, 0.11, cfg.table_height + 0.015]),
-                  np.pi / 2 - 0.2)
-    env.sim.forward()
-    obs = env.observe()
-    while True:
-        result = env.step(expert.act(obs))
-        obs = result.observation
-        if result.done:
-            break
+    table = default_config().table_height
+    yaw = np.pi / 2 - 0.2
+    path: list[np.ndarray] = []
+    result = _expert_from("short_middle", 202019,  # bin at (0.725, 0.1)
+                          [0.605, 0.11, table + 0.015, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)],
+                          path)
     assert result.success, result.subtasks
+    on_table = [p for p in path if p[2] < table + 0.04]
+    assert min(p[0] for p in on_table) < 0.605 - 0.01  # dragged toward the robot first
 
 
 def test_expert_grasps_a_bar_rolled_onto_its_side_square_to_its_length() -> None:
