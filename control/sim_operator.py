@@ -52,9 +52,9 @@ class OperatorConfig:
     patience: float | None = 5.0
     # When a person who is driving gives up and ends the episode (kept, as a failure), in a
     # state the expert cannot get out of: a grasp wedged across the fingers (it re-grasps in
-    # a loop), a goal out of reach, a bar off the table. Before,
-    # the simulated person stood by to the step limit, and those steps went into the
-    # dataset as the person's labels. None: never.
+    # a loop), a goal out of reach, a bar off the table. Before, the simulated person stood
+    # by to the step limit, and those steps went into the dataset as the person's labels.
+    # None: never.
     give_up_still: float | None = 3.0  # s their commands stand still, a subtask left
     give_up: float | None = 10.0  # s driving without getting a subtask done (the longest
     # subtask through the leader takes 7 s: transport's lift and drive)

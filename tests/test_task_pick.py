@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from control.robot.description import FOLLOWER_GRIPPER
 from control.tasks.base import set_free_body
 from control.tasks.env import TaskEnv
 from control.tasks.motion import top_down
@@ -176,23 +177,23 @@ def test_expert_places_again_a_bar_perched_on_the_bins_wall() -> None:
 
 def test_finger_room_stops_at_the_bins_wall() -> None:
     c = default_config()
+    half_width = FOLLOWER_GRIPPER.finger_width / 2
     bin_pos = np.array([0.725, 0.0, c.table_height])
     near_face = bin_pos[0] - c.bin_inner_half[0] - c.bin_wall
     along_y = np.array([0.0, 1.0, 0.0])
     across_x = np.array([1.0, 0.0, 0.0])
-    room = finger_room(np.array([near_face - 0.025, 0.0, 0.76]), across_x, along_y, bin_pos, c)
-    assert 0.022 <= room <= 0.026
+
+    def room(x: float, y: float = 0.0) -> float:
+        return finger_room(np.array([x, y, 0.76]), across_x, along_y, bin_pos, c, half_width)
+
+    assert 0.022 <= room(near_face - 0.025) <= 0.026
     # Inside the bin, the walls bound it from within; far from it, nothing does.
     inner_face = bin_pos[0] - c.bin_inner_half[0]
-    inside = finger_room(np.array([inner_face + 0.03, 0.0, 0.76]), across_x, along_y, bin_pos, c)
-    assert inside == pytest.approx(0.03, abs=0.003)
-    free = finger_room(np.array([0.45, 0.0, 0.76]), across_x, along_y, bin_pos, c)
-    assert free == pytest.approx(0.07, abs=0.002)
+    assert room(inner_face + 0.03) == pytest.approx(0.03, abs=0.003)
+    assert room(0.45) == pytest.approx(0.07, abs=0.002)
     # A finger's width reaches the wall's corner from beside the bin's end.
     end = bin_pos[1] + c.bin_inner_half[1] + c.bin_wall
-    corner = finger_room(np.array([near_face - 0.025, end + 0.008, 0.76]), across_x, along_y,
-                         bin_pos, c)
-    assert corner < 0.03
+    assert room(near_face - 0.025, end + 0.008) < 0.03
 
 
 def test_expert_survives_a_random_push(env: TaskEnv) -> None:

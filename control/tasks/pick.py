@@ -9,6 +9,7 @@ or, for held-out evaluation, at one of two test locations.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -188,8 +189,8 @@ def _in_bin_wall(points: np.ndarray, bin_pos: np.ndarray, c: PickConfig) -> np.n
 
 
 def finger_room(centre: np.ndarray, finger_axis: np.ndarray, along: np.ndarray,
-                bin_pos: np.ndarray, c: PickConfig, reach: float = GRIPPER_OPEN + 0.03,
-                half_width: float = 0.012) -> float:
+                bin_pos: np.ndarray, c: PickConfig, half_width: float,
+                reach: float = GRIPPER_OPEN + 0.03) -> float:
     """Distance (m) from ``centre`` along ±``finger_axis`` to the bin's wall, over a
     finger's footprint ``half_width`` either side of that line along ``along``: how far a
     finger's outer face can open. Fingers reach down past the rim wherever the bar lies
@@ -208,6 +209,13 @@ def finger_room(centre: np.ndarray, finger_axis: np.ndarray, along: np.ndarray,
             if hit.size:
                 room = min(room, max(0.0, float(t[hit[0]]) - step))  # the last free sample
     return room
+
+
+class _GraspPlan(NamedTuple):
+    rotation: np.ndarray  # TCP pointing down, fingers square to the bar
+    point: np.ndarray  # TCP at the grasp
+    opening: float  # finger travel to open to on the way
+    room: bool  # the fingers fit beside the bin's wall there
 
 
 class PickExpert:
@@ -282,7 +290,7 @@ class PickExpert:
             if point[2] - half - self.wall_margin > rim:
                 return o, GRIPPER_OPEN, True  # fingertips stay above the walls
             width, thickness = self.finger
-            room = (finger_room(point, finger_axis, axis, bin_pos, c, half_width=width / 2)
+            room = (finger_room(point, finger_axis, axis, bin_pos, c, width / 2)
                     - thickness - self.wall_margin)
             opening = min(GRIPPER_OPEN, room)
             if opening >= half + 0.008:
@@ -382,22 +390,23 @@ class PickExpert:
 
         # TCP a little above the bar's centre line, so the fingertips clear the table.
         lift = np.array([0.0, 0.0, 0.004])
-        plans = {}
+        plans: dict[str, _GraspPlan] = {}
         for s, nominal in hands.items():
             rot = top_down(across, d.home_rotation(s))
             offset, open_to, room = self._grasp_plan(
                 bar_pose, self._grasp_offsets(task_type, nominal, length), rot[:, 1], bin_pos)
-            plans[s] = (rot, bar_pose.translation + offset * axis + lift, open_to, room)
+            plans[s] = _GraspPlan(rot, bar_pose.translation + offset * axis + lift, open_to,
+                                  room)
         # A hand with no room beside the bin's wall waits above while the hands that hold
         # drag the bar clear of the wall, low over the table.
-        cramped = [s for s in hands if not plans[s][3] and not held[s]]
+        cramped = [s for s in hands if not plans[s].room and not held[s]]
         drag_to = None
         if cramped and any(held.values()) and not _in_bin(bar[:3], bin_pos, c):
-            away = _away_from_bin(plans[cramped[0]][1], bin_pos, c)
+            away = _away_from_bin(plans[cramped[0]].point, bin_pos, c)
             drag_to = step_toward(bar_pose, pin.SE3(bar_rot, np.array(
                 [*(bar[:2] + 0.05 * away), c.table_height + half + 0.01])), d.limits)
         for s in hands:
-            rot, g, open_to, _room = plans[s]
+            rot, g, open_to, _ = plans[s]
             pre = g + np.array([0, 0, self.approach_height])
             here = tcp[s].translation
             xy_off = np.linalg.norm(here[:2] - g[:2])
