@@ -278,27 +278,13 @@ class ControlSession:
         cfg, env, plant = self.config, self.env, self.plant
         episode_info = plant.reset(seed, cfg.split)
         self._idle_core = None  # it held the robot in the last episode's clock
-        if self.runner is not None:
-            self.runner.reset()
-        core = self._core(self.runner)
-        operator = None
-        if cfg.operator == "simulated":
-            assert plant.sim is not None
-            operator = SimulatedOperator(env.task.expert(env.robot), env.robot, self.bus,
-                                         plant.sim, cfg.operator_config,
-                                         teleop_only=self.runner is None)
-        tally = _Tally()
-        info: dict[str, object] = {"task": cfg.task, "seed": seed, **episode_info}
-        if self.policy_id is not None:
-            info["policy_id"] = self.policy_id
-        if request is not None:
-            info.update(session_id=request.session_id, round_id=request.round_id,
-                        operator=request.issued_by or None)
-            if request.policy_id is not None:
-                info["policy_id"] = request.policy_id
-        sink = self.sink_factory(seed, info) if self.sink_factory is not None else None
+        # The episode's parts take tens of milliseconds to make (the recorder opens its
+        # files), longer than the motors' 25 ms watchdog: the robot is held meanwhile.
+        core, operator, sink = self._hold_during(
+            lambda: self._episode_parts(seed, request, episode_info))
         # What the console shows as the running episode (None while nothing records).
         self.episode_id = getattr(sink, "episode_id", None)
+        tally = _Tally()
         state = _EpisodeState(tuple(False for _ in env.task.subtask_names))
         limit = cfg.episode_seconds or env.task.max_steps * env.config.control_dt
 
@@ -388,6 +374,31 @@ class ControlSession:
                                                            for a in core.alerts),
                               len(core.help_requests), after_help,
                               operator is not None and operator.gave_up)
+
+    def _episode_parts(self, seed: int, request: StartRequest | None,
+                       episode_info: dict[str, object]
+                       ) -> tuple[ControlCore, SimulatedOperator | None, EpisodeSink | None]:
+        """The episode's control core, simulated operator (if any) and recorder (if any)."""
+        cfg, env, plant = self.config, self.env, self.plant
+        if self.runner is not None:
+            self.runner.reset()
+        core = self._core(self.runner)
+        operator = None
+        if cfg.operator == "simulated":
+            assert plant.sim is not None
+            operator = SimulatedOperator(env.task.expert(env.robot), env.robot, self.bus,
+                                         plant.sim, cfg.operator_config,
+                                         teleop_only=self.runner is None)
+        info: dict[str, object] = {"task": cfg.task, "seed": seed, **episode_info}
+        if self.policy_id is not None:
+            info["policy_id"] = self.policy_id
+        if request is not None:
+            info.update(session_id=request.session_id, round_id=request.round_id,
+                        operator=request.issued_by or None)
+            if request.policy_id is not None:
+                info["policy_id"] = request.policy_id
+        sink = self.sink_factory(seed, info) if self.sink_factory is not None else None
+        return core, operator, sink
 
     def _prepare_policy(self, request: StartRequest | None) -> None:
         """The policy the episode runs: a pending deployment, or the one the command names."""

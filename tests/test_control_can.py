@@ -60,6 +60,7 @@ def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
     sinks: list[SlowSink] = []
 
     def sink(seed, info):
+        time.sleep(0.6)  # a recorder slow to open (a slow disk, camera pipelines starting)
         sinks.append(SlowSink())
         return sinks[-1]
 
@@ -89,8 +90,9 @@ def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
     # an episode has been seen where it barely did (see issue 6's notes): one must.
     assert max(moved) > 0.3, moved
     assert all(enabled)
-    # Each episode's recording took a second to finish: the robot was held meanwhile (no
-    # motor was left without a command long enough for its 25 ms watchdog, bar scheduling).
+    # Each episode's recorder took 0.6 s to open and a second to finish: the robot was held
+    # meanwhile (no motor was left without a command long enough for its 25 ms watchdog,
+    # bar scheduling).
     assert max(silences) < 0.5
     after = [emu.snapshot(i) for emu in plant.coupling.emulators.motors.values()
              for i in emu.motors]
