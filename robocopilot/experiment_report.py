@@ -7,6 +7,8 @@ import argparse
 import json
 import platform
 import sys
+import time
+from collections.abc import Callable
 from itertools import pairwise
 from pathlib import Path
 from typing import Any
@@ -71,12 +73,18 @@ def _cmd_paper(args: argparse.Namespace) -> int:
                          finetune_steps=args.finetune_steps, workers=args.workers)
     out: Path = args.out or Path("runs") / f"experiment-{args.task}"
     err = Console(stderr=True)
+    clock = WallClock(out)
+
+    def say(line: str) -> None:
+        err.print(line, highlight=False)
+        clock.save()
+
     try:
-        result = run(c, out, say=lambda line: err.print(line, highlight=False),
+        result = run(c, out, say=say,
                      on_seed=lambda s, _: err.print(f"seed {s + 1}/{c.seeds} done"))
     except ValueError as e:
         raise UsageError(str(e)) from None
-    wall = _add_wall_time(out, result.wall_seconds)
+    wall = clock.save()
     data = {**result.to_dict(), "wall_seconds_total": wall, "machine": machine()}
     (out / "results.json").write_text(json.dumps(data, indent=1))
     plot(data, out / "experiment.png")
@@ -89,12 +97,25 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_wall_time(out: Path, seconds: float) -> float:
-    """Wall time over every invocation that worked on this experiment (it resumes)."""
-    path = out / "wall-seconds.json"
-    total = (json.loads(path.read_text())["seconds"] if path.is_file() else 0.0) + seconds
-    path.write_text(json.dumps({"seconds": total}))
-    return float(total)
+class WallClock:
+    """Wall time over every invocation that worked on an experiment: it resumes, and one
+    stopped part-way (a session's end, a reboot) counts up to its last progress line,
+    which ``save`` is called on."""
+
+    def __init__(self, out: Path, clock: Callable[[], float] = time.monotonic) -> None:
+        self.path = out / "wall-seconds.json"
+        self.before = (float(json.loads(self.path.read_text())["seconds"])
+                       if self.path.is_file() else 0.0)
+        self.clock = clock
+        self.start = clock()
+
+    def save(self) -> float:
+        total = self.before + self.clock() - self.start
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        partial = self.path.with_suffix(".json.partial")
+        partial.write_text(json.dumps({"seconds": total}))
+        partial.replace(self.path)  # a kill mid-write leaves the last whole count
+        return total
 
 
 def machine() -> str:

@@ -42,6 +42,19 @@ def test_aggregate_is_mean_and_standard_error_over_seeds() -> None:
     assert [c.method for c in aggregate(seeds)][:2] == ["offline", "offline"]
 
 
+def test_wall_time_adds_up_over_invocations_and_counts_a_stopped_one(tmp_path: Path) -> None:
+    now = [100.0]
+    first = experiment_report.WallClock(tmp_path / "exp", clock=lambda: now[0])
+    now[0] += 30.0
+    first.save()  # its last progress line
+    now[0] += 5.0  # then it was stopped: these 5 s are not on record
+    second = experiment_report.WallClock(tmp_path / "exp", clock=lambda: now[0])
+    now[0] += 20.0
+    assert second.save() == pytest.approx(50.0)
+    assert experiment_report.WallClock(tmp_path / "exp").before == pytest.approx(50.0)
+    assert [p.name for p in (tmp_path / "exp").iterdir()] == ["wall-seconds.json"]
+
+
 def test_bad_experiment_settings_are_refused() -> None:
     with pytest.raises(ValueError, match="rise"):
         ExperimentConfig(task="pick", budgets=(10, 10))

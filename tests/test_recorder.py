@@ -50,6 +50,14 @@ def frames(i: int) -> dict[str, np.ndarray]:
     return {cam: np.full((h, w, 3), (5 * i) % 256, np.uint8) for cam, (h, w) in CAMERAS.items()}
 
 
+def crash(recorder: EpisodeRecorder) -> None:
+    """The recorder's process dies: its threads stop where they are (here after the frames
+    already queued, which a live encoder would have written anyway) and the kernel drops
+    its lock. Without stopping them first, recovery races an encoder still writing."""
+    recorder._stop_workers()
+    recorder._unlock()
+
+
 def wait_for(condition: object, timeout: float = 10.0) -> None:
     deadline = time.monotonic() + timeout
     while not condition():  # type: ignore[operator]
@@ -200,9 +208,7 @@ def test_recover_ignores_a_torn_last_chunk_and_gaps(tmp_path: Path) -> None:
         recorder.append(step(i), frames(i))
     chunks = partial / "chunks"
     wait_for(lambda: (chunks / "000002.parquet").exists())
-    # Simulate the crash: the recorder is abandoned without finish(), and its lock goes
-    # as the kernel drops a dead process's locks.
-    recorder._unlock()
+    crash(recorder)  # abandoned without finish()
     good = (chunks / "000002.parquet").read_bytes()
     (chunks / "000002.parquet").write_bytes(good[: len(good) // 2])  # torn
     (chunks / "000004.parquet").write_bytes(good)  # after a gap: never reached
@@ -232,7 +238,7 @@ def test_a_crash_within_the_first_second_leaves_nothing(tmp_path: Path) -> None:
     recorder.start()
     for i in range(3):
         recorder.append(step(i), frames(i))
-    recorder._unlock()  # the process died
+    crash(recorder)
     assert recover_partials(tmp_path) == []
     assert list(tmp_path.iterdir()) == []
 
@@ -249,7 +255,7 @@ def test_recovery_leaves_episodes_that_live_recorders_write(tmp_path: Path) -> N
     for i in range(25):
         crashed.append(step(i), frames(i))
     wait_for(lambda: (crashed.path / "chunks" / "000001.parquet").exists())
-    crashed._unlock()  # its process died
+    crash(crashed)
     (recovered,) = recover_partials(tmp_path)
     assert recovered.name == crashed.meta.episode_id
     assert live.path.is_dir()
