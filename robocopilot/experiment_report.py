@@ -11,12 +11,15 @@ import time
 from collections.abc import Callable
 from itertools import pairwise
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.table import Table
 
 from robocopilot.args import UsageError, positive_int
+
+if TYPE_CHECKING:
+    from learning.experiment import ExperimentResult
 
 METHODS = {"offline": "Offline BC", "continual": "Continual DAgger",
            "batched": "Batched DAgger"}
@@ -60,7 +63,8 @@ def _budgets(text: str) -> tuple[int, ...]:
 def _cmd_paper(args: argparse.Namespace) -> int:
     from control.tasks import TASKS
     from learning.config import CONFIGS
-    from learning.experiment import ExperimentConfig, run
+    from learning.dagger import TeachResult
+    from learning.experiment import ExperimentConfig, ExperimentResult, aggregate, run
 
     if args.task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
@@ -79,22 +83,45 @@ def _cmd_paper(args: argparse.Namespace) -> int:
         err.print(line, highlight=False)
         clock.save()
 
+    done: list[TeachResult] = []
+
+    def seed_done(seed: int, result: TeachResult) -> None:
+        # The whole table takes many hours: the seeds finished so far are reported as they
+        # finish, so the trend can be read (and is kept) before the last seed is done.
+        err.print(f"seed {seed + 1}/{c.seeds} done")
+        done.append(result)
+        if len(done) < c.seeds:
+            write_report(out, ExperimentResult(c, aggregate(done), list(done),
+                                               clock.this_invocation()), clock.save())
+
     try:
-        result = run(c, out, say=say,
-                     on_seed=lambda s, _: err.print(f"seed {s + 1}/{c.seeds} done"))
+        result = run(c, out, say=say, on_seed=seed_done)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    wall = clock.save()
-    data = {**result.to_dict(), "wall_seconds_total": wall, "machine": machine()}
-    (out / "results.json").write_text(json.dumps(data, indent=1))
-    plot(data, out / "experiment.png")
-    (out / "table.md").write_text(markdown(data))
+    data = write_report(out, result, clock.save())
     (err if args.json else Console()).print(table(data))
     err.print(f"results: {out / 'results.json'} · table: {out / 'table.md'} · plot: "
               f"{out / 'experiment.png'}")
     if args.json:
         sys.stdout.write(json.dumps(data) + "\n")
     return 0
+
+
+def write_report(out: Path, result: ExperimentResult, wall_seconds: float) -> dict[str, Any]:
+    """results.json, table.md and experiment.png for the seeds in ``result`` (all of them,
+    or those finished so far)."""
+    data = {**result.to_dict(), "wall_seconds_total": wall_seconds, "machine": machine(),
+            "seeds_done": len(result.runs)}
+    (out / "results.json").write_text(json.dumps(data, indent=1))
+    plot(data, out / "experiment.png")
+    (out / "table.md").write_text(markdown(data))
+    return data
+
+
+def _seeds(data: dict[str, Any]) -> str:
+    total = data["config"]["seeds"]
+    done = data.get("seeds_done", total)
+    return f"{total} seed(s)" if done >= total else f"{done} of {total} seeds (in progress)"
 
 
 class WallClock:
@@ -109,8 +136,11 @@ class WallClock:
         self.clock = clock
         self.start = clock()
 
+    def this_invocation(self) -> float:
+        return self.clock() - self.start
+
     def save(self) -> float:
-        total = self.before + self.clock() - self.start
+        total = self.before + self.this_invocation()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         partial = self.path.with_suffix(".json.partial")
         partial.write_text(json.dumps({"seconds": total}))
@@ -141,7 +171,7 @@ def table(data: dict[str, Any]) -> Table:
     c = data["config"]
     budgets = c["budgets"]
     t = Table(title=f"robocopilot experiment paper · {c['task']} · success ± standard error "
-                    f"over {c['seeds']} seed(s) · {c['eval_episodes']} held-out episodes each")
+                    f"over {_seeds(data)} · {c['eval_episodes']} held-out episodes each")
     t.add_column("method")
     for b in budgets:
         t.add_column(str(b), justify="right")
@@ -156,7 +186,7 @@ def markdown(data: dict[str, Any]) -> str:
     method's share of human-driven steps, dataset size and per-subtask success."""
     c = data["config"]
     budgets = c["budgets"]
-    lines = [f"**{c['task']}**: success ± standard error over {c['seeds']} seed(s), "
+    lines = [f"**{c['task']}**: success ± standard error over {_seeds(data)}, "
              f"{c['eval_episodes']} held-out episodes per policy; {data['machine']}; "
              f"wall time {data['wall_seconds_total'] / 3600:.1f} h.", "",
              "| method | " + " | ".join(f"{b} traj." for b in budgets) + " |",
@@ -191,7 +221,7 @@ def plot(data: dict[str, Any], path: Path) -> None:
     c = data["config"]
     ax.set(xlabel="trajectories", ylabel="success on held-out placements",
            ylim=(-0.02, 1.02), xticks=c["budgets"],
-           title=f"{c['task']}: mean ± s.e. over {c['seeds']} seed(s)")
+           title=f"{c['task']}: mean ± s.e. over {_seeds(data)}")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -50,9 +50,39 @@ def test_wall_time_adds_up_over_invocations_and_counts_a_stopped_one(tmp_path: P
     now[0] += 5.0  # then it was stopped: these 5 s are not on record
     second = experiment_report.WallClock(tmp_path / "exp", clock=lambda: now[0])
     now[0] += 20.0
-    assert second.save() == pytest.approx(50.0)
+    assert second.save() == pytest.approx(50.0) and second.this_invocation() == 20.0
     assert experiment_report.WallClock(tmp_path / "exp").before == pytest.approx(50.0)
     assert [p.name for p in (tmp_path / "exp").iterdir()] == ["wall-seconds.json"]
+
+
+def test_the_command_reports_each_seed_as_it_finishes(tmp_path: Path, monkeypatch) -> None:
+    """A table of many hours: the seeds done so far are in table.md, results.json and the
+    plot before the last one finishes. (The teach runs are stood in for: the end-to-end
+    test below runs real ones.)"""
+    import learning.experiment
+    from robocopilot.cli import main
+
+    seen: list[str] = []
+
+    def fake_run(c, out, say, on_seed):
+        results = [TeachResult(c.teach_config(seed), [_row("continual", 0, 10, 0.2 * (seed + 1)),
+                                                      _row("continual", 1, 15, 0.5)])
+                   for seed in range(c.seeds)]
+        say("seed 1 trained")
+        on_seed(0, results[0])
+        seen.append((out / "table.md").read_text())
+        on_seed(1, results[1])
+        return learning.experiment.ExperimentResult(c, aggregate(results), results, 1.0)
+
+    monkeypatch.setattr(learning.experiment, "run", fake_run)
+    out = tmp_path / "exp"
+    assert main(["experiment", "paper", "--task", "pick", "--seeds", "2", "--budgets", "10,15",
+                 "--out", str(out)]) == 0
+    assert "over 1 of 2 seeds (in progress)" in seen[0] and "| Offline BC | 20% |" in seen[0]
+    final = (out / "table.md").read_text()
+    assert "over 2 seed(s)" in final and "| Offline BC | 30% ± 10% |" in final
+    assert json.loads((out / "results.json").read_text())["seeds_done"] == 2
+    assert (out / "wall-seconds.json").is_file() and (out / "experiment.png").is_file()
 
 
 def test_bad_experiment_settings_are_refused() -> None:
@@ -85,11 +115,15 @@ def test_the_experiment_runs_every_method_at_every_budget_and_resumes(tmp_path: 
                for p in (tmp_path / "seed-0").glob("*.eval.json"))
     assert all(line.startswith("[seed 1/1] ") for line in lines)
     # The reports.
-    data = {**result.to_dict(), "wall_seconds_total": result.wall_seconds, "machine": "test"}
-    text = experiment_report.markdown(data)
+    data = experiment_report.write_report(tmp_path, result, result.wall_seconds)
+    text = (tmp_path / "table.md").read_text()
     assert "| Continual DAgger |" in text and "2 traj." in text and "transitions" in text
-    experiment_report.plot(data, tmp_path / "experiment.png")
+    assert "over 1 seed(s)" in text
+    assert json.loads((tmp_path / "results.json").read_text())["cells"] == data["cells"]
     assert (tmp_path / "experiment.png").stat().st_size > 10_000
+    # While seeds are still running, the report says how many it stands on.
+    partial = {**data, "config": {**data["config"], "seeds": 3}}
+    assert "over 1 of 3 seeds (in progress)" in experiment_report.markdown(partial)
     # Run again: everything is reused, nothing trained or evaluated again.
     again: list[str] = []
     assert run(config, tmp_path, say=again.append).cells == result.cells
