@@ -119,8 +119,7 @@ def write_report(out: Path, result: ExperimentResult, wall_seconds: float) -> di
 
 
 def _seeds(data: dict[str, Any]) -> str:
-    total = data["config"]["seeds"]
-    done = data.get("seeds_done", total)
+    total, done = data["config"]["seeds"], data["seeds_done"]
     return f"{total} seed(s)" if done >= total else f"{done} of {total} seeds (in progress)"
 
 
@@ -135,13 +134,13 @@ class WallClock:
                        if self.path.is_file() else 0.0)
         self.clock = clock
         self.start = clock()
+        out.mkdir(parents=True, exist_ok=True)
 
     def this_invocation(self) -> float:
         return self.clock() - self.start
 
     def save(self) -> float:
         total = self.before + self.this_invocation()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         partial = self.path.with_suffix(".json.partial")
         partial.write_text(json.dumps({"seconds": total}))
         partial.replace(self.path)  # a kill mid-write leaves the last whole count
