@@ -89,11 +89,13 @@ def find_episode_dirs(paths: Iterable[Path]) -> list[Path]:
 
 
 def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(n, H, W, 3) uint8 -> (n, 3, h, w) uint8, area-averaged (antialiased) bilinear."""
+    """(n, H, W, 3) uint8 -> (n, 3, h, w) uint8, area-averaged (antialiased) bilinear, in
+    C order (the permuted frames come out of `interpolate` channels-last; see the image
+    encoder for what that did)."""
     x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
     if tuple(x.shape[-2:]) != tuple(size):
         x = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
-    return x.round().clamp(0, 255).to(torch.uint8).numpy()
+    return np.ascontiguousarray(x.round().clamp(0, 255).to(torch.uint8).numpy())
 
 
 def load_episodes(paths: Iterable[Path], cameras: Sequence[str] = (),

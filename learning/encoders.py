@@ -67,7 +67,9 @@ class ResNetImageEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """images (B, 3, H, W) in [0, 1] -> (B, out_dim)."""
-        return self.out(self.pool(self.backbone(images * 2.0 - 1.0)))
+        # In C order whatever the caller's strides: on an AVX2 CPU (torch 2.13, oneDNN 3.12)
+        # the backward pass over a channels-last batch corrupted the heap and aborted.
+        return self.out(self.pool(self.backbone(images.contiguous() * 2.0 - 1.0)))
 
 
 class ObservationEncoder(nn.Module):

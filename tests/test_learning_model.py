@@ -84,6 +84,28 @@ def test_image_encoder_and_spatial_softmax() -> None:
     torch.testing.assert_close(pool(peak), torch.tensor([[-1.0, 1.0]]), atol=1e-3, rtol=0)
 
 
+def test_a_channels_last_image_batch_trains_like_a_c_order_one() -> None:
+    """Frames resized through `interpolate` come out channels-last. On an AVX2 CPU the
+    backward pass over such a batch corrupted the heap ("corrupted double-linked list")
+    and aborted the process, every time; the image encoder now takes any strides."""
+    policy = PolicyConfig(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16,
+                          lowdim_feature_dim=16, cameras=("left_wrist", "right_wrist"),
+                          image_size=(32, 32), image_channels=(4, 8, 8, 8), image_keypoints=4,
+                          image_feature_dim=8)
+    torch.manual_seed(0)
+    model = DiffusionPolicyModel(policy, obs_dim=35, action_dim=20)
+    obs, actions, weights = torch.rand(8, 2, 35), torch.rand(8, 16, 20), torch.ones(8)
+    # (B, To, H, W, 3) frames seen as (B, To, 3, H, W): channels-last strides.
+    images = {cam: torch.rand(8, 2, 32, 32, 3).permute(0, 1, 4, 2, 3) for cam in policy.cameras}
+    grads = []
+    for batch in (images, {cam: v.contiguous() for cam, v in images.items()}):
+        model.zero_grad()
+        model.loss(obs, batch, actions, weights, torch.Generator().manual_seed(0)).backward()
+        grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b)
+
+
 def test_paper_config_is_the_66m_network() -> None:
     model = DiffusionPolicyModel(paper_config().policy, 42, 20)
     params = sum(p.numel() for p in model.unet.parameters())

@@ -189,6 +189,7 @@ def test_images_from_episode_videos(tmp_path: Path) -> None:
     episodes, _ = load_episodes([tmp_path], policy.cameras, policy.image_size)
     frames = episodes[0].images["left_wrist"]
     assert frames.shape == (len(episodes[0]), 3, 32, 32) and frames.dtype == np.uint8
+    assert frames.flags.c_contiguous
     result = train([tmp_path], tiny(steps=2, policy=policy, val_fraction=0.0),
                    tmp_path / "img.pt")
     env = TaskEnv(make_task("pick"), EnvConfig(image_size=(48, 64)))
