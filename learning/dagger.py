@@ -214,7 +214,8 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
         # Settings added since the run began count as their defaults, so an older run
         # still resumes; any setting that differs does not.
         defaults = json.loads(json.dumps(TeachConfig().to_dict()))
-        if _with_defaults(json.loads(saved.read_text()), defaults) != current:
+        if (comparable_config(_with_defaults(json.loads(saved.read_text()), defaults))
+                != comparable_config(current)):
             raise ValueError(f"{out} holds a teach run with another configuration; choose "
                              "another --out or delete it")
     else:
@@ -274,6 +275,12 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
     result = TeachResult(c, rows, _calibrate_help(c, data[1:], say))
     (out / "teach.json").write_text(json.dumps(result.to_dict(), indent=1))
     return result
+
+
+def comparable_config(config: dict[str, Any]) -> dict[str, Any]:
+    """A run's settings less those that only change how fast it goes: a run resumes with
+    more or fewer worker processes (each episode is seeded on its own)."""
+    return {k: v for k, v in config.items() if k != "workers"}
 
 
 def _with_defaults(stored: Any, defaults: Any) -> Any:

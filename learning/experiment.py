@@ -4,13 +4,18 @@ seeds, every policy evaluated on held-out placements.
 
 One `teach` run per seed does all the work (warm-up, rounds sized to reach each budget,
 both baselines at every budget) in its own folder, so a stopped experiment resumes where it
-was. This module only plans those runs and reduces their rows to mean ± standard error.
+was. A finished seed's rows are put on record in the results folder, which is small and can
+be kept apart from the bulky episodes and checkpoints: a seed on record is not run again,
+even on another machine. This module only plans those runs and reduces their rows to
+mean ± standard error.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import platform
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from itertools import pairwise
@@ -18,7 +23,15 @@ from pathlib import Path
 from typing import Any
 
 from learning.config import TrainConfig, small_config
-from learning.dagger import Method, Progress, Row, TeachConfig, TeachResult, teach
+from learning.dagger import (
+    Method,
+    Progress,
+    Row,
+    TeachConfig,
+    TeachResult,
+    comparable_config,
+    teach,
+)
 
 PAPER_BUDGETS = (10, 15, 20, 30, 40)
 
@@ -117,33 +130,88 @@ class ExperimentResult:
     cells: list[Cell]
     runs: list[TeachResult]
     wall_seconds: float
+    machines: list[str] = field(default_factory=list)  # where the seeds ran, each once
 
     def to_dict(self) -> dict[str, Any]:
         return {"config": self.config.to_dict(), "wall_seconds": self.wall_seconds,
-                "cells": [c.to_dict() for c in self.cells],
+                "machines": self.machines, "cells": [c.to_dict() for c in self.cells],
                 "runs": [r.to_dict() for r in self.runs]}
 
 
+def machine() -> str:
+    """The host in a line: a seed's figures (its wall time above all) depend on it."""
+    import torch
+
+    gpu = (torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU")
+    return f"{platform.machine()}, {os.cpu_count()} CPUs, {gpu}, torch {torch.__version__}"
+
+
+def _check_config(folder: Path, c: ExperimentConfig) -> None:
+    saved = folder / "experiment-config.json"
+    current = json.loads(json.dumps(c.to_dict()))
+    if saved.is_file():
+        if comparable_config(json.loads(saved.read_text())) != comparable_config(current):
+            raise ValueError(f"{folder} holds an experiment with another configuration; "
+                             "choose another folder or delete it")
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
+        saved.write_text(json.dumps(current, indent=1))
+
+
+def _put_on_record(path: Path, result: TeachResult, work: Path) -> None:
+    """A finished seed's rows, its checkpoints named relative to the work folder (the
+    record is meant to be kept and moved; the work folder's place is the machine's)."""
+    rows = [{**r.to_dict(), "checkpoint": os.path.relpath(r.checkpoint, work)}
+            for r in result.rows]
+    partial = path.with_suffix(".json.partial")
+    partial.write_text(json.dumps({**result.to_dict(), "rows": rows, "machine": machine()},
+                                  indent=1))
+    partial.replace(path)
+
+
+def _on_record(path: Path, expected: TeachConfig) -> tuple[TeachResult, str]:
+    try:
+        d = json.loads(path.read_text())
+        same = comparable_config(d["config"]) == comparable_config(
+            json.loads(json.dumps(expected.to_dict())))
+        rows = [Row(**{**r, "success_ci95": tuple(r["success_ci95"])}) for r in d["rows"]]
+        result, host = TeachResult(expected, rows, d["help"]), str(d["machine"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a seed's record ({e}); delete it to run the seed "
+                         "again") from None
+    if not same:
+        raise ValueError(f"{path} records a seed run with another configuration; delete "
+                         "it to run the seed again")
+    return result, host
+
+
 def run(c: ExperimentConfig, out: Path, say: Progress = print,
-        on_seed: Callable[[int, TeachResult], None] | None = None) -> ExperimentResult:
-    """Every seed's teach run (reused where finished), then the reduction."""
+        on_seed: Callable[[int, TeachResult], None] | None = None,
+        work: Path | None = None) -> ExperimentResult:
+    """Every seed's teach run, then the reduction. Each seed runs under ``work`` (default
+    ``out``), resuming what an earlier invocation left there, and is put on record in
+    ``out`` as ``seed-N.json`` when it finishes; a seed on record is not run again."""
     import time
 
-    out.mkdir(parents=True, exist_ok=True)
-    saved = out / "experiment-config.json"
-    current = json.loads(json.dumps(c.to_dict()))
-    if saved.is_file() and json.loads(saved.read_text()) != current:
-        raise ValueError(f"{out} holds an experiment with another configuration; choose "
-                         "another --out or delete it")
-    saved.write_text(json.dumps(current, indent=1))
+    work = work or out
+    for folder in dict.fromkeys((out, work)):
+        _check_config(folder, c)
     start = time.monotonic()
-    runs = []
+    runs: list[TeachResult] = []
+    machines: list[str] = []
     for seed in range(c.seeds):
         def tagged(line: str, seed: int = seed) -> None:
             say(f"[seed {seed + 1}/{c.seeds}] {line}")
 
-        result = teach(c.teach_config(seed), out / f"seed-{seed}", say=tagged)
+        record = out / f"seed-{seed}.json"
+        if record.is_file():
+            tagged(f"on record in {record}: not run again")
+        else:
+            _put_on_record(record, teach(c.teach_config(seed), work / f"seed-{seed}",
+                                         say=tagged), work)
+        result, host = _on_record(record, c.teach_config(seed))
         runs.append(result)
+        machines += [host] if host not in machines else []
         if on_seed is not None:
             on_seed(seed, result)
-    return ExperimentResult(c, aggregate(runs), runs, time.monotonic() - start)
+    return ExperimentResult(c, aggregate(runs), runs, time.monotonic() - start, machines)

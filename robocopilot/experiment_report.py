@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from collections.abc import Callable
@@ -44,7 +43,11 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--workers", type=positive_int, default=2, help="parallel processes")
     p.add_argument("--device", default="auto", help="training device: auto, cpu or cuda[:N]")
     p.add_argument("--out", type=Path, default=None,
-                   help="default runs/experiment-TASK; a stopped experiment resumes")
+                   help="results: the report, and a record of each finished seed, which is "
+                        "not run again (default runs/experiment-TASK)")
+    p.add_argument("--work", type=Path, default=None,
+                   help="the seeds' episodes and checkpoints, where a stopped seed resumes "
+                        "(default: --out); a finished seed's can be deleted")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=_cmd_paper)
 
@@ -95,7 +98,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
                                                clock.this_invocation()), clock.save())
 
     try:
-        result = run(c, out, say=say, on_seed=seed_done)
+        result = run(c, out, say=say, on_seed=seed_done, work=args.work)
     except ValueError as e:
         raise UsageError(str(e)) from None
     data = write_report(out, result, clock.save())
@@ -110,6 +113,8 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 def write_report(out: Path, result: ExperimentResult, wall_seconds: float) -> dict[str, Any]:
     """results.json, table.md and experiment.png for the seeds in ``result`` (all of them,
     or those finished so far)."""
+    from learning.experiment import machine
+
     data = {**result.to_dict(), "wall_seconds_total": wall_seconds, "machine": machine(),
             "seeds_done": len(result.runs)}
     (out / "results.json").write_text(json.dumps(data, indent=1))
@@ -147,15 +152,6 @@ class WallClock:
         return total
 
 
-def machine() -> str:
-    import os
-
-    import torch
-
-    gpu = (torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU")
-    return f"{platform.machine()}, {os.cpu_count()} CPUs, {gpu}, torch {torch.__version__}"
-
-
 def _cells(data: dict[str, Any], method: str) -> list[dict[str, Any]]:
     return [c for c in data["cells"] if c["method"] == method]
 
@@ -186,7 +182,8 @@ def markdown(data: dict[str, Any]) -> str:
     c = data["config"]
     budgets = c["budgets"]
     lines = [f"**{c['task']}**: success ± standard error over {_seeds(data)}, "
-             f"{c['eval_episodes']} held-out episodes per policy; {data['machine']}; "
+             f"{c['eval_episodes']} held-out episodes per policy; "
+             f"{'; '.join(data['machines'] or [data['machine']])}; "
              f"wall time {data['wall_seconds_total'] / 3600:.1f} h.", "",
              "| method | " + " | ".join(f"{b} traj." for b in budgets) + " |",
              "|---" * (len(budgets) + 1) + "|"]

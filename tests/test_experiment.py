@@ -5,8 +5,10 @@ held-out evaluation, resumable, JSON + markdown + plot)."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -64,7 +66,7 @@ def test_the_command_reports_each_seed_as_it_finishes(tmp_path: Path, monkeypatc
 
     seen: list[str] = []
 
-    def fake_run(c, out, say, on_seed):
+    def fake_run(c, out, say, on_seed, work):
         results = [TeachResult(c.teach_config(seed), [_row("continual", 0, 10, 0.2 * (seed + 1)),
                                                       _row("continual", 1, 15, 0.5)])
                    for seed in range(c.seeds)]
@@ -83,6 +85,49 @@ def test_the_command_reports_each_seed_as_it_finishes(tmp_path: Path, monkeypatc
     assert "over 2 seed(s)" in final and "| Offline BC | 30% ± 10% |" in final
     assert json.loads((out / "results.json").read_text())["seeds_done"] == 2
     assert (out / "wall-seconds.json").is_file() and (out / "experiment.png").is_file()
+
+
+def test_a_seed_on_record_is_not_run_again_even_where_its_work_folder_is_gone(
+        tmp_path: Path, monkeypatch) -> None:
+    """The results folder is kept (committed, copied to another machine) apart from the
+    bulky episodes and checkpoints: a seed it records is done, wherever the rest went.
+    (The teach runs are stood in for, counting the seeds that really ran.)"""
+    import learning.experiment
+
+    ran: list[int] = []
+
+    def fake_teach(tc: TeachConfig, folder: Path, say) -> TeachResult:
+        ran.append(tc.seed)
+        folder.mkdir(parents=True)
+        return TeachResult(tc, [replace(_row("continual", 0, 10, 0.2 * (tc.seed + 1)),
+                                        checkpoint=str(folder / "continual-00.pt"))])
+
+    monkeypatch.setattr(learning.experiment, "teach", fake_teach)
+    c = ExperimentConfig(task="pick", seeds=2, budgets=(10, 15))
+    results, work = tmp_path / "results", tmp_path / "scratch" / "work"
+    first = run(c, results, say=lambda line: None, work=work)
+    assert ran == [0, 1] and first.machines == [learning.experiment.machine()]
+    record = (results / "seed-0.json").read_text()
+    assert str(tmp_path) not in record  # no path of the machine it ran on
+    assert json.loads(record)["rows"][0]["checkpoint"] == "seed-0/continual-00.pt"
+    assert [r.rows[0].checkpoint for r in first.runs] == [f"seed-{s}/continual-00.pt"
+                                                          for s in (0, 1)]
+    shutil.rmtree(tmp_path / "scratch")
+    lines: list[str] = []
+    again = run(replace(c, workers=1), results, say=lines.append, work=tmp_path / "elsewhere")
+    assert ran == [0, 1] and again.cells == first.cells
+    assert lines == [f"[seed {s + 1}/2] on record in {results / f'seed-{s}.json'}: not run "
+                     "again" for s in (0, 1)]
+    # A record that is not one, or is another experiment's, is refused, not rerun over.
+    (results / "seed-1.json").write_text('{"rows": [')
+    with pytest.raises(ValueError, match=r"seed-1\.json: not a seed's record"):
+        run(c, results, work=work)
+    other = json.loads(record)
+    other["config"]["eval_episodes"] = 7
+    (results / "seed-1.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="another configuration; delete it"):
+        run(c, results, work=work)
+    assert ran == [0, 1]
 
 
 def test_bad_experiment_settings_are_refused() -> None:
@@ -106,7 +151,7 @@ def test_the_experiment_runs_every_method_at_every_budget_and_resumes(tmp_path: 
     [seed] = result.runs
     rows = {(r.method, r.trajectories): r for r in seed.rows}
     # Batched DAgger: from scratch on the round's aggregate; Offline BC: demonstrations only.
-    batched = load_checkpoint(Path(rows[("batched", 3)].checkpoint)).training
+    batched = load_checkpoint(tmp_path / rows[("batched", 3)].checkpoint).training
     assert batched["init_checkpoint"] is None
     assert len(batched["episode_ids"]) + len(batched["val_episode_ids"]) == 3
     assert rows[("offline", 3)].human_fraction == 1.0
@@ -124,7 +169,10 @@ def test_the_experiment_runs_every_method_at_every_budget_and_resumes(tmp_path: 
     # While seeds are still running, the report says how many it stands on.
     partial = {**data, "config": {**data["config"], "seeds": 3}}
     assert "over 1 of 3 seeds (in progress)" in experiment_report.markdown(partial)
-    # Run again: everything is reused, nothing trained or evaluated again.
+    # Run again: the seed is on record. Without the record, its teach run resumes: its
+    # trainings and evaluations are reused, nothing trained or evaluated again.
+    assert run(config, tmp_path, say=lambda line: None).cells == result.cells
+    (tmp_path / "seed-0.json").unlink()
     again: list[str] = []
     assert run(config, tmp_path, say=again.append).cells == result.cells
     assert not any("training" in line or "evaluating" in line for line in again)

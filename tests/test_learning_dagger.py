@@ -77,7 +77,8 @@ def test_a_finished_teach_run_is_reused_not_redone(taught: Taught) -> None:
     config, out, result, _ = taught
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
     lines: list[str] = []
-    again = teach(config, out, say=lines.append)
+    # With another number of worker processes too: each episode is seeded on its own.
+    again = teach(replace(config, workers=config.workers + 1), out, say=lines.append)
     assert again.rows == result.rows
     assert not any("training" in line or "evaluating" in line for line in lines)
     assert all(p.stat().st_mtime_ns == t for p, t in stamps.items() if p.name != "teach.json")
