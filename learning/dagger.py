@@ -211,11 +211,7 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
     saved = out / "teach-config.json"
     current = json.loads(json.dumps(c.to_dict()))
     if saved.is_file():
-        # Settings added since the run began count as their defaults, so an older run
-        # still resumes; any setting that differs does not.
-        defaults = json.loads(json.dumps(TeachConfig().to_dict()))
-        if (comparable_config(_with_defaults(json.loads(saved.read_text()), defaults))
-                != comparable_config(current)):
+        if not same_settings(json.loads(saved.read_text()), current, TeachConfig().to_dict()):
             raise ValueError(f"{out} holds a teach run with another configuration; choose "
                              "another --out or delete it")
     else:
@@ -277,10 +273,17 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
     return result
 
 
-def comparable_config(config: dict[str, Any]) -> dict[str, Any]:
-    """A run's settings less those that only change how fast it goes: a run resumes with
-    more or fewer worker processes (each episode is seeded on its own)."""
-    return {k: v for k, v in config.items() if k != "workers"}
+def same_settings(stored: dict[str, Any], current: dict[str, Any],
+                  defaults: dict[str, Any]) -> bool:
+    """Whether a run begun with the ``stored`` settings goes on with the ``current`` ones.
+    Settings added since it began count as their ``defaults``, so an older run still
+    resumes; the worker count is not compared, as it only changes how fast a run goes
+    (each episode is seeded on its own); any other setting that differs is another run."""
+    def comparable(settings: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in settings.items() if k != "workers"}
+
+    plain = json.loads(json.dumps(defaults))  # tuples as the stored JSON has them: lists
+    return comparable(_with_defaults(stored, plain)) == comparable(json.loads(json.dumps(current)))
 
 
 def _with_defaults(stored: Any, defaults: Any) -> Any:

@@ -29,7 +29,7 @@ from learning.dagger import (
     Row,
     TeachConfig,
     TeachResult,
-    comparable_config,
+    same_settings,
     teach,
 )
 
@@ -150,7 +150,8 @@ def _check_config(folder: Path, c: ExperimentConfig) -> None:
     saved = folder / "experiment-config.json"
     current = json.loads(json.dumps(c.to_dict()))
     if saved.is_file():
-        if comparable_config(json.loads(saved.read_text())) != comparable_config(current):
+        if not same_settings(json.loads(saved.read_text()), current,
+                             ExperimentConfig(task=c.task).to_dict()):
             raise ValueError(f"{folder} holds an experiment with another configuration; "
                              "choose another folder or delete it")
     else:
@@ -172,8 +173,7 @@ def _put_on_record(path: Path, result: TeachResult, work: Path) -> None:
 def _on_record(path: Path, expected: TeachConfig) -> tuple[TeachResult, str]:
     try:
         d = json.loads(path.read_text())
-        same = comparable_config(d["config"]) == comparable_config(
-            json.loads(json.dumps(expected.to_dict())))
+        same = same_settings(d["config"], expected.to_dict(), TeachConfig().to_dict())
         rows = [Row(**{**r, "success_ci95": tuple(r["success_ci95"])}) for r in d["rows"]]
         result, host = TeachResult(expected, rows, d["help"]), str(d["machine"])
     except (OSError, ValueError, KeyError, TypeError) as e:

@@ -118,6 +118,11 @@ def test_a_seed_on_record_is_not_run_again_even_where_its_work_folder_is_gone(
     assert ran == [0, 1] and again.cells == first.cells
     assert lines == [f"[seed {s + 1}/2] on record in {results / f'seed-{s}.json'}: not run "
                      "again" for s in (0, 1)]
+    # A record made before a setting was added counts it as its default.
+    older = json.loads((results / "seed-1.json").read_text())
+    del older["config"]["doubt_samples"]
+    (results / "seed-1.json").write_text(json.dumps(older))
+    assert run(c, results, say=lambda line: None, work=work).cells == first.cells
     # A record that is not one, or is another experiment's, is refused, not rerun over.
     (results / "seed-1.json").write_text('{"rows": [')
     with pytest.raises(ValueError, match=r"seed-1\.json: not a seed's record"):
