@@ -164,10 +164,10 @@ def _put_on_record(path: Path, result: TeachResult, work: Path) -> None:
     record is meant to be kept and moved; the work folder's place is the machine's)."""
     rows = [{**r.to_dict(), "checkpoint": os.path.relpath(r.checkpoint, work)}
             for r in result.rows]
-    partial = path.with_suffix(".json.partial")
-    partial.write_text(json.dumps({**result.to_dict(), "rows": rows, "machine": machine()},
-                                  indent=1))
-    partial.replace(path)
+    from control.episode import atomic_write
+
+    atomic_write(path, json.dumps({**result.to_dict(), "rows": rows, "machine": machine()},
+                                  indent=1).encode())
 
 
 def _on_record(path: Path, expected: TeachConfig) -> tuple[TeachResult, str]:
