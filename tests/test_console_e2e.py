@@ -148,36 +148,31 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     expect(page.locator("#rounds .round.open.kind-dagger")).to_have_count(1, timeout=20_000)
     before = _view(page)
     assert not _path_pixels(before).any()  # no policy has proposed anything yet
+    page.click("#start-episode")
     # The tiny policy is poor, so the simulated operator soon takes over; the policy goes on
-    # proposing either way, and the view draws it. A take-over can finish the task in under
-    # 4 s, and a loaded machine renders the view slowly: where an episode ended before its
-    # drawn proposal was seen to change, the next one is watched (the drawing left over
-    # from the last counts as the first frame: a new proposal differs from it).
-    mode = page.locator("#robot-mode")
-    first, moved, dagger_episodes = None, 0, 0
-    deadline = time.monotonic() + 120
-    while moved <= 20 and dagger_episodes < 3 and time.monotonic() < deadline:
-        expect(mode).to_have_text("idle", timeout=60_000)
-        page.click("#start-episode")
-        dagger_episodes += 1
-        expect(mode).to_have_text(re.compile("policy|teleop"), timeout=60_000)
-        if dagger_episodes == 1:
-            [robot] = api.get("/robots").json()
-            running = robot["state"]
-            assert running["episode_id"] and running["loop_hz"] > 50, running  # the panel
-        while (re.fullmatch("policy|teleop", mode.text_content() or "")
-               and time.monotonic() < deadline):
-            frame = _view(page)
-            if _path_pixels(frame).sum() >= 50:
-                if first is None:
-                    first = frame
-                moved = int((_path_pixels(first) ^ _path_pixels(frame)).sum())
-                if moved > 20:
-                    break
-            page.wait_for_timeout(300)
+    # proposing either way, and the view draws it.
+    expect(page.locator("#robot-mode")).to_have_text(re.compile("policy|teleop"),
+                                                     timeout=60_000)
+    [robot] = api.get("/robots").json()
+    running = robot["state"]
+    assert running["episode_id"] and running["loop_hz"] > 50, running  # the panel shows both
+    # Frames of the view until the drawn proposal has changed (a loaded machine runs the
+    # robot's loop and the view slowly, so allow some time).
+    first = _view(page)
+    deadline = time.monotonic() + 30
+    moved = 0
+    while time.monotonic() < deadline:
+        page.wait_for_timeout(700)
+        frame = _view(page)
+        if _path_pixels(first).sum() < 50:
+            first = frame  # not drawn yet
+            continue
+        moved = int((_path_pixels(first) ^ _path_pixels(frame)).sum())
+        if moved > 20:
+            break
     page.screenshot(path=str(tmp_path / "dagger.png"), full_page=True)
-    assert first is not None, "no proposed path was drawn"
-    assert moved > 20, f"the proposed path did not move over {dagger_episodes} episode(s)"
-    expect(rows).to_have_count(1 + dagger_episodes, timeout=120_000)
+    assert _path_pixels(first).sum() >= 50, "no proposed path was drawn"
+    assert moved > 20, "the proposed path did not move"
+    expect(rows).to_have_count(2, timeout=120_000)
     stored = api.get("/episodes", params={"session_id": session_id}).json()
     assert {e["policy_id"] for e in stored} == {None, policy["id"]}
