@@ -141,6 +141,7 @@ class SimulatedOperator:
         self.driving = teleop_only
         self._above = 0
         self._below = 0
+        self._unheld = 0  # observations in TELEOP while the hand was off the handle
         self.interventions = 0
         self.stalls = 0  # take-overs because the policy made no progress
         self.answered = 0  # take-overs because the copilot asked for help
@@ -184,6 +185,14 @@ class SimulatedOperator:
         else:
             gap = disagreement(self.layout, self.robot, proposal, expert)
         self.last_disagreement = gap
+        # The robot can go over to the person without their button: the controller feels a
+        # grab on the leader (a jerky policy's leader lagging behind it reads as one). The
+        # person's hand is on the handle then, so they drive: nobody driving would record
+        # a standing leader as their labels up to the step limit. Not the observation
+        # right after their own release, which the mode follows a cycle later.
+        self._unheld = self._unheld + 1 if mode is Mode.TELEOP and not self.driving else 0
+        if self._unheld > c.takeover_steps:
+            self._take_over(press=False)
         if c.rule == "paper":
             wants = gap > c.epsilon if not np.isnan(gap) else self.driving  # no news: as is
             if stalled and not self.driving:
@@ -209,15 +218,15 @@ class SimulatedOperator:
         if self.driving:
             self._drive(expert, obs.time, advanced)
 
-    def _take_over(self, stalled: bool = False) -> None:
+    def _take_over(self, stalled: bool = False, press: bool = True) -> None:
         if stalled:
             self.stalls += 1
             self._rescuing = True
         self.driving = True
         self.interventions += 1
-        self._above = self._below = 0
+        self._above = self._below = self._unheld = 0
         self._still_at = self._still_since = self._working_since = None
-        if self.config.takeover == "button":
+        if press and self.config.takeover == "button":
             self.bus.press(Button.TAKE_OVER, "simulated")
 
     @property

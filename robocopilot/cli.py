@@ -16,7 +16,7 @@ if TYPE_CHECKING:
     from server.settings import Settings
 
 
-from robocopilot.args import UsageError, image_size, port, positive_int, rate, seed
+from robocopilot.args import UsageError, image_size, port, positive_float, positive_int, rate, seed
 
 
 def _cmd_urdf(args: argparse.Namespace) -> int:
@@ -143,6 +143,13 @@ def build_parser() -> argparse.ArgumentParser:
                           "calibrate-help)")
     ctl.add_argument("--answer-help", action="store_true",
                      help="the simulated operator takes over when asked")
+    ctl.add_argument("--operator-epsilon", type=positive_float, metavar="RAD",
+                     help="the simulated operator steps in once the policy's proposal and "
+                          "its own action differ by more than this at an arm joint "
+                          "(default 0.35)")
+    ctl.add_argument("--operator-patience", type=positive_float, metavar="SECONDS",
+                     help="the simulated operator takes over a policy that has got no "
+                          "subtask done for this long (default 5)")
     ctl.add_argument("--episodes", type=positive_int, default=1)
     ctl.add_argument("--seed", type=seed, default=0)
     ctl.add_argument("--split", choices=("train", "test"), default="train")

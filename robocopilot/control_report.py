@@ -19,6 +19,7 @@ from robocopilot.args import UsageError
 if TYPE_CHECKING:
     from control.plant import Plant
     from control.policy import Policy
+    from control.sim_operator import OperatorConfig
 
 BUILTIN_POLICIES = ("scripted", "scripted-degraded")
 
@@ -76,6 +77,22 @@ def _can_plant(args: argparse.Namespace) -> Plant:
         raise UsageError(f"--backend can: {exc}") from None
 
 
+def _operator_config(args: argparse.Namespace) -> OperatorConfig:
+    from control.sim_operator import OperatorConfig
+
+    if args.operator != "simulated" and (args.operator_epsilon is not None
+                                         or args.operator_patience is not None):
+        raise UsageError("--operator-epsilon and --operator-patience are for the simulated "
+                         "operator")
+    given = {"epsilon": args.operator_epsilon, "patience": args.operator_patience}
+    config = OperatorConfig(answer_help=args.answer_help,
+                            **{k: v for k, v in given.items() if v is not None})
+    if config.release_epsilon >= config.epsilon:
+        raise UsageError(f"--operator-epsilon {config.epsilon:g} must be above the release "
+                         f"threshold of {config.release_epsilon:g} rad")
+    return config
+
+
 def run(args: argparse.Namespace) -> int:
     import control  # noqa: F401  (chooses the offscreen GL backend before MuJoCo loads)
     from control.controller import ControllerConfig
@@ -85,7 +102,6 @@ def run(args: argparse.Namespace) -> int:
     from control.safety import SafetyConfig
     from control.scripted_policy import Degradation, ExpertPolicy
     from control.server_link import ServerLink
-    from control.sim_operator import OperatorConfig
     from control.tasks import TASKS, make_task
 
     if args.task not in TASKS:
@@ -128,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
                                                       help_threshold=args.help_threshold,
                                                       safety=safety),
                           image_size=args.cameras,
-                          operator_config=OperatorConfig(answer_help=args.answer_help))
+                          operator_config=_operator_config(args))
     bus = InputBus()
     try:
         session = ControlSession(config, policy, None, bus, plant)

@@ -233,9 +233,38 @@ def test_a_policy_that_gets_nothing_done_is_taken_over_after_the_patience(rule: 
     for k in range(72, 100):  # on track, yet the person finishes the stuck part first
         at(0.05 * k, (True, False), Mode.TELEOP)
     assert op.driving
-    for k in range(100, 120):
-        at(0.05 * k, (True, True), Mode.TELEOP)
-    assert not op.driving  # done: handed back under the usual rule
+    for k in range(100, 120):  # the robot in TELEOP while the person drives, as it would be
+        at(0.05 * k, (True, True), Mode.TELEOP if op.driving else Mode.POLICY)
+    assert not op.driving and op.interventions == 1  # done: handed back under the usual rule
+    session.close()
+
+
+@pytest.mark.parametrize("rule", ["gated", "paper"])
+def test_the_operator_drives_when_the_robot_went_over_to_it_unasked(rule: str) -> None:
+    # The controller switches POLICY → TELEOP by itself on a grab it felt on the leader (a
+    # jerky policy's leader lags behind it and can read as one). The person's hand is on
+    # the handle: they drive, rather than leave a standing leader to be recorded as their
+    # labels up to the step limit; under the paper rule they hand back at once.
+    from control.inputs import Button, InputBus
+    from control.modes import Mode
+
+    session = _session(None, policy=False)
+    obs = session.env.reset(0)
+    action = np.zeros(session.env.layout.size)
+    bus = InputBus()
+    op = SimulatedOperator(_FixedExpert(action), session.env.robot, bus, session.env.sim,
+                           OperatorConfig(rule=rule, epsilon=10.0, patience=None))  # type: ignore[arg-type]
+    op.observe(obs, action, Mode.POLICY)
+    op.observe(obs, action, Mode.TELEOP)  # as right after the person's own release
+    assert not op.driving and op.target is None
+    for _ in range(3):
+        op.observe(obs, action, Mode.TELEOP)
+    presses = [e.button for e in bus.drain()]
+    assert op.interventions == 1 and Button.TAKE_OVER not in presses
+    if rule == "gated":
+        assert op.driving and op.target is not None
+    else:
+        assert not op.driving and presses == [Button.RELEASE]
     session.close()
 
 
@@ -332,3 +361,37 @@ def test_a_person_driving_without_getting_anything_done_gives_up() -> None:
         at(0.05 * k, (True, False))
     assert op.gave_up and [e.button for e in bus.drain()].count(Button.SAVE) == 1
     session.close()
+
+
+def test_the_simulated_operator_is_set_from_the_control_command() -> None:
+    from robocopilot.cli import build_parser
+    from robocopilot.control_report import _operator_config
+
+    def config(*extra: str) -> OperatorConfig:
+        return _operator_config(build_parser().parse_args(["control", "--task", "pick",
+                                                           *extra]))
+
+    assert config() == OperatorConfig()
+    tolerant = config("--operator-epsilon", "1.5", "--operator-patience", "12",
+                      "--answer-help")
+    assert tolerant == OperatorConfig(epsilon=1.5, patience=12.0, answer_help=True)
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--operator-epsilon", "0.1"], "must be above the release threshold of 0.12 rad"),
+    (["--operator", "keyboard", "--operator-patience", "3"], "are for the simulated operator"),
+    (["--operator-patience", "-1"], "must be a positive number, got '-1'"),
+    (["--operator-epsilon", "nan"], "must be a positive number, got 'nan'"),
+    (["--operator-epsilon", "wide"], "not a number: 'wide'"),
+])
+def test_bad_simulated_operator_settings_are_refused(extra: list[str], message: str,
+                                                      capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    from robocopilot.cli import main
+
+    try:
+        status = main(["control", "--task", "pick", *extra])
+    except SystemExit as exc:  # refused while parsing the arguments
+        status = exc.code  # type: ignore[assignment]
+    assert status == 2
+    assert message in capsys.readouterr().err
