@@ -61,6 +61,9 @@ class RobotView:
             handle.on_click(self._press_cb(bus, button))
             self.buttons[button] = handle
         self._images: dict[str, object] = {}
+        self._path_handles: dict[str, Any] = {}  # the proposal's hand paths, per arm
+        self._proposal_shown = True
+        self.show_proposal(False)  # nothing proposed yet
         self.bus = bus
         self.gizmos: dict[str, Any] = {}
         self._mouse: MouseOperator | None = None
@@ -123,12 +126,15 @@ class RobotView:
             arm = [self.layout.index(n) for s in ARM_SIDES for n in self.robot.arm_joint_names(s)]
             ghost[arm] = leader_arm
             self.leader_ghost.update_cfg(self._cfg(ghost, base_pose))
-        if proposal_chunk is not None and len(proposal_chunk) and np.all(
-                np.isfinite(proposal_chunk[-1])):
+        proposed = proposal_chunk is not None and len(proposal_chunk) > 0 and bool(
+            np.all(np.isfinite(proposal_chunk[-1])))
+        if proposed:
+            assert proposal_chunk is not None
             joints = len(self.layout.joint_names)
             end = np.asarray(proposal_chunk[-1])[:joints]
             self.proposal_ghost.update_cfg(self._cfg(end, base_pose))
             self._paths(proposal_chunk, base_pose)
+        self.show_proposal(proposed)
         if self._mouse is not None and not self._mouse.holding:
             q = np.concatenate([follower, base_pose])
             for side, handle in self.gizmos.items():  # on the hands until grabbed
@@ -152,9 +158,20 @@ class RobotView:
                 points.append(self._kin.frame_pose(q, self.robot.tcp_frame(side)).translation)
             if len(points) >= 2:
                 pts = np.array(points)
-                self.server.scene.add_line_segments(
+                self._path_handles[side] = self.server.scene.add_line_segments(
                     f"/proposal_path/{side}", np.stack([pts[:-1], pts[1:]], axis=1),
                     colors=_PATH_COLORS[side], thickness=0.006)
+
+    def show_proposal(self, shown: bool) -> None:
+        """The proposal ghost and paths only while a policy proposes: otherwise the ghost
+        would stand at its last pose (at first the origin, where a robot that has driven off
+        has left it) and the paths would show a proposal nobody makes any more."""
+        if shown == self._proposal_shown:
+            return
+        self._proposal_shown = shown
+        self.proposal_ghost.show_visual = shown
+        for handle in self._path_handles.values():
+            handle.visible = shown
 
     def close(self) -> None:
         self.server.stop()

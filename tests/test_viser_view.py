@@ -17,6 +17,7 @@ def test_view_poses_the_robots_and_buttons_press_the_handle() -> None:
     view = RobotView(bus, port=0)
     try:
         assert view.server.get_host() == "127.0.0.1"
+        assert not view.proposal_ghost.show_visual  # nothing proposed yet
         robot = models.follower()
         layout = ActionLayout.for_robot(robot)
         q = np.zeros(len(layout.joint_names))
@@ -33,7 +34,14 @@ def test_view_poses_the_robots_and_buttons_press_the_handle() -> None:
         got = urdf.get_transform("left_tcp", urdf.base_link)[:3, 3]
         np.testing.assert_allclose(got, expected, atol=1e-6)
         path = view.server.scene._handle_from_node_name.get("/proposal_path/left")
-        assert path is not None
+        assert path is not None and path.visible and view.proposal_ghost.show_visual
+        # No proposal (a teleoperated episode, between episodes): no ghost standing where
+        # the last one was, no stale paths; the next proposal shows them again.
+        view.update(q, base, leader, None, "**TELEOP** · human drives")
+        assert not path.visible and not view.proposal_ghost.show_visual
+        view.update(q, base, leader, chunk, "**POLICY** · policy drives")
+        path = view.server.scene._handle_from_node_name["/proposal_path/left"]
+        assert path.visible and view.proposal_ghost.show_visual
         for _label, button in BUTTONS:
             for callback in view.buttons[button]._impl.update_cb:
                 callback(None)
