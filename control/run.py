@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal, Protocol, TypeVar
 
@@ -255,9 +255,8 @@ class ControlSession:
             if self.in_safe:
                 assert self._idle_core is not None
                 why = self._idle_core.alerts[-1].message if self._idle_core.alerts else "?"
-                link.last_error = (f"start_episode refused: the robot is in SAFE ({why}); "
-                                   "reset it first")
-                print(link.last_error, file=sys.stderr)
+                _refuse(link, f"start_episode refused: the robot is in SAFE ({why}); reset "
+                              "it first", mode="safe")
                 continue
             try:
                 out.append(self.episode(seed, request))
@@ -265,10 +264,10 @@ class ControlSession:
                 link.status = RobotStatus(alerts=link.status.alerts, viser_url=self.viser_url)
                 if self.view is not None:
                     self.view.status.content = "**IDLE** · waiting for the next episode"
+                    self.view.show_proposal(False)
             except PolicyLoadError as exc:
                 # Not run at all rather than run with another policy than the one it names.
-                link.last_error = f"start_episode refused: {exc}"
-                print(link.last_error, file=sys.stderr)
+                _refuse(link, f"start_episode refused: {exc}")
                 continue
             seed += 1
         return out
@@ -478,6 +477,17 @@ class ControlSession:
     def in_safe(self) -> bool:
         """The robot was stopped (e-stop, fault) while held between episodes."""
         return self._idle_core is not None and self._idle_core.mode is Mode.SAFE
+
+
+def _refuse(link: ServerLink, message: str, mode: str | None = None) -> None:
+    """A console command the robot did not carry out: said in the robot's state, which the
+    console shows as an alert (a start that did nothing, said nowhere, leaves the person
+    clicking it again), and on stderr."""
+    link.last_error = message
+    print(message, file=sys.stderr)
+    status = link.status
+    link.status = replace(status, mode=mode or status.mode,
+                          alerts=(*status.alerts, f"refused: {message}")[-20:])
 
 
 def _report(link: ServerLink, core: ControlCore, t: float, watch: CommsWatch,

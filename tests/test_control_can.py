@@ -226,6 +226,18 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
             while "SAFE" not in link.last_error and time.monotonic() < end:
                 time.sleep(0.05)
             assert "refused: the robot is in SAFE (e-stop)" in link.last_error
+            # ...and the console hears of it: the robot's state says SAFE and why the start
+            # did nothing.
+            end = time.monotonic() + 10
+            while time.monotonic() < end:
+                [state] = [r["state"] for r in api.get("/robots").json()
+                           if r["id"] == link.robot_id]
+                if state.get("mode") == "safe":
+                    break
+                time.sleep(0.05)
+            assert state["mode"] == "safe", state
+            assert any(a.startswith("refused: start_episode refused: the robot is in SAFE")
+                       for a in state["alerts"]), state
         finally:
             stop.set()
             worker.join(timeout=30)
