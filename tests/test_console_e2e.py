@@ -30,6 +30,8 @@ from server.settings import Settings
 
 pytestmark = pytest.mark.slow
 
+TASK = "transport"
+
 # A tiny network, so that the worker's job takes seconds on a CPU.
 JOB_PARAMS = {"steps": 30, "batch_size": 8, "lr": 3e-3, "warmup_steps": 2, "val_every": 10,
               "checkpoint_every": 10, "val_fraction": 0.5,
@@ -50,8 +52,14 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     with ServerThread(settings) as server:
         logs = [(root / "control.log").open("wb"), (root / "worker.log").open("wb")]
         control = subprocess.Popen(
-            [sys.executable, "-m", "robocopilot.cli", "control", "--task", "pick",
+            # `transport`: its demonstration takes 11 s, `pick`'s under 4 s, which was too
+            # short a DAgger episode to watch the proposal move on a loaded machine.
+            [sys.executable, "-m", "robocopilot.cli", "control", "--task", TASK,
              "--operator", "simulated", "--realtime", "--server", server.url,
+             # A tolerant simulated person, who lets the test's barely trained policy
+             # drive until it has done nothing for 8 s (or until its jerks read as a grab
+             # on the leader) rather than step in at its first disagreement.
+             "--operator-epsilon", "10", "--operator-patience", "8",
              "--robot-name", "sim-e2e", "--out", str(root / "outbox"),
              "--viser", str(viser_port)],
             env={**env, "ROBOCOPILOT_CONTROL_TOKEN": tokens[Role.CONTROL]},
@@ -104,9 +112,10 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     expect(page.locator("#live")).to_have_text("live")
 
     # A session, and a warm-up round in which the simulated operator demonstrates.
-    page.fill("#new-session-name", "e2e picking")
+    page.fill("#new-session-name", "e2e teaching")
+    page.fill("#new-session-task", TASK)
     page.click("#create-session button[type=submit]")
-    expect(page.locator("h1")).to_have_text("e2e picking")
+    expect(page.locator("h1")).to_have_text("e2e teaching")
     session_id = page.evaluate("location.hash").rsplit("/", 1)[-1]
     expect(page.locator("#viser")).to_be_visible()
     expect(page.locator("#rounds")).to_contain_text("No rounds yet")
@@ -147,9 +156,10 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     page.click("#start-dagger")
     expect(page.locator("#rounds .round.open.kind-dagger")).to_have_count(1, timeout=20_000)
     before = _view(page)
+    page.screenshot(path=str(tmp_path / "before-dagger.png"), full_page=True)
     assert not _path_pixels(before).any()  # no policy has proposed anything yet
     page.click("#start-episode")
-    # The tiny policy is poor, so the simulated operator soon takes over; the policy goes on
+    # The tiny policy is poor, so the simulated operator takes over; the policy goes on
     # proposing either way, and the view draws it.
     expect(page.locator("#robot-mode")).to_have_text(re.compile("policy|teleop"),
                                                      timeout=60_000)
@@ -162,7 +172,7 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     deadline = time.monotonic() + 30
     moved = 0
     while time.monotonic() < deadline:
-        page.wait_for_timeout(700)
+        page.wait_for_timeout(150)  # a screenshot takes longer than a chunk (0.4 s) here
         frame = _view(page)
         if _path_pixels(first).sum() < 50:
             first = frame  # not drawn yet
