@@ -23,7 +23,13 @@ WARMUP = 4
 PER_ROUND = 4
 # Enough training for the policy to follow the demonstrations a little (a diffusion policy
 # on a 2-core CPU): the second DAgger round's policy drives longer before the take-over.
-TRAIN = {"config": "small", "steps": 800, "lr": 0.003, "val_fraction": 0.0}
+# A two-level U-Net trains a step in 0.15 s on one thread, the small config's three levels
+# in 0.38 s. On a 2-core VM the person's share of the two DAgger rounds' steps was 86 % then
+# 47 % with these settings, 96 % then 41 % with 800 + 400 steps; with 600 + 300 steps, or
+# with 800 + 400 steps of a (32, 64, 128) U-Net, it stayed at 96 %.
+TRAIN = {"config": "small", "steps": 1000, "lr": 0.003, "val_fraction": 0.0,
+         "policy": {"down_dims": [64, 128]}}
+FINETUNE_STEPS = 500
 
 
 def _sha256(path: Path) -> str:
@@ -41,7 +47,8 @@ def test_autopilot_teaches_a_session_and_the_store_holds_it_all(tmp_path: Path) 
          "--port", str(free_port()), "--viser-port", str(free_port()), "--task", "pick",
          "--autopilot", "--exit-when-done", "--json", "--warmup", str(WARMUP),
          "--episodes-per-round", str(PER_ROUND), "--max-rounds", "2",
-         "--train-params", json.dumps(TRAIN), "--finetune-steps", "400", "--no-batched"],
+         "--train-params", json.dumps(TRAIN), "--finetune-steps", str(FINETUNE_STEPS),
+         "--no-batched"],
         # One torch thread per process: beside the other tests on two cores, the worker's
         # default of one per core oversubscribes them and trains several times slower.
         env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True,
