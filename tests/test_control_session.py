@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from control.episode import Source, load_episode, validate_episode
+from control.inputs import InputBus
 from control.policy import RunnerConfig
 from control.recording import recorder_factory
 from control.robot import models
@@ -16,7 +17,7 @@ from control.run import ControlSession, SimRunConfig
 from control.scripted_policy import Degradation, ExpertPolicy
 from control.sim_operator import OperatorConfig, SimulatedOperator
 from control.tasks import make_task
-from control.tasks.base import ActionLayout
+from control.tasks.base import ActionLayout, Observation
 
 
 def _session(tmp_path: Path | None, seed: int = 1, policy: bool = True,
@@ -138,7 +139,6 @@ def test_paper_rule_drives_the_blend_and_gated_rule_has_hysteresis() -> None:
     arm = [layout.index(n) for n in models.leader().actuated_joint_names]
     expert_action = np.zeros(layout.size)
     obs = session.env.reset(0)
-    from control.inputs import InputBus
     from control.modes import Mode
 
     paper = SimulatedOperator(_FixedExpert(expert_action), robot, InputBus(), sim,
@@ -173,7 +173,6 @@ def test_paper_rule_drives_the_blend_and_gated_rule_has_hysteresis() -> None:
 def test_a_non_finite_proposal_counts_as_off_track(bad: str) -> None:
     session = _session(None, policy=False)
     obs = session.env.reset(0)
-    from control.inputs import InputBus
     from control.modes import Mode
 
     op = SimulatedOperator(_FixedExpert(np.zeros(session.env.layout.size)), session.env.robot,
@@ -190,7 +189,6 @@ def test_the_operator_waits_for_the_first_proposal(rule: str) -> None:
     # take over, and for the paper rule no reason to let go either.
     session = _session(None, policy=False)
     obs = session.env.reset(0)
-    from control.inputs import InputBus
     from control.modes import Mode
 
     op = SimulatedOperator(_FixedExpert(np.zeros(session.env.layout.size)), session.env.robot,
@@ -206,20 +204,25 @@ def test_the_operator_waits_for_the_first_proposal(rule: str) -> None:
     session.close()
 
 
+def _watching(bus: InputBus, config: OperatorConfig
+              ) -> tuple[ControlSession, Observation, np.ndarray, SimulatedOperator]:
+    """A scene, and a simulated operator in it whose expert always wants the same action."""
+    session = _session(None, policy=False)
+    obs = session.env.reset(0)
+    action = np.zeros(session.env.layout.size)
+    return session, obs, action, SimulatedOperator(_FixedExpert(action), session.env.robot,  # type: ignore[arg-type]
+                                                   bus, session.env.sim, config)
+
+
 @pytest.mark.parametrize("rule", ["gated", "paper"])
 def test_a_policy_that_gets_nothing_done_is_taken_over_after_the_patience(rule: str) -> None:
     # Wandering right beside the expert's next step (no disagreement) but finishing
     # nothing: a person gives it `patience` seconds, then drives to the next subtask.
     from dataclasses import replace
 
-    from control.inputs import InputBus
     from control.modes import Mode
 
-    session = _session(None, policy=False)
-    obs = session.env.reset(0)
-    action = np.zeros(session.env.layout.size)
-    op = SimulatedOperator(_FixedExpert(action), session.env.robot, InputBus(),
-                           session.env.sim, OperatorConfig(rule=rule, patience=2.0))  # type: ignore[arg-type]
+    session, obs, action, op = _watching(InputBus(), OperatorConfig(rule=rule, patience=2.0))  # type: ignore[arg-type]
 
     def at(t: float, progress: tuple[bool, ...], mode: Mode = Mode.POLICY) -> None:
         op.observe(replace(obs, time=t), action, mode, progress)
@@ -245,15 +248,12 @@ def test_the_operator_drives_when_the_robot_went_over_to_it_unasked(rule: str) -
     # jerky policy's leader lags behind it and can read as one). The person's hand is on
     # the handle: they drive, rather than leave a standing leader to be recorded as their
     # labels up to the step limit; under the paper rule they hand back at once.
-    from control.inputs import Button, InputBus
+    from control.inputs import Button
     from control.modes import Mode
 
-    session = _session(None, policy=False)
-    obs = session.env.reset(0)
-    action = np.zeros(session.env.layout.size)
     bus = InputBus()
-    op = SimulatedOperator(_FixedExpert(action), session.env.robot, bus, session.env.sim,
-                           OperatorConfig(rule=rule, epsilon=10.0, patience=None))  # type: ignore[arg-type]
+    session, obs, action, op = _watching(bus, OperatorConfig(rule=rule, epsilon=10.0,  # type: ignore[arg-type]
+                                                             patience=None))
     op.observe(obs, action, Mode.POLICY)
     op.observe(obs, action, Mode.TELEOP)  # as right after the person's own release
     assert not op.driving and op.target is None
@@ -282,7 +282,6 @@ class _SteppingExpert:
 
 def _stuck_operator(session: ControlSession, expert: object, config: OperatorConfig,
                     teleop_only: bool):
-    from control.inputs import InputBus
 
     bus = InputBus()
     op = SimulatedOperator(expert, session.env.robot, bus, session.env.sim, config,  # type: ignore[arg-type]
