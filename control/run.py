@@ -130,6 +130,8 @@ class ControlSession:
         self.on_saved: Callable[[Path], None] | None = None  # a finished episode dir
         # At the policy rate, with the episode's time.
         self.on_status: Callable[[ControlCore, float], None] | None = None
+        # Every cycle of the hold between episodes (a continuous plant only).
+        self.on_idle_status: Callable[[ControlCore], None] | None = None
         # Fetches a policy by the server's id: a start command naming a policy other than
         # the deployed one gets it (after a restart, too), not whatever happens to be loaded.
         self.policy_loader: Callable[[str], Policy] | None = None
@@ -243,6 +245,7 @@ class ControlSession:
         watch = CommsWatch(link.config.comms_timeout, self.config.operator == "server")
         self.on_status = lambda core, t: _report(link, core, t, watch, self.viser_url,
                                                  self.episode_id, self.loop.stats.rate())
+        self.on_idle_status = _IdleReport(link, self.viser_url, self.loop.stats.rate)
         link.status = RobotStatus(viser_url=self.viser_url)  # idle until the first command
         while not stop.is_set():
             if self.plant.continuous and self._powered:
@@ -281,6 +284,10 @@ class ControlSession:
         # files), longer than the motors' 25 ms watchdog: the robot is held meanwhile.
         core, operator, sink = self._hold_during(
             lambda: self._episode_parts(seed, request, episode_info))
+        # The episode's core drives from here. The hold after the episode starts afresh, where
+        # the episode left the robot (and in SAFE if it stopped): kept, the core that held the
+        # robot while the parts were made would pull the arms back to the episode's start.
+        self._idle_core = None
         # What the console shows as the running episode (None while nothing records).
         self.episode_id = getattr(sink, "episode_id", None)
         tally = _Tally()
@@ -444,9 +451,12 @@ class ControlSession:
         ``done()``; a continuous plant's motors go limp 25 ms after their last command."""
         self._power()
         core = self._idle()
+        report = self.on_idle_status
 
         def cycle(_: int) -> bool:
             core.cycle(self.plant.now())
+            if report is not None:
+                report(core)
             self.plant.advance()
             return not done()
 
@@ -488,6 +498,33 @@ def _refuse(link: ServerLink, message: str, mode: str | None = None) -> None:
     status = link.status
     link.status = replace(status, mode=mode or status.mode,
                           alerts=(*status.alerts, f"refused: {message}")[-20:])
+
+
+class _IdleReport:
+    """What the held robot tells the console between episodes: its mode, and the alerts it
+    raised since (an e-stop, a reset, a fault), on top of what the console was told last,
+    so that the last episode's alerts and a refused command stay in view. Said only when
+    something changed: the hold runs at the joint rate. No comms watch here: a robot held
+    still has nothing for it to stop."""
+
+    def __init__(self, link: ServerLink, viser_url: str | None,
+                 loop_hz: Callable[[], float]) -> None:
+        self._link, self._viser_url, self._loop_hz = link, viser_url, loop_hz
+        self._core: ControlCore | None = None
+        self._said = 0  # of the core's alerts
+
+    def __call__(self, core: ControlCore) -> None:
+        if core is not self._core:
+            # A new hold's own alerts restate how the episode ended, which it reported.
+            self._core, self._said = core, len(core.alerts)
+        status, mode = self._link.status, core.mode.name.lower()
+        new = core.alerts[self._said:]
+        if not new and status.mode == mode:
+            return
+        self._said = len(core.alerts)
+        self._link.status = RobotStatus(
+            mode, core.modes.source.name.lower(), None, self._loop_hz() or None,
+            (*status.alerts, *(f"{a.kind}: {a.message}" for a in new))[-20:], self._viser_url)
 
 
 def _report(link: ServerLink, core: ControlCore, t: float, watch: CommsWatch,

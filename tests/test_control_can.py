@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +26,12 @@ RATE = 100.0  # Hz: the emulators share this interpreter with the host (see issu
 ARMS = np.r_[0:14]  # the arm joints lead the follower's layout, in the leader's order
 
 
-def emulated_plant(**kwargs) -> CanPlant:
+def emulated_plant(base_feedback_timeout: float | None = None, **kwargs) -> CanPlant:
     config = as_virtual(load_config(EXAMPLE), uuid.uuid4().hex)
+    if base_feedback_timeout is not None:
+        assert config.base is not None
+        config = replace(config, base=replace(config.base,
+                                              feedback_timeout=base_feedback_timeout))
     return CanPlant(TaskEnv(make_task("pick"), with_leader=True), config,
                     reply_timeout=0.6 / RATE, **kwargs)
 
@@ -165,7 +170,7 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
     from services import ServerThread
 
     from control.controller import ControllerConfig
-    from control.inputs import InputBus
+    from control.inputs import Button, InputBus
     from control.recording import recorder_factory
     from control.robot import models
     from control.safety import SafetyConfig
@@ -174,10 +179,11 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
 
     tokens, url = stack["tokens"], stack["url"]
     outbox = tmp_path / "outbox"
-    plant = emulated_plant()
+    # A lenient watchdog and base feedback timeout: this test is about holding and the
+    # console, and a loaded machine (pytest -n) must not stop the robot by starving the loop
+    # for 100 ms, or the base emulator's thread for 200 ms (seen once in the suite).
+    plant = emulated_plant(base_feedback_timeout=1.0)
     bus = InputBus()
-    # A lenient watchdog: this test is about holding and the console, and a loaded machine
-    # (pytest -n) must not stop the robot by starving the loop for 100 ms.
     session = ControlSession(SimRunConfig("pick", controller=ControllerConfig(
         period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0))), None, None, bus,
         plant=plant)
@@ -212,32 +218,50 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
                     time.sleep(0.1)
                 assert len(saved) == count, link.last_error
 
+            def robot_state(wanted) -> dict:
+                """The robot's state as the console reads it, once ``wanted(state)``."""
+                end = time.monotonic() + 10
+                while True:
+                    [state] = [r["state"] for r in api.get("/robots").json()
+                               if r["id"] == link.robot_id]
+                    if wanted(state) or time.monotonic() > end:
+                        return state
+                    time.sleep(0.05)
+
             run_episode(1)
             time.sleep(1.5)  # idle between commands: the robot must be held meanwhile
             run_episode(2)
+            # Held after the second episode where it left the arms: no fault, nothing to say.
+            time.sleep(0.5)
+            state = robot_state(lambda s: True)
+            assert state["mode"] == "idle" and not state["alerts"], state
             api.post(commands, json={"kind": "estop", "payload": {}})
             end = time.monotonic() + 10
             while not session.in_safe and time.monotonic() < end:
                 time.sleep(0.05)
             assert session.in_safe
+            # The console hears of the stop at once, not at the next command.
+            state = robot_state(lambda s: "safe: e-stop" in s["alerts"])
+            assert state["mode"] == "safe" and "safe: e-stop" in state["alerts"], state
             api.post(commands, json={"kind": "start_episode",
                                      "payload": {"session_id": session_id}})
             end = time.monotonic() + 10
             while "SAFE" not in link.last_error and time.monotonic() < end:
                 time.sleep(0.05)
             assert "refused: the robot is in SAFE (e-stop)" in link.last_error
-            # ...and the console hears of it: the robot's state says SAFE and why the start
+            # ...and of the refusal: the robot's state still says SAFE, and why the start
             # did nothing.
-            end = time.monotonic() + 10
-            while time.monotonic() < end:
-                [state] = [r["state"] for r in api.get("/robots").json()
-                           if r["id"] == link.robot_id]
-                if state.get("mode") == "safe":
-                    break
-                time.sleep(0.05)
+            state = robot_state(lambda s: any(a.startswith("refused:") for a in s["alerts"]))
             assert state["mode"] == "safe", state
             assert any(a.startswith("refused: start_episode refused: the robot is in SAFE")
                        for a in state["alerts"]), state
+            # A reset at the robot (the handle's or the 3D view's button) is reported too,
+            # with what was said before it still in view.
+            bus.press(Button.RESET, "viser")
+            state = robot_state(lambda s: s.get("mode") == "idle")
+            assert state["mode"] == "idle", state
+            assert "safe: e-stop" in state["alerts"], state
+            assert not session.in_safe
         finally:
             stop.set()
             worker.join(timeout=30)
@@ -252,8 +276,11 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
         assert len(episodes) == 2
 
 
-def test_a_robot_stopped_during_an_episode_stays_stopped_while_held_after_it():
-    """SAFE is damping only: the episode ending must not turn it into a stiff hold."""
+def test_the_hold_after_each_episode_starts_where_it_left_the_robot_and_a_stop_stays():
+    """The hold after an episode keeps the arms where the episode left them, and SAFE is
+    damping only: the episode ending must not turn it into a stiff hold. From the second
+    episode on, the robot is also held while the episode's parts are made; that hold, at the
+    episode's start, must not be the one that holds the robot after it."""
     from control.controller import ControllerConfig
     from control.inputs import Button
     from control.safety import SafetyConfig
@@ -262,13 +289,27 @@ def test_a_robot_stopped_during_an_episode_stays_stopped_while_held_after_it():
     config = SimRunConfig("pick", episode_seconds=2.0, controller=ControllerConfig(
         period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0)))
     session = ControlSession(config, None, plant=plant)
-    session.on_status = lambda core, t: (session.bus.press(Button.ESTOP, "test")
-                                         if t > 0.5 and core.mode.name != "SAFE" else None)
+    starts: list[np.ndarray] = []
     try:
-        summary = session.episode(0)
+        for seed in (0, 1):
+            starts.clear()
+            session.on_status = lambda core, t: starts.append(plant.follower.state().position)
+            summary = session.episode(seed)
+            assert summary.steps > 20 and not summary.alerts, summary
+            session.on_status = None
+            end = plant.follower.state().position
+            session.hold(lambda: True)  # one held cycle after the episode
+            held = plant.follower.last_command
+            assert held is not None and not session.in_safe
+            # The simulated operator moved the arms, and the hold keeps them there.
+            assert np.max(np.abs(end - starts[0])) > 0.1
+            np.testing.assert_allclose(held.position, end, atol=0.02)
+        session.on_status = lambda core, t: (session.bus.press(Button.ESTOP, "test")
+                                             if t > 0.5 and core.mode.name != "SAFE" else None)
+        summary = session.episode(2)
         assert "safe: e-stop" in summary.alerts
         session.on_status = None
-        session.hold(lambda: True)  # one held cycle after the episode
+        session.hold(lambda: True)
         assert session.in_safe
         held = plant.follower.last_command
         assert held is not None and not np.any(held.kp)  # damping, no stiffness
