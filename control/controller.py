@@ -134,7 +134,8 @@ class ControlCore:
         self.modes.policy_deployed = runner is not None
         self.grab = GrabDetector(c.grab)
         self._accel_leader = bilateral.AccelerationEstimate(len(self.arm_names))
-        self.observer = MomentumObserver(len(self.arm_names), c.grab.observer_gain)
+        self.observer = MomentumObserver(len(self.arm_names), c.grab.observer_gain,
+                                         self.leader_model.damping())
         self._watchdogs = {name: Watchdog(name, c.period, c.safety)
                            for name in ("follower", "leader")}
         self._watchdogs["base"] = Watchdog("base", c.period, c.safety, c.safety.base_watchdog)

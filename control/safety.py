@@ -121,16 +121,19 @@ class GrabConfig:
 
 class MomentumObserver:
     """External joint torque from the motors as torque sensors (generalized-momentum
-    observer, De Luca et al.): r = K·(p − p0 − ∫(τ + Cᵀq̇ − g + r) dt) with p = M q̇.
+    observer, De Luca et al.): r = K·(p − p0 − ∫(τ + Cᵀq̇ − g − D·q̇ + r) dt), p = M q̇.
     Unlike differentiating velocity, it needs no acceleration and rejects the arm's own
     motion exactly, so a leader that tracks a fast follower reads zero, and a hand on it
-    reads the hand's torque (first-order filtered at the gain)."""
+    reads the hand's torque (first-order filtered at the gain). ``damping`` (D) is the
+    joints' known viscous friction: left out, a leader moving at 8 rad/s reads its 0.4 N·m
+    as a hand's, 40 % of the grab threshold."""
 
-    def __init__(self, n: int, gain: float) -> None:
+    def __init__(self, n: int, gain: float, damping: np.ndarray | None = None) -> None:
         self.gain = gain
+        self.damping = np.zeros(n) if damping is None else np.asarray(damping, float)
         self.r = np.zeros(n)
         self._integral = np.zeros(n)
-        self._impulse = np.zeros(n)  # the external impulse so far: p − p0 − ∫(τ + Cᵀq̇ − g)
+        self._impulse = np.zeros(n)  # external impulse so far: p − p0 − ∫(τ + Cᵀq̇ − g − D·q̇)
         self._known = np.zeros(n)  # τ + Cᵀq̇ − g at the last sample
         self._p0: np.ndarray | None = None
         self._last_t: float | None = None
@@ -149,7 +152,7 @@ class MomentumObserver:
             return self.r  # no time has passed (a clock that advances in physics steps)
         if self._p0 is None or self._last_t is None or t < self._last_t:
             self._p0, self._last_t = p, t
-            self._known = torque + coriolis.T @ velocity - gravity
+            self._known = self._known_torque(coriolis, gravity, velocity, torque)
             self._integral[:] = 0.0
             self._impulse[:] = 0.0
             self.r[:] = 0.0
@@ -157,9 +160,9 @@ class MomentumObserver:
         dt = t - self._last_t
         self._last_t = t
         # ṙ = K·(τ_ext − r), integrated exactly over the step: the same as the textbook
-        # r = K·(p − p0 − ∫(τ + Cᵀq̇ − g + r)) at the 500 Hz loop, and still stable when a
+        # r = K·(p − p0 − ∫(τ + Cᵀq̇ − g − D·q̇ + r)) at the 500 Hz loop, and still stable when a
         # cycle comes late or the loop runs slower (K·dt ≥ 2 makes the Euler form diverge).
-        known = torque + coriolis.T @ velocity - gravity
+        known = self._known_torque(coriolis, gravity, velocity, torque)
         # Trapezoidal: the motor torque changes within a slow cycle (the PD law reacting to
         # the push), and holding the first sample over it would book that as the hand's.
         self._integral += 0.5 * (known + self._known) * dt
@@ -169,6 +172,10 @@ class MomentumObserver:
         self.r = decay * self.r + (1.0 - decay) * (impulse - self._impulse) / dt
         self._impulse = impulse
         return self.r
+
+    def _known_torque(self, coriolis: np.ndarray, gravity: np.ndarray, velocity: np.ndarray,
+                      torque: np.ndarray) -> np.ndarray:
+        return torque + coriolis.T @ velocity - gravity - self.damping * velocity
 
 
 class GrabDetector:

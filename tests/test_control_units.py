@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -207,25 +208,46 @@ def test_comms_watch_stops_a_robot_only_the_console_could_stop() -> None:
     assert leader.check(2.5, Mode.TELEOP) == "alert"  # a new outage is a new alert
 
 
-def _observer_on_a_pendulum(dt: float, seconds: float, external: float) -> list[float]:
-    """A 1-DOF arm (inertia 0.05 kg·m², no gravity), held by a PD law, with a constant
-    hand torque from t = 0, integrated finely and sampled by the observer every ``dt``."""
+def _observer_on_a_pendulum(dt: float, seconds: float, external: float, *,
+                            friction: float = 0.0, known_friction: float | None = None,
+                            swing: tuple[float, float] = (0.0, 0.0)) -> list[float]:
+    """A 1-DOF arm (inertia 0.05 kg·m², no gravity, viscous ``friction``), held by a PD law
+    on a setpoint swinging at (amplitude rad, frequency Hz), with a constant hand torque from
+    t = 0, integrated finely and sampled by the observer every ``dt``; the observer is told
+    ``known_friction``."""
     from control.safety import MomentumObserver
 
     inertia, kp, kd, h = 0.05, 20.0, 1.0, 1e-4
     q = v = 0.0
-    observer = MomentumObserver(1, gain=60.0)
+    observer = MomentumObserver(1, gain=60.0, damping=None if known_friction is None
+                                else np.array([known_friction]))
     out, t, next_sample = [], 0.0, 0.0
     while t < seconds:
-        tau = -kp * q - kd * v  # what the motor applies and reports
+        goal = swing[0] * math.sin(2 * math.pi * swing[1] * t)
+        tau = kp * (goal - q) - kd * v  # what the motor applies and reports
         if t >= next_sample - 1e-12:
             out.append(float(observer.update(t, np.array([[inertia]]), np.zeros((1, 1)),
                                              np.zeros(1), np.array([v]), np.array([tau]))[0]))
             next_sample += dt
-        v += h * (tau + external) / inertia
+        v += h * (tau + external - friction * v) / inertia
         q += h * v
         t += h
     return out
+
+
+def test_momentum_observer_knows_the_joints_friction_from_the_description() -> None:
+    """A leader swung fast (up to ~8 rad/s) with no hand on it reads nothing once the
+    observer knows the joints' viscous friction; without it, the friction reads as a hand."""
+    from control.robot.dynamics import RobotModel
+
+    friction = float(RobotModel(models.leader()).damping()[0])
+    assert friction > 0.0  # the description's, as MuJoCo has it
+    swing = (0.8, 1.6)
+    known = _observer_on_a_pendulum(0.002, 1.5, 0.0, friction=friction,
+                                    known_friction=friction, swing=swing)
+    unknown = _observer_on_a_pendulum(0.002, 1.5, 0.0, friction=friction, swing=swing)
+    assert max(abs(r) for r in known) < 0.03
+    assert max(abs(r) for r in unknown) > 0.3
 
 
 @pytest.mark.parametrize("dt", [0.002, 0.01, 0.04])

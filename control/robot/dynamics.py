@@ -50,6 +50,10 @@ class RobotModel:
         tau = pin.computeGeneralizedGravity(self.model, self.data, self.full_q(q))
         return tau[self._v_idx]
 
+    def damping(self) -> np.ndarray:
+        """Viscous joint friction (N·m·s/rad), as the description gives it to MuJoCo too."""
+        return np.asarray(self.model.damping)[self._v_idx].copy()
+
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         m = pin.crba(self.model, self.data, self.full_q(q))
         m = np.triu(m) + np.triu(m, 1).T
