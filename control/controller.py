@@ -277,6 +277,7 @@ class ControlCore:
             self._transition(now, Event.STOP)
         elif button is Button.RESET and self.mode is Mode.SAFE:
             self._transition(now, Event.RESET)
+            return  # it left SAFE; the scene was not reset, and the episode goes on
         if button in (Button.SAVE, Button.DISCARD, Button.RESET):
             self.buttons.append((now, button))
 
@@ -402,6 +403,17 @@ class ControlCore:
         self.leader.write(lead_cmd)
         self.base.write(*base)
         self.last_action = np.concatenate([target, base])
+
+    @property
+    def last_target(self) -> np.ndarray | None:
+        """The follower's last commanded target (joint order), None before the first."""
+        return None if self._last_target is None else self._last_target.copy()
+
+    def hold_at(self, target: np.ndarray) -> None:
+        """Hold still at ``target`` rather than where the follower reads (a core taking over
+        from another: its last command)."""
+        self._last_target = np.array(target, float)
+        self._hold = None
 
     def _held(self, f: JointState) -> np.ndarray:
         if self._hold is None:

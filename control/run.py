@@ -52,6 +52,11 @@ class PolicyLoadError(Exception):
     """The policy a start command names could not be fetched or loaded."""
 
 
+class RobotInSafe(Exception):
+    """An episode was asked for while the robot is stopped (SAFE): before it, or while it
+    was being set up (an e-stop during a policy download); it needs a reset first."""
+
+
 class EpisodeSink(Protocol):
     """Where recorded steps go (the recorder); one instance per episode."""
 
@@ -229,7 +234,12 @@ class ControlSession:
             ) -> list[EpisodeSummary]:
         out = []
         for k in range(self.config.episodes):
-            summary = self.episode(self.config.seed + k)
+            try:
+                summary = self.episode(self.config.seed + k)
+            except RobotInSafe as exc:
+                # Stopped, on the buses: only a reset at the robot can go on from here.
+                print(f"episodes stopped after {k}: {exc}", file=sys.stderr)
+                break
             out.append(summary)
             if on_episode is not None:
                 on_episode(summary)
@@ -255,12 +265,6 @@ class ControlSession:
                 request = link.starts.get(timeout=0.1)
             except queue.Empty:
                 continue
-            if self.in_safe:
-                assert self._idle_core is not None
-                why = self._idle_core.alerts[-1].message if self._idle_core.alerts else "?"
-                _refuse(link, f"start_episode refused: the robot is in SAFE ({why}); reset "
-                              "it first", mode="safe")
-                continue
             try:
                 out.append(self.episode(seed, request))
                 # Between episodes the robot idles: say so, not the last episode's mode.
@@ -268,6 +272,9 @@ class ControlSession:
                 if self.view is not None:
                     self.view.status.content = "**IDLE** · waiting for the next episode"
                     self.view.show_proposal(False)
+            except RobotInSafe as exc:
+                _refuse(link, f"start_episode refused: {exc}", mode="safe")
+                continue
             except PolicyLoadError as exc:
                 # Not run at all rather than run with another policy than the one it names.
                 _refuse(link, f"start_episode refused: {exc}")
@@ -276,18 +283,26 @@ class ControlSession:
         return out
 
     def episode(self, seed: int, request: StartRequest | None = None) -> EpisodeSummary:
+        """One episode; ``RobotInSafe`` when the robot is stopped before it or while it is
+        set up (the holds meanwhile take the handle's and the console's e-stop)."""
+        self._check_not_safe()
         self._hold_during(lambda: self._prepare_policy(request))
+        self._check_not_safe()
         cfg, env, plant = self.config, self.env, self.plant
         episode_info = plant.reset(seed, cfg.split)
-        self._idle_core = None  # it held the robot in the last episode's clock
+        self._drop_idle()  # it held the robot in the last episode's clock
         # The episode's parts take tens of milliseconds to make (the recorder opens its
         # files), longer than the motors' 25 ms watchdog: the robot is held meanwhile.
         core, operator, sink = self._hold_during(
             lambda: self._episode_parts(seed, request, episode_info))
-        # The episode's core drives from here. The hold after the episode starts afresh, where
-        # the episode left the robot (and in SAFE if it stopped): kept, the core that held the
-        # robot while the parts were made would pull the arms back to the episode's start.
-        self._idle_core = None
+        if self.in_safe:
+            if sink is not None:
+                self._hold_during(sink.discard)
+            self._check_not_safe()
+        # The episode's core drives from here. The hold after it is a new one, made where
+        # the episode leaves the robot: the one that held it while the parts were made
+        # would pull the arms back to the episode's start.
+        self._drop_idle()
         # What the console shows as the running episode (None while nothing records).
         self.episode_id = getattr(sink, "episode_id", None)
         tally = _Tally()
@@ -331,9 +346,9 @@ class ControlSession:
         def cycle(_: int) -> bool:
             core.cycle(plant.now())
             for _t, button in core.buttons:
-                # RESET outside SAFE resets the scene: the episode so far is dropped.
-                if button in (Button.SAVE, Button.DISCARD) or (
-                        button is Button.RESET and core.mode is not Mode.SAFE):
+                # RESET resets the scene (the episode so far is dropped); one that left SAFE
+                # is not among these buttons.
+                if button in (Button.SAVE, Button.DISCARD, Button.RESET):
                     state.end = button.value
             core.buttons.clear()
             if state.end:
@@ -353,10 +368,11 @@ class ControlSession:
         if core.mode is not Mode.IDLE and core.mode is not Mode.SAFE:
             core.modes.handle(Event.STOP)
         # A robot stopped during the episode stays stopped while it is held after it.
-        self._stopped_by = None
-        if core.mode is Mode.SAFE:
-            self._stopped_by = next((a.message for a in reversed(core.alerts)
-                                     if a.kind == "safe"), "stopped")
+        self._stopped_by = _safe_reason(core) if core.mode is Mode.SAFE else None
+        if self.plant.continuous:
+            # Held from the episode's last command on: a gripper closed on an object keeps
+            # squeezing it (held where it reads, it would let go), and SAFE stays SAFE.
+            self._idle_core = self._new_idle(self._stopped_by, core.last_target)
         progress = plant.progress()
         success = bool(all(progress))
         end_time = plant.now()
@@ -437,14 +453,36 @@ class ControlSession:
 
     def _idle(self) -> ControlCore:
         if self._idle_core is None:
-            self._idle_core = self._core(None)
-            self._idle_core.accepts_start = False  # only an episode starts the robot
-            if self._stopped_by is not None:
-                # SAFE (damping only) must not turn into a stiff hold by the episode
-                # ending: the hold starts in SAFE, and a reset is needed as after an e-stop.
-                self._idle_core.modes.handle(Event.ESTOP)
-                self._idle_core.alert(self.plant.now(), "safe", self._stopped_by)
+            self._idle_core = self._new_idle(self._stopped_by, None)
         return self._idle_core
+
+    def _new_idle(self, stopped_by: str | None, target: np.ndarray | None) -> ControlCore:
+        """A core that holds the robot between episodes: at ``target`` (else where it
+        reads), in SAFE when ``stopped_by`` says why it was stopped."""
+        core = self._core(None)
+        core.accepts_start = False  # only an episode starts the robot
+        if target is not None:
+            core.hold_at(target)
+        if stopped_by is not None:
+            # SAFE (damping only) must not turn into a stiff hold by a new core taking
+            # over: the hold starts in SAFE, and a reset is needed as after an e-stop.
+            core.modes.handle(Event.ESTOP)
+            core.alert(self.plant.now(), "safe", stopped_by)
+        return core
+
+    def _drop_idle(self) -> None:
+        """The next hold gets a new core; whether the robot is stopped carries over to it
+        (a reset the person made at the held robot, too)."""
+        core = self._idle_core
+        if core is not None:
+            self._stopped_by = _safe_reason(core) if core.mode is Mode.SAFE else None
+        self._idle_core = None
+
+    def _check_not_safe(self) -> None:
+        if self.in_safe:
+            assert self._idle_core is not None
+            raise RobotInSafe(f"the robot is in SAFE ({_safe_reason(self._idle_core)}); "
+                              "reset it first")
 
     def hold(self, done: Callable[[], bool]) -> None:
         """Hold the robot still (IDLE: the follower keeps its pose, the leader floats) until
@@ -487,6 +525,11 @@ class ControlSession:
     def in_safe(self) -> bool:
         """The robot was stopped (e-stop, fault) while held between episodes."""
         return self._idle_core is not None and self._idle_core.mode is Mode.SAFE
+
+
+def _safe_reason(core: ControlCore) -> str:
+    """Why a core is in SAFE: its last safe alert (an e-stop, a fault)."""
+    return next((a.message for a in reversed(core.alerts) if a.kind == "safe"), "stopped")
 
 
 def _refuse(link: ServerLink, message: str, mode: str | None = None) -> None:

@@ -276,6 +276,51 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
         assert len(episodes) == 2
 
 
+def test_an_e_stop_while_an_episode_is_set_up_stops_it_until_a_reset_at_the_robot():
+    """The robot is held while an episode is set up (a policy download, the recorder
+    opening its files); an e-stop meanwhile must stop the robot, not be dropped with that
+    hold's core. A reset at the held robot then clears it for the next episode."""
+    from control.controller import ControllerConfig
+    from control.inputs import Button
+    from control.run import RobotInSafe
+    from control.safety import SafetyConfig
+
+    plant = emulated_plant()
+    config = SimRunConfig("pick", episode_seconds=1.0, controller=ControllerConfig(
+        period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0)))
+    session = ControlSession(config, None, plant=plant)
+    discarded: list[int] = []
+
+    class Sink(SlowSink):
+        def discard(self) -> None:
+            discarded.append(self.steps)
+
+    def stopped_while_made(seed: int, info: dict) -> Sink:
+        session.bus.press(Button.ESTOP, "console")
+        time.sleep(0.3)  # the held robot takes the press meanwhile
+        return Sink()
+
+    try:
+        session.episode(0)  # powers the robot: from now on it is held between episodes
+        session.sink_factory = stopped_while_made
+        with pytest.raises(RobotInSafe, match=r"SAFE \(e-stop\)"):
+            session.episode(1)
+        assert discarded == [0]  # the recorder it had opened, not kept
+        assert session.in_safe
+        held = plant.follower.last_command
+        assert held is not None and not np.any(held.kp)  # damping, no stiffness
+        with pytest.raises(RobotInSafe):
+            session.episode(2)  # still stopped
+        session.sink_factory = None
+        session.bus.press(Button.RESET, "handle")
+        session.hold(lambda: True)
+        assert not session.in_safe
+        summary = session.episode(3)  # the reset carries over to the holds that follow
+        assert summary.steps > 20 and not summary.alerts, summary
+    finally:
+        session.close()
+
+
 def test_the_hold_after_each_episode_starts_where_it_left_the_robot_and_a_stop_stays():
     """The hold after an episode keeps the arms where the episode left them, and SAFE is
     damping only: the episode ending must not turn it into a stiff hold. From the second
@@ -298,12 +343,15 @@ def test_the_hold_after_each_episode_starts_where_it_left_the_robot_and_a_stop_s
             assert summary.steps > 20 and not summary.alerts, summary
             session.on_status = None
             end = plant.follower.state().position
+            last = plant.follower.last_command
             session.hold(lambda: True)  # one held cycle after the episode
             held = plant.follower.last_command
-            assert held is not None and not session.in_safe
-            # The simulated operator moved the arms, and the hold keeps them there.
+            assert last is not None and held is not None and not session.in_safe
+            # The simulated operator moved the arms, and the hold keeps them there: at the
+            # episode's last command (a gripper closed on an object keeps its grip).
             assert np.max(np.abs(end - starts[0])) > 0.1
-            np.testing.assert_allclose(held.position, end, atol=0.02)
+            np.testing.assert_allclose(held.position, last.position, atol=1e-9)
+            np.testing.assert_allclose(held.position, end, atol=0.05)
         session.on_status = lambda core, t: (session.bus.press(Button.ESTOP, "test")
                                              if t > 0.5 and core.mode.name != "SAFE" else None)
         summary = session.episode(2)

@@ -3,6 +3,7 @@ episodes it records, and the teleoperated warm-up demonstrations."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -73,6 +74,32 @@ def test_a_simulated_dagger_episode_records_who_drove_and_what_the_policy_propos
                                steps["leader_position"][tail], atol=0.05)
     assert meta.labels.success == summary.success
     assert list(meta.labels.subtasks) == ["lift", "place"]
+
+
+def test_a_reset_after_an_e_stop_leaves_safe_and_keeps_the_episode(tmp_path: Path) -> None:
+    """RESET in SAFE only leaves SAFE; outside it, RESET resets the scene and drops the
+    episode. Both are the one button: the one after an e-stop must not lose the recording."""
+    from control.inputs import Button
+
+    session = _session(tmp_path, policy=False)
+    session.config = replace(session.config, episode_seconds=2.0)
+    pressed: list[str] = []
+
+    def buttons(core, t: float) -> None:
+        if t > 0.5 and not pressed:
+            session.bus.press(Button.ESTOP, "test")
+            pressed.append("estop")
+        elif t > 1.0 and pressed == ["estop"] and core.mode.name == "SAFE":
+            session.bus.press(Button.RESET, "test")
+            pressed.append("reset")
+
+    session.on_status = buttons
+    summary = session.episode(0)
+    session.close()
+    assert pressed == ["estop", "reset"]
+    assert "safe: e-stop" in summary.alerts
+    assert summary.saved is not None and summary.sim_time >= 1.9, summary
+    assert validate_episode(Path(summary.saved)) == []
 
 
 def test_simulated_teaching_is_deterministic_for_a_seed() -> None:
