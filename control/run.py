@@ -267,6 +267,7 @@ class ControlSession:
                 continue
             try:
                 out.append(self.episode(seed, request))
+                seed += 1
                 # Between episodes the robot idles: say so, not the last episode's mode.
                 link.status = RobotStatus(alerts=link.status.alerts, viser_url=self.viser_url)
                 if self.view is not None:
@@ -274,12 +275,18 @@ class ControlSession:
                     self.view.show_proposal(False)
             except RobotInSafe as exc:
                 _refuse(link, f"start_episode refused: {exc}", mode="safe")
-                continue
             except PolicyLoadError as exc:
                 # Not run at all rather than run with another policy than the one it names.
                 _refuse(link, f"start_episode refused: {exc}")
-                continue
-            seed += 1
+            # Starts that came meanwhile (a double click, Start pressed again during the
+            # episode) are not run after it: the robot would set off with nobody expecting.
+            while True:
+                try:
+                    link.starts.get_nowait()
+                except queue.Empty:
+                    break
+                _refuse(link, "start_episode ignored: it came while an episode was running "
+                              "or being set up; start again")
         return out
 
     def episode(self, seed: int, request: StartRequest | None = None) -> EpisodeSummary:

@@ -87,6 +87,7 @@ class ServerLink:
         # A Queue, not a SimpleQueue: its count of unfinished tasks covers the upload in
         # flight too, which is what close() waits for.
         self._pending_uploads: queue.Queue[Path] = queue.Queue()
+        self._policy_loads: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._threads: list[threading.Thread] = []
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -98,8 +99,12 @@ class ServerLink:
         self._last_answer = time.monotonic()
         # Uploads have a thread of their own: streaming a long episode must never hold up
         # the heartbeat or a take-over / e-stop pressed in the console.
+        # So has loading a policy: a checkpoint download takes seconds, without heartbeats or
+        # command polls meanwhile (the comms watch would stop a console-driven robot).
         self._threads = [threading.Thread(target=self._run, name="server-link", daemon=True),
                          threading.Thread(target=self._upload_run, name="server-uploads",
+                                          daemon=True),
+                         threading.Thread(target=self._policy_run, name="server-policies",
                                           daemon=True)]
         for thread in self._threads:
             thread.start()
@@ -165,7 +170,13 @@ class ServerLink:
                 self.connected, backoff = True, c.retry_min
                 self._last_answer = time.monotonic()
                 self._stop.wait(c.poll_period)
-            except (httpx.HTTPError, ServerError) as exc:
+            except (httpx.HTTPError, ServerError, RejectedError) as exc:
+                # A refusal must not end the link either (the thread would be gone for good,
+                # and the robot with it from the console): said, and tried again after the
+                # backoff. A server that no longer knows this robot (its database was
+                # replaced) gets it registered anew.
+                if isinstance(exc, RejectedError) and exc.status == 404:
+                    self.robot_id = None
                 self.connected = False
                 self.last_error = f"{type(exc).__name__}: {exc}"
                 self._stop.wait(backoff)
@@ -190,12 +201,26 @@ class ServerLink:
             finally:
                 self._pending_uploads.task_done()
 
+    def _policy_run(self) -> None:
+        """Load-policy commands, one at a time in the order they came."""
+        while not self._stop.is_set():
+            try:
+                policy_id = self._policy_loads.get(timeout=self.config.poll_period)
+            except queue.Empty:
+                continue
+            if self.on_load_policy is not None:
+                try:
+                    self.on_load_policy(policy_id)
+                except Exception as exc:  # a bad checkpoint must not stop the link
+                    self.last_error = f"load_policy failed: {exc!r}"
+
     def _call(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
         response = self._client.request(method, path, **kwargs)
         if response.status_code >= 500:
             raise ServerError(f"{method} {path}: {response.status_code}")
         if response.status_code >= 400:
-            raise RejectedError(f"{method} {path}: {response.status_code} {response.text}")
+            raise RejectedError(f"{method} {path}: {response.status_code} {response.text}",
+                                response.status_code)
         return response
 
     def _register(self) -> None:
@@ -218,11 +243,7 @@ class ServerLink:
                                              payload.get("round_id"), payload.get("policy_id"),
                                              command.get("issued_by", "")))
             elif kind == "load_policy":
-                if self.on_load_policy is not None:
-                    try:
-                        self.on_load_policy(str(payload.get("policy_id", "")))
-                    except Exception as exc:  # a bad checkpoint must not stop the link
-                        self.last_error = f"load_policy failed: {exc!r}"
+                self._policy_loads.put(str(payload.get("policy_id", "")))
             elif kind in _BUTTONS:
                 self.bus.press(_BUTTONS[kind], "server", command.get("issued_by", ""))
 
@@ -261,4 +282,8 @@ class ServerError(RuntimeError):
 
 
 class RejectedError(RuntimeError):
-    """The server answered 4xx: not retried."""
+    """The server answered 4xx: not retried as it is."""
+
+    def __init__(self, message: str, status: int | None = None) -> None:
+        super().__init__(message)
+        self.status = status

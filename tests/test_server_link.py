@@ -49,8 +49,10 @@ def test_console_commands_start_episodes_that_land_on_the_server(stack, tmp_path
             assert link.robot_id is not None
             robot = api.get(f"/robots/{link.robot_id}").json()
             assert robot["name"] == "sim-test"
-            api.post(f"/robots/{link.robot_id}/commands",
-                     json={"kind": "start_episode", "payload": {"session_id": session_id}})
+            # A double click on Start: one episode, not two.
+            for _ in range(2):
+                api.post(f"/robots/{link.robot_id}/commands",
+                         json={"kind": "start_episode", "payload": {"session_id": session_id}})
             stop = threading.Event()
             runs: list = []
             worker = threading.Thread(target=lambda: runs.extend(session.serve(link, stop)))
@@ -58,9 +60,15 @@ def test_console_commands_start_episodes_that_land_on_the_server(stack, tmp_path
             deadline = time.monotonic() + 30
             while session.env.sim.time < 0.5 and time.monotonic() < deadline:
                 time.sleep(0.05)  # the command was taken and its episode is running
-            stop.set()  # no further episodes: serve returns after this one
+            while link.starts.empty() and time.monotonic() < deadline:
+                time.sleep(0.05)  # the second start came during the episode
+            # Held open until the episode is over: a queued start would run right after it.
+            while not runs and worker.is_alive() and session.episode_id is not None:
+                time.sleep(0.05)
+            time.sleep(0.5)
+            stop.set()
             worker.join(timeout=60)
-            assert runs and runs[0].saved is not None
+            assert len(runs) == 1 and runs[0].saved is not None
             link.close(drain_seconds=20)
         finally:
             session.close()
@@ -70,6 +78,8 @@ def test_console_commands_start_episodes_that_land_on_the_server(stack, tmp_path
         assert episodes[0]["num_steps"] == runs[0].steps
         state = api.get(f"/robots/{link.robot_id}").json()["state"]
         assert state["mode"] in ("idle", "teleop")
+        assert any(a.startswith("refused: start_episode ignored: it came while an episode")
+                   for a in state["alerts"]), state
         assert (Path(runs[0].saved) / UPLOADED_MARK).exists()
 
 
@@ -199,3 +209,82 @@ def test_losing_the_server_mid_episode_stops_a_console_driven_robot(stack, tmp_p
         assert mode in ("policy", "teleop"), (mode, alerts)
         assert any(a.startswith("comms:") and "uploads wait" in a for a in alerts), alerts
     assert runs and runs[0].saved is not None and Path(runs[0].saved).is_dir()
+
+
+def test_a_server_that_forgot_the_robot_gets_it_registered_again(tmp_path) -> None:
+    """A 4xx on the state link (here a 404: the server's database was replaced and this
+    robot id is unknown) must not end the link thread: it registers anew and goes on."""
+    registered: list[str] = []
+    forgotten = {"r1"}
+
+    def server(request: httpx.Request) -> httpx.Response:
+        path = request.url.path.removeprefix("/api/v1")
+        if path == "/robots" and request.method == "POST":
+            registered.append(f"r{len(registered) + 1}")
+            return httpx.Response(201, json={"id": registered[-1]})
+        robot = path.split("/")[2]
+        if robot in forgotten:
+            return httpx.Response(404, json={"detail": f"robot {robot} not found"})
+        if path.endswith("/heartbeat"):
+            return httpx.Response(200, json={})
+        if path.endswith("/commands/next"):
+            return httpx.Response(200, json=[{"kind": "estop", "payload": {}}])
+        return httpx.Response(404)
+
+    bus = InputBus()
+    link = ServerLink("http://robocopilot.test", "token", "forgotten", "sim", bus,
+                      tmp_path / "outbox", LinkConfig(poll_period=0.01, retry_min=0.01),
+                      transport=httpx.MockTransport(server))
+    link.start()
+    try:
+        deadline = time.monotonic() + 10
+        while not bus.drain() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert registered[:2] == ["r1", "r2"] and link.robot_id == "r2"
+        assert link.connected and "404" in link.last_error
+    finally:
+        link.close()
+
+
+def test_loading_a_policy_does_not_hold_up_the_link(tmp_path) -> None:
+    """A checkpoint download takes seconds; meanwhile heartbeats and commands go on (an
+    e-stop from the console lands, and the comms watch sees a server that answers)."""
+    polls = iter([[{"kind": "load_policy", "payload": {"policy_id": "p1"}}],
+                  [{"kind": "estop", "payload": {}}]])
+
+    def server(request: httpx.Request) -> httpx.Response:
+        path = request.url.path.removeprefix("/api/v1")
+        if path == "/robots":
+            return httpx.Response(201, json={"id": "r1"})
+        if path.endswith("/commands/next"):
+            return httpx.Response(200, json=next(polls, []))
+        return httpx.Response(200, json={})
+
+    loading, loaded = threading.Event(), []
+
+    def slow_load(policy_id: str) -> None:
+        loading.set()
+        time.sleep(1.5)
+        loaded.append(policy_id)
+
+    bus = InputBus()
+    link = ServerLink("http://robocopilot.test", "token", "loads", "sim", bus,
+                      tmp_path / "outbox", LinkConfig(poll_period=0.02),
+                      transport=httpx.MockTransport(server))
+    link.on_load_policy = slow_load
+    link.start()
+    try:
+        assert loading.wait(5)
+        events: list = []
+        deadline = time.monotonic() + 1.0
+        while not events and time.monotonic() < deadline:
+            events = bus.drain()
+            time.sleep(0.02)
+        assert [e.button for e in events] == [Button.ESTOP] and not loaded
+        assert link.unreachable_for() < 0.5
+        deadline = time.monotonic() + 5
+        while not loaded and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert loaded == ["p1"]
+    finally:
+        link.close()
