@@ -226,6 +226,12 @@ class ControlCore:
             self._fresh[name] = fault is None and bool(np.all(np.isfinite(position)))
             if fault is not None:
                 self._fault(now, fault)
+        # What the devices report of themselves: a motor's error code (over-temperature, an
+        # encoder), the base's e-stop or error bits. Simulated devices report none.
+        for device in (self.follower, self.leader, self.base):
+            reported = getattr(device, "faults", None)
+            for fault in reported() if reported is not None else ():
+                self._fault(now, fault)
         self.last_leader = lead
         return f, lead, b
 

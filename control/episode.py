@@ -620,9 +620,12 @@ def _validate_video(file: Path, camera: str, height: int, width: int, steps: int
 
 
 def pack(path: Path) -> bytes:
-    """An uncompressed tar of the episode directory, byte-identical for identical content."""
+    """An uncompressed tar of the episode directory, byte-identical for identical content.
+    Dotfiles at its top are the outbox's own marks (uploaded, rejected, a writer's lock a
+    crash left behind), not part of the episode: left out."""
     path = Path(path)
-    rels = sorted(p.relative_to(path).as_posix() for p in path.rglob("*") if not p.is_dir())
+    rels = sorted(p.relative_to(path).as_posix() for p in path.rglob("*")
+                  if not p.is_dir() and not (p.parent == path and p.name.startswith(".")))
     if bad := [rel for rel in rels if not _is_layout_path(rel)]:
         raise EpisodeError(f"not part of the episode layout: {bad}")
     buffer = io.BytesIO()

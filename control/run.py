@@ -210,12 +210,17 @@ class ControlSession:
         return self.view
 
     def close(self) -> None:
-        if self.view is not None:
-            self.view.close()
-            self.view = None
-        if self.runner is not None:
-            self.runner.close()
-        self.plant.close()
+        # The plant first: on the buses its close damps the arms and stops the base at once.
+        # Nothing commands the motors while the view and the policy's thread wind down (up
+        # to seconds), and their 25 ms watchdog would let the arms drop meanwhile.
+        try:
+            self.plant.close()
+        finally:
+            if self.view is not None:
+                self.view.close()
+                self.view = None
+            if self.runner is not None:
+                self.runner.close()
 
     def metrics(self) -> LoopMetrics:
         return self.loop.stats.metrics()

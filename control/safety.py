@@ -134,7 +134,7 @@ class MomentumObserver:
         self.r = np.zeros(n)
         self._integral = np.zeros(n)
         self._impulse = np.zeros(n)  # external impulse so far: p − p0 − ∫(τ + Cᵀq̇ − g − D·q̇)
-        self._known = np.zeros(n)  # τ + Cᵀq̇ − g at the last sample
+        self._known = np.zeros(n)  # τ + Cᵀq̇ − g − D·q̇ at the last sample
         self._p0: np.ndarray | None = None
         self._last_t: float | None = None
 

@@ -21,11 +21,14 @@ from typing import Any
 
 import httpx
 
-from control.episode import pack
+from control.episode import EpisodeError, pack
 from control.inputs import Button, InputBus
 
 UPLOADED_MARK = ".uploaded"  # written into an episode dir once the server has it
 REJECTED_MARK = ".rejected"  # the server refused it for good: kept, not retried
+# Refusals that can pass by themselves: credentials being fixed, a request timeout, two copies
+# of an upload racing (the second finds the first stored), the login limiter.
+RETRIED_REFUSALS = frozenset({401, 403, 408, 409, 429})
 _BUTTONS = {"take_over": Button.TAKE_OVER, "release": Button.RELEASE, "estop": Button.ESTOP,
             "stop_episode": Button.SAVE}
 
@@ -193,8 +196,10 @@ class ServerLink:
             try:
                 self._upload(path)
                 backoff = c.retry_min
-            except (httpx.HTTPError, ServerError) as exc:
-                self._pending_uploads.put(path)  # try again after the backoff
+            except Exception as exc:  # the thread must outlive any one upload
+                # The server away, a refusal that may pass, but also a full disk or memory
+                # running out while packing: tried again after the backoff, never dropped.
+                self._pending_uploads.put(path)
                 self.last_error = f"upload: {type(exc).__name__}: {exc}"
                 self._stop.wait(backoff)
                 backoff = min(c.retry_max, backoff * 2)
@@ -250,7 +255,7 @@ class ServerLink:
     def _upload(self, path: Path) -> None:
         try:
             data = pack(path)
-        except Exception as exc:  # a recording broken on disk: kept, marked, not retried
+        except EpisodeError as exc:  # a recording broken on disk: kept, marked, not retried
             (path / REJECTED_MARK).write_text(f"could not pack: {exc!r}")
             self.last_error = f"upload of {path.name}: could not pack: {exc!r}"
             return
@@ -260,6 +265,9 @@ class ServerLink:
                        headers={"Content-Type": "application/x-tar"},
                        timeout=self.config.upload_timeout)
         except RejectedError as exc:
+            if exc.status in RETRIED_REFUSALS:
+                raise ServerError(str(exc)) from exc  # may pass later: retried
+
             # The server refused it for good (bad reference, invalid archive): keep it on
             # disk, marked, so nothing is lost and the next run does not retry forever.
             (path / REJECTED_MARK).write_text(str(exc))

@@ -57,6 +57,21 @@ class SlowSink:
         pass
 
 
+class _SlowToStopRunner:
+    """Stands for a policy runner whose thread takes a while to end; notes whether the
+    motors were still in motor mode when it was asked to."""
+
+    def __init__(self, emulators) -> None:
+        self.emulators = emulators
+        self.motors_enabled_at_close: bool | None = None
+
+    def close(self) -> None:
+        self.motors_enabled_at_close = any(emu.snapshot(i).enabled
+                                           for emu in self.emulators.values()
+                                           for i in emu.motors)
+        time.sleep(0.5)
+
+
 def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
     from control.controller import ControllerConfig
     from control.safety import SafetyConfig
@@ -79,8 +94,12 @@ def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
         silences = [emu.snapshot(i).longest_silence for emu in emulators.values()
                     for i in emu.motors]
         enabled = [emu.snapshot(i).enabled for emu in emulators.values() for i in emu.motors]
+        session.runner = slow_runner = _SlowToStopRunner(emulators)  # type: ignore[assignment]
     finally:
         session.close()
+    # The policy's thread winding down (up to seconds) came after the arms had sunk under
+    # damping and been let go: nothing commands the motors while it does.
+    assert slow_runner.motors_enabled_at_close is False
     for s in summaries:
         assert not any(a.startswith(("safe", "refused")) for a in s.alerts), s.alerts
         assert s.steps == s.human_steps > 20
@@ -271,7 +290,10 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
                         for emu in plant.coupling.emulators.motors.values() for i in emu.motors]
             session.close()
         assert len(runs) == 2 and all(r.saved and r.steps > 20 for r in runs), runs
-        assert max(silences) < 0.5
+        # Held while it waited 1.5 s for a command: 0.06 s of silence at most when this test
+        # runs alone, but this process (loop, emulators, server) has been seen starved for
+        # 0.6 s beside the suite's training tests.
+        assert max(silences) < 1.0
         episodes = api.get("/episodes", params={"session_id": session_id}).json()
         assert len(episodes) == 2
 
@@ -317,6 +339,36 @@ def test_an_e_stop_while_an_episode_is_set_up_stops_it_until_a_reset_at_the_robo
         assert not session.in_safe
         summary = session.episode(3)  # the reset carries over to the holds that follow
         assert summary.steps > 20 and not summary.alerts, summary
+    finally:
+        session.close()
+
+
+def test_a_motor_reporting_an_error_stops_the_robot():
+    """A motor's error code (here an encoder fault, byte 7 of its replies) is a fault of the
+    control core, not only something the bus could tell if asked."""
+    from control.controller import ControllerConfig
+    from control.hardware.mit import MotorError
+    from control.safety import SafetyConfig
+
+    plant = emulated_plant()
+    config = SimRunConfig("pick", episode_seconds=1.5, controller=ControllerConfig(
+        period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0)))
+    session = ControlSession(config, None, plant=plant)
+    assert plant.coupling is not None
+    elbow = plant.coupling.emulators.motors["left_arm"]
+
+    def encoder_fails(core, t: float) -> None:
+        if t > 0.5 and core.mode.name != "SAFE":
+            elbow.inject(4, error=MotorError.ENCODER)
+
+    session.on_status = encoder_fails
+    try:
+        summary = session.episode(0)
+        assert any(a.startswith("safe: ") and "motor error ENCODER" in a
+                   for a in summary.alerts), summary.alerts
+        session.on_status = None
+        session.hold(lambda: True)
+        assert session.in_safe  # and the hold after it damps, too
     finally:
         session.close()
 

@@ -309,6 +309,19 @@ def test_validate_never_raises_on_garbage(episode: Path, tmp_path: Path) -> None
 # -- pack / unpack --------------------------------------------------------------------
 
 
+def test_pack_leaves_out_the_outbox_marks(recorded: Path) -> None:
+    """A crash between the recorder's rename and its unlock leaves the writer's lock in the
+    finished folder; the uploader's marks live there too. None is part of the episode."""
+    data = pack(recorded)
+    for mark in (".writer.lock", ".uploaded", ".rejected"):
+        (recorded / mark).write_text("x")
+    try:
+        assert pack(recorded) == data
+    finally:
+        for mark in (".writer.lock", ".uploaded", ".rejected"):
+            (recorded / mark).unlink()
+
+
 def test_pack_is_deterministic_and_unpack_round_trips(recorded: Path, tmp_path: Path) -> None:
     data = pack(recorded)
     assert data == pack(recorded)

@@ -15,7 +15,7 @@ from control.inputs import Button, InputBus
 from control.recording import recorder_factory
 from control.robot import models
 from control.run import ControlSession, SimRunConfig
-from control.server_link import UPLOADED_MARK, LinkConfig, ServerLink
+from control.server_link import REJECTED_MARK, UPLOADED_MARK, LinkConfig, ServerLink
 from server.models import Role
 
 
@@ -288,3 +288,40 @@ def test_loading_a_policy_does_not_hold_up_the_link(tmp_path) -> None:
         assert loaded == ["p1"]
     finally:
         link.close()
+
+
+@pytest.mark.parametrize(("answers", "mark"), [
+    ([429, 201], UPLOADED_MARK),  # the login limiter: tried again, then stored
+    ([409, 200], UPLOADED_MARK),  # a copy racing this one: the retry finds it stored
+    ([401, 201], UPLOADED_MARK),  # a token being fixed
+    ([422], REJECTED_MARK),  # an archive the server cannot take: kept, marked, not retried
+])
+def test_an_upload_refused_for_a_while_is_retried_and_one_refused_for_good_is_kept(
+        tmp_path, answers: list[int], mark: str) -> None:
+    episode = tmp_path / "outbox" / "ep-1"
+    episode.mkdir(parents=True)
+    (episode / "episode.json").write_text("{}")
+    left = list(answers)
+
+    def server(request: httpx.Request) -> httpx.Response:
+        path = request.url.path.removeprefix("/api/v1")
+        if path == "/robots":
+            return httpx.Response(201, json={"id": "r1"})
+        if path == "/episodes":
+            code = left.pop(0) if len(left) > 1 else left[0]
+            return httpx.Response(code, json={"detail": f"answer {code}"})
+        return httpx.Response(200, json=[] if path.endswith("/next") else {})
+
+    link = ServerLink("http://robocopilot.test", "token", "uploads", "sim", InputBus(),
+                      tmp_path / "outbox", LinkConfig(poll_period=0.02, retry_min=0.02),
+                      transport=httpx.MockTransport(server))
+    link.start()
+    try:
+        deadline = time.monotonic() + 10
+        while not any((episode / m).exists() for m in (UPLOADED_MARK, REJECTED_MARK)):
+            assert time.monotonic() < deadline, link.last_error
+            time.sleep(0.02)
+    finally:
+        link.close()
+    assert (episode / mark).exists()
+    assert not (episode / ({UPLOADED_MARK, REJECTED_MARK} - {mark}).pop()).exists()

@@ -223,11 +223,12 @@ class CanPlant:
         end = time.monotonic() + seconds
         self.base.stop()
         while time.monotonic() < end:
-            with contextlib.suppress(Exception):
-                self.follower.write(MotorCommand.damping(len(kd_f), kd_f))
-                self.leader.write(MotorCommand.damping(len(kd_l), kd_l))
-                self.follower.read()
-                self.leader.read()
+            # Each group on its own: a follower bus that fails must not leave the leader
+            # undamped for the whole second.
+            for group, kd in ((self.follower, kd_f), (self.leader, kd_l)):
+                with contextlib.suppress(Exception):
+                    group.write(MotorCommand.damping(len(kd), kd))
+                    group.read()
             time.sleep(0.002)
 
     def _close_log(self) -> None:
