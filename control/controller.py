@@ -184,6 +184,10 @@ class ControlCore:
     def cycle(self, now: float) -> None:
         states = self._read(now)
         if states is None:
+            # The buttons still count while a device cannot be read: an e-stop, the save or
+            # discard that ends the episode, the reset once the cause is gone.
+            for event in self.bus.drain():
+                self._button(now, event.button, None, None)
             self._command_safe()
             return
         f, lead, b = states
@@ -267,7 +271,9 @@ class ControlCore:
         self._blend_from = self._last_target
         self._blend_start = now
 
-    def _button(self, now: float, button: Button, f: JointState, lead: JointState) -> None:
+    def _button(self, now: float, button: Button, f: JointState | None,
+                lead: JointState | None) -> None:
+        """One press; ``f`` and ``lead`` are None in a cycle whose readings failed."""
         if button is Button.ESTOP:
             self._transition(now, Event.ESTOP)
             self.alert(now, "safe", "e-stop")
@@ -278,10 +284,19 @@ class ControlCore:
             if self._transition(now, Event.RELEASE).changed:
                 self.alert(now, "release", "control handed back to the policy")
         elif button is Button.START and self.accepts_start:
-            self.start(now, f, lead)
+            if f is None or lead is None:
+                self.alert(now, "refused", "start: the robot cannot be read")
+            else:
+                self.start(now, f, lead)
         elif button is Button.STOP:
             self._transition(now, Event.STOP)
         elif button is Button.RESET and self.mode is Mode.SAFE:
+            # A device that latched its fault (the base after a feedback timeout) is given
+            # another chance: if the cause is still there, its next reading faults again.
+            for device in (self.follower, self.leader, self.base):
+                clear = getattr(device, "clear_fault", None)
+                if clear is not None:
+                    clear()
             self._transition(now, Event.RESET)
             return  # it left SAFE; the scene was not reset, and the episode goes on
         if button in (Button.SAVE, Button.DISCARD, Button.RESET):

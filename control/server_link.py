@@ -91,6 +91,10 @@ class ServerLink:
         # flight too, which is what close() waits for.
         self._pending_uploads: queue.Queue[Path] = queue.Queue()
         self._policy_loads: queue.SimpleQueue[str] = queue.SimpleQueue()
+        # What the console is told of the uploads, beside the robot's own alerts: episodes
+        # refused for good (kept in the outbox), and uploads failing for now.
+        self._refused_uploads: list[str] = []
+        self._upload_trouble: str | None = None
         self._threads: list[threading.Thread] = []
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -196,11 +200,15 @@ class ServerLink:
             try:
                 self._upload(path)
                 backoff = c.retry_min
+                self._upload_trouble = None
             except Exception as exc:  # the thread must outlive any one upload
                 # The server away, a refusal that may pass, but also a full disk or memory
                 # running out while packing: tried again after the backoff, never dropped.
                 self._pending_uploads.put(path)
                 self.last_error = f"upload: {type(exc).__name__}: {exc}"
+                self._upload_trouble = (
+                    f"upload: {self._pending_uploads.qsize()} episode(s) waiting in the "
+                    f"outbox, retried: {type(exc).__name__}: {exc}")
                 self._stop.wait(backoff)
                 backoff = min(c.retry_max, backoff * 2)
             finally:
@@ -235,9 +243,13 @@ class ServerLink:
 
     def _heartbeat(self) -> None:
         s = self.status
+        uploads = self._refused_uploads[-5:]
+        if self._upload_trouble is not None:
+            uploads = [*uploads, self._upload_trouble]
         self._call("POST", f"/robots/{self.robot_id}/heartbeat", json={
             "mode": s.mode, "in_control": s.in_control, "episode_id": s.episode_id,
-            "loop_hz": s.loop_hz, "alerts": list(s.alerts[-20:]), "viser_url": s.viser_url})
+            "loop_hz": s.loop_hz, "alerts": [*s.alerts[-20:], *uploads],
+            "viser_url": s.viser_url})
 
     def _take_commands(self) -> None:
         for command in self._call("POST", f"/robots/{self.robot_id}/commands/next").json():
@@ -258,6 +270,8 @@ class ServerLink:
         except EpisodeError as exc:  # a recording broken on disk: kept, marked, not retried
             (path / REJECTED_MARK).write_text(f"could not pack: {exc!r}")
             self.last_error = f"upload of {path.name}: could not pack: {exc!r}"
+            self._refused_uploads.append(f"upload: episode {path.name} cannot be packed, "
+                                         f"kept in the outbox: {exc}")
             return
         try:
             digest = hashlib.sha256(data).hexdigest()
@@ -272,6 +286,8 @@ class ServerLink:
             # disk, marked, so nothing is lost and the next run does not retry forever.
             (path / REJECTED_MARK).write_text(str(exc))
             self.last_error = str(exc)
+            self._refused_uploads.append(f"upload: episode {path.name} refused by the server, "
+                                         f"kept in the outbox: {exc}")
             return
         (path / UPLOADED_MARK).write_text(digest)
         self.uploaded.append(path.name)

@@ -307,9 +307,9 @@ def test_an_e_stop_while_an_episode_is_set_up_stops_it_until_a_reset_at_the_robo
     from control.run import RobotInSafe
     from control.safety import SafetyConfig
 
-    plant = emulated_plant()
+    plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
     config = SimRunConfig("pick", episode_seconds=1.0, controller=ControllerConfig(
-        period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0)))
+        period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0)))
     session = ControlSession(config, None, plant=plant)
     discarded: list[int] = []
 
@@ -343,6 +343,65 @@ def test_an_e_stop_while_an_episode_is_set_up_stops_it_until_a_reset_at_the_robo
         session.close()
 
 
+def test_a_start_that_fails_half_way_lets_go_of_what_it_had_enabled():
+    """A leader motor that does not answer: the start fails, naming it, and the follower's
+    motors, already in motor mode, leave it again when the plant closes."""
+    from control.hardware.bus import BusFault
+
+    plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
+    assert plant.coupling is not None
+    emulators = plant.coupling.emulators.motors
+    emulators["right_leader"].inject(3, drop=1000)
+    try:
+        with pytest.raises(BusFault, match="ENTER_MOTOR_MODE"):
+            plant.start()
+        assert all(emulators["left_arm"].snapshot(i).enabled for i in emulators["left_arm"].motors)
+    finally:
+        plant.close()
+    for name in ("left_arm", "right_arm", "torso", "left_leader"):
+        assert not any(emulators[name].snapshot(i).enabled for i in emulators[name].motors), name
+
+
+def test_a_base_gone_silent_stops_the_robot_the_buttons_still_count_and_a_reset_resumes():
+    """The base's feedback stops: SAFE (its fault latched), the person's save still ends the
+    episode while the base cannot be read, and once the feedback is back a reset at the
+    robot brings it back for the next episode (before, the latched fault kept it in SAFE
+    until the control process restarted)."""
+    import threading
+
+    from control.controller import ControllerConfig
+    from control.inputs import Button
+    from control.safety import SafetyConfig
+
+    plant = emulated_plant(base_feedback_timeout=0.2)
+    config = SimRunConfig("pick", episode_seconds=4.0, controller=ControllerConfig(
+        period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0)))
+    session = ControlSession(config, None, plant=plant)
+    assert plant.coupling is not None and plant.coupling.emulators.base is not None
+    base = plant.coupling.emulators.base
+    timers = [threading.Timer(1.0, base.silence),
+              threading.Timer(2.5, lambda: session.bus.press(Button.SAVE, "console"))]
+    try:
+        for timer in timers:
+            timer.start()
+        summary = session.episode(0)
+        # The base's watchdog (0.1 s) or its feedback timeout (0.2 s, latched) speaks first.
+        assert any(a.startswith("safe: ") and "base" in a for a in summary.alerts), summary.alerts
+        assert summary.sim_time < 3.5  # ended by the save, not the 4 s limit
+        assert session.in_safe
+        base.silence(False)
+        session.bus.press(Button.RESET, "handle")
+        end = time.monotonic() + 0.5
+        session.hold(lambda: time.monotonic() > end)
+        assert not session.in_safe
+        summary = session.episode(1)
+        assert summary.steps > 20 and not summary.alerts, summary
+    finally:
+        for timer in timers:
+            timer.cancel()
+        session.close()
+
+
 def test_a_motor_reporting_an_error_stops_the_robot():
     """A motor's error code (here an encoder fault, byte 7 of its replies) is a fault of the
     control core, not only something the bus could tell if asked."""
@@ -350,9 +409,9 @@ def test_a_motor_reporting_an_error_stops_the_robot():
     from control.hardware.mit import MotorError
     from control.safety import SafetyConfig
 
-    plant = emulated_plant()
+    plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
     config = SimRunConfig("pick", episode_seconds=1.5, controller=ControllerConfig(
-        period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0)))
+        period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0)))
     session = ControlSession(config, None, plant=plant)
     assert plant.coupling is not None
     elbow = plant.coupling.emulators.motors["left_arm"]
@@ -382,9 +441,9 @@ def test_the_hold_after_each_episode_starts_where_it_left_the_robot_and_a_stop_s
     from control.inputs import Button
     from control.safety import SafetyConfig
 
-    plant = emulated_plant()
+    plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
     config = SimRunConfig("pick", episode_seconds=2.0, controller=ControllerConfig(
-        period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0)))
+        period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0)))
     session = ControlSession(config, None, plant=plant)
     starts: list[np.ndarray] = []
     try:

@@ -38,6 +38,16 @@ def eventually(predicate, timeout: float = 2.0) -> bool:
     return True
 
 
+def driving(base: RangerBase, command: tuple[float, float, float], predicate,
+            timeout: float = 2.0) -> bool:
+    """``eventually`` while writing ``command`` as the control loop does, every cycle (a
+    command not renewed expires)."""
+    def renewed() -> bool:
+        base.write(*command)
+        return predicate()
+    return eventually(renewed, timeout)
+
+
 @contextmanager
 def rig(**kwargs) -> Iterator[tuple[RangerBase, RangerEmulator]]:
     channel = f"ranger-{uuid.uuid4().hex}"
@@ -88,8 +98,7 @@ def test_motion_frame_golden_big_endian():
 def test_enables_can_mode_and_drives_forward():
     with rig() as (base, emu):
         assert eventually(lambda: emu.can_mode)
-        base.write(0.5, 0.0, 0.0)
-        assert eventually(lambda: base.read().pose[0] > 0.1)
+        assert driving(base, (0.5, 0.0, 0.0), lambda: base.read().pose[0] > 0.1)
         state = base.read()
         assert state.velocity[0] == pytest.approx(0.5, abs=1e-3)
         assert abs(state.pose[1]) < 1e-6
@@ -101,12 +110,10 @@ def test_enables_can_mode_and_drives_forward():
 
 def test_crab_and_spin_modes_reach_the_base():
     with rig() as (base, emu):
-        base.write(0.0, 0.4, 0.0)
-        assert eventually(lambda: base.mode is MotionMode.PARALLEL)
-        assert eventually(lambda: base.read().pose[1] > 0.05)
-        base.write(0.0, 0.0, 1.0)
-        assert eventually(lambda: base.mode is MotionMode.SPIN)
-        assert eventually(lambda: base.read().pose[2] > 0.1)
+        assert driving(base, (0.0, 0.4, 0.0), lambda: base.mode is MotionMode.PARALLEL)
+        assert driving(base, (0.0, 0.4, 0.0), lambda: base.read().pose[1] > 0.05)
+        assert driving(base, (0.0, 0.0, 1.0), lambda: base.mode is MotionMode.SPIN)
+        assert driving(base, (0.0, 0.0, 1.0), lambda: base.read().pose[2] > 0.1)
         base.stop()
         assert eventually(lambda: emu.snapshot()[1] is MotionMode.PARK)
 
@@ -145,6 +152,20 @@ def test_feedback_timeout_stops_the_base_and_faults():
         base.write(0.2, 0.0, 0.0)
         assert eventually(lambda: emu.snapshot()[2].linear == pytest.approx(0.2))
         base.read()
+
+
+def test_a_command_not_renewed_expires_and_the_base_stops():
+    """A host that stops writing (a stalled loop, a process winding down) must not leave the
+    sender repeating its last velocity: after the command timeout the base gets zero."""
+    with rig(command_timeout=0.1) as (base, emu):
+        assert driving(base, (0.6, 0.0, 0.0),
+                       lambda: emu.snapshot()[2].linear == pytest.approx(0.6))
+        stopped_writing = time.monotonic()
+        assert eventually(lambda: emu.snapshot()[2].linear == 0.0)
+        assert time.monotonic() - stopped_writing < 1.0
+        assert base.faults() == []  # not a fault: the next write drives again
+        assert driving(base, (0.3, 0.0, 0.0),
+                       lambda: emu.snapshot()[2].linear == pytest.approx(0.3))
 
 
 def test_a_base_that_never_answers_faults():

@@ -3,6 +3,7 @@ episodes, state is reported, and recordings reach the server even when it was do
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from pathlib import Path
@@ -302,6 +303,7 @@ def test_an_upload_refused_for_a_while_is_retried_and_one_refused_for_good_is_ke
     episode.mkdir(parents=True)
     (episode / "episode.json").write_text("{}")
     left = list(answers)
+    told: list[list[str]] = []  # the alerts of each heartbeat
 
     def server(request: httpx.Request) -> httpx.Response:
         path = request.url.path.removeprefix("/api/v1")
@@ -310,10 +312,14 @@ def test_an_upload_refused_for_a_while_is_retried_and_one_refused_for_good_is_ke
         if path == "/episodes":
             code = left.pop(0) if len(left) > 1 else left[0]
             return httpx.Response(code, json={"detail": f"answer {code}"})
+        if path.endswith("/heartbeat"):
+            told.append(json.loads(request.content)["alerts"])
         return httpx.Response(200, json=[] if path.endswith("/next") else {})
 
+    # Retried after longer than a heartbeat: the console hears of the wait.
     link = ServerLink("http://robocopilot.test", "token", "uploads", "sim", InputBus(),
-                      tmp_path / "outbox", LinkConfig(poll_period=0.02, retry_min=0.02),
+                      tmp_path / "outbox", LinkConfig(heartbeat_period=0.02, poll_period=0.02,
+                                                      retry_min=0.2),
                       transport=httpx.MockTransport(server))
     link.start()
     try:
@@ -321,7 +327,18 @@ def test_an_upload_refused_for_a_while_is_retried_and_one_refused_for_good_is_ke
         while not any((episode / m).exists() for m in (UPLOADED_MARK, REJECTED_MARK)):
             assert time.monotonic() < deadline, link.last_error
             time.sleep(0.02)
+        # The console is told: of the retries while they last, of a refusal for good.
+        heard = len(told)
+        while len(told) < heard + 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
     finally:
         link.close()
     assert (episode / mark).exists()
     assert not (episode / ({UPLOADED_MARK, REJECTED_MARK} - {mark}).pop()).exists()
+    said = [a for alerts in told for a in alerts]
+    if mark == REJECTED_MARK:
+        assert any(a.startswith("upload: episode ep-1 refused by the server, kept") and "422"
+                   in a for a in told[-1]), told[-1]
+    else:
+        assert any(a.startswith("upload: 1 episode(s) waiting") for a in said), said
+        assert not any(a.startswith("upload:") for a in told[-1]), told[-1]  # all landed

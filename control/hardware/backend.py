@@ -92,8 +92,16 @@ class JointGroup:
             bus.enable()
 
     def disable(self) -> None:
+        """Every bus, each on its own: one that fails must not leave the others' motors in
+        motor mode. The first error is raised after."""
+        errors = []
         for bus in self.buses:
-            bus.disable()
+            try:
+                bus.disable()
+            except Exception as exc:
+                errors.append(exc)
+        if errors:
+            raise errors[0]
 
     def faults(self) -> list[Fault]:
         return [f for bus in self.buses for f in bus.faults()]

@@ -293,11 +293,29 @@ class MitMotorBus:
 def write_buses(commands: Sequence[tuple[MitMotorBus, MotorCommand]]) -> None:
     """One cycle's commands to several buses, one frame per bus in turn, so that every bus
     has a frame on the wire after as many sends as there are buses, not after all the
-    frames of the buses before it: the buses then finish their exchanges together."""
-    frames = [bus._frames(command) for bus, command in commands]
-    for k in range(max((len(f) for f in frames), default=0)):
-        for (bus, _), bus_frames in zip(commands, frames, strict=True):
-            if k < len(bus_frames):
-                bus._send(*bus_frames[k])
-    for bus, _ in commands:
-        bus._sent()
+    frames of the buses before it: the buses then finish their exchanges together.
+
+    A bus that fails (bus-off, an error frame) does not keep the others from their
+    commands: SAFE damping must still reach the arms on healthy buses, whose motors would
+    go limp 25 ms later. The first fault is raised once every other bus had its frames."""
+    faults: list[BusFault] = []
+    frames: list[list[tuple[int, bytes]] | None] = []
+    for bus, command in commands:
+        try:
+            frames.append(bus._frames(command))
+        except BusFault as e:
+            faults.append(e)
+            frames.append(None)
+    for k in range(max((len(f) for f in frames if f is not None), default=0)):
+        for i, ((bus, _), bus_frames) in enumerate(zip(commands, frames, strict=True)):
+            if bus_frames is not None and k < len(bus_frames):
+                try:
+                    bus._send(*bus_frames[k])
+                except BusFault as e:
+                    faults.append(e)
+                    frames[i] = None  # nothing more on a bus that failed, this cycle
+    for (bus, _), bus_frames in zip(commands, frames, strict=True):
+        if bus_frames is not None:
+            bus._sent()
+    if faults:
+        raise faults[0]

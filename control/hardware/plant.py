@@ -101,9 +101,15 @@ class CanPlant:
             self.coupling.start()
         if self.cameras is not None:
             self.cameras.start()
-        self.follower.enable()
-        self.leader.enable()
-        self.base.start()
+        try:
+            self.follower.enable()
+            self.leader.enable()
+            self.base.start()
+        except BaseException:
+            # Motors already in motor mode, with no command, are limp arms that look alive:
+            # close() damps them and lets them go, as on exit.
+            self._started = True
+            raise
         self._started = True
 
     def reset(self, seed: int, split: Split) -> dict[str, object]:
@@ -201,8 +207,10 @@ class CanPlant:
         try:
             if self._started:
                 self._damp(SHUTDOWN_DAMPING_S)
-                self.follower.disable()
-                self.leader.disable()
+                try:
+                    self.follower.disable()
+                finally:
+                    self.leader.disable()  # whatever became of the follower's buses
         finally:
             for device in (self.follower, self.leader, self.base):
                 with contextlib.suppress(Exception):

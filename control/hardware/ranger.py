@@ -162,7 +162,8 @@ class RangerBase:
     """
 
     def __init__(self, channel: str, interface: str = "socketcan", *, rate: float = 50.0,
-                 feedback_timeout: float = 0.2, max_speed: float = MAX_SPEED,
+                 feedback_timeout: float = 0.2, command_timeout: float = 0.25,
+                 max_speed: float = MAX_SPEED,
                  clock: Callable[[], float] = time.monotonic,
                  wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None) -> None:
         if rate < 50.0:
@@ -172,6 +173,11 @@ class RangerBase:
         self.channel = channel
         self.period = 1.0 / rate
         self.feedback_timeout = feedback_timeout
+        # The sender repeats the last command at ``rate``, which would keep a base driving
+        # for a host that stopped writing (a stalled loop, a process winding down): a
+        # command older than this goes out as zero, until the next write.
+        self.command_timeout = command_timeout
+        self._written: float | None = None
         self._max_speed = max_speed
         self._clock = clock
         self._lock = threading.Lock()
@@ -218,6 +224,7 @@ class RangerBase:
         with self._lock:
             self._command = (float(cmd[0]), float(cmd[1]), float(cmd[2]))
             self._parked = False
+            self._written = self._clock()
 
     # Lifecycle ------------------------------------------------------------------------
 
@@ -301,6 +308,8 @@ class RangerBase:
                 mode, motion = self._mode, Motion()
             elif self._parked:
                 mode, motion = MotionMode.PARK, Motion()
+            elif self._written is not None and now - self._written > self.command_timeout:
+                mode, motion = self._mode, Motion()
             else:
                 mode, motion = choose_motion(*self._command)
         try:

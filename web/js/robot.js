@@ -32,6 +32,7 @@ const ALERT_TITLES = {
   take_over: "",
   release: "",
   refused: "Command refused",
+  upload: "Episode upload",
   error: "Error",
 };
 
