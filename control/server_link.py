@@ -26,9 +26,9 @@ from control.inputs import Button, InputBus
 
 UPLOADED_MARK = ".uploaded"  # written into an episode dir once the server has it
 REJECTED_MARK = ".rejected"  # the server refused it for good: kept, not retried
-# Refusals that can pass by themselves: credentials being fixed, a request timeout, two copies
-# of an upload racing (the second finds the first stored), the login limiter.
-RETRIED_REFUSALS = frozenset({401, 403, 408, 409, 429})
+# Refusals that can pass by themselves: credentials being fixed, a request timeout, the login
+# limiter. Not 409: an episode id the server holds with other content stays refused.
+RETRIED_REFUSALS = frozenset({401, 403, 408, 429})
 _BUTTONS = {"take_over": Button.TAKE_OVER, "release": Button.RELEASE, "estop": Button.ESTOP,
             "stop_episode": Button.SAVE}
 

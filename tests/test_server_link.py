@@ -293,9 +293,9 @@ def test_loading_a_policy_does_not_hold_up_the_link(tmp_path) -> None:
 
 @pytest.mark.parametrize(("answers", "mark"), [
     ([429, 201], UPLOADED_MARK),  # the login limiter: tried again, then stored
-    ([409, 200], UPLOADED_MARK),  # a copy racing this one: the retry finds it stored
     ([401, 201], UPLOADED_MARK),  # a token being fixed
     ([422], REJECTED_MARK),  # an archive the server cannot take: kept, marked, not retried
+    ([409], REJECTED_MARK),  # its id stored with other content
 ])
 def test_an_upload_refused_for_a_while_is_retried_and_one_refused_for_good_is_kept(
         tmp_path, answers: list[int], mark: str) -> None:
@@ -337,8 +337,8 @@ def test_an_upload_refused_for_a_while_is_retried_and_one_refused_for_good_is_ke
     assert not (episode / ({UPLOADED_MARK, REJECTED_MARK} - {mark}).pop()).exists()
     said = [a for alerts in told for a in alerts]
     if mark == REJECTED_MARK:
-        assert any(a.startswith("upload: episode ep-1 refused by the server, kept") and "422"
-                   in a for a in told[-1]), told[-1]
+        assert any(a.startswith("upload: episode ep-1 refused by the server, kept")
+                   and str(answers[0]) in a for a in told[-1]), told[-1]
     else:
         assert any(a.startswith("upload: 1 episode(s) waiting") for a in said), said
         assert not any(a.startswith("upload:") for a in told[-1]), told[-1]  # all landed
