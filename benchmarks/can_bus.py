@@ -15,7 +15,14 @@ off, which is what host and emulators alone allow.
 
 A rate counts as sustained when the loop achieves 98 % of it and at most 0.1 % of the
 replies are missing. "host CPU" is the loop thread's own CPU time per cycle (sending,
-decoding, bookkeeping), as against the wall time a cycle takes waiting for the bus.
+decoding, bookkeeping), as against the wall time a cycle takes waiting for the bus;
+"emulators CPU" is what the four emulator threads spent per cycle in the same interpreter.
+
+A third baseline, "host alone", runs the host's side of the cycle with no emulator in the
+process (the replies are queued between cycles, outside the timed part) and splits its
+CPU into python-can's `virtual` transport (a send to one listener and a receive, timed on
+their own) and the project's code (packing, decoding, matching, bookkeeping): that share
+is what stays on real buses, where socketcan's send and receive are a system call each.
 
 Usage: python benchmarks/can_bus.py [--seconds 3] [--out benchmarks/results]
 """
@@ -30,6 +37,7 @@ import time
 import uuid
 from pathlib import Path
 
+import can
 import numpy as np
 from rich.console import Console
 from rich.table import Table
@@ -37,7 +45,7 @@ from rich.table import Table
 from control.devices import MotorCommand
 from control.hardware.bus import MitMotorBus, MotorSpec, write_buses
 from control.hardware.emulator import EmulatedMotor, MotorEmulator
-from control.hardware.mit import frame_bits, model_named
+from control.hardware.mit import MotorReply, frame_bits, model_named, pack_reply
 from control.loop import FixedRateLoop
 
 BUSES = ("left_arm", "right_arm", "left_leader", "right_leader")
@@ -88,6 +96,7 @@ def run_rate(rate: float, seconds: float, timing: bool) -> dict[str, float]:
         replies = sum(b.stats.cycles for b in buses) * 8
         missing = sum(b.stats.missing for b in buses)
         late = sum(b.stats.late for b in buses)
+        emulator_cpu = sum(e.cpu_seconds() for e in emulators)
     finally:
         for b in buses:
             b.disable()
@@ -100,7 +109,52 @@ def run_rate(rate: float, seconds: float, timing: bool) -> dict[str, float]:
             "cycle_wall_mean_ms": 1e3 * m.compute_mean_frac * m.period_s,
             "host_cpu_mean_us": 1e6 * float(cpu.mean()),
             "host_cpu_p99_us": 1e6 * float(np.percentile(cpu, 99)),
+            "emulators_cpu_us": 1e6 * emulator_cpu / max(1, m.cycles),
             "replies": replies, "missing": missing, "late": late}
+
+
+def host_alone(cycles: int) -> dict[str, float]:
+    """The host's side of the cycle, with no emulator thread: far-side buses in this thread
+    queue each cycle's replies between cycles, outside the timed part."""
+    tag = uuid.uuid4().hex[:8]
+    specs = [MotorSpec(i + 1, m, f"motor_{i + 1}") for i, m in enumerate(MODELS)]
+    buses = [MitMotorBus(f"{name}-{tag}", "virtual", specs, reply_timeout=0.003)
+             for name in BUSES]
+    far = [can.Bus(channel=f"{name}-{tag}", interface="virtual") for name in BUSES]
+    replies = [can.Message(arbitration_id=0, is_extended_id=False, data=pack_reply(
+        MotorReply(s.motor_id, 0.1, 0.0, 0.0, 40), model_named(str(s.model)))) for s in specs]
+    command = MotorCommand.pd(np.zeros(8), kp=np.full(8, 5.0), kd=np.full(8, 0.2))
+    cpu = np.zeros(cycles)
+    try:
+        for k in range(cycles):
+            t0 = time.thread_time()
+            if k > 0:
+                for b in buses:
+                    b.read()
+            write_buses([(b, command) for b in buses])
+            cpu[k] = time.thread_time() - t0
+            for f in far:
+                while f.recv(0.0) is not None:
+                    pass
+                for r in replies:
+                    f.send(r)
+        missing = sum(b.stats.missing for b in buses)
+        # python-can's share, timed on its own: a frame sent to one listener, then received.
+        t0 = time.thread_time()
+        for _ in range(cycles):
+            far[0].send(replies[0])
+            buses[0]._bus.recv(0.0)
+        transport = 32 * (time.thread_time() - t0) / cycles
+    finally:
+        for b in buses:
+            b.close()
+        for f in far:
+            f.shutdown()
+    mean = float(cpu[1:].mean())
+    return {"cycles": cycles, "host_cpu_mean_us": 1e6 * mean,
+            "host_cpu_p99_us": 1e6 * float(np.percentile(cpu[1:], 99)),
+            "python_can_us": 1e6 * transport, "own_code_us": 1e6 * (mean - transport),
+            "rate_limit_hz": 1.0 / mean, "missing": missing}
 
 
 def sweep(seconds: float, timing: bool) -> list[dict[str, float]]:
@@ -121,14 +175,16 @@ def main() -> None:
     limits = {"nominal": bus_limit_hz(8, False), "worst-case stuffing": bus_limit_hz(8, True)}
     results = {"timing on": sweep(args.seconds, True),
                "timing off (baseline)": sweep(args.seconds, False)}
-    console = Console(width=140)
+    alone = host_alone(int(500 * args.seconds))
+    console = Console(width=170)
     console.print(f"computed bus limit, 8 motors, 8-byte command + {REPLY_BYTES}-byte reply at "
                   f"1 Mbit/s: {limits['nominal']:.0f} Hz nominal, "
                   f"{limits['worst-case stuffing']:.0f} Hz worst-case stuffing")
     table = Table(title=f"4 buses × 8 motors, {args.seconds:g} s per rate "
                         f"({platform.machine()}, {os.cpu_count()} CPUs)")
     for col in ("run", "target Hz", "achieved Hz", "sustained", "jitter p99 ms", "overruns",
-                "cycle wall ms", "host CPU µs", "p99 µs", "missing", "late"):
+                "cycle wall ms", "host CPU µs", "p99 µs", "emulators CPU µs", "missing",
+                "late"):
         table.add_column(col, justify="left" if col == "run" else "right")
     for name, rows in results.items():
         for r in rows:
@@ -136,8 +192,15 @@ def main() -> None:
                           "yes" if r["sustained"] else "no", f"{r['jitter_p99_ms']:.3f}",
                           str(r["overruns"]), f"{r['cycle_wall_mean_ms']:.3f}",
                           f"{r['host_cpu_mean_us']:.0f}", f"{r['host_cpu_p99_us']:.0f}",
-                          f"{r['missing']}/{r['replies']}", str(r["late"]))
+                          f"{r['emulators_cpu_us']:.0f}", f"{r['missing']}/{r['replies']}",
+                          str(r["late"]))
     console.print(table)
+    console.print(
+        f"host alone (no emulator in the process), {alone['cycles']:.0f} cycles: "
+        f"{alone['host_cpu_mean_us']:.0f} µs CPU per cycle (p99 {alone['host_cpu_p99_us']:.0f}), "
+        f"of which python-can's virtual transport {alone['python_can_us']:.0f} µs and the "
+        f"project's code {alone['own_code_us']:.0f} µs; the host alone would run at up to "
+        f"{alone['rate_limit_hz']:.0f} Hz")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "can_bus.json").write_text(json.dumps(
@@ -145,6 +208,7 @@ def main() -> None:
                   "python": platform.python_version(), "seconds_per_rate": args.seconds,
                   "buses": len(BUSES), "motors_per_bus": 8, "bitrate": BITRATE},
          "computed_limit_hz": limits,
+         "host_alone": alone,
          "highest_sustained_hz": {k: max([r["target_hz"] for r in rows if r["sustained"]],
                                          default=None) for k, rows in results.items()},
          "rows": results}, indent=2) + "\n")

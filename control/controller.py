@@ -233,8 +233,7 @@ class ControlCore:
         # What the devices report of themselves: a motor's error code (over-temperature, an
         # encoder), the base's e-stop or error bits. Simulated devices report none.
         for device in (self.follower, self.leader, self.base):
-            reported = getattr(device, "faults", None)
-            for fault in reported() if reported is not None else ():
+            for fault in device.faults():
                 self._fault(now, fault)
         self.last_leader = lead
         return f, lead, b
@@ -294,9 +293,7 @@ class ControlCore:
             # A device that latched its fault (the base after a feedback timeout) is given
             # another chance: if the cause is still there, its next reading faults again.
             for device in (self.follower, self.leader, self.base):
-                clear = getattr(device, "clear_fault", None)
-                if clear is not None:
-                    clear()
+                device.clear_fault()
             self._transition(now, Event.RESET)
             return  # it left SAFE; the scene was not reset, and the episode goes on
         if button in (Button.SAVE, Button.DISCARD, Button.RESET):

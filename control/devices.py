@@ -8,9 +8,12 @@ mobile base is a velocity device. The control loop sees only these types.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:  # control.safety reads JointState from here
+    from control.safety import Fault
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,16 @@ class JointDevice(Protocol):
 
     def write(self, command: MotorCommand) -> None: ...
 
+    def faults(self) -> list[Fault]:
+        """What the motors report of themselves (an error code: over-temperature, an
+        encoder), read every cycle by the control core's safety; simulated motors, none."""
+        ...
+
+    def clear_fault(self) -> None:
+        """A reset at the robot: forget a fault the device latched, so that its next
+        reading tells whether the cause is still there."""
+        ...
+
 
 class BaseDevice(Protocol):
     """Omnidirectional base, commanded in its own frame."""
@@ -84,3 +97,12 @@ class BaseDevice(Protocol):
     def read(self) -> BaseState: ...
 
     def write(self, forward: float, lateral: float, yaw_rate: float) -> None: ...
+
+    def faults(self) -> list[Fault]:
+        """What the base reports of itself (its e-stop, error bits, lost feedback)."""
+        ...
+
+    def clear_fault(self) -> None:
+        """A reset at the robot: forget a latched fault (the base after a feedback
+        timeout)."""
+        ...

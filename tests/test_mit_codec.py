@@ -10,12 +10,15 @@ from hypothesis import strategies as st
 
 from control.hardware.mit import (
     MODELS,
+    CommandPacker,
     MitCommand,
     MitError,
     MotorError,
+    MotorModel,
     MotorReply,
     Span,
     Special,
+    float_to_uint,
     frame_bits,
     model_from_config,
     model_named,
@@ -157,6 +160,47 @@ def test_out_of_range_inputs_are_clamped():
     assert pack_command(MitCommand(-1e3, -1e3, -5, -1, -1e3), QDD20) == bottom
     back = unpack_command(pack_command(MitCommand(0, 0, 0, 0, 99.0), QDD20), QDD20)
     assert back.torque == 25.0
+
+
+def _reference_frame(cmd: MitCommand, model: MotorModel) -> bytes:
+    """The bit layout of DESIGN §6 field by field, with the scalar float_to_uint."""
+    p = float_to_uint(cmd.position, model.position, 16)
+    v = float_to_uint(cmd.velocity, model.velocity, 12)
+    kp = float_to_uint(cmd.kp, model.kp, 12)
+    kd = float_to_uint(cmd.kd, model.kd, 12)
+    t = float_to_uint(cmd.torque, model.torque, 12)
+    data = bytearray([p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF,
+                      kd >> 4, ((kd & 0xF) << 4) | (t >> 8), t & 0xFF])
+    if special_kind(bytes(data)) is not None:
+        data[7] = 0xFB
+    return bytes(data)
+
+
+_wide = st.floats(-1e6, 1e6, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(sorted(MODELS)), _wide, _wide, _wide, _wide, _wide),
+                min_size=1, max_size=8))
+def test_a_bus_packed_at_once_equals_each_motor_packed_by_the_bit_layout(motors):
+    """The control cycle packs a bus's motors in one vectorized pass, each with its own
+    model: every frame must be bit for bit the one the scalar layout gives, in or out of
+    range."""
+    models = [MODELS[m[0]] for m in motors]
+    commands = [MitCommand(*m[1:]) for m in motors]
+    columns = list(zip(*(m[1:] for m in motors), strict=True))
+    frames = CommandPacker(models).pack(*columns)
+    assert frames == [_reference_frame(c, m) for c, m in zip(commands, models, strict=True)]
+
+
+def test_a_bus_packed_at_once_refuses_one_non_finite_value_and_clamps_the_largest():
+    packer = CommandPacker([QDD20] * 8)
+    zeros = [0.0] * 8
+    with pytest.raises(MitError, match="non-finite"):
+        packer.pack(zeros, zeros, zeros, [0.0] * 7 + [math.nan], zeros)
+    huge = [1.7e308] * 8
+    assert packer.pack(huge, huge, huge, huge, [-1.7e308] * 8) == [
+        pack_command(MitCommand(12.5, 25, 500, 5, -25), QDD20)] * 8
 
 
 def test_non_finite_input_refused():

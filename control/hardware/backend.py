@@ -106,6 +106,10 @@ class JointGroup:
     def faults(self) -> list[Fault]:
         return [f for bus in self.buses for f in bus.faults()]
 
+    def clear_fault(self) -> None:
+        for bus in self.buses:
+            bus.clear_fault()
+
     @property
     def stats(self) -> BusStats:
         total = BusStats()

@@ -20,14 +20,13 @@ import numpy as np
 
 from control.devices import JointState, MotorCommand
 from control.hardware.mit import (
-    MitCommand,
+    CommandPacker,
     MitError,
     MotorError,
     MotorModel,
     MotorReply,
     Special,
     model_named,
-    pack_command,
     special_frame,
     unpack_reply,
 )
@@ -77,6 +76,7 @@ class MitMotorBus:
         self._models = {s.motor_id: model_named(s.model) if isinstance(s.model, str) else s.model
                         for s in specs}
         self._index = {s.motor_id: i for i, s in enumerate(specs)}
+        self._packer = CommandPacker([self._models[i] for i in ids])
         self._names = tuple(s.joint_name for s in specs)
         self._direction = np.array([s.direction for s in specs], float)
         self._offset = np.array([s.zero_offset for s in specs], float)
@@ -163,6 +163,9 @@ class MitMotorBus:
         return [Fault("device", self.channel, f"{self._names[i]}: motor error {e.name}")
                 for i, e in enumerate(self._errors) if e is not MotorError.NONE]
 
+    def clear_fault(self) -> None:
+        """Nothing latches on the host: each reply reports the motor's error code afresh."""
+
     def state(self) -> JointState:
         d, o = self._direction, self._offset
         return JointState(d * (self._position - o), d * self._velocity, d * self._torque,
@@ -194,12 +197,9 @@ class MitMotorBus:
             raise ValueError(f"{len(command)} commands for {len(self._ids)} motors")
         self._collect_late()
         d, o = self._direction, self._offset
-        position = d * command.position + o
-        velocity, torque = d * command.velocity, d * command.torque
-        return [(motor_id, pack_command(MitCommand(float(position[i]), float(velocity[i]),
-                                                   float(command.kp[i]), float(command.kd[i]),
-                                                   float(torque[i])), self._models[motor_id]))
-                for i, motor_id in enumerate(self._ids)]
+        frames = self._packer.pack(d * command.position + o, d * command.velocity, command.kp,
+                                   command.kd, d * command.torque)
+        return list(zip(self._ids, frames, strict=True))
 
     def _sent(self) -> None:
         self._expect(self.reply_timeout)

@@ -30,6 +30,11 @@ from control.hardware.mit import (
 )
 
 WATCHDOG_S = 0.025
+# With the built-in physics nothing needs the emulator between frames: it catches its
+# physics up when a frame comes, a reply falls due or someone looks. Waking every step
+# instead cost four emulators half a core of the interpreter the host shares with them.
+# The wake-up below only bounds how long ``stop`` waits.
+IDLE_WAKE_S = 0.05
 _IDLE = MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
 
 # Physics callback: applied torque per motor id and a time step in, the new absolute
@@ -108,6 +113,7 @@ class MotorEmulator:
         self._sequence = 0
         self._bus_free_at = 0.0
         self._now = time.monotonic()
+        self._cpu_at_stop = 0.0
         self._thread = threading.Thread(target=self._run, name=f"mit-emulator-{channel}",
                                         daemon=True)
 
@@ -123,13 +129,24 @@ class MotorEmulator:
         self._thread.start()
 
     def stop(self) -> None:
+        self._cpu_at_stop = self.cpu_seconds()
         self._stop.set()
         self._thread.join(timeout=1.0)
         self._bus.shutdown()
 
+    def cpu_seconds(self) -> float:
+        """CPU time the emulator's thread has used: what emulating the motors costs the
+        process (benchmarks/can_bus.py), apart from the host's own loop."""
+        ident = self._thread.ident
+        if ident is None or not self._thread.is_alive():
+            # A finished thread's clock is gone (its id may be reused): the last reading.
+            return self._cpu_at_stop
+        return time.clock_gettime(time.pthread_getcpuclockid(ident))
+
     def snapshot(self, motor_id: int) -> EmulatedMotor:
         """A consistent copy of one motor's state, safe to read from another thread."""
         with self._lock:
+            self._catch_up()
             m = self.motors[motor_id]
             return replace(m, faults=replace(m.faults))
 
@@ -154,6 +171,7 @@ class MotorEmulator:
         simulator's reset must not leave the gains pulling the joints back to where they
         were (which no real arm can be asked to do in one step)."""
         with self._lock:
+            self._catch_up()
             for i, angle in angles.items():
                 m = self.motors[i]
                 m.angle, m.velocity = angle, 0.0
@@ -162,6 +180,7 @@ class MotorEmulator:
     def move(self, motor_id: int, angle: float, velocity: float = 0.0) -> None:
         """Put a motor's output somewhere by hand (an operator moving a limp arm)."""
         with self._lock:
+            self._catch_up()
             self.motors[motor_id].angle = angle
             self.motors[motor_id].velocity = velocity
 
@@ -172,7 +191,8 @@ class MotorEmulator:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            timeout = self.step
+            # A simulator standing behind the emulator runs in real time, a step per step.
+            timeout = self.step if self.physics is not None else IDLE_WAKE_S
             if self._outbox:
                 timeout = max(0.0, min(timeout, self._outbox[0][0] - time.monotonic()))
             msg = self._bus.recv(timeout=timeout)
@@ -197,30 +217,70 @@ class MotorEmulator:
                 self._bus.send(can.Message(arbitration_id=self.master_id, data=data,
                                            is_extended_id=False))
 
+    def _catch_up(self) -> None:
+        """The built-in physics brought up to now (under the lock), before the state is read
+        or set from outside; a simulator's physics is only ever stepped by the emulator's
+        own thread."""
+        if self.physics is None:
+            self._advance(time.monotonic())
+
     def _advance(self, now: float) -> None:
         # Whole steps only: a wake-up for each reply of a burst (every ~0.25 ms with the
         # timing model) must not pay a physics step of its own.
+        if self.physics is None:
+            end, steps = self._now, 0
+            while now - end >= self.step:
+                end += self.step
+                steps += 1
+            for m in self.motors.values():
+                self._integrate(m, steps)
+            self._now = end
+            return
         while now - self._now >= self.step:
             dt = self.step
             self._now += dt
             for m in self.motors.values():
-                if (m.enabled and m.last_command is not None and not m.watchdog_tripped
-                        and self._now - m.last_command > WATCHDOG_S):
-                    # Firmware behaviour: silence zeroes the gains and the arm goes limp.
-                    m.command = replace(m.command, kp=0.0, kd=0.0, torque=0.0)
-                    m.watchdog_tripped = True
+                self._watch(m, self._now)
                 m.applied_torque = m.control_torque()
-            if self.physics is not None:
-                states = self.physics({i: m.applied_torque for i, m in self.motors.items()}, dt)
-                for i, state in states.items():
-                    m = self.motors[i]
-                    m.angle, m.velocity = state[0], state[1]
-                    if len(state) > 2:
-                        m.applied_torque = self._simulated_torque[i] = state[2]
-            else:
-                for m in self.motors.values():
-                    m.velocity += dt * (m.applied_torque - m.damping * m.velocity) / m.inertia
-                    m.angle += dt * m.velocity
+            states = self.physics({i: m.applied_torque for i, m in self.motors.items()}, dt)
+            for i, state in states.items():
+                m = self.motors[i]
+                m.angle, m.velocity = state[0], state[1]
+                if len(state) > 2:
+                    m.applied_torque = self._simulated_torque[i] = state[2]
+
+    @staticmethod
+    def _watch(m: EmulatedMotor, now: float) -> None:
+        if (m.enabled and m.last_command is not None and not m.watchdog_tripped
+                and now - m.last_command > WATCHDOG_S):
+            # Firmware behaviour: silence zeroes the gains and the arm goes limp.
+            m.command = replace(m.command, kp=0.0, kd=0.0, torque=0.0)
+            m.watchdog_tripped = True
+
+    def _integrate(self, m: EmulatedMotor, steps: int) -> None:
+        """The built-in physics (inertia and damping under the MIT law) over ``steps`` steps
+        from ``self._now``: the same arithmetic as a step at a time through ``_watch`` and
+        ``control_torque``, in local variables, because 32 motors at 2 kHz are most of what
+        the emulators cost beside the host."""
+        dt, t, c = self.step, self._now, m.command
+        kp, kd, tff, target, target_velocity = c.kp, c.kd, c.torque, c.position, c.velocity
+        low, high = m.model.torque.low, m.model.torque.high
+        angle, velocity, zero, enabled = m.angle, m.velocity, m.zero, m.enabled
+        damping, inertia = m.damping, m.inertia
+        watching = enabled and m.last_command is not None and not m.watchdog_tripped
+        last = m.last_command if m.last_command is not None else 0.0
+        tau = m.applied_torque
+        for _ in range(steps):
+            t += dt
+            if watching and t - last > WATCHDOG_S:
+                self._watch(m, t)
+                kp = kd = tff = 0.0
+                watching = False
+            tau = (min(max(kp * (target - (angle - zero)) + kd * (target_velocity - velocity)
+                           + tff, low), high) if enabled else 0.0)
+            velocity += dt * (tau - damping * velocity) / inertia
+            angle += dt * velocity
+        m.angle, m.velocity, m.applied_torque = angle, velocity, tau
 
     def _receive(self, msg: can.Message, now: float, sent: float) -> None:
         m = self.motors.get(msg.arbitration_id)

@@ -8,10 +8,13 @@ it and never reports them: a host using the wrong range mis-scales silently.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike
 
 
 class MitError(ValueError):
@@ -39,7 +42,7 @@ class MotorError(IntEnum):
 
 
 _SPECIAL_CODES = frozenset(int(k) for k in Special)
-_ERROR_CODES = frozenset(int(e) for e in MotorError)
+_ERRORS_BY_CODE = {int(e): e for e in MotorError}
 
 
 def special_frame(kind: Special) -> bytes:
@@ -164,20 +167,53 @@ class MitCommand:
     torque: float
 
 
+_COMMAND_FIELDS = ("position", "velocity", "kp", "kd", "torque")
+_COMMAND_BITS = (16, 12, 12, 12, 12)
+_SPECIAL_WORD_HIGH = (1 << 56) - 1  # the seven 0xFF bytes of a special frame
+
+
+class CommandPacker:
+    """Packs the commands of a bus's motors, each with its own model, in one vectorized
+    pass: the control cycle packs a bus's eight commands at once (DESIGN §10: host compute
+    well under the period). ``pack_command`` packs one through it, so the golden frames and
+    the round-trip properties test this code.
+
+    A frame is the 64-bit word p16 | v12 | kp12 | kd12 | t12, MSB first; each field is the
+    firmware's float_to_uint (truncating) after host-side clamping, computed with the same
+    floating-point operations in the same order as ``float_to_uint``.
+    """
+
+    def __init__(self, models: Sequence[MotorModel]) -> None:
+        spans = [[getattr(m, f) for m in models] for f in _COMMAND_FIELDS]
+        self._low = np.array([[s.low for s in row] for row in spans])
+        self._high = np.array([[s.high for s in row] for row in spans])
+        self._width = self._high - self._low
+        self._top = np.array([[(1 << bits) - 1] for bits in _COMMAND_BITS], float)
+        self.motors = len(models)
+
+    def pack(self, position: ArrayLike, velocity: ArrayLike, kp: ArrayLike, kd: ArrayLike,
+             torque: ArrayLike) -> list[bytes]:
+        x = np.array([position, velocity, kp, kd, torque], float).reshape(5, self.motors)
+        if not np.isfinite(x).all():
+            # NaN would encode as an arbitrary raw value; refuse rather than send it.
+            raise MitError(f"cannot encode non-finite value {x[~np.isfinite(x)][0]}")
+        x = np.minimum(np.maximum(x, self._low), self._high)
+        fields = ((x - self._low) * self._top / self._width).astype(np.int64).tolist()
+        frames = []
+        for p, v, kp_, kd_, t in zip(*fields, strict=True):
+            word = (p << 48) | (v << 36) | (kp_ << 24) | (kd_ << 12) | t
+            if word >> 8 == _SPECIAL_WORD_HIGH and word & 0xFF in _SPECIAL_CODES:
+                # Every field at its maximum would read as enter/exit/zero to the firmware,
+                # which tests for special frames first; a few torque LSBs less is harmless.
+                word = (word & ~0xFF) | 0xFB
+            frames.append(word.to_bytes(8, "big"))
+        return frames
+
+
 def pack_command(command: MitCommand, model: MotorModel) -> bytes:
     """p16 | v12 | kp12 | kd12 | t12, MSB first."""
-    p = float_to_uint(command.position, model.position, 16)
-    v = float_to_uint(command.velocity, model.velocity, 12)
-    kp = float_to_uint(command.kp, model.kp, 12)
-    kd = float_to_uint(command.kd, model.kd, 12)
-    t = float_to_uint(command.torque, model.torque, 12)
-    data = bytearray([p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF,
-                      kd >> 4, ((kd & 0xF) << 4) | (t >> 8), t & 0xFF])
-    if special_kind(bytes(data)) is not None:
-        # Every field at its maximum would read as enter/exit/zero to the firmware, which
-        # tests for special frames first; a few torque LSBs less is the harmless way out.
-        data[7] = 0xFB
-    return bytes(data)
+    return CommandPacker([model]).pack(command.position, command.velocity, command.kp,
+                                       command.kd, command.torque)[0]
 
 
 def unpack_command(data: bytes, model: MotorModel) -> MitCommand:
@@ -193,8 +229,9 @@ def unpack_command(data: bytes, model: MotorModel) -> MitCommand:
                       uint_to_float(t, model.torque, 12))
 
 
-@dataclass(frozen=True)
-class MotorReply:
+class MotorReply(NamedTuple):
+    # A NamedTuple rather than a frozen dataclass: the bus decodes one per motor per
+    # cycle, and this is four times cheaper to make.
     motor_id: int
     position: float
     velocity: float
@@ -226,9 +263,10 @@ def unpack_reply(data: bytes, models: Mapping[int, MotorModel]) -> MotorReply:
         raise MitError(f"reply from unknown motor id {data[0]}")
     error = MotorError.NONE
     if len(data) == 8:
-        if data[7] not in _ERROR_CODES:
+        code = _ERRORS_BY_CODE.get(data[7])
+        if code is None:
             raise MitError(f"motor {data[0]} reports unknown error code {data[7]}")
-        error = MotorError(data[7])
+        error = code
     p = (data[1] << 8) | data[2]
     v = (data[3] << 4) | (data[4] >> 4)
     t = ((data[4] & 0xF) << 8) | data[5]

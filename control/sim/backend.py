@@ -17,6 +17,7 @@ import numpy as np
 
 from control.devices import BaseState, JointState, MotorCommand
 from control.robot.description import RobotDescription
+from control.safety import Fault
 from control.sim.world import HAND_PREFIX
 
 
@@ -59,6 +60,12 @@ class SimJointDevice:
         m.actuator_biasprm[a, 2] = -command.kd
         self._data.ctrl[a] = command.position
 
+    def faults(self) -> list[Fault]:
+        return []  # simulated motors have no firmware to fault
+
+    def clear_fault(self) -> None:
+        pass
+
 
 class SimBaseDevice:
     """The omnidirectional base as a velocity servo on the planar joints.
@@ -96,6 +103,12 @@ class SimBaseDevice:
         if speed > self._max_speed:
             cmd[:2] *= self._max_speed / speed
         self._command = cmd
+
+    def faults(self) -> list[Fault]:
+        return []
+
+    def clear_fault(self) -> None:
+        pass
 
     def apply(self) -> None:
         yaw = self._data.qpos[self._qadr[2]]

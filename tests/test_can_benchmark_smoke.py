@@ -1,0 +1,40 @@
+"""benchmarks/can_bus.py at one slow rate: the full bimanual cycle runs end to end against
+the emulators, the host-alone baseline splits its CPU, and the JSON it promises is written.
+Speed is judged by the benchmark itself, never here."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_one_rate_and_the_host_alone_baseline_write_the_promised_json(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    spec = importlib.util.spec_from_file_location("bench_can", ROOT / "benchmarks" / "can_bus.py")
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    monkeypatch.setattr(bench, "RATES", (50,))
+    monkeypatch.setattr(sys, "argv", ["can_bus.py", "--seconds", "0.4", "--out", str(tmp_path)])
+    bench.main()
+    result = json.loads((tmp_path / "can_bus.json").read_text())
+    assert set(result["rows"]) == {"timing on", "timing off (baseline)"}
+    for rows in result["rows"].values():
+        (row,) = rows
+        assert row["target_hz"] == 50 and row["replies"] >= 0.9 * 0.4 * 50 * 32
+        assert row["host_cpu_mean_us"] > 0 and row["emulators_cpu_us"] > 0
+    alone = result["host_alone"]
+    assert alone["missing"] == 0 and alone["cycles"] == 200
+    assert 0 < alone["python_can_us"] < alone["host_cpu_mean_us"]
+    assert alone["own_code_us"] == pytest.approx(alone["host_cpu_mean_us"]
+                                                 - alone["python_can_us"])
+    # DESIGN §6: an 8-byte frame is 111 bit times nominal, 135 with worst-case stuffing;
+    # a command and an 8-byte reply per motor, 8 motors, 1 Mbit/s.
+    assert result["computed_limit_hz"] == pytest.approx(
+        {"nominal": 1e6 / (8 * 222), "worst-case stuffing": 1e6 / (8 * 270)})
