@@ -118,7 +118,9 @@ def host_alone(cycles: int) -> dict[str, float]:
     queue each cycle's replies between cycles, outside the timed part."""
     tag = uuid.uuid4().hex[:8]
     specs = [MotorSpec(i + 1, m, f"motor_{i + 1}") for i, m in enumerate(MODELS)]
-    buses = [MitMotorBus(f"{name}-{tag}", "virtual", specs, reply_timeout=0.003)
+    # The replies are queued before each read, so the deadline never makes it wait; a long
+    # one keeps a loaded machine (the far side's sends) from counting them late.
+    buses = [MitMotorBus(f"{name}-{tag}", "virtual", specs, reply_timeout=1.0)
              for name in BUSES]
     far = [can.Bus(channel=f"{name}-{tag}", interface="virtual") for name in BUSES]
     replies = [can.Message(arbitration_id=0, is_extended_id=False, data=pack_reply(

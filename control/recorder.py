@@ -256,6 +256,13 @@ class EpisodeRecorder:
             raise RecorderError(f"writer failed: {errors[0]!r}") from errors[0]
         for encoder in self._encoders.values():
             encoder.close(self.num_steps)
+        # Closing wrote each video's last frames and its index: on disk before the seal,
+        # or a power cut leaves a sealed episode whose videos do not verify.
+        for cam in self.meta.cameras:
+            if (video := self.path / VIDEO_DIR / f"{cam}.mp4").exists():
+                _fsync_file(video)
+        if (self.path / VIDEO_DIR).is_dir():
+            fsync_dir(self.path / VIDEO_DIR)
         self._state = "finished"
         self.meta.labels = labels or Labels()
         self.meta.info.update(info or {})
@@ -348,6 +355,13 @@ def _read_chunks(partial: Path) -> tuple[pa.Table | None, dict[str, int]]:
         tables.append(table.replace_schema_metadata(None))
         index += 1
     return (pa.concat_tables(tables) if tables else None), dropped
+
+
+def _read_steps(partial: Path) -> pa.Table | None:
+    try:
+        return pq.read_table(partial / STEPS_FILE).replace_schema_metadata(None)
+    except (OSError, pa.ArrowException):
+        return None
 
 
 def _finalise(partial: Path, meta: EpisodeMeta, table: pa.Table) -> Path:
@@ -446,6 +460,10 @@ def _recover(partial: Path) -> Path | None:
     if meta.content_hash is not None and verify(partial):
         return _move_into_place(partial, meta)  # crashed inside _finalise
     table, dropped = _read_chunks(partial)
+    if table is None and meta.content_hash is not None:
+        # Sealed, its chunks already gone, and yet it does not verify (a video torn by a
+        # power cut): the sealed steps file holds every step.
+        table, dropped = _read_steps(partial), dict(meta.dropped_frames)
     if table is None:
         shutil.rmtree(partial)  # died within its first second: no step to keep
         return None

@@ -10,6 +10,7 @@ stops them all. Starting again resumes with everything the data directory holds.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -18,6 +19,7 @@ import sys
 import threading
 import time
 import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -105,12 +107,19 @@ class Supervisor:
                     self._start(child)
             time.sleep(0.2)
 
+    def request_stop(self, signum: int = signal.SIGINT, _frame: object = None) -> None:
+        """The handler of SIGINT and SIGTERM while the children run: a flag that `watch`
+        sees within its poll, never an exception thrown into whatever the supervisor was
+        doing (a KeyboardInterrupt there can leave the output lock held, or a child
+        half-started, and `up` then never stops)."""
+        self._stopping = True
+
     def stop(self, grace: float = 10.0) -> None:
         self._stopping = True
         for child in reversed(self.children):  # control first, the server last
             p = child.process
             if p is not None and p.poll() is None:
-                os.killpg(p.pid, signal.SIGINT)
+                _signal_group(p, signal.SIGINT)
         deadline = time.monotonic() + grace
         for child in self.children:
             p = child.process
@@ -119,19 +128,41 @@ class Supervisor:
             try:
                 p.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+                _signal_group(p, signal.SIGKILL)
+                try:
+                    p.wait(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    self.say(child.name, f"did not die (pid {p.pid}); left behind")
+                    continue
             self.say(child.name, f"stopped ({p.returncode})")
+
+
+def _signal_group(process: subprocess.Popen[str], signum: int) -> None:
+    with contextlib.suppress(ProcessLookupError):  # it ended between check and signal
+        os.killpg(process.pid, signum)
+
+
+def _prctl() -> Callable[..., int] | None:
+    """libc's prctl, looked up here in the parent: between fork and exec the child may
+    take no lock another thread could have held at the fork (the loader's, the import
+    system's), so it only calls what is already resolved."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    prctl: Callable[..., int] = ctypes.CDLL(None, use_errno=True).prctl
+    return prctl
+
+
+_PRCTL = _prctl()
+PR_SET_PDEATHSIG = 1
 
 
 def _die_with_parent() -> None:
     """In the child before exec: SIGTERM when `up` itself dies, even by SIGKILL (Linux),
     so no server, control process or worker outlives the supervisor that owned it."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        PR_SET_PDEATHSIG = 1
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if _PRCTL is not None:
+        _PRCTL(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def _tokens(settings: object, data_dir: Path) -> tuple[dict[str, str], str | None]:
@@ -219,12 +250,13 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"operator token: in {data_dir / TOKENS_FILE}", flush=True)
     until = time.monotonic() + args.exit_after if args.exit_after else None
+    handlers = {s: signal.signal(s, sup.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         sup.watch(until, stop_when_done=args.exit_when_done)
-    except KeyboardInterrupt:
-        pass
     finally:
         sup.stop()
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
     if args.autopilot and args.exit_when_done:
         return _summary(result_file, args.json)
     return 0

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import anyio
 
+from control.episode import fsync_dir
+
 SHA256_RE = re.compile(r"[0-9a-f]{64}")
 
 
@@ -92,8 +94,13 @@ class ArtifactStore:
             self.discard(staged)
             return target
         with room_errors(self.root):
-            target.parent.mkdir(exist_ok=True)
+            if not target.parent.is_dir():
+                target.parent.mkdir(exist_ok=True)
+                fsync_dir(self.root)
         os.replace(staged.path, target)  # same file system: a rename needs no room
+        # The rename is on disk only once its directory is: before, a power cut could take
+        # the blob of an upload already answered 201 (the robot then never sends it again).
+        fsync_dir(target.parent)
         return target
 
     @staticmethod

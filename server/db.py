@@ -26,7 +26,10 @@ def make_engine(url: str, echo: bool = False) -> Engine:
         # Let SQLAlchemy (the "begin" hook below) issue BEGIN, not the driver.
         dbapi_conn.isolation_level = None
         cursor = dbapi_conn.cursor()
-        for pragma in ("journal_mode=WAL", "foreign_keys=ON", "synchronous=NORMAL",
+        # synchronous=FULL: in WAL mode NORMAL lets a power cut undo the last commits, and
+        # a robot told 201 keeps its copy only as "uploaded"; FULL costs an fsync of the
+        # log per commit (0.3 ms here).
+        for pragma in ("journal_mode=WAL", "foreign_keys=ON", "synchronous=FULL",
                        "busy_timeout=30000"):
             cursor.execute(f"PRAGMA {pragma}")
         cursor.close()

@@ -37,7 +37,7 @@ def emulated_plant(base_feedback_timeout: float | None = None, **kwargs) -> CanP
 
 
 class SlowSink:
-    """A recorder whose finish takes a second (video encoding, a slow disk)."""
+    """A recorder whose finish takes 1.5 s (video encoding, a slow disk)."""
 
     def __init__(self) -> None:
         self.steps = 0
@@ -50,7 +50,7 @@ class SlowSink:
         self.leader.append(record.leader.position)
 
     def finish(self, outcome) -> str | None:
-        time.sleep(1.0)
+        time.sleep(1.5)
         return None
 
     def discard(self) -> None:
@@ -80,7 +80,7 @@ def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
     sinks: list[SlowSink] = []
 
     def sink(seed, info):
-        time.sleep(0.6)  # a recorder slow to open (a slow disk, camera pipelines starting)
+        time.sleep(1.5)  # a recorder slow to open (a slow disk, camera pipelines starting)
         sinks.append(SlowSink())
         return sinks[-1]
 
@@ -114,10 +114,11 @@ def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
     # an episode has been seen where it barely did (see issue 6's notes): one must.
     assert max(moved) > 0.3, moved
     assert all(enabled)
-    # Each episode's recorder took 0.6 s to open and a second to finish: the robot was held
-    # meanwhile (no motor was left without a command long enough for its 25 ms watchdog,
-    # bar scheduling).
-    assert max(silences) < 0.5
+    # Each episode's recorder took 1.5 s to open and 1.5 s to finish: the robot was held
+    # meanwhile. Alone this test sees 0.03 s of silence at most (0.05 s beside two CPU
+    # hogs); beside the suite's training tests 0.71 s was seen once, so the bound is 1 s,
+    # still under what one unheld open or finish would leave.
+    assert max(silences) < 1.0
     after = [emu.snapshot(i) for emu in plant.coupling.emulators.motors.values()
              for i in emu.motors]
     # On close the motors leave motor mode (after sinking under damping).

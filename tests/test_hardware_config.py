@@ -10,6 +10,7 @@ import pytest
 import tomlkit
 
 from control.hardware.backend import start_emulators
+from control.hardware.bus import BusFault
 from control.hardware.calibrate import calibrate
 from control.hardware.config import (
     ConfigError,
@@ -191,3 +192,29 @@ def test_virtual_copy_renames_channels():
     config = as_virtual(load_config(EXAMPLE), "t1")
     assert {b.interface for b in config.buses} == {"virtual"}
     assert config.buses[0].channel == "can0-t1"
+
+
+def test_calibrate_refuses_a_zero_read_while_the_whole_bus_is_silent(tmp_path):
+    """Every motor silent for the cycle that reads a zero pose: the stamps all stay where
+    they were, and the previous reading must not be recorded as the new zero."""
+    path, _ = virtual_file(tmp_path)
+    config = load_config(path)
+    original = path.read_text()
+    left = next(b for b in config.buses if b.name == "left_arm")
+    by_joint = {m.joint: m.id for m in left.motors}
+    with start_emulators(config) as emulators:
+        emu = emulators.motors["left_arm"]
+
+        def ask(prompt: str) -> str:
+            motor_id = by_joint[prompt.split()[1]]
+            if "zero pose" in prompt and motor_id == 2:
+                emu.move(motor_id, -0.7)
+                for other in emu.motors:
+                    emu.inject(other, drop=1)
+            else:
+                emu.move(motor_id, 0.3 if "zero pose" not in prompt else 0.0)
+            return ""
+
+        with pytest.raises(BusFault, match="no reply from"):
+            calibrate(path, ask=ask, say=lambda _: None, buses=["left_arm"])
+    assert path.read_text() == original

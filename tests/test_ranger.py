@@ -8,6 +8,7 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+import can
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -186,3 +187,35 @@ def test_reports_estop_and_error_bits():
     with rig() as (base, emu):
         emu.set_status(RangerStatus(1, 0, 24.0, 0x0004))
         assert eventually(lambda: len(base.faults()) == 2)
+
+
+def test_an_error_frame_on_the_base_bus_stops_the_base_until_a_reset():
+    with rig() as (base, emu):
+        assert driving(base, (0.5, 0.0, 0.0),
+                       lambda: emu.snapshot()[2].linear == pytest.approx(0.5))
+        with can.Bus(channel=base.channel, interface="virtual") as controller:
+            controller.send(can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8,
+                                        data=bytes(8), is_extended_id=False))
+        assert eventually(lambda: _faulted(base))
+        with pytest.raises(BaseFault, match="error frame on base bus"):
+            base.read()
+        # Latched: commands written meanwhile do not drive the base.
+        assert driving(base, (0.5, 0.0, 0.0), lambda: emu.snapshot()[2].linear == 0.0)
+        base.clear_fault()
+        assert driving(base, (0.3, 0.0, 0.0),
+                       lambda: emu.snapshot()[2].linear == pytest.approx(0.3))
+        base.read()
+
+
+def test_another_node_s_frames_do_not_pass_for_the_base_s_feedback():
+    with rig(feedback_timeout=0.1) as (base, emu):
+        assert driving(base, (0.5, 0.0, 0.0),
+                       lambda: emu.snapshot()[2].linear == pytest.approx(0.5))
+        emu.silence()
+        with can.Bus(channel=base.channel, interface="virtual") as node:
+            def chattering() -> bool:
+                node.send(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
+                return _faulted(base)
+            assert eventually(chattering)
+        with pytest.raises(BaseFault, match="no feedback"):
+            base.read()

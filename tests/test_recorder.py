@@ -272,3 +272,49 @@ def test_finish_refuses_an_empty_episode(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="discard"):
         recorder.finish()
     recorder.discard()
+
+
+def test_finish_puts_every_video_on_disk_before_the_episode_is_sealed(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """What fsync saw of each file: a video's final bytes must be synced before the sealed
+    episode.json is, or a power cut leaves a sealed episode whose videos do not verify."""
+    synced: list[tuple[str, int]] = []
+    real_fsync = os.fsync
+
+    def spy(fd: int) -> None:
+        real_fsync(fd)
+        target = os.readlink(f"/proc/self/fd/{fd}")
+        synced.append((Path(target).name, os.fstat(fd).st_size))
+
+    recorder = make_recorder(tmp_path)
+    recorder.start()
+    for i in range(25):
+        recorder.append(step(i), frames(i))
+    monkeypatch.setattr(os, "fsync", spy)
+    path = recorder.finish()
+    monkeypatch.undo()
+    sealed = next(i for i, (name, _) in enumerate(synced) if name.startswith(".episode.json"))
+    for cam in CAMERAS:
+        size = (path / "videos" / f"{cam}.mp4").stat().st_size
+        assert (f"{cam}.mp4", size) in synced[:sealed], (cam, size, synced)
+
+
+def test_recover_keeps_a_sealed_episode_whose_video_a_power_cut_tore(tmp_path: Path) -> None:
+    recorder = make_recorder(tmp_path)
+    recorder.start()
+    for i in range(25):
+        recorder.append(step(i), frames(i))
+    path = recorder.finish()
+    # As if the power went after the chunks were removed, before the rename, with the end
+    # of a video never reaching the disk.
+    partial = tmp_path / f".partial-{path.name}"
+    path.rename(partial)
+    video = partial / "videos" / "wrist_left.mp4"
+    video.write_bytes(video.read_bytes()[: video.stat().st_size // 2])
+    assert not verify(partial)
+    assert recover_partials(tmp_path) == [path]
+    ep = load_episode(path)
+    assert ep.meta.status is Status.PARTIAL and ep.meta.num_steps == 25
+    assert validate_episode(path) == [] and verify(path)
+    np.testing.assert_array_equal(ep.steps["follower_position"][:, 0], np.arange(25))
+    assert decodable_frames(path / "videos" / "wrist_left.mp4") == 25

@@ -128,3 +128,28 @@ def test_children_do_not_outlive_a_killed_up(tmp_path: Path) -> None:
         if _alive(p):
             os.kill(p, signal.SIGKILL)
     assert not left, f"outlived up: {left}"
+
+
+def test_a_stop_signal_is_a_flag_the_supervisor_stops_on(tmp_path: Path) -> None:
+    """SIGTERM (a container stopping) or SIGINT while the children run: the supervisor
+    notices within its poll and stops every child, whatever it was doing when it came."""
+    import io
+    import threading
+
+    from robocopilot.up import Child, Supervisor
+
+    out = io.StringIO()
+    sup = Supervisor(out)
+    child = sup.add(Child("sleeper", ["sleep", "60"], dict(os.environ)))
+    previous = signal.signal(signal.SIGTERM, sup.request_stop)
+    try:
+        timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGTERM))
+        timer.start()
+        started = time.monotonic()
+        sup.watch(time.monotonic() + 30)
+        assert time.monotonic() - started < 5
+        sup.stop(grace=5)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert child.process is not None and child.process.returncode is not None
+    assert "[sleeper] stopped" in out.getvalue()

@@ -72,9 +72,12 @@ def _calibrate_bus(bus: BusConfig, ask: Callable[[str], str], say: Callable[[str
 
 
 def _reading(motors: MitMotorBus, index: int) -> float:
-    """A fresh raw position: one limp command cycle (the motor answers every frame)."""
+    """A fresh raw position: one limp command cycle (the motor answers every frame). A
+    reply is fresh when its stamp moved: on a bus gone silent every stamp stays where it
+    was, and the last reading would be recorded as this pose's."""
+    before = motors.motor_stamps[index]
     motors.write(MotorCommand.torques(np.zeros(len(motors.joint_names))))
     value = float(motors.read().position[index])
-    if not np.isfinite(value) or motors.motor_stamps[index] < motors.motor_stamps.max():
+    if not np.isfinite(value) or motors.motor_stamps[index] <= before:
         raise BusFault(f"no reply from {motors.joint_names[index]} on {motors.channel}")
     return value

@@ -31,6 +31,9 @@ STATE_ID = 0x211
 MOTION_STATE_ID = 0x221
 MODE_STATE_ID = 0x291
 ODOMETRY_ID = 0x311
+# What counts as the base being heard: its own feedback, not any frame on the bus (another
+# node's would keep a silent base's feedback looking alive).
+FEEDBACK_IDS = frozenset({STATE_ID, MOTION_STATE_ID, MODE_STATE_ID, ODOMETRY_ID})
 
 MAX_SPEED = 1.5  # m/s, the vendor's limit
 WHEELBASE = 0.494  # m, front to rear axle (vendor ranger_ros2 parameter for the Mini 2)
@@ -295,7 +298,14 @@ class RangerBase:
                 with self._lock:
                     self._fault = f"base CAN receive failed: {e}"
                 continue
-            if msg is not None and not msg.is_error_frame:
+            if msg is not None and msg.is_error_frame:
+                # As on the motor buses: the controller reports bus-off or error passive;
+                # the base may not hear its commands. Latched until a reset.
+                with self._lock:
+                    self._fault = self._fault or (
+                        f"error frame on base bus {self.channel} (class "
+                        f"0x{msg.arbitration_id:x}; 0x40 is bus-off): stopped")
+            elif msg is not None:
                 self._parse(msg, self._clock())
 
     def _send_command(self, now: float) -> None:
@@ -322,8 +332,8 @@ class RangerBase:
 
     def _parse(self, msg: can.Message, now: float) -> None:
         data = bytes(msg.data)
-        if len(data) < 8:
-            return  # not one of the base's frames (all are 8 bytes)
+        if len(data) < 8 or msg.arbitration_id not in FEEDBACK_IDS:
+            return  # not one of the base's feedback frames (all are 8 bytes)
         with self._lock:
             self._heard = now
             if msg.arbitration_id == STATE_ID:

@@ -339,3 +339,58 @@ def test_bad_requests_get_clear_4xx(client: TestClient, tokens: dict[Role, str],
 def test_openapi_has_examples(client: TestClient) -> None:
     schema = client.get("/openapi.json").json()
     assert json.dumps(schema).count('"examples"') >= 8
+
+
+def _repacked(data: bytes) -> bytes:
+    """The same members in reverse order with another mtime: the same episode content in
+    other archive bytes (what another packer would send)."""
+    members = []
+    with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+        for info in tar.getmembers():
+            file = tar.extractfile(info)
+            assert file is not None
+            members.append((info.name, file.read()))
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w", format=tarfile.USTAR_FORMAT) as tar:
+        for name, content in reversed(members):
+            info = tarfile.TarInfo(name)
+            info.size, info.mode, info.mtime = len(content), 0o644, 1
+            tar.addfile(info, io.BytesIO(content))
+    return buffer.getvalue()
+
+
+def test_a_retried_upload_is_not_unpacked_again_and_stores_a_lost_blob_again(
+        client: TestClient, tokens: dict[Role, str], session_id: str, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import server.api.routes.episodes as route
+
+    token, ctl = tokens[Role.CONTROL], auth(tokens[Role.CONTROL])
+    data = episode_archive(tmp_path, session_id)
+    first = upload(client, token, data)
+    assert first.status_code == 201, first.text
+    episode_id = first.json()["id"]
+    blob = Path(client.app.state.store.path(hashlib.sha256(data).hexdigest()))  # type: ignore[attr-defined]
+    blob.unlink()  # lost to a disk fault after the 201
+
+    def unpacked_again(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a retry of the same bytes was unpacked and validated again")
+
+    # The robot's retry sends the very same bytes (pack is deterministic): answered from
+    # their hash, and the blob is back.
+    with monkeypatch.context() as m:
+        m.setattr(route, "unpack_file", unpacked_again)
+        again = upload(client, token, data)
+    assert again.status_code == 200 and again.json()["id"] == episode_id, again.text
+    assert client.get(f"/api/v1/episodes/{episode_id}/archive", headers=ctl).content == data
+
+    # Lost once more, then the same content arrives in other bytes: those take its place.
+    blob.unlink()
+    other = _repacked(data)
+    assert other != data
+    third = upload(client, token, other)
+    assert third.status_code == 200 and third.json()["id"] == episode_id, third.text
+    assert client.get(f"/api/v1/episodes/{episode_id}/archive", headers=ctl).content == other
+    # With the blob in place, other bytes of the same content change nothing.
+    assert upload(client, token, data).status_code == 200
+    assert client.get(f"/api/v1/episodes/{episode_id}/archive", headers=ctl).content == other
+    assert list(Path(client.app.state.store.incoming).iterdir()) == []  # type: ignore[attr-defined]

@@ -73,17 +73,37 @@ def _check_references(session: SessionDep, meta: EpisodeMeta) -> None:
 def _ingest(factory: FactoryDep, store: ArtifactStore, staged: Staged, limit: int
             ) -> tuple[Episode, bool]:
     try:
+        with factory() as session:
+            same = session.scalars(select(Episode).where(
+                Episode.artifact_sha256 == staged.sha256).limit(1)).first()
+        if same is not None:
+            # These very bytes were stored before (pack is byte-identical for identical
+            # content, so this is the robot's retry): no second unpack, which for a long
+            # episode could outlast the robot's timeout on every retry; a blob lost since
+            # (a disk fault) is stored again by ``record``.
+            record(factory, store, staged)
+            return same, False
         meta = _read_archive(store, staged, limit)
         with writing(factory) as session:
             existing = session.get(Episode, meta.episode_id)
-            if existing is not None:
-                if existing.content_hash != meta.content_hash:
-                    raise HTTPException(status.HTTP_409_CONFLICT,
-                                        f"episode {meta.episode_id} exists with other "
-                                        "content")
+            if existing is None:
+                _check_references(session, meta)
+            elif existing.content_hash != meta.content_hash:
+                raise HTTPException(status.HTTP_409_CONFLICT,
+                                    f"episode {meta.episode_id} exists with other content")
+        if existing is not None:
+            if store.exists(existing.artifact_sha256):
                 store.discard(staged)
                 return existing, False
-            _check_references(session, meta)
+            # The same content in other bytes (another packer) while the stored blob is
+            # lost: these bytes take its place.
+            artifact = record(factory, store, staged)
+            with writing(factory) as session:
+                healed = session.get(Episode, meta.episode_id)
+                assert healed is not None
+                healed.artifact_sha256, healed.size_bytes = artifact.sha256, artifact.size
+                session.commit()
+                return healed, False
     except BaseException:
         store.discard(staged)
         raise
