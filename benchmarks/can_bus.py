@@ -53,12 +53,24 @@ MODELS = ["qdd_20nm_9to1"] * 2 + ["qdd_12nm_40to1"] * 2 + ["qdd_3nm_10to1"] * 4
 BITRATE = 1_000_000
 REPLY_BYTES = 8
 RATES = (560, 500, 460, 430, 400, 375, 350, 325, 300, 250, 200, 150, 100)
+COMMAND = MotorCommand.pd(np.zeros(8), kp=np.full(8, 5.0), kd=np.full(8, 0.2))
 
 
 def bus_limit_hz(motors: int, worst_case_stuffing: bool) -> float:
     per_motor = (frame_bits(8, worst_case_stuffing)
                  + frame_bits(REPLY_BYTES, worst_case_stuffing)) / BITRATE
     return 1.0 / (motors * per_motor)
+
+
+def host_cycle(buses: list[MitMotorBus], k: int) -> float:
+    """What the control core does on the buses each cycle: read the replies to the last
+    cycle's commands, then send the next ones, a frame per bus in turn; its CPU seconds."""
+    t0 = time.thread_time()
+    if k > 0:
+        for b in buses:
+            b.read()
+    write_buses([(b, COMMAND) for b in buses])
+    return time.thread_time() - t0
 
 
 def run_rate(rate: float, seconds: float, timing: bool) -> dict[str, float]:
@@ -77,16 +89,10 @@ def run_rate(rate: float, seconds: float, timing: bool) -> dict[str, float]:
     try:
         for b in buses:
             b.enable()
-        command = MotorCommand.pd(np.zeros(8), kp=np.full(8, 5.0), kd=np.full(8, 0.2))
         cpu = np.zeros(int(seconds * rate) + 1)
 
         def cycle(k: int) -> bool:
-            t0 = time.thread_time()
-            if k > 0:
-                for b in buses:
-                    b.read()
-            write_buses([(b, command) for b in buses])
-            cpu[k] = time.thread_time() - t0
+            cpu[k] = host_cycle(buses, k)
             return True
 
         loop = FixedRateLoop(1.0 / rate, realtime=True)
@@ -125,16 +131,10 @@ def host_alone(cycles: int) -> dict[str, float]:
     far = [can.Bus(channel=f"{name}-{tag}", interface="virtual") for name in BUSES]
     replies = [can.Message(arbitration_id=0, is_extended_id=False, data=pack_reply(
         MotorReply(s.motor_id, 0.1, 0.0, 0.0, 40), model_named(str(s.model)))) for s in specs]
-    command = MotorCommand.pd(np.zeros(8), kp=np.full(8, 5.0), kd=np.full(8, 0.2))
     cpu = np.zeros(cycles)
     try:
         for k in range(cycles):
-            t0 = time.thread_time()
-            if k > 0:
-                for b in buses:
-                    b.read()
-            write_buses([(b, command) for b in buses])
-            cpu[k] = time.thread_time() - t0
+            cpu[k] = host_cycle(buses, k)
             for f in far:
                 while f.recv(0.0) is not None:
                     pass

@@ -459,11 +459,15 @@ def _recover(partial: Path) -> Path | None:
         return None  # not ours: start() always writes metadata before the rename
     if meta.content_hash is not None and verify(partial):
         return _move_into_place(partial, meta)  # crashed inside _finalise
-    table, dropped = _read_chunks(partial)
-    if table is None and meta.content_hash is not None:
-        # Sealed, its chunks already gone, and yet it does not verify (a video torn by a
-        # power cut): the sealed steps file holds every step.
+    table, dropped = None, {}
+    if meta.content_hash is not None:
+        # Sealed, and yet it does not verify (a video torn by a power cut): the sealed
+        # steps file holds every step, whatever its chunks' removal left of them.
         table, dropped = _read_steps(partial), dict(meta.dropped_frames)
+        if table is not None and table.num_rows != meta.num_steps:
+            table = None
+    if table is None:
+        table, dropped = _read_chunks(partial)
     if table is None:
         shutil.rmtree(partial)  # died within its first second: no step to keep
         return None
@@ -488,6 +492,7 @@ def _rewrite_video(file: Path, fps: int, height: int, width: int, num_frames: in
     encoder.close(num_frames)
     _fsync_file(tmp)
     os.replace(tmp, file)
+    fsync_dir(file.parent)
     return num_frames - decoded
 
 

@@ -90,9 +90,11 @@ class ArtifactStore:
     def keep(self, staged: Staged) -> Path:
         """Move a checked upload into place; a blob already stored is kept as it is."""
         target = self.path(staged.sha256)
-        if target.is_file():
+        if target.is_file() and target.stat().st_size == staged.size:
             self.discard(staged)
             return target
+        # Missing, or truncated (a disk fault): the staged bytes, proven by their hash,
+        # take its place.
         with room_errors(self.root):
             if not target.parent.is_dir():
                 target.parent.mkdir(exist_ok=True)

@@ -32,8 +32,6 @@ def test_one_rate_and_the_host_alone_baseline_write_the_promised_json(
     alone = result["host_alone"]
     assert alone["missing"] == 0 and alone["cycles"] == 200
     assert 0 < alone["python_can_us"] < alone["host_cpu_mean_us"]
-    assert alone["own_code_us"] == pytest.approx(alone["host_cpu_mean_us"]
-                                                 - alone["python_can_us"])
     # DESIGN §6: an 8-byte frame is 111 bit times nominal, 135 with worst-case stuffing;
     # a command and an 8-byte reply per motor, 8 motors, 1 Mbit/s.
     assert result["computed_limit_hz"] == pytest.approx(

@@ -194,13 +194,23 @@ def test_an_error_frame_on_the_base_bus_stops_the_base_until_a_reset():
         assert driving(base, (0.5, 0.0, 0.0),
                        lambda: emu.snapshot()[2].linear == pytest.approx(0.5))
         with can.Bus(channel=base.channel, interface="virtual") as controller:
+            # The controller restarted (after a bus-off it recovered from): drives on.
+            controller.send(can.Message(arbitration_id=0x100, is_error_frame=True, dlc=8,
+                                        data=bytes(8), is_extended_id=False))
+            time.sleep(0.1)
+            assert not _faulted(base)
             controller.send(can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8,
                                         data=bytes(8), is_extended_id=False))
         assert eventually(lambda: _faulted(base))
-        with pytest.raises(BaseFault, match="error frame on base bus"):
+        with pytest.raises(BaseFault, match=r"error frame on base bus \S+: bus-off"):
             base.read()
         # Latched: commands written meanwhile do not drive the base.
         assert driving(base, (0.5, 0.0, 0.0), lambda: emu.snapshot()[2].linear == 0.0)
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            base.write(0.5, 0.0, 0.0)
+            assert emu.snapshot()[2].linear == 0.0
+            time.sleep(0.02)
         base.clear_fault()
         assert driving(base, (0.3, 0.0, 0.0),
                        lambda: emu.snapshot()[2].linear == pytest.approx(0.3))

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import av
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from control.episode import (
@@ -218,15 +219,22 @@ def test_recover_ignores_a_torn_last_chunk_and_gaps(tmp_path: Path) -> None:
     assert len(ep.video("wrist_right")) == 20
 
 
-def test_recover_finishes_an_interrupted_finalise(tmp_path: Path) -> None:
-    recorder = make_recorder(tmp_path)
+def sealed_not_moved(root: Path, steps: int) -> tuple[Path, Path]:
+    """A finished episode put back where it was before its final rename: as if the
+    recorder died after sealing it. Its final path and the partial it is now at."""
+    recorder = make_recorder(root)
     recorder.start()
-    for i in range(12):
+    for i in range(steps):
         recorder.append(step(i), frames(i))
     path = recorder.finish()
-    # As if the crash came after sealing, before the chunks were removed and the rename.
-    partial = tmp_path / f".partial-{path.name}"
+    partial = root / f".partial-{path.name}"
     path.rename(partial)
+    return path, partial
+
+
+def test_recover_finishes_an_interrupted_finalise(tmp_path: Path) -> None:
+    # As if the crash came after sealing, before the chunks were removed and the rename.
+    path, partial = sealed_not_moved(tmp_path, 12)
     (partial / "chunks").mkdir()
     (partial / "chunks" / "000000.parquet").write_bytes(b"stale")
     assert recover_partials(tmp_path) == [path]
@@ -300,15 +308,13 @@ def test_finish_puts_every_video_on_disk_before_the_episode_is_sealed(
 
 
 def test_recover_keeps_a_sealed_episode_whose_video_a_power_cut_tore(tmp_path: Path) -> None:
-    recorder = make_recorder(tmp_path)
-    recorder.start()
-    for i in range(25):
-        recorder.append(step(i), frames(i))
-    path = recorder.finish()
     # As if the power went after the chunks were removed, before the rename, with the end
     # of a video never reaching the disk.
-    partial = tmp_path / f".partial-{path.name}"
-    path.rename(partial)
+    path, partial = sealed_not_moved(tmp_path, 25)
+    # The chunks' removal cut short too: a first chunk of 10 steps survived.
+    (partial / "chunks").mkdir()
+    pq.write_table(pq.read_table(partial / "steps.parquet").slice(0, 10),
+                   partial / "chunks" / "000000.parquet")
     video = partial / "videos" / "wrist_left.mp4"
     video.write_bytes(video.read_bytes()[: video.stat().st_size // 2])
     assert not verify(partial)

@@ -19,6 +19,7 @@ import can
 import numpy as np
 
 from control.devices import JointState, MotorCommand
+from control.hardware.can_errors import stopping_error
 from control.hardware.mit import (
     CommandPacker,
     MitError,
@@ -239,8 +240,10 @@ class MitMotorBus:
         except can.CanError as e:
             raise BusFault(f"CAN receive on {self.channel} failed: {e}") from e
         if msg is not None and msg.is_error_frame:
-            raise BusFault(f"error frame on {self.channel} (class 0x{msg.arbitration_id:x}; "
-                           "0x40 is bus-off)")
+            if (why := stopping_error(msg)) is not None:
+                raise BusFault(f"error frame on {self.channel}: {why} "
+                               f"(class 0x{msg.arbitration_id:x})")
+            msg = None  # an event the bus recovers from (control.hardware.can_errors)
         if self._bus.state is can.BusState.ERROR:
             raise BusFault(f"bus {self.channel} is off")
         return msg

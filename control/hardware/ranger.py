@@ -22,6 +22,7 @@ import can
 import numpy as np
 
 from control.devices import BaseState
+from control.hardware.can_errors import stopping_error
 from control.safety import Fault
 
 ENABLE_ID = 0x421  # b0 = 0x01: take commands from CAN (not the RC transmitter)
@@ -299,12 +300,13 @@ class RangerBase:
                     self._fault = f"base CAN receive failed: {e}"
                 continue
             if msg is not None and msg.is_error_frame:
-                # As on the motor buses: the controller reports bus-off or error passive;
+                # As on the motor buses: bus-off, error-passive or a transmit timeout, and
                 # the base may not hear its commands. Latched until a reset.
-                with self._lock:
-                    self._fault = self._fault or (
-                        f"error frame on base bus {self.channel} (class "
-                        f"0x{msg.arbitration_id:x}; 0x40 is bus-off): stopped")
+                if (why := stopping_error(msg)) is not None:
+                    with self._lock:
+                        self._fault = self._fault or (
+                            f"error frame on base bus {self.channel}: {why} (class "
+                            f"0x{msg.arbitration_id:x}): stopped")
             elif msg is not None:
                 self._parse(msg, self._clock())
 
