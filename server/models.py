@@ -203,7 +203,8 @@ class Episode(Base):
     session_id: Mapped[str] = mapped_column(ForeignKey("teaching_sessions.id"), index=True)
     round_id: Mapped[str | None] = mapped_column(ForeignKey("rounds.id"), index=True)
     policy_id: Mapped[str | None] = mapped_column(ForeignKey("policies.id"))
-    artifact_sha256: Mapped[str] = mapped_column(ForeignKey("artifacts.sha256"))
+    # Indexed: an upload retried with the same bytes is answered by looking them up.
+    artifact_sha256: Mapped[str] = mapped_column(ForeignKey("artifacts.sha256"), index=True)
     content_hash: Mapped[str] = mapped_column(String(64))
     size_bytes: Mapped[int]
     task: Mapped[str] = mapped_column(String(64))
