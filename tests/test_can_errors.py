@@ -14,7 +14,7 @@ from control.devices import MotorCommand
 from control.hardware.bus import BusFault, MitMotorBus, MotorSpec
 from control.hardware.can_errors import stopping_error
 from control.hardware.emulator import EmulatedMotor, MotorEmulator
-from control.hardware.mit import model_named
+from control.hardware.mit import MotorReply, model_named, pack_reply
 
 
 def _error(error_class: int, detail: int = 0) -> can.Message:
@@ -61,3 +61,24 @@ def test_a_recovered_event_on_a_motor_bus_is_skipped_and_bus_off_stops_it() -> N
             bus.write(MotorCommand.damping(2, 0.5))
             bus.read()
         assert emu.snapshot(1).enabled
+
+
+def test_a_recovered_event_does_not_stop_the_drain_of_late_replies() -> None:
+    """A late reply queued behind a recovered event is still drained as late, not taken
+    for the next cycle's answer."""
+    channel = f"errors-{uuid.uuid4().hex}"
+    model = model_named("qdd_3nm_10to1")
+    with MotorEmulator(channel, [EmulatedMotor(1, model)]) as emu, \
+            MitMotorBus(channel, "virtual", [MotorSpec(1, model, "j0")]) as bus, \
+            can.Bus(channel=channel, interface="virtual") as controller:
+        bus.enable()
+        bus.write(MotorCommand.damping(1, 0.5))
+        bus.read()
+        controller.send(_error(0x100))
+        controller.send(can.Message(arbitration_id=0, is_extended_id=False, data=pack_reply(
+            MotorReply(1, 1.0, 0.0, 0.0, 40), model)))  # stale: a reply the last cycle missed
+        time.sleep(0.01)
+        bus.write(MotorCommand.damping(1, 0.5))
+        state = bus.read()
+        assert bus.stats.late == 1
+        assert abs(state.position[0] - emu.snapshot(1).position) < 0.01

@@ -235,15 +235,19 @@ class MitMotorBus:
             raise BusFault(f"CAN send to motor {motor_id} on {self.channel} failed: {e}") from e
 
     def _recv(self, timeout: float) -> can.Message | None:
-        try:
-            msg = self._bus.recv(timeout=timeout)
-        except can.CanError as e:
-            raise BusFault(f"CAN receive on {self.channel} failed: {e}") from e
-        if msg is not None and msg.is_error_frame:
+        while True:
+            try:
+                msg = self._bus.recv(timeout=timeout)
+            except can.CanError as e:
+                raise BusFault(f"CAN receive on {self.channel} failed: {e}") from e
+            if msg is None or not msg.is_error_frame:
+                break
             if (why := stopping_error(msg)) is not None:
                 raise BusFault(f"error frame on {self.channel}: {why} "
                                f"(class 0x{msg.arbitration_id:x})")
-            msg = None  # an event the bus recovers from (control.hardware.can_errors)
+            # An event the bus recovers from (control.hardware.can_errors): skipped, not
+            # taken for "nothing queued", or the drain of late replies would stop at it.
+            timeout = 0.0
         if self._bus.state is can.BusState.ERROR:
             raise BusFault(f"bus {self.channel} is off")
         return msg
