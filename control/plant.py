@@ -47,6 +47,10 @@ class Plant(Protocol):
     def reset(self, seed: int, split: Split) -> dict[str, object]:
         """Set up the next episode; returns what is known of its placement."""
 
+    def before_start(self) -> None:
+        """Right before an episode's START, once its parts are made: where nobody's hand
+        is on a simulated leader, it is put back where the follower is (see CanPlant)."""
+
     def now(self) -> float:
         """The episode's time (s), in which the devices' readings advance."""
 
@@ -93,6 +97,9 @@ class SimPlant:
         self.env.reset(seed, split)
         sync_leader(self.env)
         return dict(self.env.episode)
+
+    def before_start(self) -> None:
+        pass  # the reset synced the leader, and nothing ran since
 
     def now(self) -> float:
         return self.env.sim.time

@@ -352,6 +352,7 @@ class ControlSession:
         core.on_step = on_step
         self.bus.drain()
         self.bus.reset_axes()
+        plant.before_start()
         self.bus.press(Button.START, "simulated" if operator else "auto")
         self._power()
 

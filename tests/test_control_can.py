@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from control.devices import MotorCommand
 from control.hardware.canlog import Decoder, parse_line
 from control.hardware.config import ConfigError, as_virtual, load_config
 from control.hardware.plant import CanPlant, is_emulated
@@ -26,8 +27,16 @@ RATE = 100.0  # Hz: the emulators share this interpreter with the host (see issu
 ARMS = np.r_[0:14]  # the arm joints lead the follower's layout, in the leader's order
 
 
-def emulated_plant(base_feedback_timeout: float | None = None, **kwargs) -> CanPlant:
+def emulated_plant(base_feedback_timeout: float | None = None, pipelined: bool = False,
+                   **kwargs) -> CanPlant:
+    """The example robot on emulators in this process. Its buses are pipelined to reach the
+    bus limit at 500 Hz; at RATE that buys nothing and puts a period more (10 ms) between a
+    reading and the torque made from it, and a leader floating through a long hold drifts
+    under load (0.2-1.1 rad in a 1.5 s hold beside the suite, 0.06-0.28 in order): these
+    tests run in order unless they are about pipelining (the command-line run keeps it)."""
     config = as_virtual(load_config(EXAMPLE), uuid.uuid4().hex)
+    config = replace(config, buses=tuple(replace(b, pipelined=pipelined)
+                                         for b in config.buses))
     if base_feedback_timeout is not None:
         assert config.base is not None
         config = replace(config, base=replace(config.base,
@@ -123,6 +132,65 @@ def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
              for i in emu.motors]
     # On close the motors leave motor mode (after sinking under damping).
     assert not any(m.enabled for m in after)
+
+
+def test_a_reset_reads_the_new_pose_before_the_episode_holds_it():
+    """The reset teleports the simulated arms; the readings the episode starts from answer
+    a command sent after it, also on the example's pipelined buses (whose read answers the
+    command before): a hold at the old pose would yank the arms back across the scene."""
+    plant = emulated_plant(pipelined=True)
+    assert all(bus.pipelined for bus in (*plant.follower.buses, *plant.leader.buses))
+    try:
+        plant.start()
+        start = plant.follower.read().position.copy()
+        elbow = list(plant.follower.joint_names).index("left_elbow")
+        target = start.copy()
+        target[elbow] += 0.4
+        kp = np.where(np.arange(len(start)) == elbow, 30.0, 5.0)
+        for _ in range(100):  # one second at 100 Hz toward the displaced pose
+            plant.follower.write(MotorCommand.pd(target, kp=kp, kd=np.full(len(start), 1.0)))
+            plant.leader.write(MotorCommand.damping(len(plant.leader.joint_names), 0.5))
+            plant.follower.read()
+            plant.leader.read()
+            time.sleep(1 / RATE)
+        moved = plant.follower.state().position[elbow]
+        assert abs(moved - start[elbow]) > 0.2
+        plant.reset(1, "train")
+        with plant.world():
+            placed = plant.env.sim.follower.read().position[elbow]
+        assert abs(placed - moved) > 0.2
+        assert plant.follower.state().position[elbow] == pytest.approx(placed, abs=0.05)
+    finally:
+        plant.close()
+
+
+def test_before_start_brings_a_drifted_simulated_leader_back_to_the_follower():
+    """A leader that sank while the robot was held (a loaded host's late cycles) starts the
+    episode where the follower is, as a person would bring it, not refused 0.6 rad away."""
+    from control.safety import alignment_error
+
+    plant = emulated_plant()
+    try:
+        plant.start()
+        sim = plant.env.sim
+        assert sim.leader is not None
+        arm = [plant.env.layout.index(n) for n in sim.leader.joint_names]
+
+        def sink() -> None:
+            q = sim.leader.read().position
+            sim.set_leader_positions(dict(zip(sim.leader.joint_names, q + 0.8, strict=True)))
+            sim.forward()
+
+        assert plant.coupling is not None
+        plant.coupling.world(sink)
+        for group in (plant.follower, plant.leader):
+            group.write(MotorCommand.damping(len(group.joint_names), 0.5))
+        follower = plant.follower.exchange().position[arm]
+        assert alignment_error(plant.leader.exchange().position, follower) > 0.6
+        plant.before_start()
+        assert alignment_error(plant.leader.state().position, follower) < 0.05
+    finally:
+        plant.close()
 
 
 def test_control_command_on_the_emulated_robot_records_and_logs_every_frame(tmp_path):

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import io
+import itertools
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +23,17 @@ EXAMPLE = Path(__file__).parent.parent / "config" / "robocopilot.example.toml"
 TIMEOUT = 0.1  # generous: a loaded machine (pytest -n) must not miss deadlines by scheduling
 
 
-def virtual_example():
-    return as_virtual(load_config(EXAMPLE), uuid.uuid4().hex)
+def virtual_example(pipelined: bool | None = None):
+    """The example robot on virtual buses; its buses pipelined as the file says, or not."""
+    config = as_virtual(load_config(EXAMPLE), uuid.uuid4().hex)
+    if pipelined is None:
+        return config
+    return replace(config, buses=tuple(replace(b, pipelined=pipelined) for b in config.buses))
 
 
-def test_follower_leader_and_base_end_to_end():
-    config = virtual_example()
+@pytest.mark.parametrize("pipelined", [True, False])
+def test_follower_leader_and_base_end_to_end(pipelined):
+    config = virtual_example(pipelined)
     with start_emulators(config) as emulators:
         f, ld, base = build_devices(config, reply_timeout=TIMEOUT, enable_timeout=5 * TIMEOUT)
         try:
@@ -52,7 +59,10 @@ def test_follower_leader_and_base_end_to_end():
                 state = f.read()
                 lstate = ld.read()
                 base.write(0.5, 0.0, 0.0)
-                time.sleep(0.002)
+                # A pipelined bus closes an exchange at the next read, without waiting: leave
+                # the emulator threads, which share this interpreter, time to answer on a
+                # loaded machine (5 ms saw 53 of 6200 replies missing beside the suite).
+                time.sleep(0.01 if pipelined else 0.002)
             assert np.allclose(state.position, target, atol=0.01)
             assert np.all(np.isfinite(lstate.position)) and lstate.position.shape == (14,)
             # A reply the emulator thread could not send in time on a loaded machine is a
@@ -72,23 +82,31 @@ def test_follower_leader_and_base_end_to_end():
             base.close()
 
 
-def test_a_silent_motor_on_one_bus_stales_the_whole_follower():
-    config = virtual_example()
+@pytest.mark.parametrize("pipelined", [True, False])
+def test_a_silent_motor_on_one_bus_stales_the_whole_follower(pipelined):
+    config = virtual_example(pipelined)
     with start_emulators(config) as emulators:
         f, ld, base = build_devices(config, reply_timeout=TIMEOUT, enable_timeout=5 * TIMEOUT)
         try:
             f.enable()
             command = MotorCommand.damping(17, 0.5)
-            f.write(command)
-            f.read()
-            emulators.motors["right_arm"].inject(3, drop=2)
-            stamps = []
-            for _ in range(2):
+
+            def reading() -> float:
                 f.write(command)
-                stamps.append(f.read().stamp)
+                time.sleep(0.01)  # every reply in: a pipelined read closes the exchange
+                return f.read().stamp
+
+            reading()
+            stamps = [reading()]
+            emulators.motors["right_arm"].inject(3, drop=2)
+            stamps += [reading() for _ in range(4)]
             # The reading's stamp stops at that motor's last reply: the control core's
-            # Watchdog sees no progress although the other 16 motors answered.
-            assert stamps[1] == stamps[0]
+            # Watchdog sees no progress although the other 16 motors answered. In order,
+            # the two readings after the last full one hold its stamp; pipelined, each
+            # reading is one exchange older, and the hold comes one reading later. (Each
+            # bus stamps its own send, microseconds apart: progress is a cycle's worth.)
+            moved = [b - a > 0.005 for a, b in itertools.pairwise(stamps)]
+            assert moved.count(False) >= 2 and moved[-1], stamps
             assert f.stats.missing >= 2
         finally:
             f.close()
@@ -107,6 +125,8 @@ def test_can_log_of_the_backend_decodes():
             f.enable()
             f.write(MotorCommand.damping(17, 0.5))
             f.read()
+            time.sleep(0.05)
+            f.read()  # where a pipelined bus closes the exchange
         finally:
             f.close()
             ld.close()

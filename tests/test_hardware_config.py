@@ -38,6 +38,8 @@ def test_example_config_is_the_papers_robot():
     assert [(b.name, b.role, len(b.motors)) for b in config.buses] == [
         ("left_arm", "follower", 8), ("right_arm", "follower", 8),
         ("left_leader", "leader", 7), ("right_leader", "leader", 7), ("torso", "follower", 1)]
+    # Pipelined, so that the joint loop's 500 Hz fits four buses of eight motors.
+    assert all(b.pipelined for b in config.buses)
     assert config.base is not None and config.base.bitrate == 500_000
     assert [c.name for c in config.cameras] == ["left_wrist", "right_wrist"]
     assert config.cameras[0].size == (480, 640)
@@ -85,6 +87,8 @@ CASES = [
      r"bus\[right_arm\]\.channel: socketcan:can0 is already bus 'left_arm'"),
     (lambda v: bus(v, "left_arm").update(role="spare"), r"bus\[left_arm\]\.role"),
     (lambda v: bus(v, "left_arm").update(bitrate=True), r"bus\[left_arm\]\.bitrate: expected"),
+    (lambda v: bus(v, "left_arm").update(pipelined=1),
+     r"bus\[left_arm\]\.pipelined: expected true or false, got 1"),
     (lambda v: v["base"].update(rate=20.0), r"base\.rate: the base needs 0x111 at 50 Hz"),
     (lambda v: v["base"].update(max_speed=3.0), r"base\.max_speed"),
     (lambda v: v["camera"][0].update(kind="kinect"), r"camera\[left_wrist\]\.kind"),

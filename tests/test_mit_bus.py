@@ -1,4 +1,6 @@
-"""MitMotorBus against MotorEmulator on python-can's virtual bus: no mocks, no hardware."""
+"""MitMotorBus against MotorEmulator, no mocks, no hardware: every test built on ``rig`` runs
+on python-can's virtual bus and again on unixcan, where the bus and the emulator take their
+sockets directly (control.hardware.canframe), as they would on socketcan."""
 
 from __future__ import annotations
 
@@ -12,7 +14,14 @@ import numpy as np
 import pytest
 
 from control.devices import MotorCommand
-from control.hardware.bus import BusFault, CalibrationError, MitMotorBus, MotorSpec, write_buses
+from control.hardware.bus import (
+    BusFault,
+    CalibrationError,
+    MitMotorBus,
+    MotorSpec,
+    flush_buses,
+    write_buses,
+)
 from control.hardware.emulator import EmulatedMotor, MotorEmulator
 from control.hardware.mit import (
     MitCommand,
@@ -32,6 +41,16 @@ NAMES = [f"j{i}" for i in range(1, 8)] + ["gripper"]
 TIMEOUT = 0.1
 
 
+@pytest.fixture(params=["virtual", "unixcan"])
+def interface(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+def far_side(interface: str) -> dict[str, str] | None:
+    """The emulator's node options on ``interface``."""
+    return {"node": "device"} if interface == "unixcan" else None
+
+
 def arm_specs() -> list[MotorSpec]:
     return [MotorSpec(i + 1, m, n) for i, (m, n) in enumerate(zip(ARM, NAMES, strict=True))]
 
@@ -47,7 +66,8 @@ def eventually(predicate, timeout: float = 1.0) -> bool:
 
 
 @contextmanager
-def rig(specs: list[MotorSpec] | None = None, motors: list[EmulatedMotor] | None = None,
+def rig(interface: str, specs: list[MotorSpec] | None = None,
+        motors: list[EmulatedMotor] | None = None,
         **bus_kwargs) -> Iterator[tuple[MitMotorBus, MotorEmulator]]:
     channel = f"mit-{uuid.uuid4().hex}"
     specs = specs or arm_specs()
@@ -56,8 +76,9 @@ def rig(specs: list[MotorSpec] | None = None, motors: list[EmulatedMotor] | None
     bus_kwargs.setdefault("enable_timeout", 5 * TIMEOUT)
     bitrate = bus_kwargs.pop("emulator_bitrate", None)
     physics = bus_kwargs.pop("physics", None)
-    with MotorEmulator(channel, motors, bitrate=bitrate, physics=physics) as emu, \
-            MitMotorBus(channel, "virtual", specs, **bus_kwargs) as bus:
+    with MotorEmulator(channel, motors, bitrate=bitrate, physics=physics, interface=interface,
+                       bus_options=far_side(interface)) as emu, \
+            MitMotorBus(channel, interface, specs, **bus_kwargs) as bus:
         yield bus, emu
 
 
@@ -66,11 +87,11 @@ def cycle(bus: MitMotorBus, command: MotorCommand):
     return bus.read()
 
 
-def test_enable_command_read_eight_motors():
+def test_enable_command_read_eight_motors(interface: str):
     specs = arm_specs()
     specs[1] = specs[1]._replace(direction=-1)
     specs[2] = specs[2]._replace(zero_offset=0.1)
-    with rig(specs) as (bus, emu):
+    with rig(interface, specs) as (bus, emu):
         assert bus.joint_names == tuple(NAMES)
         bus.enable()
         first = bus.state()
@@ -90,8 +111,8 @@ def test_enable_command_read_eight_motors():
         assert emu.snapshot(3).position == pytest.approx(0.4, abs=0.03)
 
 
-def test_emulator_watchdog_zeroes_gains_after_25ms_of_silence():
-    with rig() as (bus, emu):
+def test_emulator_watchdog_zeroes_gains_after_25ms_of_silence(interface: str):
+    with rig(interface) as (bus, emu):
         bus.enable()
         cycle(bus, MotorCommand.pd(np.zeros(8), kp=np.full(8, 20.0), kd=np.full(8, 1.0),
                                    torque=np.full(8, 0.5)))
@@ -107,8 +128,8 @@ def test_emulator_watchdog_zeroes_gains_after_25ms_of_silence():
         assert not emu.snapshot(1).watchdog_tripped
 
 
-def test_dropped_replies_are_counted_and_leave_the_stamp_stale():
-    with rig() as (bus, emu):
+def test_dropped_replies_are_counted_and_leave_the_stamp_stale(interface: str):
+    with rig(interface) as (bus, emu):
         bus.enable()
         command = MotorCommand.damping(8, 1.0)
         before = cycle(bus, command)
@@ -127,8 +148,8 @@ def test_dropped_replies_are_counted_and_leave_the_stamp_stale():
         assert watchdog.check(state.stamp, now=0.011) is None
 
 
-def test_corrupted_reply_is_rejected_and_counted():
-    with rig() as (bus, emu):
+def test_corrupted_reply_is_rejected_and_counted(interface: str):
+    with rig(interface) as (bus, emu):
         bus.enable()
         command = MotorCommand.damping(8, 1.0)
         cycle(bus, command)
@@ -141,8 +162,8 @@ def test_corrupted_reply_is_rejected_and_counted():
         assert np.all(np.delete(bus.motor_stamps, 3) > np.delete(stamps, 3))
 
 
-def test_delayed_reply_is_missing_then_counted_late():
-    with rig() as (bus, emu):
+def test_delayed_reply_is_missing_then_counted_late(interface: str):
+    with rig(interface) as (bus, emu):
         bus.enable()
         emu.inject(2, delay=3 * TIMEOUT)
         command = MotorCommand.damping(8, 1.0)
@@ -155,8 +176,8 @@ def test_delayed_reply_is_missing_then_counted_late():
         assert bus.stats.missing == 1
 
 
-def test_motor_error_code_surfaces_as_a_fault():
-    with rig() as (bus, emu):
+def test_motor_error_code_surfaces_as_a_fault(interface: str):
+    with rig(interface) as (bus, emu):
         bus.enable()
         assert bus.faults() == []
         emu.inject(5, error=MotorError.OVER_TEMPERATURE)
@@ -167,9 +188,9 @@ def test_motor_error_code_surfaces_as_a_fault():
         assert "OVER_TEMPERATURE" in fault.detail
 
 
-def test_set_zero_rezeros_and_enable_never_does():
+def test_set_zero_rezeros_and_enable_never_does(interface: str):
     motors = [EmulatedMotor(i + 1, model_named(m), angle=1.0) for i, m in enumerate(ARM)]
-    with rig(motors=motors) as (bus, emu):
+    with rig(interface, motors=motors) as (bus, emu):
         bus.enable()
         assert emu.snapshot(1).zero == 0.0
         assert bus.state().position[0] == pytest.approx(1.0, abs=1e-3)
@@ -180,28 +201,28 @@ def test_set_zero_rezeros_and_enable_never_does():
         assert emu.snapshot(1).zero == pytest.approx(1.0)
 
 
-def test_uncalibrated_bus_may_zero_without_force():
+def test_uncalibrated_bus_may_zero_without_force(interface: str):
     motors = [EmulatedMotor(i + 1, model_named(m), angle=-0.5) for i, m in enumerate(ARM)]
-    with rig(motors=motors, calibrated=False) as (bus, _):
+    with rig(interface, motors=motors, calibrated=False) as (bus, _):
         bus.enable()
         bus.set_zero()
         assert np.allclose(bus.state().position, 0.0, atol=1e-3)
 
 
-def test_wrong_model_range_is_detected_on_enable():
+def test_wrong_model_range_is_detected_on_enable(interface: str):
     # The motor is an AK80-9 (P ±12.5 rad) resting at 1 rad; the config claims a ±95.5 rad
     # firmware: raw 35389 decodes as 35389·191/65535 − 95.5 ≈ 7.64 rad.
     wrong = model_from_config({"name": "ak10-9-old", "base": "ak80-9",
                                "position": [-95.5, 95.5]})
     specs = [MotorSpec(1, wrong, "j1")]
     motors = [EmulatedMotor(1, model_named("ak80-9"), angle=1.0)]
-    with rig(specs, motors, joint_limits={"j1": (-2.6, 2.6)}) as (bus, _), \
+    with rig(interface, specs, motors, joint_limits={"j1": (-2.6, 2.6)}) as (bus, _), \
             pytest.raises(CalibrationError, match=r"j1 reads 7\.6\d* outside"):
         bus.enable()
 
 
-def test_error_frame_raises_bus_fault():
-    with rig() as (bus, emu):
+def test_error_frame_raises_bus_fault(interface: str):
+    with rig(interface) as (bus, emu):
         bus.enable()
         emu.send_error_frame()
         time.sleep(0.01)
@@ -209,24 +230,25 @@ def test_error_frame_raises_bus_fault():
             cycle(bus, MotorCommand.damping(8, 1.0))
 
 
-def test_can_operation_error_raises_bus_fault():
-    with rig() as (bus, _):
+def test_can_operation_error_raises_bus_fault(interface: str):
+    with rig(interface) as (bus, _):
         bus.enable()
         bus.close()
         with pytest.raises(BusFault, match="failed"):
             bus.write(MotorCommand.damping(8, 1.0))
 
 
-def test_enable_fails_when_a_motor_is_absent():
+def test_enable_fails_when_a_motor_is_absent(interface: str):
     specs = [MotorSpec(1, "ak80-9", "j1"), MotorSpec(9, "ak80-9", "j2")]
     motors = [EmulatedMotor(1, model_named("ak80-9"))]
-    with rig(specs, motors) as (bus, _), pytest.raises(BusFault, match="ENTER_MOTOR_MODE from j2"):
+    with rig(interface, specs, motors) as (bus, _), \
+            pytest.raises(BusFault, match="ENTER_MOTOR_MODE from j2"):
         bus.enable()
 
 
-def test_timing_model_serializes_the_bus():
+def test_timing_model_serializes_the_bus(interface: str):
     # 8 × (111 + 95) bit times at 1 Mbit/s = 1.648 ms before the last reply can arrive.
-    with rig(emulator_bitrate=1e6) as (bus, _):
+    with rig(interface, emulator_bitrate=1e6) as (bus, _):
         bus.enable()
         command = MotorCommand.damping(8, 1.0)
         for _ in range(5):
@@ -273,15 +295,17 @@ class _SendOrder:
         return getattr(self._bus, name)
 
 
-def test_write_buses_puts_a_frame_on_every_bus_in_turn():
+def test_write_buses_puts_a_frame_on_every_bus_in_turn(interface: str):
     """Three buses of 8 motors: every bus has its first frame out within the first three
     sends, instead of the third waiting for the first two buses' sixteen."""
     order: list[tuple[str, int]] = []
     names = ("a", "b", "c")
     channels = {n: f"mit-{n}-{uuid.uuid4().hex}" for n in names}
     emulators = [MotorEmulator(channels[n], [EmulatedMotor(i + 1, model_named(m))
-                                            for i, m in enumerate(ARM)]) for n in names]
-    buses = [MitMotorBus(channels[n], "virtual", arm_specs(), reply_timeout=TIMEOUT,
+                                            for i, m in enumerate(ARM)],
+                               interface=interface, bus_options=far_side(interface))
+                 for n in names]
+    buses = [MitMotorBus(channels[n], interface, arm_specs(), reply_timeout=TIMEOUT,
                          enable_timeout=5 * TIMEOUT,
                          wrap_bus=lambda b, n=n: _SendOrder(b, n, order)) for n in names]
     for e in emulators:
@@ -313,21 +337,23 @@ class _GoesBusOff(_SendOrder):
         super().send(msg, timeout)
 
 
-def test_a_failing_bus_does_not_keep_the_others_from_their_commands():
+def test_a_failing_bus_does_not_keep_the_others_from_their_commands(interface: str):
     """The middle one of three buses goes bus-off: the other two still get all eight
     commands (SAFE damping reaching the healthy arms), and the fault is raised after."""
     order: list[tuple[str, int]] = []
     names = ("a", "b", "c")
     channels = {n: f"mit-{n}-{uuid.uuid4().hex}" for n in names}
     emulators = [MotorEmulator(channels[n], [EmulatedMotor(i + 1, model_named(m))
-                                            for i, m in enumerate(ARM)]) for n in names]
+                                            for i, m in enumerate(ARM)],
+                               interface=interface, bus_options=far_side(interface))
+                 for n in names]
     wrappers: dict[str, _GoesBusOff] = {}
 
     def wrap(b: can.BusABC, n: str) -> _GoesBusOff:
         wrappers[n] = _GoesBusOff(b, n, order)
         return wrappers[n]
 
-    buses = [MitMotorBus(channels[n], "virtual", arm_specs(), reply_timeout=TIMEOUT,
+    buses = [MitMotorBus(channels[n], interface, arm_specs(), reply_timeout=TIMEOUT,
                          enable_timeout=5 * TIMEOUT,
                          wrap_bus=lambda b, n=n: wrap(b, n)) for n in names]
     for e in emulators:
@@ -350,14 +376,14 @@ def test_a_failing_bus_does_not_keep_the_others_from_their_commands():
             e.stop()
 
 
-def test_physics_callback_sees_clamped_control_torque():
+def test_physics_callback_sees_clamped_control_torque(interface: str):
     torques: dict[int, float] = {}
 
     def held_still(applied, dt):
         torques.update(applied)
         return {i: (0.0, 0.0) for i in applied}
 
-    with rig(physics=held_still) as (bus, _):
+    with rig(interface, physics=held_still) as (bus, _):
         bus.enable()
         state = cycle(bus, MotorCommand.pd(np.full(8, 0.1), kp=np.full(8, 100.0), kd=np.zeros(8)))
         # kp·(p − q) = 100 · 0.1 = 10 N·m (less 0.03 for p's quantization); the 3 N·m
@@ -368,10 +394,10 @@ def test_physics_callback_sees_clamped_control_torque():
                           == pytest.approx(expected, abs=0.05))
 
 
-def test_replies_read_after_the_deadline_count_as_on_time_if_they_came_before_it():
+def test_replies_read_after_the_deadline_count_as_on_time_if_they_came_before_it(interface: str):
     """The control core reads a cycle after it writes: at a slow loop the deadline has
     passed by then, but replies that were already queued were on time, not late."""
-    with rig(reply_timeout=0.01) as (bus, emu):
+    with rig(interface, reply_timeout=0.01) as (bus, emu):
         bus.enable()
         command = MotorCommand.damping(8, 0.5)
         for _ in range(5):
@@ -384,11 +410,101 @@ def test_replies_read_after_the_deadline_count_as_on_time_if_they_came_before_it
         assert np.all(np.isfinite(state.position))
 
 
-def test_a_reply_that_comes_after_the_deadline_is_late_even_when_read_later():
-    with rig(reply_timeout=0.005) as (bus, emu):
+def test_a_reply_that_comes_after_the_deadline_is_late_even_when_read_later(interface: str):
+    with rig(interface, reply_timeout=0.005) as (bus, emu):
         bus.enable()
         emu.inject(3, delay=0.03)
         bus.write(MotorCommand.damping(8, 0.5))
         time.sleep(0.1)  # the delayed reply is queued by now, but it came after the deadline
         bus.read()
         assert bus.stats.missing == 1 and bus.stats.late == 1
+
+
+def test_a_pipelined_bus_sends_at_the_next_read_and_reads_the_exchange_before(interface: str):
+    """``write`` keeps the commands; the next ``read`` sends them first thing and returns the
+    replies to the exchange before, stamped with that exchange's send: the bus works while
+    the host computes, and a reading is one cycle older."""
+    with rig(interface, pipelined=True, emulator_bitrate=1e6) as (bus, emu):
+        bus.enable()
+        bus.write(MotorCommand.pd(np.full(8, 0.3), kp=np.full(8, 2.0), kd=np.full(8, 0.1)))
+        time.sleep(0.05)
+        assert all(c is not None and c.kp == 0.0 for c, _ in emu.commands().values())
+        flushed = time.monotonic()
+        bus.read()
+        assert eventually(lambda: all(c is not None and c.kp > 1.9
+                                      for c, _ in emu.commands().values()))
+        time.sleep(0.01)
+        read = time.monotonic()
+        state = bus.read()  # nothing kept: this read only closes the exchange sent above
+        assert flushed <= state.stamp < read
+        assert np.all(np.isfinite(state.position))
+        for _ in range(20):
+            bus.write(MotorCommand.damping(8, 0.5))
+            time.sleep(0.01)
+            bus.read()
+        assert (bus.stats.cycles, bus.stats.missing, bus.stats.late) == (21, 0, 0)
+
+
+@pytest.mark.parametrize("pipelined", [False, True])
+def test_exchange_waits_for_the_replies_to_the_last_write(interface: str, pipelined: bool):
+    """``exchange`` answers the write just made on either kind of bus, where a pipelined
+    bus's ``read`` gives the exchange before it: what a reset's first pose needs."""
+    with rig(interface, pipelined=pipelined, emulator_bitrate=1e6) as (bus, emu):
+        bus.enable()
+        for _ in range(3):
+            bus.write(MotorCommand.damping(8, 0.5))
+            time.sleep(0.01)
+            bus.read()
+        before = time.monotonic()
+        bus.write(MotorCommand.pd(np.full(8, 0.3), kp=np.full(8, 2.0), kd=np.full(8, 0.1)))
+        state = bus.exchange()
+        assert state.stamp >= before  # every motor answered the frames sent just now
+        assert all(c is not None and c.kp > 1.9 for c, _ in emu.commands().values())
+        time.sleep(0.01)
+        bus.write(MotorCommand.damping(8, 0.5))
+        bus.read()  # nothing of the exchange above is left to take for a later one
+        assert (bus.stats.missing, bus.stats.late) == (0, 0)
+
+
+def test_a_pipelined_bus_drops_what_it_kept_when_it_leaves_motor_mode(interface: str):
+    with rig(interface, pipelined=True) as (bus, emu):
+        bus.enable()
+        entered = emu.snapshot(1).last_command
+        bus.write(MotorCommand.pd(np.full(8, 0.3), kp=np.full(8, 2.0), kd=np.full(8, 0.1)))
+        bus.disable()
+        bus.read()
+        time.sleep(0.05)
+        assert emu.snapshot(1).last_command == entered  # no command frame after the enable
+        assert all(c is None for c, _ in emu.commands().values())
+
+
+def test_pipelined_buses_send_at_the_flush_a_frame_per_bus_in_turn():
+    """Three pipelined buses: nothing goes out at ``write``; ``flush_buses`` (a joint
+    group's read) sends every bus's frames in turn, as ``write_buses`` does in order."""
+    order: list[tuple[str, int]] = []
+    names = ("a", "b", "c")
+    channels = {n: f"mit-{n}-{uuid.uuid4().hex}" for n in names}
+    emulators = [MotorEmulator(channels[n], [EmulatedMotor(i + 1, model_named(m))
+                                            for i, m in enumerate(ARM)]) for n in names]
+    buses = [MitMotorBus(channels[n], "virtual", arm_specs(), reply_timeout=TIMEOUT,
+                         enable_timeout=5 * TIMEOUT, pipelined=True,
+                         wrap_bus=lambda b, n=n: _SendOrder(b, n, order)) for n in names]
+    for e in emulators:
+        e.start()
+    try:
+        for b in buses:
+            b.enable()
+        order.clear()
+        write_buses([(b, MotorCommand.damping(8, 0.5)) for b in buses])
+        assert order == []
+        flush_buses(buses)
+        assert order == [(n, i) for i in range(1, 9) for n in names]
+        time.sleep(0.05)
+        flush_buses(buses)
+        assert all((b.stats.cycles, b.stats.missing) == (1, 0) for b in buses)
+        assert all(np.all(np.isfinite(b.state().position)) for b in buses)
+    finally:
+        for b in buses:
+            b.close()
+        for e in emulators:
+            e.stop()

@@ -15,7 +15,14 @@ import can
 import numpy as np
 
 from control.devices import JointState, MotorCommand
-from control.hardware.bus import BusStats, MitMotorBus, MotorSpec, write_buses
+from control.hardware.bus import (
+    BusStats,
+    MitMotorBus,
+    MotorSpec,
+    exchange_buses,
+    flush_buses,
+    write_buses,
+)
 from control.hardware.config import (
     BusConfig,
     ConfigError,
@@ -75,8 +82,15 @@ class JointGroup:
                      in zip(self.buses, self._slices[:-1], self._slices[1:], strict=True)])
 
     def read(self) -> JointState:
-        states = [bus.read() for bus in self.buses]
-        return self._join(states)
+        # Pipelined buses send what the last write kept, a frame per bus in turn, before any
+        # of them closes its exchange; the others collect their replies as ever.
+        flush_buses(self.buses)
+        return self._join([bus.state() if bus.pipelined else bus.read() for bus in self.buses])
+
+    def exchange(self) -> JointState:
+        """The replies to the last write, waited for on every bus (MitMotorBus.exchange)."""
+        exchange_buses(self.buses)
+        return self.state()
 
     def state(self) -> JointState:
         return self._join([bus.state() for bus in self.buses])
@@ -135,7 +149,7 @@ def open_bus(bus: BusConfig, *, reply_timeout: float = 0.003, enable_timeout: fl
             limits[m.joint] = (joint_limits[0] / m.ratio, joint_limits[1] / m.ratio)
     return MitMotorBus(bus.channel, bus.interface, specs, master_id=bus.master_id,
                        reply_timeout=reply_timeout, enable_timeout=enable_timeout,
-                       joint_limits=limits,
+                       joint_limits=limits, pipelined=bus.pipelined,
                        wrap_bus=None if wrap is None else (lambda b: wrap(b, bus.name)))
 
 

@@ -1,7 +1,12 @@
 """One CAN bus of MIT-protocol motors as a JointDevice (control/devices.py).
 
 Per control cycle ``write()`` sends every motor's command, then ``read()`` collects the
-replies against a deadline. Replies are matched by the motor id in byte 0, never by the
+replies against a deadline. A cycle then costs the host's time before its first send plus
+the bus's time, which caps four buses of eight motors well under the bus limit. A
+*pipelined* bus sends what ``write()`` gave it at the next ``read()``, first thing, and
+then closes the exchange before it from the replies that came before that send: the bus
+works while the host computes, a cycle costs the longer of the two, and a command acts on
+readings one cycle older. Replies are matched by the motor id in byte 0, never by the
 arbitration id (that is the master id, often 0). A motor whose reply is missing or late
 keeps its old stamp, and the reading's stamp is the oldest motor stamp, so the control
 core's Watchdog faults on the first silent motor. Bus-level failures raise ``BusFault``,
@@ -20,6 +25,7 @@ import numpy as np
 
 from control.devices import JointState, MotorCommand
 from control.hardware.can_errors import stopping_error
+from control.hardware.canframe import MessageLink, link_for
 from control.hardware.mit import (
     CommandPacker,
     MitError,
@@ -66,7 +72,8 @@ class MitMotorBus:
                  enable_timeout: float = 0.05, calibrated: bool = True,
                  joint_limits: Mapping[str, tuple[float, float]] | None = None,
                  clock: Callable[[], float] = time.monotonic,
-                 wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None) -> None:
+                 wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None,
+                 pipelined: bool = False) -> None:
         specs = [MotorSpec(*m) for m in motors]
         ids = [s.motor_id for s in specs]
         if len(set(ids)) != len(ids):
@@ -101,6 +108,10 @@ class MitMotorBus:
         self._deadline = 0.0
         self._deadline_wall = 0.0
         self._sent_at = -np.inf
+        self.pipelined = pipelined
+        self._queued: list[tuple[int, bytes]] | None = None  # pipelined: the next exchange
+        # Pipelined: replies to the exchange in flight, read while closing the one before.
+        self._early: list[can.Message] = []
         try:
             bus = can.Bus(channel=channel, interface=interface)
         except can.CanError as e:
@@ -108,6 +119,8 @@ class MitMotorBus:
         # ``wrap_bus`` puts a recorder (control.hardware.canlog.LoggedBus) between the
         # motors and the bus: it sees what is sent, which a listener on the bus does not.
         self._bus = wrap_bus(bus) if wrap_bus is not None else bus
+        # A wrapper must see every frame, so only a bare bus gets the direct socket path.
+        self._link = link_for(bus) if wrap_bus is None else MessageLink(self._bus)
 
     # JointDevice ----------------------------------------------------------------------
 
@@ -119,7 +132,17 @@ class MitMotorBus:
         write_buses([(self, command)])
 
     def read(self) -> JointState:
-        self._collect()
+        if self.pipelined:
+            flush_buses([self])
+        else:
+            self._collect()
+        return self.state()
+
+    def exchange(self) -> JointState:
+        """The replies to what the last ``write`` gave, waited for: the reading a pipelined
+        bus's ``read`` gives only a cycle later. For a command whose answer is needed before
+        going on (the first pose after a reset, a calibration reading)."""
+        exchange_buses([self])
         return self.state()
 
     # Sequences ------------------------------------------------------------------------
@@ -196,17 +219,22 @@ class MitMotorBus:
         queued from the previous cycle are drained first (late by now)."""
         if len(command) != len(self._ids):
             raise ValueError(f"{len(command)} commands for {len(self._ids)} motors")
-        self._collect_late()
+        if not self.pipelined:  # a pipelined bus's replies in flight are closed at the flush
+            self._collect_late()
         d, o = self._direction, self._offset
         frames = self._packer.pack(d * command.position + o, d * command.velocity, command.kp,
                                    command.kd, d * command.torque)
         return list(zip(self._ids, frames, strict=True))
 
-    def _sent(self) -> None:
-        self._expect(self.reply_timeout)
+    def _sent(self, at: float | None = None) -> None:
+        self._expect(self.reply_timeout, at)
         self.stats.cycles += 1
 
     def _special(self, kind: Special, require_all: bool) -> None:
+        # Whatever a pipelined bus held back is stale next to a mode change.
+        self._queued = None
+        self.stats.late += len(self._early)
+        self._early = []
         self._collect_late()
         for motor_id in self._ids:
             self._send(motor_id, special_frame(kind))
@@ -216,13 +244,13 @@ class MitMotorBus:
             silent = sorted(self._names[self._index[i]] for i in self._missed)
             raise BusFault(f"no reply on {self.channel} to {kind.name} from {', '.join(silent)}")
 
-    def _expect(self, timeout: float) -> None:
+    def _expect(self, timeout: float, sent_at: float | None = None) -> None:
         self._pending = set(self._ids)
         self._missed = set()
         # Replies are stamped with the time their request went out, not with their own
         # arrival, so that one silent motor leaves the reading's (minimum) stamp exactly
         # where the previous reading put it.
-        self._sent_at = self._clock()
+        self._sent_at = self._clock() if sent_at is None else sent_at
         self._deadline = self._sent_at + timeout
         # Received frames carry their arrival time on the wall clock (the kernel's, on
         # socketcan): a reply read after the deadline is on time if it arrived before it.
@@ -230,14 +258,14 @@ class MitMotorBus:
 
     def _send(self, motor_id: int, data: bytes) -> None:
         try:
-            self._bus.send(can.Message(arbitration_id=motor_id, data=data, is_extended_id=False))
+            self._link.send(motor_id, data)
         except can.CanError as e:
             raise BusFault(f"CAN send to motor {motor_id} on {self.channel} failed: {e}") from e
 
     def _recv(self, timeout: float) -> can.Message | None:
         while True:
             try:
-                msg = self._bus.recv(timeout=timeout)
+                msg = self._link.recv(timeout)
             except can.CanError as e:
                 raise BusFault(f"CAN receive on {self.channel} failed: {e}") from e
             if msg is None or not msg.is_error_frame:
@@ -255,6 +283,7 @@ class MitMotorBus:
     def _collect(self) -> None:
         """The replies to the last write; the control core reads a cycle after it writes,
         so most are already queued, and only those that came after the deadline are late."""
+        self._take_early()
         while self._pending:
             remaining = self._deadline - self._clock()
             msg = self._recv(max(0.0, remaining))
@@ -267,6 +296,26 @@ class MitMotorBus:
         self._missed = set(self._pending)
         self.stats.missing += len(self._pending)
         self._pending = set()
+
+    def _close_exchange(self, sent_before: float) -> None:
+        """Pipelined: the replies to the exchange in flight until the send at
+        ``sent_before`` (wall clock) are those that came before it; the first that came
+        after answers the next exchange and is kept for it."""
+        self._take_early()
+        while (msg := self._recv(0.0)) is not None:
+            if msg.timestamp and msg.timestamp >= sent_before:
+                self._early.append(msg)
+                break
+            self._accept(bytes(msg.data), fresh=True)
+        self._missed = set(self._pending)
+        self.stats.missing += len(self._pending)
+        self._pending = set()
+
+    def _take_early(self) -> None:
+        """Pipelined: the replies read ahead while the exchange before was closed."""
+        early, self._early = self._early, []
+        for reply in early:
+            self._accept(bytes(reply.data), fresh=True)
 
     def _collect_late(self) -> None:
         """Drain what came after the last deadline: stale by now, so counted and dropped."""
@@ -300,29 +349,76 @@ class MitMotorBus:
 def write_buses(commands: Sequence[tuple[MitMotorBus, MotorCommand]]) -> None:
     """One cycle's commands to several buses, one frame per bus in turn, so that every bus
     has a frame on the wire after as many sends as there are buses, not after all the
-    frames of the buses before it: the buses then finish their exchanges together.
+    frames of the buses before it: the buses then finish their exchanges together. A
+    pipelined bus keeps its frames for its next ``read`` (``flush_buses``).
 
     A bus that fails (bus-off, an error frame) does not keep the others from their
     commands: SAFE damping must still reach the arms on healthy buses, whose motors would
     go limp 25 ms later. The first fault is raised once every other bus had its frames."""
     faults: list[BusFault] = []
-    frames: list[list[tuple[int, bytes]] | None] = []
+    now: list[tuple[MitMotorBus, list[tuple[int, bytes]] | None]] = []
     for bus, command in commands:
         try:
-            frames.append(bus._frames(command))
+            frames = bus._frames(command)
         except BusFault as e:
             faults.append(e)
-            frames.append(None)
-    for k in range(max((len(f) for f in frames if f is not None), default=0)):
-        for i, ((bus, _), bus_frames) in enumerate(zip(commands, frames, strict=True)):
+            frames = None
+        if bus.pipelined and frames is not None:
+            bus._queued = frames
+        elif not bus.pipelined:
+            now.append((bus, frames))
+    for bus in _send_in_turn(now, faults):
+        bus._sent()
+    if faults:
+        raise faults[0]
+
+
+def flush_buses(buses: Sequence[MitMotorBus]) -> None:
+    """The cycle boundary of pipelined buses: each sends the frames its last ``write`` kept,
+    a frame per bus in turn, then closes the exchange before them from the replies that came
+    before its first send. Buses that are not pipelined are left alone."""
+    faults: list[BusFault] = []
+    pipelined = [b for b in buses if b.pipelined]
+    # Before any send: a reply stamped earlier cannot answer the frames about to go out.
+    sent_before, sent_at = time.time(), [b._clock() for b in pipelined]
+    queued: list[tuple[MitMotorBus, list[tuple[int, bytes]] | None]] = [
+        (b, b._queued) for b in pipelined if b._queued is not None]
+    for b in pipelined:
+        b._queued = None
+    sent = _send_in_turn(queued, faults)
+    for bus, at in zip(pipelined, sent_at, strict=True):
+        try:
+            bus._close_exchange(sent_before)
+        except BusFault as e:
+            faults.append(e)
+        if bus in sent:
+            bus._sent(at)
+    if faults:
+        raise faults[0]
+
+
+def exchange_buses(buses: Sequence[MitMotorBus]) -> None:
+    """The last write's frames to every bus and their replies waited for, on any bus. A
+    pipelined bus first waits out the exchange in flight: a reply to it arriving after the
+    new frames went out would pass for an answer to them."""
+    for bus in buses:
+        if bus.pipelined:
+            bus._collect()
+    flush_buses(buses)
+    for bus in buses:
+        bus._collect()
+
+
+def _send_in_turn(frames: list[tuple[MitMotorBus, list[tuple[int, bytes]] | None]],
+                  faults: list[BusFault]) -> list[MitMotorBus]:
+    """Frames to several buses, one per bus in turn; a bus that fails gets no more this
+    cycle. The buses that sent all their frames."""
+    for k in range(max((len(f) for _, f in frames if f is not None), default=0)):
+        for i, (bus, bus_frames) in enumerate(frames):
             if bus_frames is not None and k < len(bus_frames):
                 try:
                     bus._send(*bus_frames[k])
                 except BusFault as e:
                     faults.append(e)
-                    frames[i] = None  # nothing more on a bus that failed, this cycle
-    for (bus, _), bus_frames in zip(commands, frames, strict=True):
-        if bus_frames is not None:
-            bus._sent()
-    if faults:
-        raise faults[0]
+                    frames[i] = (bus, None)  # nothing more on a bus that failed, this cycle
+    return [bus for bus, bus_frames in frames if bus_frames is not None]

@@ -77,7 +77,7 @@ def _reading(motors: MitMotorBus, index: int) -> float:
     was, and the last reading would be recorded as this pose's."""
     before = motors.motor_stamps[index]
     motors.write(MotorCommand.torques(np.zeros(len(motors.joint_names))))
-    value = float(motors.read().position[index])
+    value = float(motors.exchange().position[index])
     if not np.isfinite(value) or motors.motor_stamps[index] <= before:
         raise BusFault(f"no reply from {motors.joint_names[index]} on {motors.channel}")
     return value

@@ -3,7 +3,9 @@ tomlkit so that calibration keeps the operator's comments and layout.
 
 Layout (see config/robocopilot.example.toml)::
 
-    [[bus]]          name, role (follower | leader), interface, channel, bitrate, master_id
+    [[bus]]          name, role (follower | leader), interface, channel, bitrate, master_id,
+                     pipelined (send a cycle's commands at the next read: the bus limit,
+                     for one cycle more latency; control.hardware.bus)
       [[bus.motor]]  id, joint, model (table name or inline table of ranges), direction,
                      zero_offset (motor rad at the joint's zero), ratio (joint unit per motor
                      rad: 1 for a direct joint, m/rad for gripper and torso), limits [lo, hi]
@@ -30,7 +32,8 @@ from control.robot.description import JointLimit, RobotDescription, follower, le
 
 ROLES = ("follower", "leader")
 CAMERA_KINDS = ("realsense", "uvc", "synthetic")
-_BUS_KEYS = {"name", "role", "interface", "channel", "bitrate", "master_id", "motor"}
+_BUS_KEYS = {"name", "role", "interface", "channel", "bitrate", "master_id", "pipelined",
+             "motor"}
 _MOTOR_KEYS = {"id", "joint", "model", "direction", "zero_offset", "ratio", "limits"}
 _BASE_KEYS = {"interface", "channel", "bitrate", "rate", "feedback_timeout", "max_speed"}
 _CAMERA_KEYS = {"name", "kind", "serial", "device", "size", "fps"}
@@ -60,6 +63,7 @@ class BusConfig:
     bitrate: int
     motors: tuple[MotorConfig, ...]
     master_id: int = 0
+    pipelined: bool = False
 
 
 @dataclass(frozen=True)
@@ -228,7 +232,8 @@ def _get(values: Mapping[str, Any], name: str, kind: type | tuple[type, ...], ke
 def _kind_name(kind: type | tuple[type, ...]) -> str:
     kinds = kind if isinstance(kind, tuple) else (kind,)
     return " or ".join({int: "an integer", float: "a number", str: "a string",
-                        list: "an array", dict: "a table"}.get(k, k.__name__) for k in kinds)
+                        list: "an array", dict: "a table", bool: "true or false"
+                        }.get(k, k.__name__) for k in kinds)
 
 
 def _bus(raw: Mapping[str, Any], key: str, limits: dict[str, dict[str, JointLimit]]
@@ -243,6 +248,7 @@ def _bus(raw: Mapping[str, Any], key: str, limits: dict[str, dict[str, JointLimi
     if bitrate <= 0:
         raise ConfigError(f"{key}.bitrate: must be positive, got {bitrate}")
     master_id = _get(raw, "master_id", int, key, 0)
+    pipelined = _get(raw, "pipelined", bool, key, False)
     motors: list[MotorConfig] = []
     for raw_motor in _list_of_tables(raw.get("motor", []), f"{key}.motor"):
         motor = _motor(raw_motor, key, limits[role])
@@ -257,7 +263,7 @@ def _bus(raw: Mapping[str, Any], key: str, limits: dict[str, dict[str, JointLimi
         raise ConfigError(f"{key}.motor: a bus needs at least one motor")
     return BusConfig(name, role, _get(raw, "interface", str, key),
                      str(_get(raw, "channel", (str, int), key)), bitrate, tuple(motors),
-                     master_id)
+                     master_id, pipelined)
 
 
 def _motor(raw: Mapping[str, Any], bus_key: str, limits: Mapping[str, JointLimit]

@@ -9,13 +9,16 @@ inertia + damping by default, or a callback so that a simulator can stand behind
 from __future__ import annotations
 
 import heapq
+import select
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import can
 
+from control.hardware.canframe import link_for
 from control.hardware.mit import (
     MitCommand,
     MitError,
@@ -95,7 +98,7 @@ class MotorEmulator:
     def __init__(self, channel: str, motors: Sequence[EmulatedMotor], *, master_id: int = 0,
                  interface: str = "virtual", bitrate: float | None = None,
                  worst_case_stuffing: bool = False, physics: Physics | None = None,
-                 step: float = 5e-4) -> None:
+                 step: float = 5e-4, bus_options: Mapping[str, Any] | None = None) -> None:
         ids = [m.motor_id for m in motors]
         if len(set(ids)) != len(ids):
             raise ValueError(f"duplicate motor ids {ids}")
@@ -105,12 +108,15 @@ class MotorEmulator:
         self.worst_case_stuffing = worst_case_stuffing
         self.physics = physics
         self.step = step
-        self._bus = can.Bus(channel=channel, interface=interface)
+        # ``bus_options``: the interface's own arguments (unixcan's ``node="device"``).
+        self._bus = can.Bus(channel=channel, interface=interface, **(bus_options or {}))
+        self._link = link_for(self._bus)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._simulated_torque: dict[int, float] = {}  # by motor id, from the physics
         self._outbox: list[tuple[float, int, bytes]] = []  # (due, sequence, data) heap
         self._sequence = 0
+        self.unsent = 0  # replies no host took (unixcan: none there, or its queue full)
         self._bus_free_at = 0.0
         self._now = time.monotonic()
         self._cpu_at_stop = 0.0
@@ -131,7 +137,8 @@ class MotorEmulator:
     def stop(self) -> None:
         self._cpu_at_stop = self.cpu_seconds()
         self._stop.set()
-        self._thread.join(timeout=1.0)
+        if self._thread.ident is not None:  # never started: served by a group, or not at all
+            self._thread.join(timeout=1.0)
         self._bus.shutdown()
 
     def cpu_seconds(self) -> float:
@@ -191,31 +198,43 @@ class MotorEmulator:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            # A simulator standing behind the emulator runs in real time, a step per step.
-            timeout = self.step if self.physics is not None else IDLE_WAKE_S
-            if self._outbox:
-                timeout = max(0.0, min(timeout, self._outbox[0][0] - time.monotonic()))
-            msg = self._bus.recv(timeout=timeout)
+            msg = self._link.recv(self._wait())
             # A cycle's frames come in a burst: take every one already queued at once, so the
             # physics and the lock are paid once per burst, not per frame.
             burst = []
             while msg is not None:
                 burst.append(msg)
-                msg = self._bus.recv(timeout=0.0)
-            now = time.monotonic()
-            # A frame is on the wire from the moment it was sent, not from when this thread
-            # got round to it: the bus timing starts at the frame's own (wall-clock) stamp.
-            wall_to_monotonic = now - time.time()
-            with self._lock:
-                self._advance(now)
-                for m in burst:
-                    if not m.is_error_frame:
-                        sent = m.timestamp + wall_to_monotonic if m.timestamp else now
-                        self._receive(m, now, min(now, sent))
-                due = self._due(now)
-            for data in due:
-                self._bus.send(can.Message(arbitration_id=self.master_id, data=data,
-                                           is_extended_id=False))
+                msg = self._link.recv(0.0)
+            self._serve(burst)
+
+    def _wait(self) -> float:
+        """How long the emulator may wait for a frame: until its next reply falls due."""
+        # A simulator standing behind the emulator runs in real time, a step per step.
+        timeout = self.step if self.physics is not None else IDLE_WAKE_S
+        if self._outbox:
+            timeout = max(0.0, min(timeout, self._outbox[0][0] - time.monotonic()))
+        return timeout
+
+    def _serve(self, burst: Sequence[can.Message]) -> None:
+        """The frames of a burst taken in, and the replies due by now sent."""
+        now = time.monotonic()
+        # A frame is on the wire from the moment it was sent, not from when this thread
+        # got round to it: the bus timing starts at the frame's own (wall-clock) stamp.
+        wall_to_monotonic = now - time.time()
+        with self._lock:
+            self._advance(now)
+            for m in burst:
+                if not m.is_error_frame:
+                    sent = m.timestamp + wall_to_monotonic if m.timestamp else now
+                    self._receive(m, now, min(now, sent))
+            due = self._due(now)
+        for data in due:
+            try:
+                self._link.send(self.master_id, data)
+            except can.CanOperationError:
+                # No host to take it (gone, or its queue full): a real motor's frame that no
+                # node acknowledges is lost the same way, and the motor carries on.
+                self.unsent += 1
 
     def _catch_up(self) -> None:
         """The built-in physics brought up to now (under the lock), before the state is read
@@ -336,3 +355,60 @@ class MotorEmulator:
         while self._outbox and self._outbox[0][0] <= now:
             out.append(heapq.heappop(self._outbox)[2])
         return out
+
+
+class EmulatorGroup:
+    """Several emulators served by one thread, on an interface whose buses are sockets
+    (unixcan, socketcan): one ``select`` over all of them, and one wake-up for the replies
+    that fall due together on buses working in parallel. Four emulators, a thread each,
+    spend a third more CPU handing the interpreter to one another (benchmarks/can_bus.py,
+    where the group is a process of its own standing in for the robot's motors)."""
+
+    def __init__(self, emulators: Sequence[MotorEmulator]) -> None:
+        self.emulators = list(emulators)
+        try:
+            self._sockets = [e._bus.fileno() for e in self.emulators]
+        except NotImplementedError as e:
+            raise ValueError("an emulator group needs buses with a file descriptor "
+                             "(unixcan, socketcan); run emulators on virtual alone") from e
+        self._stop = threading.Event()
+        self._cpu_at_stop = 0.0
+        self._thread = threading.Thread(target=self._run, name="mit-emulator-group",
+                                        daemon=True)
+
+    def __enter__(self) -> EmulatorGroup:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        for e in self.emulators:
+            e._now = time.monotonic()
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._cpu_at_stop = self.cpu_seconds()
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        for e in self.emulators:
+            e._bus.shutdown()
+
+    def cpu_seconds(self) -> float:
+        """CPU time the group's thread has used."""
+        ident = self._thread.ident
+        if ident is None or not self._thread.is_alive():
+            return self._cpu_at_stop
+        return time.clock_gettime(time.pthread_getcpuclockid(ident))
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            timeout = min(e._wait() for e in self.emulators)
+            ready = set(select.select(self._sockets, [], [], timeout)[0])
+            for e, fd in zip(self.emulators, self._sockets, strict=True):
+                burst = []
+                if fd in ready:
+                    while (msg := e._link.recv(0.0)) is not None:
+                        burst.append(msg)
+                e._serve(burst)

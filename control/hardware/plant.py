@@ -123,6 +123,17 @@ class CanPlant:
             self._exchange_at_new_pose()
         return {**info, "backend": "can-emulated"}
 
+    def before_start(self) -> None:
+        """On the emulated robot, the simulated leader back where the follower is: the reset
+        put it there, but the hold while the episode's parts were made (a recorder opening,
+        seconds) let it float, and on a loaded host, whose cycles can come later than the
+        motors' 25 ms watchdog, it sinks (0.3-1.1 rad seen beside the test suite) until the
+        safe start refuses it. A person at a real robot brings the leader over themselves."""
+        if self.coupling is None or not self._started:
+            return
+        self.coupling.world(lambda: sync_leader(self.env))
+        self._exchange_at_new_pose()
+
     def _exchange_at_new_pose(self) -> None:
         """The readings in hand answer commands sent before the reset's teleport: one
         exchange brings the new pose, so the episode's first hold is where the arms now
@@ -145,7 +156,7 @@ class CanPlant:
                                              last.torque))
             for group in (self.follower, self.leader):
                 with contextlib.suppress(Exception):
-                    group.read()
+                    group.exchange()
             if self.follower.stats.missing + self.leader.stats.missing == missing:
                 return
 
@@ -236,7 +247,7 @@ class CanPlant:
             for group, kd in ((self.follower, kd_f), (self.leader, kd_l)):
                 with contextlib.suppress(Exception):
                     group.write(MotorCommand.damping(len(kd), kd))
-                    group.read()
+                    group.exchange()
             time.sleep(0.002)
 
     def _close_log(self) -> None:
