@@ -295,35 +295,51 @@ class _SendOrder:
         return getattr(self._bus, name)
 
 
-def test_write_buses_puts_a_frame_on_every_bus_in_turn(interface: str):
-    """Three buses of 8 motors: every bus has its first frame out within the first three
-    sends, instead of the third waiting for the first two buses' sixteen."""
-    order: list[tuple[str, int]] = []
-    names = ("a", "b", "c")
-    channels = {n: f"mit-{n}-{uuid.uuid4().hex}" for n in names}
+@contextmanager
+def three_buses(interface: str, order: list[tuple[str, int]], pipelined: bool = False,
+                wrapper: type[_SendOrder] = _SendOrder
+                ) -> Iterator[tuple[list[MitMotorBus], dict[str, _SendOrder]]]:
+    """Buses a, b and c of the 8-motor arm, enabled, each send noted in ``order``; the
+    wrappers by bus name."""
+    channels = {n: f"mit-{n}-{uuid.uuid4().hex}" for n in "abc"}
     emulators = [MotorEmulator(channels[n], [EmulatedMotor(i + 1, model_named(m))
                                             for i, m in enumerate(ARM)],
                                interface=interface, bus_options=far_side(interface))
-                 for n in names]
+                 for n in "abc"]
+    wrappers: dict[str, _SendOrder] = {}
+
+    def wrap(b: can.BusABC, n: str) -> _SendOrder:
+        wrappers[n] = wrapper(b, n, order)
+        return wrappers[n]
+
     buses = [MitMotorBus(channels[n], interface, arm_specs(), reply_timeout=TIMEOUT,
-                         enable_timeout=5 * TIMEOUT,
-                         wrap_bus=lambda b, n=n: _SendOrder(b, n, order)) for n in names]
+                         enable_timeout=5 * TIMEOUT, pipelined=pipelined,
+                         wrap_bus=lambda b, n=n: wrap(b, n)) for n in "abc"]
     for e in emulators:
         e.start()
     try:
         for b in buses:
             b.enable()
         order.clear()
-        write_buses([(b, MotorCommand.damping(8, 0.5)) for b in buses])
-        assert order == [(n, i) for i in range(1, 9) for n in names]
-        states = [b.read() for b in buses]
-        assert all(b.stats.cycles == 1 and b.stats.missing == 0 for b in buses)
-        assert all(np.all(np.isfinite(s.position)) for s in states)
+        yield buses, wrappers
     finally:
         for b in buses:
             b.close()
         for e in emulators:
             e.stop()
+
+
+def test_write_buses_puts_a_frame_on_every_bus_in_turn(interface: str):
+    """Three buses of 8 motors: every bus has its first frame out within the first three
+    sends, instead of the third waiting for the first two buses' sixteen."""
+    order: list[tuple[str, int]] = []
+    with three_buses(interface, order) as (buses, _):
+        write_buses([(b, MotorCommand.damping(8, 0.5)) for b in buses])
+        assert order == [(n, i) for i in range(1, 9) for n in "abc"]
+        states = [b.read() for b in buses]
+        assert all(b.stats.cycles == 1 and b.stats.missing == 0 for b in buses)
+        assert all(np.all(np.isfinite(s.position)) for s in states)
+
 
 
 class _GoesBusOff(_SendOrder):
@@ -341,39 +357,17 @@ def test_a_failing_bus_does_not_keep_the_others_from_their_commands(interface: s
     """The middle one of three buses goes bus-off: the other two still get all eight
     commands (SAFE damping reaching the healthy arms), and the fault is raised after."""
     order: list[tuple[str, int]] = []
-    names = ("a", "b", "c")
-    channels = {n: f"mit-{n}-{uuid.uuid4().hex}" for n in names}
-    emulators = [MotorEmulator(channels[n], [EmulatedMotor(i + 1, model_named(m))
-                                            for i, m in enumerate(ARM)],
-                               interface=interface, bus_options=far_side(interface))
-                 for n in names]
-    wrappers: dict[str, _GoesBusOff] = {}
-
-    def wrap(b: can.BusABC, n: str) -> _GoesBusOff:
-        wrappers[n] = _GoesBusOff(b, n, order)
-        return wrappers[n]
-
-    buses = [MitMotorBus(channels[n], interface, arm_specs(), reply_timeout=TIMEOUT,
-                         enable_timeout=5 * TIMEOUT,
-                         wrap_bus=lambda b, n=n: wrap(b, n)) for n in names]
-    for e in emulators:
-        e.start()
-    try:
-        for b in buses:
-            b.enable()
-        wrappers["b"].off = True
-        order.clear()
+    with three_buses(interface, order, wrapper=_GoesBusOff) as (buses, wrappers):
+        middle = wrappers["b"]
+        assert isinstance(middle, _GoesBusOff)
+        middle.off = True
         with pytest.raises(BusFault, match=r"motor 1 on mit-b-.* failed"):
             write_buses([(b, MotorCommand.damping(8, 0.5)) for b in buses])
         assert order == [(n, i) for i in range(1, 9) for n in ("a", "c")]
         states = [buses[0].read(), buses[2].read()]
         assert all(np.all(np.isfinite(s.position)) for s in states)
         assert buses[0].stats.missing == buses[2].stats.missing == 0
-    finally:
-        for b in buses:
-            b.close()
-        for e in emulators:
-            e.stop()
+
 
 
 def test_physics_callback_sees_clamped_control_torque(interface: str):
@@ -482,29 +476,12 @@ def test_pipelined_buses_send_at_the_flush_a_frame_per_bus_in_turn():
     """Three pipelined buses: nothing goes out at ``write``; ``flush_buses`` (a joint
     group's read) sends every bus's frames in turn, as ``write_buses`` does in order."""
     order: list[tuple[str, int]] = []
-    names = ("a", "b", "c")
-    channels = {n: f"mit-{n}-{uuid.uuid4().hex}" for n in names}
-    emulators = [MotorEmulator(channels[n], [EmulatedMotor(i + 1, model_named(m))
-                                            for i, m in enumerate(ARM)]) for n in names]
-    buses = [MitMotorBus(channels[n], "virtual", arm_specs(), reply_timeout=TIMEOUT,
-                         enable_timeout=5 * TIMEOUT, pipelined=True,
-                         wrap_bus=lambda b, n=n: _SendOrder(b, n, order)) for n in names]
-    for e in emulators:
-        e.start()
-    try:
-        for b in buses:
-            b.enable()
-        order.clear()
+    with three_buses("virtual", order, pipelined=True) as (buses, _):
         write_buses([(b, MotorCommand.damping(8, 0.5)) for b in buses])
         assert order == []
         flush_buses(buses)
-        assert order == [(n, i) for i in range(1, 9) for n in names]
+        assert order == [(n, i) for i in range(1, 9) for n in "abc"]
         time.sleep(0.05)
         flush_buses(buses)
         assert all((b.stats.cycles, b.stats.missing) == (1, 0) for b in buses)
         assert all(np.all(np.isfinite(b.state().position)) for b in buses)
-    finally:
-        for b in buses:
-            b.close()
-        for e in emulators:
-            e.stop()
