@@ -61,8 +61,9 @@ def test_follower_leader_and_base_end_to_end(pipelined):
                 base.write(0.5, 0.0, 0.0)
                 # A pipelined bus closes an exchange at the next read, without waiting: leave
                 # the emulator threads, which share this interpreter, time to answer on a
-                # loaded machine (5 ms saw 53 of 6200 replies missing beside the suite).
-                time.sleep(0.01 if pipelined else 0.002)
+                # loaded machine (beside the suite, 5 ms saw 53 of 6200 replies missing, 10 ms
+                # saw 40).
+                time.sleep(0.02 if pipelined else 0.002)
             assert np.allclose(state.position, target, atol=0.01)
             assert np.all(np.isfinite(lstate.position)) and lstate.position.shape == (14,)
             # A reply the emulator thread could not send in time on a loaded machine is a

@@ -393,7 +393,7 @@ class EmulatorGroup:
         self._stop.set()
         self._thread.join(timeout=1.0)
         for e in self.emulators:
-            e._bus.shutdown()
+            e.stop()  # never started on its own thread: only its bus to close
 
     def cpu_seconds(self) -> float:
         """CPU time the group's thread has used."""
