@@ -61,20 +61,26 @@ class SafetyConfig:
 
 def check_limits(device: str, state: JointState, limits: JointLimits,
                  config: SafetyConfig) -> list[Fault]:
-    faults = []
     m = config.position_margin
     low = state.position < limits.lower - m
     high = state.position > limits.upper + m
+    fast = np.abs(state.velocity) > config.velocity_factor * limits.velocity
+    strong = np.abs(state.torque) > config.torque_factor * limits.torque
+    # The common case at 500 Hz, in a few array operations: nothing past a limit, and every
+    # reading finite (a NaN or inf makes the sum non-finite; an overflow to inf only sends
+    # it down the full check below, which finds nothing non-finite then).
+    if not (low | high | fast | strong).any() and math.isfinite(
+            float(state.position.sum() + state.velocity.sum() + state.torque.sum())):
+        return []
+    faults = []
     for i in np.flatnonzero(low | high):
         faults.append(Fault("position_limit", device,
                             f"{limits.names[i]} at {state.position[i]:.3f} outside "
                             f"[{limits.lower[i]:.3f}, {limits.upper[i]:.3f}]"))
-    fast = np.abs(state.velocity) > config.velocity_factor * limits.velocity
     for i in np.flatnonzero(fast):
         faults.append(Fault("velocity_limit", device,
                             f"{limits.names[i]} at {state.velocity[i]:.2f} (rated "
                             f"{limits.velocity[i]:.2f})"))
-    strong = np.abs(state.torque) > config.torque_factor * limits.torque
     for i in np.flatnonzero(strong):
         faults.append(Fault("torque_limit", device,
                             f"{limits.names[i]} at {state.torque[i]:.2f} (rated "

@@ -4,6 +4,7 @@ U-Net, trained with DDPM epsilon prediction and sampled with DDIM; and its EMA."
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -42,19 +43,29 @@ class DiffusionPolicyModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, obs: torch.Tensor, images: dict[str, torch.Tensor],
-               generator: torch.Generator, num_inference_steps: int | None = None,
+               generator: torch.Generator | Sequence[torch.Generator],
+               num_inference_steps: int | None = None,
                scheduler: DDPMScheduler | None = None) -> torch.Tensor:
         """Normalised action chunks (B, pred_horizon, action_dim) by reverse diffusion (DDIM
-        unless another scheduler is given)."""
+        unless another scheduler is given). ``generator`` may be one per equal share of the
+        rows (requests of several episodes in one batch): each share's noise then comes from
+        its own generator exactly as if it had been sampled alone."""
         scheduler = scheduler or self.sampler
+        generators = [generator] if isinstance(generator, torch.Generator) else list(generator)
+        if not generators or len(obs) % len(generators):
+            raise ValueError(f"{len(obs)} rows do not split over {len(generators)} generators")
+        share = (len(obs) // len(generators), self.config.pred_horizon, self.action_dim)
+
+        def randn() -> torch.Tensor:
+            return torch.cat([torch.randn(share, generator=g, device=obs.device)
+                              for g in generators])
+
         cond = self.encoder(obs, images)
-        shape = (len(obs), self.config.pred_horizon, self.action_dim)
-        x = torch.randn(shape, generator=generator, device=obs.device)
+        x = randn()
         for t in scheduler.timesteps(num_inference_steps or self.config.num_inference_steps):
             steps = torch.full((len(obs),), t, device=obs.device, dtype=torch.long)
             eps = self.unet(x, steps, cond)
-            noise = torch.randn(shape, generator=generator, device=obs.device)
-            x = scheduler.step(eps, t, x, noise)
+            x = scheduler.step(eps, t, x, randn())
         return x
 
 

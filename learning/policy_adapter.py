@@ -71,6 +71,34 @@ class DiffusionPolicy:
         return np.concatenate(parts)
 
     def infer(self, history: Sequence[Observation]) -> np.ndarray:
+        chunk, self.last_doubt = self.infer_many([(history, self.generator)])[0]
+        return chunk
+
+    def infer_many(self, requests: Sequence[tuple[Sequence[Observation], torch.Generator]]
+                   ) -> list[tuple[np.ndarray, float | None]]:
+        """One forward pass for the observation histories of several episodes, each
+        sampled with its own generator (as `infer` would have sampled it alone, up to the
+        floating-point order of the batched pass): their chunks and doubts, in order."""
+        inputs = [self._inputs(history) for history, _ in requests]
+        k = self.doubt_samples
+        x = torch.cat([torch.from_numpy(obs)[None].expand(k, -1, -1) for obs, _ in inputs])
+        images = {cam: torch.cat([frames[cam].expand(k, *frames[cam].shape[1:])
+                                  for _, frames in inputs]).to(self.device)
+                  for cam in self.config.cameras}
+        with torch.inference_mode():
+            sample = self.model.sample(x.to(self.device), images,
+                                       [g for _, g in requests], self.num_inference_steps)
+        chunks = self.checkpoint.normalizer.action.denormalize(
+            sample.double().cpu().numpy()).reshape(len(requests), k, *sample.shape[1:])
+        joints = len(self._lower)
+        chunks[..., :joints] = np.clip(chunks[..., :joints], self._lower, self._upper)
+        return [(c[0], doubt(c, self.checkpoint.robot.arm_indices, self.config.action_horizon)
+                 if k > 1 else None) for c in chunks]
+
+    def _inputs(self, history: Sequence[Observation]
+                ) -> tuple[np.ndarray, dict[str, torch.Tensor]]:
+        """One history as the network takes it: normalised low-dim rows (obs_horizon, D)
+        and each camera's frames (1, obs_horizon, C, H, W) in [0, 1]."""
         if not history:
             raise ValueError("empty observation history")
         # At an episode's start the history is short: repeat its oldest observation, as the
@@ -86,18 +114,8 @@ class DiffusionPolicy:
                 raise ValueError(f"observation has no image from camera {cam!r}")
             assert size is not None  # a config with cameras has an image size
             frames = resize_frames(np.stack([o.images[cam] for o in steps]), size)
-            images[cam] = torch.from_numpy(frames).float().div(255.0)[None].to(self.device)
-        k = self.doubt_samples
-        x = torch.from_numpy(obs)[None].to(self.device).expand(k, -1, -1)
-        images = {c: v.expand(k, *v.shape[1:]) for c, v in images.items()}
-        with torch.inference_mode():
-            sample = self.model.sample(x, images, self.generator, self.num_inference_steps)
-        chunks = normalizer.action.denormalize(sample.double().cpu().numpy())
-        joints = len(self._lower)
-        chunks[..., :joints] = np.clip(chunks[..., :joints], self._lower, self._upper)
-        self.last_doubt = doubt(chunks, self.checkpoint.robot.arm_indices,
-                                self.config.action_horizon) if k > 1 else None
-        return chunks[0]
+            images[cam] = torch.from_numpy(frames).float().div(255.0)[None]
+        return obs, images
 
 
 def doubt(chunks: np.ndarray, arm_indices: Sequence[int], horizon: int) -> float:

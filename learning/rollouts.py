@@ -1,4 +1,6 @@
-"""Episodes of the control process on the simulation backend, spread over processes.
+"""Episodes of the control process on the simulation backend, spread over processes, a
+policy's episodes stepped side by side in each with one forward pass for all of them
+(`learning.inference_batch`).
 
 The same path the robot runs (`control.run.ControlSession`: the control core at the joint rate,
 the bilateral controller, the policy runner replanning every action horizon), so what is
@@ -9,14 +11,22 @@ simulated operator watching it, taking over and recording for DAgger's data coll
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.queues
+import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from queue import Empty
+from typing import TYPE_CHECKING, Literal
 
-from control.run import EpisodeSummary
+from control.policy import Policy
+from control.run import ControlSession, EpisodeSummary
 from control.sim_operator import OperatorConfig
 from control.tasks.base import Split
+
+if TYPE_CHECKING:
+    from learning.inference_batch import BatchedPolicy, InferenceBatcher
+    from learning.policy_adapter import DiffusionPolicy
 
 
 @dataclass(frozen=True)
@@ -35,15 +45,33 @@ class RolloutSpec:
     round_id: str | None = None
 
 
+def _session(spec: RolloutSpec, policy: Policy | None, image_size: tuple[int, int] | None
+             ) -> ControlSession:
+    from control.run import ControlSession, SimRunConfig
+
+    if policy is None and spec.operator != "simulated":
+        raise ValueError("episodes without a policy need the simulated operator")
+    session = ControlSession(SimRunConfig(
+        task=spec.task, split=spec.split, operator=spec.operator,
+        operator_config=spec.operator_config, image_size=image_size,
+        episode_seconds=spec.episode_seconds), policy)
+    if spec.out is not None:
+        session.record_to(spec.out, session_id=spec.session_id, round_id=spec.round_id,
+                          operator="simulated" if spec.operator == "simulated" else "policy")
+    return session
+
+
 class _Worker:
-    """One process's control session, built once and reused for its episodes."""
+    """One process's episodes: one control session per episode that runs at a time, all
+    sharing one policy whose chunks for every waiting episode come from one forward pass
+    (`learning.inference_batch`). Sessions are built once and reused."""
 
     def __init__(self, spec: RolloutSpec, threads: int | None) -> None:
         import control  # noqa: F401  (offscreen GL backend before MuJoCo loads)
-        from control.run import ControlSession, SimRunConfig
 
-        self.policy = policy = None
-        image_size = spec.image_size
+        self.spec = spec
+        self.policy: DiffusionPolicy | None = None
+        self.image_size = spec.image_size
         if spec.policy is not None:
             import torch
 
@@ -51,63 +79,113 @@ class _Worker:
 
             if threads is not None:
                 torch.set_num_threads(threads)
-            self.policy = policy = load_policy(spec.policy, spec.num_inference_steps,
-                                               device="cpu", doubt_samples=spec.doubt_samples)
-            image_size = image_size or policy.config.image_size
-        if policy is None and spec.operator != "simulated":
-            raise ValueError("episodes without a policy need the simulated operator")
-        self.session = ControlSession(SimRunConfig(
-            task=spec.task, split=spec.split, operator=spec.operator,
-            operator_config=spec.operator_config, image_size=image_size,
-            episode_seconds=spec.episode_seconds), policy)
-        if spec.out is not None:
-            self.session.record_to(spec.out, session_id=spec.session_id,
-                                   round_id=spec.round_id,
-                                   operator="simulated" if spec.operator == "simulated"
-                                   else "policy")
+            self.policy = load_policy(spec.policy, spec.num_inference_steps, device="cpu",
+                                      doubt_samples=spec.doubt_samples)
+            self.image_size = self.image_size or self.policy.config.image_size
+        self.sessions: list[tuple[ControlSession, BatchedPolicy | None]] = []
+        self.batcher: InferenceBatcher | None = None
 
-    def episode(self, seed: int) -> EpisodeSummary:
-        # Whichever process runs it and whatever ran before, an episode is its seed's.
-        if self.policy is not None:
-            self.policy.reseed(seed)
-        return self.session.episode(seed)
+    def episodes(self, seeds: Sequence[int], on_episode: Callable[[EpisodeSummary], None],
+                 side_by_side: int | None = None) -> None:
+        """Every seed's episode, up to ``side_by_side`` at a time (default: all), each
+        reported to ``on_episode`` as it ends."""
+        seeds = list(seeds)
+        width = max(1, min(side_by_side or len(seeds), len(seeds)))
+        if self.batcher is None and self.policy is not None:
+            from learning.inference_batch import InferenceBatcher
+
+            self.batcher = InferenceBatcher(self.policy)
+        if self.batcher is None:
+            width = 1  # nothing to batch: the operator's demonstrations run one by one
+        while len(self.sessions) < width:
+            client = self.batcher.client() if self.batcher is not None else None
+            self.sessions.append((_session(self.spec, client, self.image_size), client))
+        todo = iter(seeds)
+
+        def job(session: ControlSession, client: BatchedPolicy | None) -> None:
+            for seed in todo:  # shared: each job takes the next seed when it is free
+                # Whichever session runs it and whatever ran before, an episode is its
+                # seed's.
+                if client is not None:
+                    client.reseed(seed)
+                on_episode(session.episode(seed))
+
+        if self.batcher is None:
+            job(*self.sessions[0])
+        else:
+            self.batcher.run([lambda pair=pair: job(*pair) for pair in self.sessions[:width]])
+
+    def close(self) -> None:
+        for session, _ in self.sessions:
+            session.close()
 
 
-_worker: _Worker | None = None
-
-
-def _init(spec: RolloutSpec, threads: int) -> None:
-    global _worker
-    _worker = _Worker(spec, threads)
-
-
-def _episode(seed: int) -> EpisodeSummary:
-    assert _worker is not None
-    return _worker.episode(seed)
+def _process(spec: RolloutSpec, seeds: list[int], side_by_side: int | None,
+             results: multiprocessing.queues.Queue[tuple[str, object]]) -> None:
+    """A worker process: its share of the seeds, each summary sent back as it ends."""
+    try:
+        worker = _Worker(spec, 1)
+        try:
+            worker.episodes(seeds, lambda s: results.put(("episode", s)), side_by_side)
+        finally:
+            worker.close()
+    except BaseException:
+        results.put(("error", traceback.format_exc()))
+        raise
 
 
 def run_episodes(spec: RolloutSpec, seeds: Sequence[int], workers: int = 2,
-                 on_episode: Callable[[EpisodeSummary], None] | None = None
-                 ) -> list[EpisodeSummary]:
-    """One episode per seed, sorted by seed; ``on_episode`` hears each as it finishes."""
+                 on_episode: Callable[[EpisodeSummary], None] | None = None,
+                 side_by_side: int | None = None) -> list[EpisodeSummary]:
+    """One episode per seed, sorted by seed; ``on_episode`` hears each as it finishes.
+
+    The seeds are shared out over ``workers`` processes; in each, a policy's episodes run
+    ``side_by_side`` at a time (default: all of the process's share) with one forward pass
+    for all of them."""
     seeds = list(seeds)
     workers = max(1, min(workers, len(seeds)))
-    results = []
+    results: list[EpisodeSummary] = []
+
+    def heard(summary: EpisodeSummary) -> None:
+        results.append(summary)
+        if on_episode is not None:
+            on_episode(summary)
+
     if workers == 1:
         worker = _Worker(spec, None)
         try:
-            for seed in seeds:
-                results.append(worker.episode(seed))
-                if on_episode is not None:
-                    on_episode(results[-1])
+            worker.episodes(seeds, heard, side_by_side)
         finally:
-            worker.session.close()
-    else:
-        # spawn: a fresh interpreter per process (MuJoCo/EGL and torch threads do not fork);
-        # one torch thread each, so the processes share the cores instead of fighting.
-        with multiprocessing.get_context("spawn").Pool(workers, _init, (spec, 1)) as pool:
-            for summary in pool.imap_unordered(_episode, seeds):
-                results.append(summary)
-                if on_episode is not None:
-                    on_episode(summary)
+            worker.close()
+        return sorted(results, key=lambda r: r.seed)
+    # spawn: a fresh interpreter per process (MuJoCo/EGL and torch threads do not fork);
+    # one torch thread each, so the processes share the cores instead of fighting.
+    ctx = multiprocessing.get_context("spawn")
+    queue: multiprocessing.queues.Queue[tuple[str, object]] = ctx.Queue()
+    # Every worker-th seed: the shares mix early and late seeds alike.
+    procs = [ctx.Process(target=_process, args=(spec, seeds[k::workers], side_by_side, queue),
+                         name=f"rollouts-{k}", daemon=True) for k in range(workers)]
+    for p in procs:
+        p.start()
+    try:
+        while len(results) < len(seeds):
+            try:
+                kind, payload = queue.get(timeout=1.0)
+            except Empty:
+                if any(p.exitcode not in (None, 0) for p in procs):
+                    raise RuntimeError("a rollout process died: "
+                                       + ", ".join(f"{p.name} exit {p.exitcode}"
+                                                   for p in procs)) from None
+                continue
+            if kind == "error":
+                raise RuntimeError(f"a rollout process failed:\n{payload}")
+            assert isinstance(payload, EpisodeSummary)
+            heard(payload)
+        for p in procs:
+            p.join()
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+                p.join()
     return sorted(results, key=lambda r: r.seed)

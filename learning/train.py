@@ -77,6 +77,10 @@ class TrainResult:
                 "seconds": self.seconds}
 
 
+def snapshot_path(out: Path, step: int) -> Path:
+    return Path(out).with_name(f"{Path(out).stem}-step{step}{Path(out).suffix}")
+
+
 def state_path(out: Path) -> Path:
     return Path(out).with_name(Path(out).name + ".state")
 
@@ -126,11 +130,13 @@ def _fingerprint(config: TrainConfig, seed: int, episode_ids: Sequence[str],
 
 def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
           out: Path = Path("policy.pt"), init_checkpoint: Path | None = None, seed: int = 0,
-          progress_callback: ProgressCallback | None = None, progress_bar: bool = False
-          ) -> TrainResult:
+          progress_callback: ProgressCallback | None = None, progress_bar: bool = False,
+          snapshots: Sequence[int] = ()) -> TrainResult:
     """Train and write the checkpoint to ``out``. With ``init_checkpoint``: fine-tune it,
     keeping its architecture and normaliser (the network's input/output contract). An
-    exception from ``progress_callback`` stops training (the last saved state remains)."""
+    exception from ``progress_callback`` stops training (the last saved state remains).
+    ``snapshots``: steps at which the EMA weights so far are also written as a checkpoint,
+    `snapshot_path(out, step)` (a success-against-steps curve from one run)."""
     config = config or small_config()
     base = None
     if init_checkpoint is not None:
@@ -191,6 +197,13 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
             elapsed = float(state["seconds"])
             start_step = len(losses)
 
+    def save_snapshot(step: int) -> None:
+        training = {"episode_ids": ids, "val_episode_ids": val_ids, "seed": seed,
+                    "steps": step, "of_steps": config.steps, "losses": list(losses),
+                    "seconds": elapsed + time.perf_counter() - started}
+        save_checkpoint(Checkpoint(policy, config, ema.model.state_dict(), normalizer, layout,
+                                   robot, training), snapshot_path(out, step))
+
     def save_state() -> None:
         if not main:
             return
@@ -227,6 +240,8 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
                 bar[0].update(bar[1], completed=done, description=f"loss {losses[-1]:.4f}")
             if progress_callback is not None:
                 progress_callback(Progress(done, config.steps, losses[-1], val))
+            if done in snapshots:
+                save_snapshot(done)
             if done % config.checkpoint_every == 0 and done < config.steps:
                 save_state()
     finally:

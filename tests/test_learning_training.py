@@ -23,7 +23,7 @@ from learning.dataset import (
     split_episodes,
 )
 from learning.policy_adapter import load_policy
-from learning.train import state_path, train
+from learning.train import snapshot_path, state_path, train
 
 
 @pytest.fixture(scope="module")
@@ -116,6 +116,22 @@ def test_tiny_training_reduces_loss_and_is_reproducible(demos: Path, tmp_path: P
     ck = load_checkpoint(a.checkpoint)
     assert ck.training["episode_ids"] == a.episode_ids and ck.training["seed"] == 3
     assert ck.policy_config == TINY_POLICY and not state_path(a.checkpoint).exists()
+
+
+def test_snapshots_along_one_run_hold_the_ema_weights_of_their_step(demos: Path,
+                                                                     tmp_path: Path) -> None:
+    config = tiny(steps=12)
+    full = train([demos], config, tmp_path / "run.pt", seed=5, snapshots=(4, 8))
+    early = load_checkpoint(snapshot_path(full.checkpoint, 4))
+    assert snapshot_path(full.checkpoint, 8).is_file()
+    assert not snapshot_path(full.checkpoint, 12).exists()  # the run's own checkpoint is that
+    assert (early.training["steps"], early.training["of_steps"]) == (4, 12)
+    assert early.training["losses"] == full.losses[:4]
+    # The EMA after 4 steps: its curve is the run's first 4 steps, its weights not the end's.
+    last = load_checkpoint(full.checkpoint)
+    assert any(not torch.equal(early.state_dict[k], last.state_dict[k])
+               for k in last.state_dict)
+    assert load_policy(snapshot_path(full.checkpoint, 4), device="cpu").obs_horizon == 2
 
 
 def test_resume_after_interruption_continues_the_same_curve(demos: Path, tmp_path: Path) -> None:

@@ -49,9 +49,12 @@ class SimJointDevice:
         if len(command) != len(self._names):
             raise ValueError(f"command for {len(command)} joints, device has {len(self._names)}")
         fields = (command.position, command.velocity, command.kp, command.kd, command.torque)
-        if not all(np.all(np.isfinite(f)) for f in fields):
+        # One sum is finite unless a field holds NaN or inf (or overflows: then the field by
+        # field check below decides).
+        if not math.isfinite(float(sum(f.sum() for f in fields))) and not all(
+                np.all(np.isfinite(f)) for f in fields):
             raise ValueError("motor command holds NaN or inf")
-        if np.any(command.kp < 0) or np.any(command.kd < 0):
+        if min(command.kp.min(), command.kd.min()) < 0:
             raise ValueError("motor gains must be non-negative")
         m, a = self._model, self._act
         m.actuator_gainprm[a, 0] = command.kp

@@ -1,0 +1,143 @@
+"""Success against training steps, from scratch, on the experiment's own data: what the
+paper experiment's step rule is measured on, and the cost of its evaluation.
+
+Two training sets of `pick`, collected as the experiment's seed collects them: the 10
+warm-up demonstrations (every budget's smallest set) and 40 demonstrations (Offline BC's
+largest). Each is trained once from scratch for ``--steps`` with the EMA weights written
+at every ``--at`` step, and every snapshot is evaluated on the experiment's held-out test
+placements. A snapshot of a longer run is not a shorter run (its learning rate has not
+decayed yet), so where the curve has flattened a run of that length does at least as well.
+
+The baseline of the evaluation, measured in the same run on the same checkpoint and
+seeds: one episode at a time per process (as evaluation ran before), against all of a
+process's episodes side by side with one forward pass for them (`learning.inference_batch`).
+
+Usage: python benchmarks/training_steps.py [--work DIR] [--out benchmarks/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from learning.config import small_config
+from learning.dagger import TeachConfig, collect
+from learning.evaluate import evaluate
+from learning.experiment import machine
+from learning.rollouts import RolloutSpec
+from learning.train import snapshot_path, train
+
+
+def _demos(c: TeachConfig, work: Path, name: str, seeds: range, say: Console) -> Path:
+    spec = RolloutSpec(c.task, None, "train", "simulated", work / name, c.operator,
+                       round_id=name)
+    collect(spec, seeds, c.workers, lambda line: None)
+    say.print(f"{name}: {len(seeds)} demonstrations")
+    return work / name
+
+
+def _evaluate(checkpoint: Path, c: TeachConfig, side_by_side: int | None = None
+              ) -> tuple[dict[str, object], float]:
+    seeds = c.seeds("eval", c.eval_episodes)
+    start = time.perf_counter()
+    summary = evaluate(checkpoint, c.task, c.eval_episodes, seeds.start, "test", c.workers,
+                       side_by_side=side_by_side)
+    return summary.to_dict(), time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--work", type=Path, default=Path("runs/training-steps"))
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--at", default="250,500,1000,1500,2000,3000")
+    parser.add_argument("--eval-episodes", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    console = Console()
+    at = sorted({int(s) for s in args.at.split(",")} | {args.steps})
+    c = TeachConfig(task="pick", seed=args.seed, eval_episodes=args.eval_episodes,
+                    train=small_config(steps=args.steps))
+    work = args.work / f"seed-{args.seed}"
+    warm = _demos(c, work, "round-00", c.seeds("warmup", 10), console)
+    extra = _demos(c, work, "offline", c.seeds("offline", 30), console)
+    results_path = args.out / "training_steps.json"
+    rows: list[dict[str, object]] = []
+    baseline: dict[str, object] = {}
+    for name, folders in (("10 demonstrations", [warm]), ("40 demonstrations", [warm, extra])):
+        out = work / f"{name.split()[0]}-demos.pt"
+        if not out.is_file():
+            result = train(folders, c.train, out, seed=args.seed, progress_bar=True,
+                           snapshots=at[:-1])
+            train_seconds = result.seconds
+        else:
+            from learning.checkpoint import load_checkpoint
+
+            train_seconds = float(load_checkpoint(out).training["seconds"])
+        console.print(f"{name}: {args.steps} steps in {train_seconds:.0f} s "
+                      f"({train_seconds / args.steps:.3f} s a step)")
+        for step in at:
+            checkpoint = out if step == args.steps else snapshot_path(out, step)
+            summary, seconds = _evaluate(checkpoint, c)
+            rows.append({"data": name, "steps": step, "success": summary["success_rate"],
+                         "ci95": summary["success_ci95"], "eval_seconds": seconds,
+                         "train_seconds_per_step": train_seconds / args.steps})
+            console.print(f"{name} at {step} steps: {summary['success_rate']:.0%} "
+                          f"{summary['success_ci95']} ({seconds:.0f} s to evaluate)")
+            if name.startswith("10") and step == args.steps:
+                one, one_seconds = _evaluate(checkpoint, c, side_by_side=1)
+                baseline = {"checkpoint": str(checkpoint.name), "episodes": c.eval_episodes,
+                            "one_at_a_time": {"success": one["success_rate"],
+                                              "seconds": one_seconds},
+                            "side_by_side": {"success": summary["success_rate"],
+                                             "seconds": seconds}}
+            args.out.mkdir(parents=True, exist_ok=True)
+            results_path.write_text(json.dumps({"machine": machine(), "rows": rows,
+                                                "evaluation": baseline}, indent=1) + "\n")
+
+    table = Table(title="pick: success on 50 held-out placements against training steps")
+    for col in ("data", "steps", "success [95 % CI]", "eval s", "train s/step"):
+        table.add_column(col)
+    for r in rows:
+        lo, hi = r["ci95"]  # type: ignore[misc]
+        table.add_row(str(r["data"]), str(r["steps"]),
+                      f"{r['success']:.0%} [{lo:.0%}–{hi:.0%}]",
+                      f"{r['eval_seconds']:.0f}", f"{r['train_seconds_per_step']:.3f}")
+    console.print(table)
+    if baseline:
+        e = baseline
+        console.print(f"evaluation of {e['checkpoint']}, {e['episodes']} episodes: "
+                      f"one at a time {e['one_at_a_time']}, side by side {e['side_by_side']}")
+    _plot(rows, args.out / "training_steps.png")
+
+
+def _plot(rows: list[dict[str, object]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name in dict.fromkeys(str(r["data"]) for r in rows):
+        mine = [r for r in rows if r["data"] == name]
+        steps = [r["steps"] for r in mine]
+        success = [float(r["success"]) for r in mine]  # type: ignore[arg-type]
+        lo = [s - r["ci95"][0] for s, r in zip(success, mine, strict=True)]  # type: ignore[index]
+        hi = [r["ci95"][1] - s for s, r in zip(success, mine, strict=True)]  # type: ignore[index]
+        ax.errorbar(steps, success, yerr=[lo, hi], marker="o", capsize=3, label=name)
+    ax.set_xlabel("training steps (snapshots of one run)")
+    ax.set_ylabel("success, held-out placements")
+    ax.set_ylim(0, 1)
+    ax.legend()
+    ax.set_title("pick, from scratch, small config")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    main()
