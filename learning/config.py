@@ -3,6 +3,7 @@ dicts and rebuilds them without the training code's state."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
@@ -71,6 +72,31 @@ class TrainConfig:
         if unknown := set(data) - known:
             raise ValueError(f"unknown training config keys {sorted(unknown)}")
         return cls(policy=policy, **data)
+
+
+@dataclass(frozen=True)
+class StepRule:
+    """A training's gradient steps from the size of its training set: ``epochs`` passes
+    over the labelled windows (those that carry loss weight), within [least, most]. A
+    fixed count at every budget overtrains the smallest sets and undertrains the largest."""
+
+    epochs: float
+    least: int
+    most: int
+
+    def __post_init__(self) -> None:
+        if not self.epochs > 0 or not 1 <= self.least <= self.most:
+            raise ValueError(f"a step rule needs epochs > 0 and 1 <= least <= most: {self}")
+
+    def steps(self, windows: int, batch_size: int) -> int:
+        if windows < 0 or batch_size < 1:
+            raise ValueError(f"windows {windows} and batch size {batch_size}")
+        return min(self.most, max(self.least, math.ceil(self.epochs * windows / batch_size)))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> StepRule | None:
+        return None if data is None else cls(float(data["epochs"]), int(data["least"]),
+                                              int(data["most"]))
 
 
 def small_config(**overrides: Any) -> TrainConfig:

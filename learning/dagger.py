@@ -24,7 +24,7 @@ from control.run import EpisodeSummary
 from control.sim_operator import OperatorConfig
 from control.tasks.base import Split
 from control.tasks.evaluation import Summary
-from learning.config import TrainConfig, small_config
+from learning.config import StepRule, TrainConfig, small_config
 from learning.rollouts import RolloutSpec, run_episodes
 
 Method = Literal["continual", "batched", "offline"]
@@ -53,6 +53,11 @@ class TeachConfig:
     # copilot's help threshold is calibrated from the operator's take-overs at the end.
     doubt_samples: int = 1
     operator: OperatorConfig = field(default_factory=OperatorConfig)
+    # Steps of the from-scratch trainings (warm-up, Batched DAgger, Offline BC) and of the
+    # rounds' fine-tuning by the size of their training sets; None: train's steps (and
+    # finetune_steps) whatever the size.
+    scratch_rule: StepRule | None = None
+    finetune_rule: StepRule | None = None
 
     def sizes(self) -> list[int]:
         """Rollouts collected in each round."""
@@ -66,6 +71,23 @@ class TeachConfig:
         base = self.seed * 100_000 + (offsets[stage] if stage in offsets
                                       else 1_000 * int(stage.removeprefix("round")))
         return range(base, base + count)
+
+    def scratch_steps(self, windows: int) -> int:
+        if self.scratch_rule is None:
+            return self.train.steps
+        return self.scratch_rule.steps(windows, self.train.batch_size)
+
+    def finetune_steps_for(self, windows: int) -> int:
+        if self.finetune_rule is not None:
+            return self.finetune_rule.steps(windows, self.train.batch_size)
+        return self.finetune_steps or max(1, self.train.steps // 3)
+
+    def labelled(self, data: list[Collected]) -> int:
+        """Windows of a training set that carry loss weight: the person's steps, and the
+        policy's too where they are weighed."""
+        if self.train.policy_step_weight > 0:
+            return sum(d.steps for d in data)
+        return sum(d.human_steps for d in data)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -229,11 +251,17 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
                                    c.operator, episode_seconds=c.episode_seconds,
                                    round_id=folder), seeds, c.workers, say)
 
-    finetune = replace(c.train, steps=c.finetune_steps or max(1, c.train.steps // 3),
+    def scratch(data: list[Collected]) -> TrainConfig:
+        return replace(c.train, steps=c.scratch_steps(c.labelled(data)))
+
+    def finetune(data: list[Collected]) -> TrainConfig:
+        return replace(c.train, steps=c.finetune_steps_for(c.labelled(data)),
                        lr=c.finetune_lr or c.train.lr)
+
     warm = demos("round-00", c.seeds("warmup", c.warmup))
     data = [warm]
-    policy, seconds = _train([warm.folder], c.train, out / "continual-00.pt", None, c.seed, say)
+    policy, seconds = _train([warm.folder], scratch(data), out / "continual-00.pt", None,
+                             c.seed, say)
     add(_row("continual", 0, data, warm, policy, seconds, _evaluate(policy, c, say)))
     sizes = c.sizes()
     for r, size in enumerate(sizes, start=1):
@@ -244,14 +272,14 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
                                   doubt_samples=c.doubt_samples),
                       c.seeds(f"round{r}", size), c.workers, say)
         data.append(new)
-        policy, seconds = _train([d.folder for d in data], finetune,
+        policy, seconds = _train([d.folder for d in data], finetune(data),
                                  out / f"continual-{r:02d}.pt", policy, c.seed, say)
         add(_row("continual", r, data, new, policy, seconds, _evaluate(policy, c, say)))
 
     if c.baselines and sizes:
         # Batched DAgger: from scratch on each round's aggregate.
         for r in range(1, len(sizes) + 1):
-            batched, seconds = _train([d.folder for d in data[:r + 1]], c.train,
+            batched, seconds = _train([d.folder for d in data[:r + 1]], scratch(data[:r + 1]),
                                       out / f"batched-{r:02d}.pt", None, c.seed, say)
             everything = Collected(out, [e for d in data[:r + 1] for e in d.episodes])
             add(_row("batched", r, data[:r + 1], everything, batched, seconds,
@@ -264,7 +292,7 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
             folder = out / f"offline-{r:02d}"
             _subset(extra.folder, folder, take)
             part = Collected(folder, by_seed[:take])
-            offline, seconds = _train([warm.folder, folder], c.train,
+            offline, seconds = _train([warm.folder, folder], scratch([warm, part]),
                                       out / f"offline-{r:02d}.pt", None, c.seed, say)
             add(_row("offline", r, [warm, part], part, offline, seconds,
                      _evaluate(offline, c, say)))

@@ -16,13 +16,14 @@ import json
 import math
 import os
 import platform
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
-from learning.config import TrainConfig, small_config
+from learning.config import StepRule, TrainConfig, small_config
 from learning.dagger import (
     Method,
     Progress,
@@ -46,6 +47,8 @@ class ExperimentConfig:
     finetune_steps: int | None = None
     workers: int = 2
     episode_seconds: float | None = None
+    scratch_rule: StepRule | None = None  # see TeachConfig
+    finetune_rule: StepRule | None = None
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
@@ -62,7 +65,8 @@ class ExperimentConfig:
                            eval_episodes=self.eval_episodes, eval_split="test", seed=seed,
                            train=self.train, finetune_steps=self.finetune_steps,
                            baselines=True, workers=self.workers,
-                           episode_seconds=self.episode_seconds)
+                           episode_seconds=self.episode_seconds,
+                           scratch_rule=self.scratch_rule, finetune_rule=self.finetune_rule)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -131,11 +135,38 @@ class ExperimentResult:
     runs: list[TeachResult]
     wall_seconds: float
     machines: list[str] = field(default_factory=list)  # where the seeds ran, each once
+    # Per seed on record: its number, the machine it ran on, its wall time (s).
+    seeds: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return {"config": self.config.to_dict(), "wall_seconds": self.wall_seconds,
-                "machines": self.machines, "cells": [c.to_dict() for c in self.cells],
+                "machines": self.machines, "seeds": self.seeds,
+                "cells": [c.to_dict() for c in self.cells],
                 "runs": [r.to_dict() for r in self.runs]}
+
+
+class WallClock:
+    """Wall time over every invocation that worked on an experiment: it resumes, and one
+    stopped part-way (a session's end, a reboot) counts up to its last progress line,
+    which ``save`` is called on."""
+
+    def __init__(self, out: Path, clock: Callable[[], float] = time.monotonic) -> None:
+        self.path = out / "wall-seconds.json"
+        self.before = (float(json.loads(self.path.read_text())["seconds"])
+                       if self.path.is_file() else 0.0)
+        self.clock = clock
+        self.start = clock()
+        out.mkdir(parents=True, exist_ok=True)
+
+    def this_invocation(self) -> float:
+        return self.clock() - self.start
+
+    def save(self) -> float:
+        total = self.before + self.this_invocation()
+        partial = self.path.with_suffix(".json.partial")
+        partial.write_text(json.dumps({"seconds": total}))
+        partial.replace(self.path)  # a kill mid-write leaves the last whole count
+        return total
 
 
 def machine() -> str:
@@ -159,46 +190,49 @@ def _check_config(folder: Path, c: ExperimentConfig) -> None:
         saved.write_text(json.dumps(current, indent=1))
 
 
-def _put_on_record(path: Path, result: TeachResult, work: Path) -> None:
+def _put_on_record(path: Path, result: TeachResult, work: Path, wall_seconds: float) -> None:
     """A finished seed's rows, its checkpoints named relative to the work folder (the
-    record is meant to be kept and moved; the work folder's place is the machine's)."""
+    record is meant to be kept and moved; the work folder's place is the machine's), the
+    machine it ran on and its wall time."""
     rows = [{**r.to_dict(), "checkpoint": os.path.relpath(r.checkpoint, work)}
             for r in result.rows]
     from control.episode import atomic_write
 
-    atomic_write(path, json.dumps({**result.to_dict(), "rows": rows, "machine": machine()},
-                                  indent=1).encode())
+    atomic_write(path, json.dumps({**result.to_dict(), "rows": rows, "machine": machine(),
+                                   "wall_seconds": wall_seconds}, indent=1).encode())
 
 
-def _on_record(path: Path, expected: TeachConfig) -> tuple[TeachResult, str]:
+def _on_record(path: Path, expected: TeachConfig) -> tuple[TeachResult, dict[str, Any]]:
     try:
         d = json.loads(path.read_text())
         same = same_settings(d["config"], expected.to_dict(), TeachConfig().to_dict())
         rows = [Row(**{**r, "success_ci95": tuple(r["success_ci95"])}) for r in d["rows"]]
-        result, host = TeachResult(expected, rows, d["help"]), str(d["machine"])
+        result = TeachResult(expected, rows, d["help"])
+        # Records from before seeds kept their wall time have none.
+        seen = {"seed": expected.seed, "machine": str(d["machine"]),
+                "wall_seconds": d.get("wall_seconds")}
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a seed's record ({e}); delete it to run the seed "
                          "again") from None
     if not same:
         raise ValueError(f"{path} records a seed run with another configuration; delete "
                          "it to run the seed again")
-    return result, host
+    return result, seen
 
 
 def run(c: ExperimentConfig, out: Path, say: Progress = print,
-        on_seed: Callable[[int, TeachResult], None] | None = None,
+        on_seed: Callable[[int, TeachResult, dict[str, Any]], None] | None = None,
         work: Path | None = None) -> ExperimentResult:
     """Every seed's teach run, then the reduction. Each seed runs under ``work`` (default
     ``out``), resuming what an earlier invocation left there, and is put on record in
     ``out`` as ``seed-N.json`` when it finishes; a seed on record is not run again."""
-    import time
-
     work = work or out
     for folder in dict.fromkeys((out, work)):
         _check_config(folder, c)
     start = time.monotonic()
     runs: list[TeachResult] = []
     machines: list[str] = []
+    records: list[dict[str, Any]] = []
     for seed in range(c.seeds):
         def tagged(line: str, seed: int = seed) -> None:
             say(f"[seed {seed + 1}/{c.seeds}] {line}")
@@ -207,11 +241,20 @@ def run(c: ExperimentConfig, out: Path, say: Progress = print,
         if record.is_file():
             tagged(f"on record in {record}: not run again")
         else:
-            _put_on_record(record, teach(c.teach_config(seed), work / f"seed-{seed}",
-                                         say=tagged), work)
-        result, host = _on_record(record, c.teach_config(seed))
+            folder = work / f"seed-{seed}"
+            clock = WallClock(folder)  # this seed's own, over every invocation it took
+
+            def timed(line: str, tagged: Progress = tagged, clock: WallClock = clock) -> None:
+                tagged(line)
+                clock.save()
+
+            result = teach(c.teach_config(seed), folder, say=timed)
+            _put_on_record(record, result, work, clock.save())
+        result, seen = _on_record(record, c.teach_config(seed))
         runs.append(result)
-        machines += [host] if host not in machines else []
+        records.append(seen)
+        machines += [seen["machine"]] if seen["machine"] not in machines else []
         if on_seed is not None:
-            on_seed(seed, result)
-    return ExperimentResult(c, aggregate(runs), runs, time.monotonic() - start, machines)
+            on_seed(seed, result, seen)
+    return ExperimentResult(c, aggregate(runs), runs, time.monotonic() - start, machines,
+                            records)

@@ -6,8 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
-from collections.abc import Callable
 from itertools import pairwise
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -67,7 +65,13 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     from control.tasks import TASKS
     from learning.config import CONFIGS
     from learning.dagger import TeachResult
-    from learning.experiment import ExperimentConfig, ExperimentResult, aggregate, run
+    from learning.experiment import (
+        ExperimentConfig,
+        ExperimentResult,
+        WallClock,
+        aggregate,
+        run,
+    )
 
     if args.task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
@@ -87,15 +91,18 @@ def _cmd_paper(args: argparse.Namespace) -> int:
         clock.save()
 
     done: list[TeachResult] = []
+    records: list[dict[str, Any]] = []
 
-    def seed_done(seed: int, result: TeachResult) -> None:
+    def seed_done(seed: int, result: TeachResult, record: dict[str, Any]) -> None:
         # The whole table takes many hours: the seeds finished so far are reported as they
         # finish, so the trend can be read (and is kept) before the last seed is done.
         err.print(f"seed {seed + 1}/{c.seeds} done")
         done.append(result)
+        records.append(record)
         if len(done) < c.seeds:
-            write_report(out, ExperimentResult(c, aggregate(done), list(done),
-                                               clock.this_invocation()), clock.save())
+            write_report(out, ExperimentResult(
+                c, aggregate(done), list(done), clock.this_invocation(),
+                sorted({r["machine"] for r in records}), list(records)), clock.save())
 
     try:
         result = run(c, out, say=say, on_seed=seed_done, work=args.work)
@@ -126,30 +133,6 @@ def write_report(out: Path, result: ExperimentResult, wall_seconds: float) -> di
 def _seeds(data: dict[str, Any]) -> str:
     total, done = data["config"]["seeds"], data["seeds_done"]
     return f"{total} seed(s)" if done >= total else f"{done} of {total} seeds (in progress)"
-
-
-class WallClock:
-    """Wall time over every invocation that worked on an experiment: it resumes, and one
-    stopped part-way (a session's end, a reboot) counts up to its last progress line,
-    which ``save`` is called on."""
-
-    def __init__(self, out: Path, clock: Callable[[], float] = time.monotonic) -> None:
-        self.path = out / "wall-seconds.json"
-        self.before = (float(json.loads(self.path.read_text())["seconds"])
-                       if self.path.is_file() else 0.0)
-        self.clock = clock
-        self.start = clock()
-        out.mkdir(parents=True, exist_ok=True)
-
-    def this_invocation(self) -> float:
-        return self.clock() - self.start
-
-    def save(self) -> float:
-        total = self.before + self.this_invocation()
-        partial = self.path.with_suffix(".json.partial")
-        partial.write_text(json.dumps({"seconds": total}))
-        partial.replace(self.path)  # a kill mid-write leaves the last whole count
-        return total
 
 
 def _cells(data: dict[str, Any], method: str) -> list[dict[str, Any]]:
@@ -185,6 +168,9 @@ def markdown(data: dict[str, Any]) -> str:
              f"{c['eval_episodes']} held-out episodes per policy; "
              f"{'; '.join(data['machines'] or [data['machine']])}; "
              f"wall time {data['wall_seconds_total'] / 3600:.1f} h.", "",
+             *[f"- seed {r['seed']}: {r['machine']}"
+               + (f", {r['wall_seconds'] / 60:.0f} min" if r.get("wall_seconds") else "")
+               for r in data.get("seeds", [])], "",
              "| method | " + " | ".join(f"{b} traj." for b in budgets) + " |",
              "|---" * (len(budgets) + 1) + "|"]
     for method, name in METHODS.items():

@@ -12,11 +12,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_learning_helpers import tiny
 
 from learning.checkpoint import load_checkpoint
+from learning.config import StepRule
 from learning.dagger import Row, TeachConfig, TeachResult
-from learning.experiment import ExperimentConfig, aggregate, run
+from learning.experiment import ExperimentConfig, WallClock, aggregate, run
 from robocopilot import experiment_report
 
 
@@ -46,14 +49,14 @@ def test_aggregate_is_mean_and_standard_error_over_seeds() -> None:
 
 def test_wall_time_adds_up_over_invocations_and_counts_a_stopped_one(tmp_path: Path) -> None:
     now = [100.0]
-    first = experiment_report.WallClock(tmp_path / "exp", clock=lambda: now[0])
+    first = WallClock(tmp_path / "exp", clock=lambda: now[0])
     now[0] += 30.0
     first.save()  # its last progress line
     now[0] += 5.0  # then it was stopped: these 5 s are not on record
-    second = experiment_report.WallClock(tmp_path / "exp", clock=lambda: now[0])
+    second = WallClock(tmp_path / "exp", clock=lambda: now[0])
     now[0] += 20.0
     assert second.save() == pytest.approx(50.0) and second.this_invocation() == 20.0
-    assert experiment_report.WallClock(tmp_path / "exp").before == pytest.approx(50.0)
+    assert WallClock(tmp_path / "exp").before == pytest.approx(50.0)
     assert [p.name for p in (tmp_path / "exp").iterdir()] == ["wall-seconds.json"]
 
 
@@ -71,17 +74,22 @@ def test_the_command_reports_each_seed_as_it_finishes(tmp_path: Path, monkeypatc
                                                       _row("continual", 1, 15, 0.5)])
                    for seed in range(c.seeds)]
         say("seed 1 trained")
-        on_seed(0, results[0])
+        records = [{"seed": s, "machine": "a test machine", "wall_seconds": 600.0 * (s + 1)}
+                   for s in range(2)]
+        on_seed(0, results[0], records[0])
         seen.append((out / "table.md").read_text())
-        on_seed(1, results[1])
-        return learning.experiment.ExperimentResult(c, aggregate(results), results, 1.0)
+        on_seed(1, results[1], records[1])
+        return learning.experiment.ExperimentResult(c, aggregate(results), results, 1.0,
+                                                    ["a test machine"], records)
 
     monkeypatch.setattr(learning.experiment, "run", fake_run)
     out = tmp_path / "exp"
     assert main(["experiment", "paper", "--task", "pick", "--seeds", "2", "--budgets", "10,15",
                  "--out", str(out)]) == 0
     assert "over 1 of 2 seeds (in progress)" in seen[0] and "| Offline BC | 20% |" in seen[0]
+    assert "- seed 0: a test machine, 10 min" in seen[0] and "seed 1:" not in seen[0]
     final = (out / "table.md").read_text()
+    assert "- seed 1: a test machine, 20 min" in final
     assert "over 2 seed(s)" in final and "| Offline BC | 30% ± 10% |" in final
     assert json.loads((out / "results.json").read_text())["seeds_done"] == 2
     assert (out / "wall-seconds.json").is_file() and (out / "experiment.png").is_file()
@@ -98,7 +106,7 @@ def test_a_seed_on_record_is_not_run_again_even_where_its_work_folder_is_gone(
 
     def fake_teach(tc: TeachConfig, folder: Path, say) -> TeachResult:
         ran.append(tc.seed)
-        folder.mkdir(parents=True)
+        folder.mkdir(parents=True, exist_ok=True)
         return TeachResult(tc, [replace(_row("continual", 0, 10, 0.2 * (tc.seed + 1)),
                                         checkpoint=str(folder / "continual-00.pt"))])
 
@@ -110,6 +118,8 @@ def test_a_seed_on_record_is_not_run_again_even_where_its_work_folder_is_gone(
     record = (results / "seed-0.json").read_text()
     assert str(tmp_path) not in record  # no path of the machine it ran on
     assert json.loads(record)["rows"][0]["checkpoint"] == "seed-0/continual-00.pt"
+    assert json.loads(record)["wall_seconds"] >= 0.0
+    assert [s["seed"] for s in first.seeds] == [0, 1]
     assert [r.rows[0].checkpoint for r in first.runs] == [f"seed-{s}/continual-00.pt"
                                                           for s in (0, 1)]
     shutil.rmtree(tmp_path / "scratch")
@@ -135,6 +145,28 @@ def test_a_seed_on_record_is_not_run_again_even_where_its_work_folder_is_gone(
     assert ran == [0, 1]
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.floats(0.01, 500), st.integers(1, 5000), st.integers(0, 5000),
+       st.integers(0, 200_000), st.integers(1, 512))
+def test_a_step_rule_stays_in_its_bounds_and_grows_with_the_data(
+        epochs: float, least: int, span: int, windows: int, batch: int) -> None:
+    rule = StepRule(epochs, least, least + span)
+    steps = rule.steps(windows, batch)
+    assert least <= steps <= least + span
+    assert rule.steps(windows + batch, batch) >= steps
+    if least < steps < least + span:  # not clamped: that many passes over the windows
+        passes = epochs * windows
+        assert steps * batch >= passes * (1 - 1e-12) and (steps - 1) * batch < passes
+
+
+def test_bad_step_rules_are_refused() -> None:
+    for bad in ((0.0, 1, 2), (1.0, 0, 2), (1.0, 3, 2)):
+        with pytest.raises(ValueError, match="step rule"):
+            StepRule(*bad)
+    with pytest.raises(ValueError, match="batch size"):
+        StepRule(1.0, 1, 2).steps(10, 0)
+
+
 def test_bad_experiment_settings_are_refused() -> None:
     with pytest.raises(ValueError, match="rise"):
         ExperimentConfig(task="pick", budgets=(10, 10))
@@ -148,7 +180,9 @@ def test_bad_experiment_settings_are_refused() -> None:
 
 def test_the_experiment_runs_every_method_at_every_budget_and_resumes(tmp_path: Path) -> None:
     config = ExperimentConfig(task="pick", seeds=1, budgets=(2, 3), eval_episodes=2,
-                              train=tiny(steps=16), finetune_steps=8, episode_seconds=2.5)
+                              train=tiny(steps=16), episode_seconds=2.5,
+                              scratch_rule=StepRule(epochs=0.25, least=6, most=16),
+                              finetune_rule=StepRule(epochs=0.1, least=3, most=5))
     lines: list[str] = []
     result = run(config, tmp_path, say=lines.append)
     cells = {(c.method, c.trajectories) for c in result.cells}
@@ -161,6 +195,14 @@ def test_the_experiment_runs_every_method_at_every_budget_and_resumes(tmp_path: 
     assert len(batched["episode_ids"]) + len(batched["val_episode_ids"]) == 3
     assert rows[("offline", 3)].human_fraction == 1.0
     assert rows[("continual", 3)].human_fraction < 1.0
+    # Each training's steps follow its rule, from the labelled windows of its set (the
+    # person's steps: the rounds train on their labels alone).
+    for (method, budget), row in rows.items():
+        rule = config.finetune_rule if method == "continual" and budget > 2 else \
+            config.scratch_rule
+        assert rule is not None
+        steps = load_checkpoint(tmp_path / row.checkpoint).training["steps"]
+        assert steps == rule.steps(row.human_steps_total, config.train.batch_size)
     assert all(json.loads(p.read_text())["split"] == "test"
                for p in (tmp_path / "seed-0").glob("*.eval.json"))
     assert all(line.startswith("[seed 1/1] ") for line in lines)
