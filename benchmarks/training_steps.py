@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from rich.console import Console
@@ -58,19 +59,30 @@ def main() -> None:
     parser.add_argument("--at", default="250,500,1000,1500,2000,3000")
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--down-dims", default=None,
+                        help="U-Net channels per level, e.g. 64,128 (default: the small config's)")
+    parser.add_argument("--data", default="10,40", help="training sets: 10 and/or 40 demos")
+    parser.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True,
+                        help="also evaluate the 10-demonstration policy one episode at a time")
     args = parser.parse_args()
     console = Console()
     at = sorted({int(s) for s in args.at.split(",")} | {args.steps})
+    train_config = small_config(steps=args.steps)
+    if args.down_dims:
+        dims = tuple(int(d) for d in args.down_dims.split(","))
+        train_config = replace(train_config, policy=replace(train_config.policy, down_dims=dims))
+    net = "-".join(str(d) for d in train_config.policy.down_dims)
     c = TeachConfig(task="pick", seed=args.seed, eval_episodes=args.eval_episodes,
-                    train=small_config(steps=args.steps))
+                    train=train_config)
     work = args.work / f"seed-{args.seed}"
     warm = _demos(c, work, "round-00", c.seeds("warmup", 10), console)
     extra = _demos(c, work, "offline", c.seeds("offline", 30), console)
-    results_path = args.out / "training_steps.json"
+    results_path = args.out / f"training_steps-{net}.json"
+    sets = {"10": ("10 demonstrations", [warm]), "40": ("40 demonstrations", [warm, extra])}
     rows: list[dict[str, object]] = []
     baseline: dict[str, object] = {}
-    for name, folders in (("10 demonstrations", [warm]), ("40 demonstrations", [warm, extra])):
-        out = work / f"{name.split()[0]}-demos.pt"
+    for name, folders in (sets[k] for k in args.data.split(",")):
+        out = work / f"{name.split()[0]}-demos-{net}.pt"
         if not out.is_file():
             result = train(folders, c.train, out, seed=args.seed, progress_bar=True,
                            snapshots=at[:-1])
@@ -84,12 +96,13 @@ def main() -> None:
         for step in at:
             checkpoint = out if step == args.steps else snapshot_path(out, step)
             summary, seconds = _evaluate(checkpoint, c)
-            rows.append({"data": name, "steps": step, "success": summary["success_rate"],
+            rows.append({"data": name, "net": net, "steps": step,
+                         "success": summary["success_rate"],
                          "ci95": summary["success_ci95"], "eval_seconds": seconds,
                          "train_seconds_per_step": train_seconds / args.steps})
             console.print(f"{name} at {step} steps: {summary['success_rate']:.0%} "
                           f"{summary['success_ci95']} ({seconds:.0f} s to evaluate)")
-            if name.startswith("10") and step == args.steps:
+            if name.startswith("10") and step == args.steps and args.baseline:
                 one, one_seconds = _evaluate(checkpoint, c, side_by_side=1)
                 baseline = {"checkpoint": str(checkpoint.name), "episodes": c.eval_episodes,
                             "one_at_a_time": {"success": one["success_rate"],
@@ -97,10 +110,12 @@ def main() -> None:
                             "side_by_side": {"success": summary["success_rate"],
                                              "seconds": seconds}}
             args.out.mkdir(parents=True, exist_ok=True)
-            results_path.write_text(json.dumps({"machine": machine(), "rows": rows,
+            results_path.write_text(json.dumps({"machine": machine(), "config": c.to_dict(),
+                                                "rows": rows,
                                                 "evaluation": baseline}, indent=1) + "\n")
 
-    table = Table(title="pick: success on 50 held-out placements against training steps")
+    table = Table(title=f"pick, U-Net {net}: success on {c.eval_episodes} held-out placements "
+                        "against training steps")
     for col in ("data", "steps", "success [95 % CI]", "eval s", "train s/step"):
         table.add_column(col)
     for r in rows:
@@ -113,7 +128,7 @@ def main() -> None:
         e = baseline
         console.print(f"evaluation of {e['checkpoint']}, {e['episodes']} episodes: "
                       f"one at a time {e['one_at_a_time']}, side by side {e['side_by_side']}")
-    _plot(rows, args.out / "training_steps.png")
+    _plot(rows, args.out / f"training_steps-{net}.png")
 
 
 def _plot(rows: list[dict[str, object]], path: Path) -> None:
