@@ -138,18 +138,19 @@ def _plot(rows: list[dict[str, object]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for name in dict.fromkeys(str(r["data"]) for r in rows):
-        mine = [r for r in rows if r["data"] == name]
+    for name in dict.fromkeys(f"{r['data']}, U-Net {r['net']}" for r in rows):
+        mine = [r for r in rows if f"{r['data']}, U-Net {r['net']}" == name]
         steps = [r["steps"] for r in mine]
         success = [float(r["success"]) for r in mine]  # type: ignore[arg-type]
-        lo = [s - r["ci95"][0] for s, r in zip(success, mine, strict=True)]  # type: ignore[index]
-        hi = [r["ci95"][1] - s for s, r in zip(success, mine, strict=True)]  # type: ignore[index]
+        # (Wilson bounds can sit a rounding error past the rate itself.)
+        lo = [max(0.0, s - r["ci95"][0]) for s, r in zip(success, mine, strict=True)]  # type: ignore[index]
+        hi = [max(0.0, r["ci95"][1] - s) for s, r in zip(success, mine, strict=True)]  # type: ignore[index]
         ax.errorbar(steps, success, yerr=[lo, hi], marker="o", capsize=3, label=name)
     ax.set_xlabel("training steps (snapshots of one run)")
     ax.set_ylabel("success, held-out placements")
     ax.set_ylim(0, 1)
     ax.legend()
-    ax.set_title("pick, from scratch, small config")
+    ax.set_title("pick, from scratch (small config but the U-Net)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
