@@ -1,6 +1,8 @@
-# One image for every process of the stack (server, control process on the simulation,
-# training worker); the compose file picks the command. Built and run where a Docker engine
-# is available (the development machines have none).
+# One image per role of the stack, from the role's extra (pyproject.toml): ROLE=server
+# (the console server: no torch, no MuJoCo), control (the control process, on the
+# simulation or the robot), worker (training), all (everything; the default). The compose
+# file builds each service's role and picks the command. Built and run where a Docker
+# engine is available (the development machines have none).
 FROM python:3.11-slim
 
 # EGL + Mesa for MuJoCo's offscreen rendering on CPU; nothing else is needed at run time.
@@ -16,10 +18,13 @@ COPY learning learning
 COPY robocopilot robocopilot
 COPY migrations migrations
 COPY web web
+ARG ROLE=all
 # TORCH_SPEC: the default resolves to the registry's default build (CUDA-enabled on
-# x86_64, which the GPU worker wants); pass a CPU-only spec for a smaller image.
+# x86_64, which the GPU worker wants); pass a CPU-only spec for a smaller image. The
+# server's image has no torch at all.
 ARG TORCH_SPEC="torch>=2.4"
-RUN pip install --no-cache-dir "${TORCH_SPEC}" && pip install --no-cache-dir .
+RUN if [ "${ROLE}" != server ]; then pip install --no-cache-dir "${TORCH_SPEC}"; fi \
+    && pip install --no-cache-dir ".[${ROLE}]"
 
 ENV MUJOCO_GL=egl \
     ROBOCOPILOT_DATA_DIR=/data \

@@ -8,8 +8,6 @@
 version: "3.8"
 
 x-app: &app
-  build: .
-  image: robocopilot:latest
   restart: unless-stopped
 
 services:
@@ -30,6 +28,8 @@ services:
 
   server:
     <<: *app
+    build: {context: ., args: {ROLE: server}}
+    image: robocopilot-server:latest
     command: ["server", "--host", "0.0.0.0", "--port", "8420", "--no-access-log"]
     environment:
       ROBOCOPILOT_DATABASE_URL: postgresql+psycopg://robocopilot:${POSTGRES_PASSWORD}@db/robocopilot
@@ -49,6 +49,8 @@ services:
 
   control:
     <<: *app
+    build: {context: ., args: {ROLE: control}}
+    image: robocopilot-control:latest
     command: ["control", "--task", "pick", "--server", "http://server:8420",
               "--operator", "simulated", "--robot-name", "sim-1", "--out", "/outbox",
               "--viser", "8080", "--viser-host", "0.0.0.0"]
@@ -64,6 +66,8 @@ services:
 
   worker:
     <<: *app
+    build: {context: ., args: {ROLE: worker}}
+    image: robocopilot-worker:latest
     command: ["worker", "--server", "http://server:8420"]
     environment:
       ROBOCOPILOT_WORKER_TOKEN: ${ROBOCOPILOT_WORKER_TOKEN:?set ROBOCOPILOT_WORKER_TOKEN}
@@ -74,6 +78,8 @@ services:
   # A worker on an NVIDIA GPU: `docker-compose --profile gpu up`.
   worker-gpu:
     <<: *app
+    build: {context: ., args: {ROLE: worker}}
+    image: robocopilot-worker:latest
     profiles: ["gpu"]
     command: ["worker", "--server", "http://server:8420"]
     environment:

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Creates .venv (once) and installs the project into it, with optional extras ("test", "dev").
+# Creates .venv (once) and installs the project into it with an extra: by default "all"
+# (every role: server, control, worker), "dev" for the tests, or one role alone.
 # Idempotent: a second run only checks that everything is there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-extras="${1:-}"
+extras="${1:-all}"
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
   .venv/bin/python -m pip install -q --upgrade pip

@@ -29,6 +29,10 @@ def test_compose_file_validates_with_every_service() -> None:
     assert "postgresql+psycopg://robocopilot:pw@db/robocopilot" in full
     assert "127.0.0.1:8420" in full or "host_ip: 127.0.0.1" in full
     assert "capabilities:" in full and "nvidia" in full
+    # One image per role, each from its role's extra.
+    for service, role in (("server", "server"), ("control", "control"), ("worker", "worker")):
+        assert f"robocopilot-{role}:latest" in full, service
+    assert full.count("ROLE: server") == 1 and full.count("ROLE: worker") == 2
 
 
 def test_compose_refuses_to_start_without_its_secrets() -> None:
