@@ -76,14 +76,18 @@ class Plant(Protocol):
 
 
 class SimPlant:
-    """The MuJoCo robot and leader, one physics step per joint cycle."""
+    """The MuJoCo robot and leader, as many physics steps per joint cycle as make its
+    period: simulated time keeps the loop's clock at any joint rate."""
 
     continuous = False
 
     def __init__(self, env: TaskEnv, *, realtime: bool = False,
-                 image_size: tuple[int, int] | None = None) -> None:
+                 image_size: tuple[int, int] | None = None, period: float | None = None
+                 ) -> None:
+        """``period``: the joint loop's, in s (default: one physics step)."""
         if env.sim.leader is None:
             raise ValueError("the control session needs the simulated leader (with_leader)")
+        self.substeps = physics_steps(period, env.sim.timestep) if period is not None else 1
         self.env = env
         self.sim: SimBackend | None = env.sim
         self.follower, self.leader, self.base = env.sim.follower, env.sim.leader, env.sim.base
@@ -105,7 +109,7 @@ class SimPlant:
         return self.env.sim.time
 
     def advance(self) -> None:
-        self.env.sim.step(1)
+        self.env.sim.step(self.substeps)
 
     def progress(self) -> tuple[bool, ...]:
         return self.env.update_progress()
@@ -127,6 +131,20 @@ class SimPlant:
 
     def close(self) -> None:
         self.env.sim.close()
+
+
+def physics_steps(period: float, timestep: float) -> int:
+    """Physics steps of ``timestep`` in one joint cycle of ``period``; a period that is not
+    a whole number of them is refused (the simulated clock would drift from the loop's)."""
+    if not period > 0 or not timestep > 0:
+        raise ValueError(f"period {period} s and physics timestep {timestep} s must be positive")
+    n = round(period / timestep)
+    if n < 1 or abs(n * timestep - period) > 1e-9 * max(1.0, period):
+        raise ValueError(f"a joint period of {period * 1e3:g} ms is not a whole number of the "
+                         f"simulation's {timestep * 1e3:g} ms physics steps: choose a rate "
+                         f"whose period is a multiple of it (e.g. {1 / timestep:g} Hz, "
+                         f"{1 / (2 * timestep):g} Hz)")
+    return n
 
 
 def sync_leader(env: TaskEnv) -> None:

@@ -145,7 +145,8 @@ class ControlSession:
         if plant is None:
             env = TaskEnv(make_task(config.task), EnvConfig(image_size=config.image_size),
                           with_leader=True)
-            plant = SimPlant(env, realtime=config.realtime, image_size=config.image_size)
+            plant = SimPlant(env, realtime=config.realtime, image_size=config.image_size,
+                             period=config.controller.period)
         if config.operator == "simulated" and plant.sim is None:
             raise ValueError("the simulated operator needs a simulated world (a person holds "
                              "the real leader: operator keyboard or server)")

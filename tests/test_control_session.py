@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from control.controller import ControllerConfig
 from control.episode import Source, load_episode, validate_episode
 from control.inputs import InputBus
 from control.policy import RunnerConfig
@@ -421,3 +422,49 @@ def test_bad_simulated_operator_settings_are_refused(extra: list[str], message: 
         status = exc.code  # type: ignore[assignment]
     assert status == 2
     assert message in capsys.readouterr().err
+
+
+class _Still:
+    """A policy that asks the robot to stay where it is: an episode then runs to its limit."""
+
+    obs_horizon = 1
+    action_dt = 0.05
+
+    def __init__(self, action_size: int) -> None:
+        self.action_size = action_size
+
+    def infer(self, history: list[Observation]) -> np.ndarray:
+        q = history[-1].joint_position
+        action = np.zeros(self.action_size)
+        action[: len(q)] = q
+        return np.tile(action, (8, 1))
+
+
+@pytest.mark.parametrize("rate", [250, 500])
+def test_simulated_time_keeps_the_joint_loops_clock_and_an_episode_lasts_its_limit(
+        rate: int) -> None:
+    """At any joint rate a cycle is one period of simulated time, so an episode cut at 6 s
+    of simulated time ends there (the cycle budget, limit + 5 s of cycles, would cut it at
+    half its time if a 250 Hz cycle stepped the physics only once)."""
+    config = SimRunConfig(task="pick", operator="none", episode_seconds=6.0,
+                          controller=ControllerConfig(period=1.0 / rate))
+    session = ControlSession(config, _Still(ActionLayout.for_robot(models.follower()).size))
+    try:
+        summary = session.episode(0)
+        cycles = session.metrics().cycles
+    finally:
+        session.close()
+    assert summary.sim_time == pytest.approx(6.0, abs=0.1)
+    assert summary.sim_time == pytest.approx(cycles / rate, abs=1.5 / rate)
+    assert summary.steps == pytest.approx(6.0 / 0.05, abs=2)  # recorded at the policy rate
+
+
+def test_a_joint_period_that_is_not_whole_physics_steps_is_refused() -> None:
+    from control.plant import physics_steps
+
+    assert physics_steps(0.002, 0.002) == 1 and physics_steps(0.004, 0.002) == 2
+    for period in (0.003, 0.001):
+        with pytest.raises(ValueError, match="not a whole number"):
+            physics_steps(period, 0.002)
+    with pytest.raises(ValueError, match="not a whole number"):
+        ControlSession(SimRunConfig(task="pick", controller=ControllerConfig(period=1 / 300)))
