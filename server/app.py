@@ -103,13 +103,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.worker_threads
         engine = make_engine(settings.sqlalchemy_url, echo=settings.dev_mode)
+        store: ArtifactStore | None = None
         try:
             check_schema(engine, settings.sqlalchemy_url)
             factory = session_factory(engine)
             bootstrap_admin(settings, factory)
             app.state.settings = settings
             app.state.sessions = factory
-            app.state.store = ArtifactStore(settings.artifacts_dir)
+            app.state.store = store = ArtifactStore(settings.artifacts_dir)
+            store.open()
             app.state.login_limiter = LoginLimiter(settings.login_max_failures,
                                                    settings.login_window_seconds)
             app.state.broker = Broker(settings.sse_queue_size, loop=asyncio.get_running_loop())
@@ -119,6 +121,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 backoff_max=timedelta(seconds=settings.backoff_max_seconds)))
             yield
         finally:
+            if store is not None:
+                store.close()
             engine.dispose()
 
     app = FastAPI(title="RoboCopilot", version=health.VERSION, lifespan=lifespan,

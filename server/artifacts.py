@@ -5,9 +5,12 @@ partial file and storing the same bytes twice keeps one copy."""
 from __future__ import annotations
 
 import errno
+import fcntl
 import hashlib
+import logging
 import os
 import re
+import shutil
 import tempfile
 from collections.abc import AsyncIterator, Iterator
 from contextlib import contextmanager
@@ -17,6 +20,8 @@ from pathlib import Path
 import anyio
 
 from control.episode import fsync_dir
+
+log = logging.getLogger(__name__)
 
 SHA256_RE = re.compile(r"[0-9a-f]{64}")
 
@@ -48,6 +53,15 @@ def room_errors(root: Path) -> Iterator[None]:
                         "nothing was stored: free disk space and retry") from e
 
 
+def _tree_size(path: Path) -> int:
+    try:
+        if path.is_dir() and not path.is_symlink():
+            return sum(p.lstat().st_size for p in path.rglob("*") if not p.is_dir())
+        return path.lstat().st_size
+    except OSError:
+        return 0
+
+
 @dataclass
 class Staged:
     path: Path
@@ -55,11 +69,52 @@ class Staged:
     size: int
 
 
+# Beside the scratch folder, held shared by every server process that uses it.
+INCOMING_LOCK = ".incoming.lock"
+
+
 class ArtifactStore:
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self.incoming = self.root / ".incoming"
         self.incoming.mkdir(parents=True, exist_ok=True)
+        self._lock_fd: int | None = None
+
+    def open(self) -> tuple[int, int] | None:
+        """Take part in the scratch folder; when no other server process uses it, first
+        sweep what uploads and unpacks cut short (a kill, a power cut) left there, as
+        PostgreSQL clears its temporary files at start. Returns (entries, bytes) removed,
+        or None where another process's uploads may be in flight."""
+        fd = os.open(self.root / INCOMING_LOCK, os.O_RDWR | os.O_CREAT, 0o600)
+        self._lock_fd = fd
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fcntl.flock(fd, fcntl.LOCK_SH)
+            log.info("%s is in use by another server process: not swept", self.incoming)
+            return None
+        removed = freed = 0
+        for entry in self.incoming.iterdir():
+            size = _tree_size(entry)
+            try:
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry)
+                else:
+                    entry.unlink()
+            except OSError as e:
+                log.warning("could not remove %s from the scratch folder: %s", entry, e)
+                continue
+            removed, freed = removed + 1, freed + size
+        fcntl.flock(fd, fcntl.LOCK_SH)  # from now on others see the folder in use
+        if removed:
+            log.warning("swept %d entries (%d bytes) that uploads cut short left in %s",
+                        removed, freed, self.incoming)
+        return removed, freed
+
+    def close(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # releases the lock
+            self._lock_fd = None
 
     def path(self, sha256: str) -> Path:
         if not SHA256_RE.fullmatch(sha256):

@@ -55,5 +55,12 @@ def has_admin(session: Session) -> bool:
                           ) is not None
 
 
+def active_admins(session: Session) -> int:
+    """Admin tokens not revoked, their rows locked until the transaction ends (PostgreSQL:
+    two admins revoking each other at once are counted one after the other)."""
+    return len(session.scalars(select(ApiToken.id).where(
+        ApiToken.role == Role.ADMIN, ApiToken.revoked_at.is_(None)).with_for_update()).all())
+
+
 def revoke(token: ApiToken, now: datetime) -> None:
     token.revoked_at = now

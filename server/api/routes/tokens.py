@@ -1,12 +1,12 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, status
+from fastapi import APIRouter, HTTPException, status
 from sqlalchemy import select
 
 from server import auth
 from server.api.deps import Admin, Reader, SessionDep, WriteSessionDep, not_found
 from server.api.schemas import TokenCreate, TokenCreated, TokenOut, WhoAmI
-from server.models import ApiToken, utcnow
+from server.models import ApiToken, Role, utcnow
 
 router = APIRouter(tags=["auth"])
 
@@ -35,6 +35,11 @@ def revoke_token(token_id: str, session: WriteSessionDep, _: Admin) -> TokenOut:
     if token is None:
         raise not_found("token", token_id)
     if token.revoked_at is None:
+        if token.role is Role.ADMIN and auth.active_admins(session) <= 1:
+            # Nobody could create or revoke tokens any more, this one included.
+            raise HTTPException(status.HTTP_409_CONFLICT,
+                                "the last admin token cannot be revoked: create another "
+                                "admin token first")
         auth.revoke(token, utcnow())
         session.commit()
     return TokenOut.model_validate(token)
