@@ -23,6 +23,7 @@ from sqlalchemy import Engine
 from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.responses import Response
+from starlette.routing import Match, Mount
 from starlette.types import Scope
 
 from server import auth
@@ -64,6 +65,18 @@ class ConsoleFiles(StaticFiles):
         response.headers["Cache-Control"] = "no-cache"
         response.headers["X-Content-Type-Options"] = "nosniff"
         return response
+
+
+class ConsoleMount(Mount):
+    """The console's files at `/`, except under the API's prefix: a catch-all mount would
+    fully match an API path whose route exists for another method, and the router takes a
+    full match before a method mismatch, so a GET on a POST-only route answered 404 from
+    the file mount instead of 405."""
+
+    def matches(self, scope: Scope) -> tuple[Match, Scope]:
+        if scope["type"] == "http" and str(scope.get("path", "")).startswith(API_PREFIX + "/"):
+            return Match.NONE, {}
+        return super().matches(scope)
 
 
 class SchemaError(RuntimeError):
@@ -140,7 +153,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         api.include_router(module.router)
     app.include_router(api)
     # Last, so every API route matches before the catch-all file mount.
-    app.mount("/", ConsoleFiles(directory=WEB_DIR, html=True), name="console")
+    app.router.routes.append(ConsoleMount("/", ConsoleFiles(directory=WEB_DIR, html=True),
+                                          name="console"))
 
     @app.exception_handler(QueueError)
     async def _queue_error(_: Request, exc: QueueError) -> JSONResponse:

@@ -394,3 +394,26 @@ def test_a_retried_upload_is_not_unpacked_again_and_stores_a_lost_blob_again(
     assert upload(client, token, data).status_code == 200
     assert client.get(f"/api/v1/episodes/{episode_id}/archive", headers=ctl).content == other
     assert list(Path(client.app.state.store.incoming).iterdir()) == []  # type: ignore[attr-defined]
+
+
+def test_a_method_a_route_does_not_take_is_405_with_the_methods_it_does(
+        client: TestClient, tokens: dict[Role, str]) -> None:
+    """The console's catch-all file mount used to answer these 404."""
+    by_path: dict[str, set[str]] = {}
+    for method, path in MATRIX:
+        by_path.setdefault(path, set()).add(method)
+    checked = 0
+    for path, methods in by_path.items():
+        # GET /jobs/claim is GET /jobs/{job_id} for a job named "claim": 404, rightly.
+        if "GET" in methods or path.endswith("/events") or path == "/api/v1/jobs/claim":
+            continue
+        url = path.replace("{", "").replace("}", "")  # any id: the method is refused first
+        response = client.get(url, headers=auth(tokens[Role.ADMIN]))
+        assert response.status_code == 405, (path, response.status_code)
+        assert set(response.headers["allow"].split(", ")) >= methods - {"HEAD"}, path
+        checked += 1
+    assert checked >= 10
+    assert client.get("/api/v1/no-such-route").status_code == 404
+    page = client.get("/")
+    assert page.status_code == 200 and "<html" in page.text.lower()
+    assert client.get("/js/api.js").status_code == 200
