@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, model_validator
 
 from server.api.guards import NUL_REFUSED, has_nul
 from server.models import CommandKind, CommandStatus, JobKind, JobStatus, Role, RoundKind
 from server.stopping import StoppingRule
 
 Name = Field(min_length=1, max_length=128, pattern=r"^[\w .@:-]+$")
+# Numbers in request bodies: a JSON true or false is not one (lax mode took it as 1 or 0).
+Number = Annotated[float, Strict()]
+Integer = Annotated[int, Strict()]
 Id = Field(min_length=1, max_length=36)
 
 
@@ -177,8 +180,8 @@ class EvaluationCreate(Body):
     policy_id: str = Id
     job_id: str | None = Field(default=None, max_length=36)
     split: str = Field(pattern=r"^(train|test)$")
-    episodes: int = Field(ge=0)
-    successes: int = Field(ge=0)
+    episodes: Integer = Field(ge=0)
+    successes: Integer = Field(ge=0)
     subtask_successes: dict[str, int] = Field(default_factory=dict)
     metrics: dict[str, Any] = Field(default_factory=dict)
 
@@ -204,8 +207,8 @@ class JobCreate(Body):
     session_id: str | None = Field(default=None, max_length=36)
     base_policy_id: str | None = Field(default=None, max_length=36)
     params: dict[str, Any] = Field(default_factory=dict)
-    priority: int = Field(default=0, ge=-1000, le=1000)
-    max_attempts: int = Field(default=3, ge=1, le=100)
+    priority: Integer = Field(default=0, ge=-1000, le=1000)
+    max_attempts: Integer = Field(default=3, ge=1, le=100)
 
 
 class JobOut(Out):
@@ -239,11 +242,11 @@ class Claim(Body):
 
 class Lease(Body):
     worker: str = Name
-    attempt: int = Field(ge=1, description="the job's attempts value when it was claimed")
+    attempt: Integer = Field(ge=1, description="the job's attempts value when it was claimed")
 
 
 class Heartbeat(Lease):
-    progress: float | None = Field(default=None, ge=0, le=1)
+    progress: Number | None = Field(default=None, ge=0, le=1)
     log: str = Field(default="", max_length=64_000, description="new log lines")
 
 
@@ -270,7 +273,7 @@ class RobotState(Body):
     mode: str = Field(pattern=r"^(idle|teleop|policy|safe)$")
     in_control: str = Field(pattern=r"^(none|policy|human)$")
     episode_id: str | None = Field(default=None, max_length=36)
-    loop_hz: float | None = Field(default=None, ge=0)
+    loop_hz: Number | None = Field(default=None, ge=0)
     alerts: list[str] = Field(default_factory=list, max_length=100)
     viser_url: str | None = Field(default=None, max_length=200, pattern=r"^https?://",
                                   description="the robot's 3D view, for the console's iframe")

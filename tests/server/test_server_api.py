@@ -417,3 +417,31 @@ def test_a_method_a_route_does_not_take_is_405_with_the_methods_it_does(
     page = client.get("/")
     assert page.status_code == 200 and "<html" in page.text.lower()
     assert client.get("/js/api.js").status_code == 200
+
+
+def test_a_boolean_is_not_a_number(client: TestClient, tokens: dict[Role, str],
+                                   session_id: str) -> None:
+    """Lax validation took true and false for 1 and 0 in numeric fields."""
+    op, ctl = auth(tokens[Role.OPERATOR]), auth(tokens[Role.CONTROL])
+    cases = [
+        ("/api/v1/sessions", op, {"name": "b", "task": "pick",
+                                  "stopping_rule": {"min_improvement": False}},
+         "min_improvement"),
+        ("/api/v1/sessions", op, {"name": "b", "task": "pick",
+                                  "stopping_rule": {"intervention_rounds": True}},
+         "intervention_rounds"),
+        ("/api/v1/jobs", op, {"kind": "from_scratch", "session_id": session_id,
+                              "priority": True}, "priority"),
+    ]
+    robot = client.post("/api/v1/robots", headers=ctl,
+                        json={"name": "bool-robot", "backend": "sim"}).json()
+    cases.append((f"/api/v1/robots/{robot['id']}/heartbeat", ctl,
+                  {"mode": "idle", "in_control": "none", "loop_hz": False}, "loop_hz"))
+    for url, headers, body, field in cases:
+        response = client.post(url, headers=headers, json=body)
+        assert response.status_code == 422, (url, response.text)
+        assert field in response.text
+    # Numbers still pass, an integer for a float included.
+    ok = client.post(f"/api/v1/robots/{robot['id']}/heartbeat", headers=ctl,
+                     json={"mode": "idle", "in_control": "none", "loop_hz": 500})
+    assert ok.status_code == 200, ok.text
