@@ -445,3 +445,24 @@ def test_a_boolean_is_not_a_number(client: TestClient, tokens: dict[Role, str],
     ok = client.post(f"/api/v1/robots/{robot['id']}/heartbeat", headers=ctl,
                      json={"mode": "idle", "in_control": "none", "loop_hz": 500})
     assert ok.status_code == 200, ok.text
+
+
+def test_an_upload_declared_as_another_content_type_is_415_and_stores_nothing(
+        client: TestClient, tokens: dict[Role, str]) -> None:
+    ctl, wrk = auth(tokens[Role.CONTROL]), auth(tokens[Role.WORKER])
+    blob = b"checkpoint bytes " * 64
+    sha = hashlib.sha256(blob).hexdigest()
+    for url, headers in ((f"/api/v1/artifacts/{sha}", wrk), ("/api/v1/episodes", ctl)):
+        method = "PUT" if "artifacts" in url else "POST"
+        for wrong in ("application/json", "multipart/form-data; boundary=x",
+                      "application/x-www-form-urlencoded"):
+            response = client.request(method, url, content=blob,
+                                      headers={**headers, "Content-Type": wrong})
+            assert response.status_code == 415, (url, wrong, response.text)
+            assert wrong.split(";")[0] in response.json()["detail"]
+    assert client.get(f"/api/v1/artifacts/{sha}", headers=wrk).status_code == 404
+    assert list(Path(client.app.state.store.incoming).iterdir()) == []  # type: ignore[attr-defined]
+    # The declared types, with parameters, still go through.
+    put = client.put(f"/api/v1/artifacts/{sha}", content=blob,
+                     headers={**wrk, "Content-Type": "Application/Octet-Stream; x=1"})
+    assert put.status_code == 201, put.text

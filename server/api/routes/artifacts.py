@@ -34,8 +34,26 @@ def check_length(request: Request, limit: int) -> None:
                             f"body of {declared} bytes exceeds the limit of {limit} bytes")
 
 
+OCTET_STREAM = "application/octet-stream"
+
+
+def check_content_type(request: Request, accepted: tuple[str, ...]) -> None:
+    """415 for a body declared as something this route does not take (a JSON or form
+    body sent to an upload by mistake); a body with no Content-Type is taken as raw."""
+    declared = request.headers.get("content-type")
+    if declared is None:
+        return
+    media = declared.split(";", 1)[0].strip().lower()
+    if media not in accepted:
+        raise HTTPException(status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
+                            f"Content-Type {media or '(empty)'} is not taken here: send the "
+                            f"raw bytes as {' or '.join(accepted)}")
+
+
 async def receive(request: Request, store: ArtifactStore, limit: int,
-                  expected: str | None) -> Staged:
+                  expected: str | None, accepted: tuple[str, ...] = (OCTET_STREAM,)
+                  ) -> Staged:
+    check_content_type(request, accepted)
     check_length(request, limit)
     try:
         staged = await store.receive(request.stream(), limit)
@@ -70,7 +88,7 @@ def record(factory: FactoryDep, store: ArtifactStore, staged: Staged) -> Artifac
 
 
 @router.put("/artifacts/{sha256}", summary="upload a blob (raw body); idempotent by hash",
-            responses={201: {"model": ArtifactOut}, 400: {}, 413: {}},
+            responses={201: {"model": ArtifactOut}, 400: {}, 413: {}, 415: {}},
             openapi_extra={"requestBody": {"required": True, "content": {
                 "application/octet-stream": {"schema": {"type": "string",
                                                         "format": "binary"}}}}})

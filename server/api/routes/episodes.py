@@ -33,7 +33,7 @@ from server.api.deps import (
     not_found,
     unprocessable,
 )
-from server.api.routes.artifacts import receive, record
+from server.api.routes.artifacts import OCTET_STREAM, receive, record
 from server.api.schemas import EpisodeOut, LabelsUpdate
 from server.artifacts import ArtifactStore, Staged, room_errors
 from server.db import writing
@@ -132,7 +132,7 @@ def _ingest(factory: FactoryDep, store: ArtifactStore, staged: Staged, limit: in
 @router.post("/episodes", status_code=status.HTTP_201_CREATED,
              summary="upload an episode archive (control.episode.pack); idempotent",
              responses={200: {"description": "already stored"}, 400: {}, 409: {},
-                        413: {}, 422: {}},
+                        413: {}, 415: {}, 422: {}},
              openapi_extra={"requestBody": {"required": True, "content": {
                  "application/x-tar": {"schema": {"type": "string", "format": "binary"}}}}})
 async def upload_episode(
@@ -143,7 +143,7 @@ async def upload_episode(
                                                         "checked before anything is kept")
                           ] = None) -> EpisodeOut:
     limit = settings.max_upload_bytes
-    staged = await receive(request, store, limit, sha256)
+    staged = await receive(request, store, limit, sha256, ("application/x-tar", OCTET_STREAM))
     row, created = await anyio.to_thread.run_sync(_ingest, factory, store, staged, limit)
     out = EpisodeOut.model_validate(row)
     if created:
