@@ -248,6 +248,9 @@ def test_interfaces_are_all_virtual_or_none():
         is_emulated(mixed)
 
 
+IDLE_S = 3.0  # the robot waits this long for its next command between two episodes
+
+
 def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(stack, tmp_path):
     """Commands from the console over real HTTP: the robot is held between episodes (also
     while no command comes), an e-stop while idle keeps it SAFE, and a start is then
@@ -317,7 +320,7 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
                     time.sleep(0.05)
 
             run_episode(1)
-            time.sleep(1.5)  # idle between commands: the robot must be held meanwhile
+            time.sleep(IDLE_S)  # idle between commands: the robot must be held meanwhile
             run_episode(2)
             # Held after the second episode where it left the arms: no fault, nothing to say.
             time.sleep(0.5)
@@ -359,10 +362,11 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
                         for emu in plant.coupling.emulators.motors.values() for i in emu.motors]
             session.close()
         assert len(runs) == 2 and all(r.saved and r.steps > 20 for r in runs), runs
-        # Held while it waited 1.5 s for a command: 0.06 s of silence at most when this test
-        # runs alone, but this process (loop, emulators, server) has been seen starved for
-        # 0.6 s beside the suite's training tests.
-        assert max(silences) < 1.0
+        # Held while it waited for a command: 0.06 s of silence at most when this test runs
+        # alone, but this process (loop, emulators, server) has been seen starved for 0.6 s
+        # beside the suite's training tests, and for 1.07 s beside an experiment as well. A
+        # robot left unheld would be silent for the whole idle time, and more.
+        assert max(silences) < 0.8 * IDLE_S
         episodes = api.get("/episodes", params={"session_id": session_id}).json()
         assert len(episodes) == 2
 
