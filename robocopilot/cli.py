@@ -62,10 +62,20 @@ def _cmd_db_upgrade(args: argparse.Namespace) -> int:
 
 
 def _cmd_token_create(args: argparse.Namespace) -> int:
-    from server.manage import create_token
+    from sqlalchemy.exc import OperationalError
+
+    from server.manage import create_token, db_upgrade
     from server.models import Role
 
-    token = create_token(_settings(), Role(args.role), args.name, args.operator)
+    settings = _settings()
+    try:
+        # A data dir not made yet is made and migrated, as the server does when it starts.
+        db_upgrade(settings)
+        token = create_token(settings, Role(args.role), args.name, args.operator)
+    except (OperationalError, OSError) as exc:
+        reason = getattr(exc, "orig", None) or exc
+        raise UsageError(f"cannot create a token in the database at "
+                         f"{settings.redacted_url()}: {reason}") from None
     print(token)
     return 0
 

@@ -61,6 +61,12 @@ class Settings(BaseSettings):
             url = "postgresql+psycopg://" + url.split("://", 1)[1]
         return url
 
+    def redacted_url(self) -> str:
+        """The database URL as it may be printed: without its password."""
+        from sqlalchemy.engine import make_url
+
+        return make_url(self.sqlalchemy_url).render_as_string(hide_password=True)
+
     @property
     def artifacts_dir(self) -> Path:
         return self.data_dir / "artifacts"

@@ -55,3 +55,28 @@ def test_cli_db_upgrade_from_any_directory(tmp_path: Path) -> None:
                           "--role", "worker", "--name", "gpu"], cwd=cwd, env=env,
                          check=True, capture_output=True, text=True).stdout
     assert out.startswith("rcp_") and len(out.strip()) > 40
+
+
+def test_token_create_on_a_data_dir_not_made_yet_makes_it(tmp_path: Path) -> None:
+    """It ended in a SQLAlchemy traceback (`unable to open database file`)."""
+    env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(tmp_path / "new" / "data")}
+    env.pop("ROBOCOPILOT_DATABASE_URL", None)
+    out = subprocess.run([sys.executable, "-m", "robocopilot.cli", "token", "create",
+                          "--role", "operator", "--name", "first"], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("rcp_")
+    assert tables(f"sqlite:///{tmp_path / 'new' / 'data' / 'robocopilot.db'}") == set(
+        Base.metadata.tables)
+
+
+def test_token_create_against_a_database_it_cannot_reach_says_so_plainly() -> None:
+    env = {**os.environ,
+           "ROBOCOPILOT_DATABASE_URL": "postgresql://lab:hunter2@127.0.0.1:1/robocopilot"}
+    out = subprocess.run([sys.executable, "-m", "robocopilot.cli", "token", "create",
+                          "--role", "operator", "--name", "first"], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2
+    assert "cannot create a token in the database at" in out.stderr
+    assert "127.0.0.1:1" in out.stderr and "Traceback" not in out.stderr
+    assert "hunter2" not in out.stderr  # the password is not printed
