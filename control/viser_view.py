@@ -31,6 +31,10 @@ BUTTONS = (("Start", Button.START), ("Take over", Button.TAKE_OVER),
 _PATH_COLORS = {"left": (40, 120, 255), "right": (255, 120, 40)}
 
 
+class PortTaken(OSError):
+    """The port the 3D view was asked to serve on is in use."""
+
+
 class RobotView:
     def __init__(self, bus: InputBus, robot: RobotDescription | None = None,
                  host: str = "127.0.0.1", port: int = 8080) -> None:
@@ -40,6 +44,14 @@ class RobotView:
         self.robot = robot or models.follower()
         self.layout = ActionLayout.for_robot(self.robot)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        if port and self.server.get_port() != port:
+            # Viser moves to the next free port by itself: a console would then show another
+            # process's view (a second stack's, say) under this robot's name.
+            moved = self.server.get_port()
+            self.server.stop()
+            raise PortTaken(f"the 3D view's port {port} is taken (another control process, "
+                            f"or a second `robocopilot up`?); viser would have moved to "
+                            f"{moved}: choose a free --viser port")
         # The robot and its workspace from the front left, z up, left of the view's panel.
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
         self.server.initial_camera.position = (2.8, 0.9, 1.7)

@@ -158,7 +158,13 @@ def run(args: argparse.Namespace) -> int:
         for path in session.record_to(Path(args.out), operator=args.operator):
             print(f"recovered partial episode {path.name}", file=sys.stderr)
     if args.viser is not None:
-        view = session.attach_view(host=args.viser_host, port=args.viser)
+        from control.viser_view import PortTaken
+
+        try:
+            view = session.attach_view(host=args.viser_host, port=args.viser)
+        except PortTaken as exc:
+            session.close()
+            raise UsageError(str(exc)) from None
         print(f"3D view: http://{args.viser_host}:{view.port}", file=sys.stderr)
     link = None
     if args.server is not None:

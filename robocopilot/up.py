@@ -187,6 +187,20 @@ def _tokens(settings: object, data_dir: Path) -> tuple[dict[str, str], str | Non
     return tokens, fresh_operator
 
 
+def _port_free(host: str, port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        # As a server binds it (uvicorn and viser set SO_REUSEADDR): a port in TIME_WAIT
+        # after a stack just stopped is free, one listened on is not.
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
 def _wait_healthy(url: str, timeout: float) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -214,6 +228,14 @@ def run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         raise UsageError(str(exc)) from None
     data_dir = Path(settings.data_dir)
+    # Before anything starts: a port in use (a second `up`, say) would otherwise pass the
+    # health check on the other stack's server, and the 3D view would move to another port.
+    for what, host, port in (("console", settings.host, settings.port),
+                             ("3D view", "127.0.0.1", args.viser_port)):
+        if not _port_free(host, port):
+            raise UsageError(f"the {what}'s port {port} on {host} is in use (another "
+                             f"`robocopilot up`?): stop it or choose another "
+                             f"{'--port' if what == 'console' else '--viser-port'}")
     manage.db_upgrade(settings)
     tokens, fresh_operator = _tokens(settings, data_dir)
     url = f"http://{settings.host}:{settings.port}"

@@ -153,3 +153,42 @@ def test_a_stop_signal_is_a_flag_the_supervisor_stops_on(tmp_path: Path) -> None
         signal.signal(signal.SIGTERM, previous)
     assert child.process is not None and child.process.returncode is not None
     assert "[sleeper] stopped" in out.getvalue()
+
+
+def test_up_on_a_port_in_use_exits_with_a_clear_error_and_starts_nothing(
+        tmp_path: Path) -> None:
+    """A second `up` on a busy port printed the console URL as if all was well (the health
+    check found the other stack's server), and its 3D view moved to the next port."""
+    import socket
+
+    for busy in ("console", "3D view"):
+        port, viser = free_port(), free_port()
+        with socket.socket() as holder:
+            holder.bind(("127.0.0.1", port if busy == "console" else viser))
+            holder.listen()
+            out = subprocess.run(
+                [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir",
+                 str(tmp_path / busy), "--port", str(port), "--viser-port", str(viser),
+                 "--exit-after", "30"], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 2, out.stdout + out.stderr
+        assert f"the {busy}'s port" in out.stderr and "in use" in out.stderr, out.stderr
+        assert "console:" not in out.stdout
+        assert not (tmp_path / busy).exists()  # nothing started, not even the database
+
+
+def test_a_3d_view_whose_port_is_taken_refuses_to_move(tmp_path: Path) -> None:
+    import socket
+
+    from control.inputs import InputBus
+    from control.viser_view import PortTaken, RobotView
+
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        taken = holder.getsockname()[1]
+        try:
+            RobotView(InputBus(), port=taken)
+        except PortTaken as exc:
+            assert str(taken) in str(exc) and "--viser" in str(exc)
+        else:
+            raise AssertionError("the view moved to another port")
