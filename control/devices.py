@@ -7,6 +7,7 @@ mobile base is a velocity device. The control loop sees only these types.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
@@ -106,3 +107,17 @@ class BaseDevice(Protocol):
         """A reset at the robot: forget a latched fault (the base after a feedback
         timeout)."""
         ...
+
+
+def base_command(forward: float, lateral: float, yaw_rate: float, max_speed: float
+                 ) -> np.ndarray:
+    """A base velocity command as every base device takes it: (forward, lateral, yaw
+    rate), its planar speed scaled down to ``max_speed`` with its direction kept; a NaN
+    or inf is refused (ValueError)."""
+    cmd = np.array([forward, lateral, yaw_rate], float)
+    if not np.all(np.isfinite(cmd)):
+        raise ValueError("base command holds NaN or inf")
+    speed = math.hypot(cmd[0], cmd[1])
+    if speed > max_speed:
+        cmd[:2] *= max_speed / speed
+    return cmd

@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from control import bilateral
-from control.devices import JointState
+from control.devices import JointState, base_command
 from control.inputs import Button, InputBus, keyboard_thread
 from control.loop import FixedRateLoop
 from control.modes import Event, Mode, ModeMachine, Source
@@ -257,3 +257,26 @@ def test_momentum_observer_reads_a_hand_at_any_loop_rate_without_overshoot(dt: f
     r = _observer_on_a_pendulum(dt, seconds=1.0, external=1.5)
     assert r[-1] == pytest.approx(1.5, rel=0.05)
     assert max(r) < 1.5 * 1.1  # never reads a bigger hand than there is
+
+
+_speed = st.floats(-50, 50, allow_nan=False)
+
+
+@given(_speed, _speed, _speed, st.floats(0.01, 5))
+def test_a_base_command_keeps_its_direction_and_yaw_within_the_speed_limit(
+        forward: float, lateral: float, yaw: float, limit: float) -> None:
+    cmd = base_command(forward, lateral, yaw, limit)
+    assert math.hypot(cmd[0], cmd[1]) <= limit * (1 + 1e-12)
+    assert cmd[2] == yaw  # the limit is on the planar speed only
+    if math.hypot(forward, lateral) <= limit:
+        assert (cmd[0], cmd[1]) == (forward, lateral)
+    else:  # scaled down along the same direction
+        assert math.isclose(cmd[0] * lateral, cmd[1] * forward, abs_tol=1e-9 * limit * 50)
+        assert cmd[0] * forward >= 0 and cmd[1] * lateral >= 0
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_base_command_is_refused(bad: float) -> None:
+    for args in ((bad, 0.0, 0.0), (0.0, bad, 0.0), (0.0, 0.0, bad)):
+        with pytest.raises(ValueError, match="NaN or inf"):
+            base_command(*args, 1.0)

@@ -21,7 +21,7 @@ from enum import IntEnum
 import can
 import numpy as np
 
-from control.devices import BaseState
+from control.devices import BaseState, base_command
 from control.hardware.can_errors import stopping_error
 from control.safety import Fault
 
@@ -219,12 +219,7 @@ class RangerBase:
             return BaseState(self._pose.copy(), self._velocity.copy(), stamp)
 
     def write(self, forward: float, lateral: float, yaw_rate: float) -> None:
-        cmd = np.array([forward, lateral, yaw_rate], float)
-        if not np.all(np.isfinite(cmd)):
-            raise ValueError("base command holds NaN or inf")
-        speed = math.hypot(cmd[0], cmd[1])
-        if speed > self._max_speed:
-            cmd[:2] *= self._max_speed / speed
+        cmd = base_command(forward, lateral, yaw_rate, self._max_speed)
         with self._lock:
             self._command = (float(cmd[0]), float(cmd[1]), float(cmd[2]))
             self._parked = False

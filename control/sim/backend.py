@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
-from control.devices import BaseState, JointState, MotorCommand
+from control.devices import BaseState, JointState, MotorCommand, base_command
 from control.robot.description import RobotDescription
 from control.safety import Fault
 from control.sim.world import HAND_PREFIX
@@ -99,12 +99,7 @@ class SimBaseDevice:
         return BaseState(np.array([x, y, yaw]), body, float(d.time))
 
     def write(self, forward: float, lateral: float, yaw_rate: float) -> None:
-        cmd = np.array([forward, lateral, yaw_rate], float)
-        if not np.all(np.isfinite(cmd)):
-            raise ValueError("base command holds NaN or inf")
-        speed = math.hypot(cmd[0], cmd[1])
-        if speed > self._max_speed:
-            cmd[:2] *= self._max_speed / speed
+        cmd = base_command(forward, lateral, yaw_rate, self._max_speed)
         self._command = cmd
 
     def faults(self) -> list[Fault]:
