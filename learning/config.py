@@ -93,11 +93,6 @@ class StepRule:
             raise ValueError(f"windows {windows} and batch size {batch_size}")
         return min(self.most, max(self.least, math.ceil(self.epochs * windows / batch_size)))
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> StepRule | None:
-        return None if data is None else cls(float(data["epochs"]), int(data["least"]),
-                                              int(data["most"]))
-
 
 def small_config(**overrides: Any) -> TrainConfig:
     """Trains in minutes on a 2-core CPU. A higher learning rate than the paper-size run's:

@@ -20,7 +20,7 @@ from queue import Empty
 from typing import TYPE_CHECKING, Literal
 
 from control.policy import Policy
-from control.run import ControlSession, EpisodeSummary
+from control.run import ControlSession, EpisodeSummary, SimRunConfig
 from control.sim_operator import OperatorConfig
 from control.tasks.base import Split
 
@@ -47,8 +47,6 @@ class RolloutSpec:
 
 def _session(spec: RolloutSpec, policy: Policy | None, image_size: tuple[int, int] | None
              ) -> ControlSession:
-    from control.run import ControlSession, SimRunConfig
-
     if policy is None and spec.operator != "simulated":
         raise ValueError("episodes without a policy need the simulated operator")
     session = ControlSession(SimRunConfig(
