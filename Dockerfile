@@ -12,6 +12,7 @@ RUN apt-get update && apt-get install -y --no-install-recommends \
 
 WORKDIR /app
 COPY pyproject.toml README.md alembic.ini ./
+COPY contract contract
 COPY control control
 COPY server server
 COPY learning learning

@@ -23,8 +23,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from control.episode import EpisodeSchema, Mode, Source, load_episode, validate_episode
-from control.recorder import MUXER_OPTIONS, EpisodeRecorder, x264_options
+from contract.episode import EpisodeSchema, Mode, Source, load_episode, validate_episode
+from contract.recorder import MUXER_OPTIONS, EpisodeRecorder, x264_options
 
 FPS = 30
 HEIGHT, WIDTH = 480, 640

@@ -16,7 +16,7 @@ import enum
 from dataclasses import dataclass
 
 # The codes are part of the episode format (recorded per step), so they are defined there.
-from control.episode import Mode, Source
+from contract.episode import Mode, Source
 
 __all__ = ["Event", "Mode", "ModeMachine", "Source", "Transition"]
 

@@ -9,11 +9,19 @@ from typing import Any
 
 import numpy as np
 
+from contract.episode import EpisodeSchema, Labels
+from contract.lerobot import JointNames
+from contract.recorder import EpisodeRecorder
 from control.controller import StepRecord
-from control.episode import EpisodeSchema, Labels
-from control.recorder import EpisodeRecorder
 from control.robot.description import RobotDescription
 from control.tasks.base import ActionLayout
+
+
+def joint_names(robot: RobotDescription) -> JointNames:
+    """What the entries of this robot's state and action vectors are called (LeRobot's
+    feature names)."""
+    layout = ActionLayout.for_robot(robot)
+    return JointNames(tuple(layout.joint_names), tuple(layout.names))
 
 
 def step_schema(robot: RobotDescription, leader: RobotDescription,

@@ -183,7 +183,7 @@ class ControlSession:
                   round_id: str | None = None) -> list[Path]:
         """Record every episode from now on under ``out``. Episodes a crash left there
         half-written are recovered first (kept, marked partial); returns them."""
-        from control.recorder import recover_partials
+        from contract.recorder import recover_partials
         from control.recording import recorder_factory
 
         recovered = recover_partials(out) if out.is_dir() else []

@@ -21,7 +21,8 @@ from typing import Any
 
 import httpx
 
-from control.episode import EpisodeError, pack
+from contract.client import ApiClient
+from contract.episode import EpisodeError, pack
 from control.inputs import Button, InputBus
 
 UPLOADED_MARK = ".uploaded"  # written into an episode dir once the server has it
@@ -74,9 +75,10 @@ class ServerLink:
         self.bus = bus
         self.outbox = outbox
         self.outbox.mkdir(parents=True, exist_ok=True)
-        self._client = httpx.Client(base_url=url.rstrip("/") + "/api/v1", timeout=c.timeout,
-                                    headers={"Authorization": f"Bearer {token}"},
-                                    transport=transport)
+        # One attempt per request: the link's own loops retry, with their backoff, so that
+        # the comms watch sees a server gone within its timeout.
+        self._api = ApiClient(url, token, timeout=c.timeout, read_timeout=None, retries=1,
+                              transport=transport)
         self.robot_name, self.backend = robot_name, backend
         self.robot_id: str | None = None
         self.status = RobotStatus()
@@ -124,7 +126,7 @@ class ServerLink:
         self._stop.set()
         for thread in self._threads:
             thread.join(timeout=self.config.upload_timeout)
-        self._client.close()
+        self._api.close()
 
     def download_policy(self, policy_id: str, dest_dir: Path) -> Path:
         """The policy's checkpoint, fetched once into ``dest_dir`` (verified by its hash)."""
@@ -136,14 +138,16 @@ class ServerLink:
         dest_dir.mkdir(parents=True, exist_ok=True)
         partial = target.with_suffix(".part")
         digest = hashlib.sha256()
-        with self._client.stream("GET", f"/artifacts/{sha}",
-                                 timeout=self.config.upload_timeout) as response:
-            if response.status_code != 200:
-                raise RejectedError(f"checkpoint {sha}: {response.status_code}")
-            with partial.open("wb") as f:
+        try:
+            with self._api.stream("GET", f"/artifacts/{sha}",
+                                  timeout=self.config.upload_timeout) as response, \
+                    partial.open("wb") as f:
                 for chunk in response.iter_bytes():
                     digest.update(chunk)
                     f.write(chunk)
+        except httpx.HTTPStatusError as e:
+            raise RejectedError(f"checkpoint {sha}: {e.response.status_code}",
+                                e.response.status_code) from e
         if digest.hexdigest() != sha:
             partial.unlink()
             raise RejectedError(f"checkpoint {sha} arrived with another hash")
@@ -228,13 +232,13 @@ class ServerLink:
                     self.last_error = f"load_policy failed: {exc!r}"
 
     def _call(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
-        response = self._client.request(method, path, **kwargs)
-        if response.status_code >= 500:
-            raise ServerError(f"{method} {path}: {response.status_code}")
-        if response.status_code >= 400:
-            raise RejectedError(f"{method} {path}: {response.status_code} {response.text}",
-                                response.status_code)
-        return response
+        try:
+            return self._api.request(method, path, **kwargs)
+        except httpx.HTTPStatusError as e:
+            status = e.response.status_code
+            if status >= 500:
+                raise ServerError(f"{method} {path}: {status}") from e
+            raise RejectedError(f"{method} {path}: {status} {e.response.text}", status) from e
 
     def _register(self) -> None:
         out = self._call("POST", "/robots", json={"name": self.robot_name,

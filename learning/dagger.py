@@ -341,7 +341,7 @@ def _calibrate_help(c: TeachConfig, rounds: list[Collected], say: Progress
 
 def _subset(source: Path, dest: Path, count: int) -> None:
     """The first ``count`` demonstrations (by seed) of ``source`` as links under ``dest``."""
-    from control.episode import META_FILE, read_meta
+    from contract.episode import META_FILE, read_meta
 
     episodes = sorted((p for p in source.iterdir() if (p / META_FILE).is_file()),
                       key=lambda p: read_meta(p).seed or 0)

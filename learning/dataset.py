@@ -1,4 +1,4 @@
-"""Training windows over recorded episodes (control.episode format).
+"""Training windows over recorded episodes (contract.episode format).
 
 A sample at step t of an episode: the observations of steps t-To+1 .. t and the actions of
 steps t .. t+Tp-1 (obs horizon To, prediction horizon Tp), padded at the episode's ends by
@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from control.episode import META_FILE, EpisodeError, EpisodeMeta, Source, load_episode
+from contract.episode import META_FILE, EpisodeError, EpisodeMeta, Source, load_episode
 from learning.normalize import OBS_MIN_RANGE, MinMax, Normalizer
 
 ROBOT_KEYS = ("follower_position", "base_pose")

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from control.episode import Source, load_episode
+from contract.episode import Source, load_episode
 from learning.dataset import find_episode_dirs
 
 DOUBT_COLUMN = "policy_doubt"

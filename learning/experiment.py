@@ -196,7 +196,7 @@ def _put_on_record(path: Path, result: TeachResult, work: Path, wall_seconds: fl
     machine it ran on and its wall time."""
     rows = [{**r.to_dict(), "checkpoint": os.path.relpath(r.checkpoint, work)}
             for r in result.rows]
-    from control.episode import atomic_write
+    from contract.episode import atomic_write
 
     atomic_write(path, json.dumps({**result.to_dict(), "rows": rows, "machine": machine(),
                                    "wall_seconds": wall_seconds}, indent=1).encode())

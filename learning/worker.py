@@ -35,11 +35,11 @@ from typing import Any
 
 import httpx
 
-from control.episode import EpisodeError, UnpackError, unpack
+from contract.client import ApiClient
+from contract.episode import EpisodeError, UnpackError, unpack
 from learning.checkpoint import CheckpointError
 from learning.config import CONFIGS, PolicyConfig, TrainConfig
 from learning.dataset import DatasetError
-from server.client import make_client, request
 
 log = logging.getLogger("robocopilot.worker")
 TRAINING_KINDS = ("from_scratch", "finetune")
@@ -93,13 +93,13 @@ def train_config(params: dict[str, Any]) -> tuple[TrainConfig, int]:
 class Worker:
     def __init__(self, server: str, token: str, name: str | None = None,
                  workdir: Path | None = None, poll_seconds: float = 5.0,
-                 client: httpx.Client | None = None, ranks: int | None = None) -> None:
+                 client: ApiClient | None = None, ranks: int | None = None) -> None:
         """``ranks``: training processes per job (default: one per GPU, one without)."""
         self.name = name or default_name()
         self.ranks = ranks if ranks is not None else default_ranks()
         self.workdir = Path(workdir or Path.home() / ".cache" / "robocopilot" / "worker")
         self.poll_seconds = poll_seconds
-        self.client = client or make_client(server, token)
+        self.client = client or ApiClient(server, token)
         self._stop = threading.Event()
         self.jobs_done = 0
 
@@ -129,7 +129,7 @@ class Worker:
 
     # -- HTTP -----------------------------------------------------------------------------
     def _request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
-        return request(self.client, method, path, **kwargs)
+        return self.client.request(method, path, **kwargs)
 
     def _download(self, path: str, target: Path) -> Path:
         """GET to ``target`` (atomically), checking the server's content hash."""

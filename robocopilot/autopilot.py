@@ -28,8 +28,8 @@ from typing import Any
 
 import httpx
 
+from contract.client import ApiClient
 from robocopilot.args import UsageError
-from server.client import make_client, request
 
 log = logging.getLogger("robocopilot.autopilot")
 
@@ -79,16 +79,16 @@ class AutopilotResult:
 
 
 class Autopilot:
-    def __init__(self, client: httpx.Client, config: AutopilotConfig,
+    def __init__(self, client: ApiClient, config: AutopilotConfig,
                  say: Any = print) -> None:
         self.client, self.c, self.say = client, config, say
 
     # -- REST -------------------------------------------------------------------------------
     def _get(self, path: str, **params: Any) -> Any:
-        return request(self.client, "GET", path, params=params or None).json()
+        return self.client.get(path, **params)
 
     def _post(self, path: str, body: dict[str, Any] | None = None) -> Any:
-        return request(self.client, "POST", path, json=body or {}).json()
+        return self.client.post(path, body)
 
     # -- the session --------------------------------------------------------------------------
     def session(self) -> dict[str, Any]:
@@ -283,7 +283,7 @@ def _cmd_autopilot(args: argparse.Namespace) -> int:
                              finetune_steps=args.finetune_steps,
                              final_from_scratch=not args.no_batched)
     err = Console(stderr=True)
-    with make_client(args.server, args.token) as client:
+    with ApiClient(args.server, args.token) as client:
         try:
             result = Autopilot(client, config, lambda m: err.print(m, highlight=False)).run()
         except httpx.HTTPStatusError as e:

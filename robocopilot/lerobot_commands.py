@@ -23,6 +23,7 @@ from robocopilot.args import UsageError
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
 
+    from contract.lerobot import JointNames
     from server.settings import Settings
 
 
@@ -64,11 +65,18 @@ def _session_task(factory: sessionmaker[Session], session_id: str) -> str:
     return row.task
 
 
+def _joint_names() -> JointNames:
+    from control.recording import joint_names
+    from control.robot import models
+
+    return joint_names(models.follower())
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     from sqlalchemy import select
 
-    from control.episode import EpisodeError, unpack
-    from control.lerobot import LeRobotError, export_lerobot
+    from contract.episode import EpisodeError, unpack
+    from contract.lerobot import LeRobotError, export_lerobot
     from server.artifacts import ArtifactStore
     from server.models import Episode
 
@@ -87,7 +95,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         try:
             dirs = [unpack(store.path(row.artifact_sha256).read_bytes(), Path(tmp) / row.id,
                            settings.max_upload_bytes) for row in rows]
-            export_lerobot(dirs, Path(args.dir), robot_type=args.robot_type,
+            export_lerobot(dirs, Path(args.dir), names=_joint_names(), robot_type=args.robot_type,
                            task_text=args.task_text)
         except (OSError, EpisodeError, LeRobotError) as exc:
             raise UsageError(str(exc)) from None
@@ -98,8 +106,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_import(args: argparse.Namespace) -> int:
     from fastapi import HTTPException
 
-    from control.episode import pack
-    from control.lerobot import LeRobotError, import_lerobot
+    from contract.episode import pack
+    from contract.lerobot import LeRobotError, import_lerobot
     from server.api.routes.episodes import _ingest
     from server.artifacts import ArtifactStore, Staged
 
@@ -111,6 +119,7 @@ def _cmd_import(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="robocopilot-import-") as tmp:
         try:
             paths = import_lerobot(Path(args.dir), Path(tmp), session_id=args.session,
+                                   names=_joint_names(),
                                    operator=args.operator, task=task)
         except LeRobotError as exc:
             raise UsageError(str(exc)) from None

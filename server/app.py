@@ -179,7 +179,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     async def _database_unavailable(_: Request, exc: Exception) -> JSONResponse:
         # The database restarting or unreachable (or SQLite busy past its timeout): nothing
-        # was committed, so the client may simply retry, which server.client does on 5xx.
+        # was committed, so the client may simply retry, which contract.client does on 5xx.
         log.error("database unavailable: %s", getattr(exc, "orig", exc))
         return JSONResponse({"detail": "the database is unavailable; retry shortly"},
                             status.HTTP_503_SERVICE_UNAVAILABLE, headers={"Retry-After": "2"})

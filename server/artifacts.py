@@ -19,7 +19,7 @@ from pathlib import Path
 
 import anyio
 
-from control.episode import fsync_dir
+from contract.episode import fsync_dir
 
 log = logging.getLogger(__name__)
 

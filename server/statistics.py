@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from control.intervals import wilson_interval
+from contract.intervals import wilson_interval
 
 
 @dataclass(frozen=True)

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from control.episode import EpisodeSchema, Labels, Mode, Source, pack
-from control.recorder import EpisodeRecorder
+from contract.episode import EpisodeSchema, Labels, Mode, Source, pack
+from contract.recorder import EpisodeRecorder
 
 
 def auth(token: str) -> dict[str, str]:

@@ -15,7 +15,7 @@ from services import free_port
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
-from control.episode import unpack_file, verify
+from contract.episode import unpack_file, verify
 from server.artifacts import ArtifactStore
 from server.models import Episode, Policy
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -46,3 +47,11 @@ def test_the_image_builds_from_files_that_exist() -> None:
         if line.startswith("COPY "):
             for src in line.split()[1:-1]:
                 assert (ROOT / src).exists(), src
+
+
+def test_the_image_holds_every_package_the_project_installs() -> None:
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text()
+                             )["tool"]["setuptools"]["packages"]["find"]["include"]
+    copied = {src for line in (ROOT / "Dockerfile").read_text().splitlines()
+              if line.startswith("COPY ") for src in line.split()[1:-1]}
+    assert {p.rstrip("*") for p in packages} <= copied

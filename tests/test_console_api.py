@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from control.episode import EpisodeSchema, Labels, Mode, Source, pack
-from control.recorder import EpisodeRecorder
+from contract.episode import EpisodeSchema, Labels, Mode, Source, pack
+from contract.recorder import EpisodeRecorder
 from server import manage
 from server.app import create_app
 from server.models import Role

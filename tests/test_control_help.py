@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_learning_helpers import record_demos, tiny
 
+from contract.episode import Source, load_episode
 from control.controller import ControllerConfig
-from control.episode import Source, load_episode
 from control.policy import RunnerConfig
 from control.robot import models
 from control.run import ControlSession, SimRunConfig

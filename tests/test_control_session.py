@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from contract.episode import Source, load_episode, validate_episode
 from control.controller import ControllerConfig
-from control.episode import Source, load_episode, validate_episode
 from control.inputs import InputBus
 from control.policy import RunnerConfig
 from control.recording import recorder_factory

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from control.episode import (
+from contract.episode import (
     SCHEMA_VERSION,
     EpisodeMeta,
     EpisodeSchema,
@@ -35,7 +35,7 @@ from control.episode import (
     validate_episode,
     verify,
 )
-from control.recorder import EpisodeRecorder
+from contract.recorder import EpisodeRecorder
 
 FPS = 10
 CAMERAS = {"left": (32, 48), "right": (16, 32)}

@@ -13,7 +13,7 @@ import pytest
 import torch
 from test_learning_helpers import record_demos, tiny
 
-from control.episode import load_episode, read_meta
+from contract.episode import load_episode, read_meta
 from control.tasks.base import Observation
 from learning.config import PolicyConfig
 from learning.dataset import find_episode_dirs

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from test_learning_helpers import tiny
 
-from control.episode import Source, load_episode, read_meta
+from contract.episode import Source, load_episode, read_meta
 from learning.checkpoint import load_checkpoint
 from learning.dagger import TeachConfig, TeachResult, teach
 from learning.dataset import find_episode_dirs

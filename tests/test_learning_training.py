@@ -11,7 +11,7 @@ import pytest
 import torch
 from test_learning_helpers import TINY_POLICY, record_demos, tiny
 
-from control.episode import read_meta, write_meta
+from contract.episode import read_meta, write_meta
 from control.tasks import make_task
 from control.tasks.env import EnvConfig, TaskEnv
 from learning.checkpoint import CheckpointError, load_checkpoint

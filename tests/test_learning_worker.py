@@ -20,7 +20,7 @@ import pytest
 from services import ServerThread, new_pg_database
 from test_learning_helpers import TINY_POLICY, record_demos
 
-from control.episode import pack
+from contract.episode import pack
 from control.tasks import make_task
 from control.tasks.env import TaskEnv
 from learning.policy_adapter import load_policy
@@ -155,7 +155,7 @@ def test_a_killed_worker_loses_its_lease_and_the_job_runs_again(server: dict[str
     # (a shorter run: the same params would only cost time).
     time.sleep(2.5)
     rescuer = Worker(server["url"], server["worker_token"], name="rescuer", workdir=tmp_path)
-    claimed = rescuer.client.post("/jobs/claim", json={"worker": "rescuer"}).json()
+    claimed = rescuer.client.post("/jobs/claim", {"worker": "rescuer"})
     assert claimed["id"] == job_id and claimed["attempts"] == 2
     claimed["params"] = {**claimed["params"], "steps": 4}
     rescuer._run_job(claimed)

@@ -1,4 +1,4 @@
-"""LeRobot v3.0 export/import (control.lerobot) and the `robocopilot export|import`
+"""LeRobot v3.0 export/import (contract.lerobot) and the `robocopilot export|import`
 commands, checked against the sample LeRobot 0.4.4 wrote itself (tests/data)."""
 
 from __future__ import annotations
@@ -15,10 +15,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from control import lerobot
-from control.episode import EpisodeSchema, Source, load_episode, pack
-from control.lerobot import LeRobotError, export_lerobot, import_lerobot
-from control.recorder import EpisodeRecorder
+from contract import lerobot
+from contract.episode import EpisodeSchema, Source, load_episode, pack
+from contract.lerobot import LeRobotError, export_lerobot, import_lerobot
+from contract.recorder import EpisodeRecorder
+from control.recording import joint_names
 from control.robot import models
 from control.tasks.base import ActionLayout
 from robocopilot.args import UsageError
@@ -29,6 +30,7 @@ REFERENCE = Path(__file__).resolve().parent / "data" / "lerobot-v3-sample"
 REF_CAMERA = "observation.images.wrist_left"
 LAYOUT = ActionLayout.for_robot(models.follower())
 N_STATE, N_ACTION = len(LAYOUT.joint_names), LAYOUT.size
+NAMES = joint_names(models.follower())
 FPS, SIZE = 10, (32, 32)
 LENGTHS = (12, 7, 15)
 
@@ -68,7 +70,7 @@ def episodes(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
 
 @pytest.fixture(scope="module")
 def exported(episodes: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_lerobot(episodes, tmp_path_factory.mktemp("export") / "ds",
+    return export_lerobot(episodes, tmp_path_factory.mktemp("export") / "ds", names=NAMES,
                           task_text="pick the beam into the bin")
 
 
@@ -255,7 +257,7 @@ def test_one_video_per_camera_with_episode_time_ranges(exported: Path) -> None:
 
 
 def test_import_the_lerobot_written_sample(tmp_path: Path) -> None:
-    paths = import_lerobot(REFERENCE, tmp_path, session_id="sess")
+    paths = import_lerobot(REFERENCE, tmp_path, names=NAMES, session_id="sess")
     assert len(paths) == 2
     data = pq.read_table(REFERENCE / "data/chunk-000/file-000.parquet")
     video = _decode(REFERENCE / f"videos/{REF_CAMERA}/chunk-000/file-000.mp4")
@@ -284,7 +286,7 @@ def test_import_the_lerobot_written_sample(tmp_path: Path) -> None:
 
 def test_round_trip_keeps_states_actions_intervention_and_frames(
         exported: Path, episodes: list[Path], tmp_path: Path) -> None:
-    paths = import_lerobot(exported, tmp_path, session_id="s2")
+    paths = import_lerobot(exported, tmp_path, names=NAMES, session_id="s2")
     assert len(paths) == len(episodes)
     for index, (back, original) in enumerate(zip(paths, episodes, strict=True)):
         a, b = load_episode(original), load_episode(back)
@@ -303,7 +305,7 @@ def test_plain_lerobot_data_without_intervention_is_all_human(
     shutil.copytree(exported, ds)
     data_file = ds / "data/chunk-000/file-000.parquet"
     pq.write_table(pq.read_table(data_file).drop_columns(["intervention"]), data_file)
-    paths = import_lerobot(ds, tmp_path / "out", session_id="s")
+    paths = import_lerobot(ds, tmp_path / "out", names=NAMES, session_id="s")
     assert all((load_episode(p).steps["source"] == Source.HUMAN).all() for p in paths)
 
 
@@ -326,7 +328,7 @@ def test_bad_datasets_are_refused_clearly(exported: Path, tmp_path: Path, damage
     elif damage == "corrupt":
         (ds / "data/chunk-000/file-000.parquet").write_bytes(b"PAR1 not really")
     with pytest.raises(LeRobotError, match=message):
-        import_lerobot(ds, tmp_path / "out", session_id="s")
+        import_lerobot(ds, tmp_path / "out", names=NAMES, session_id="s")
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
 
 
@@ -335,9 +337,9 @@ def test_export_refuses_mixed_fps_and_a_non_empty_target(episodes: list[Path],
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "x").write_text("")
     with pytest.raises(LeRobotError, match="not empty"):
-        export_lerobot(episodes, tmp_path / "full")
+        export_lerobot(episodes, tmp_path / "full", names=NAMES)
     with pytest.raises(LeRobotError, match="no episodes"):
-        export_lerobot([], tmp_path / "out")
+        export_lerobot([], tmp_path / "out", names=NAMES)
 
 
 # -- the commands, against a real server database ---------------------------------------------

@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from control.episode import (
+from contract.episode import (
     EpisodeSchema,
     Labels,
     Mode,
@@ -27,7 +27,7 @@ from control.episode import (
     validate_episode,
     verify,
 )
-from control.recorder import EpisodeRecorder, RecorderError, recover_partials
+from contract.recorder import EpisodeRecorder, RecorderError, recover_partials
 
 FPS = 10
 CAMERAS = {"wrist_left": (32, 48), "wrist_right": (32, 48)}

@@ -9,7 +9,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from control.intervals import wilson_interval
+from contract.intervals import wilson_interval
 from control.tasks import make_task
 from control.tasks.base import Split
 from control.tasks.env import EnvConfig, TaskEnv

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from control.episode import Source, Status, load_episode, validate_episode
-from control.recorder import PARTIAL_PREFIX, recover_partials
+from contract.episode import Source, Status, load_episode, validate_episode
+from contract.recorder import PARTIAL_PREFIX, recover_partials
 
 pytestmark = pytest.mark.system
 

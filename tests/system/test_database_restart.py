@@ -15,8 +15,8 @@ import pytest
 from services import ServerThread, cluster, new_pg_database
 from srvtest import episode_archive
 
+from contract.client import ApiClient
 from server import manage
-from server.client import make_client, request
 from server.models import Role
 from server.settings import Settings
 
@@ -37,38 +37,37 @@ def test_postgres_restart_under_load_loses_and_duplicates_nothing(tmp_path: Path
             answers[response.status_code] += 1
 
         with ServerThread(settings) as server:
-            operator = make_client(server.url, tokens[Role.OPERATOR])
-            session_id = request(operator, "POST", "/sessions",
-                                 json={"name": "restart", "task": "pick"}).json()["id"]
-            robot = request(make_client(server.url, tokens[Role.CONTROL]), "POST", "/robots",
-                            json={"name": "sim-1", "backend": "sim"}).json()["id"]
+            operator = ApiClient(server.url, tokens[Role.OPERATOR])
+            session_id = operator.post("/sessions", {"name": "restart", "task": "pick"})["id"]
+            robot = ApiClient(server.url, tokens[Role.CONTROL]).post(
+                "/robots", {"name": "sim-1", "backend": "sim"})["id"]
             archives = [[episode_archive(tmp_path / f"e{u}", session_id, steps=20 + i)
                          for i in range(EPISODES_EACH)] for u in range(UPLOADERS)]
             started, stop = threading.Event(), threading.Event()
             failures: list[BaseException] = []
 
             def upload(mine: list[bytes]) -> None:
-                client = make_client(server.url, tokens[Role.CONTROL])
-                client.event_hooks["response"] = [counted]
+                client = ApiClient(server.url, tokens[Role.CONTROL], retries=15)
+                client.http.event_hooks["response"] = [counted]
                 try:
                     for archive in mine:
                         sha = hashlib.sha256(archive).hexdigest()
                         # As the control process's link does: retry until the server takes it.
-                        request(client, "POST", "/episodes", retries=15, content=archive,
-                                params={"sha256": sha})
+                        client.request("POST", "/episodes", content=archive,
+                                       params={"sha256": sha})
                         started.set()
                         time.sleep(0.3)
                 except BaseException as e:
                     failures.append(e)
 
             def heartbeat() -> None:
-                client = make_client(server.url, tokens[Role.CONTROL])
-                client.event_hooks["response"] = [counted]
+                client = ApiClient(server.url, tokens[Role.CONTROL], retries=15)
+                client.http.event_hooks["response"] = [counted]
                 while not stop.is_set():
                     try:
-                        request(client, "POST", f"/robots/{robot}/heartbeat", retries=15,
-                                json={"mode": "policy", "in_control": "policy",
-                                      "loop_hz": 500.0, "alerts": []})
+                        client.post(f"/robots/{robot}/heartbeat",
+                                    {"mode": "policy", "in_control": "policy",
+                                     "loop_hz": 500.0, "alerts": []})
                     except BaseException as e:
                         failures.append(e)
                         return
@@ -91,8 +90,7 @@ def test_postgres_restart_under_load_loses_and_duplicates_nothing(tmp_path: Path
             assert failures == []
             assert 503 in answers, f"the outage was never seen: {answers}"
             assert not {code for code in answers if code >= 500} - {503}, answers
-            stored = request(operator, "GET", "/episodes",
-                             params={"session_id": session_id}).json()
+            stored = operator.get("/episodes", session_id=session_id)
             assert len(stored) == UPLOADERS * EPISODES_EACH  # each once: none lost, none twice
             assert len({e["id"] for e in stored}) == len(stored)
             sent = {hashlib.sha256(a).hexdigest() for mine in archives for a in mine}

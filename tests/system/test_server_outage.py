@@ -18,7 +18,7 @@ import httpx
 import pytest
 from services import free_port
 
-from control.recorder import PARTIAL_PREFIX
+from contract.recorder import PARTIAL_PREFIX
 from control.server_link import UPLOADED_MARK
 from server import manage
 from server.models import Role

@@ -14,7 +14,7 @@ import numpy as np
 from fastapi import APIRouter, Query
 from pydantic import BaseModel
 
-from control.episode import EpisodeError, load_episode, unpack
+from contract.episode import EpisodeError, load_episode, unpack
 from server.api.deps import Reader, SessionDep, SettingsDep, StoreDep, not_found, unprocessable
 from server.artifacts import ArtifactStore
 from server.models import Episode
@@ -28,7 +28,7 @@ ACTION, PROPOSAL = "action", "proposal"
 class SourceRun(BaseModel):
     start: int  # first step
     end: int  # one past the last step
-    source: int  # control.episode.Source
+    source: int  # contract.episode.Source
 
 
 class EpisodeTrace(BaseModel):

@@ -1,4 +1,4 @@
-"""Episodes: uploaded as `control.episode.pack` archives, validated by control.episode,
+"""Episodes: uploaded as `contract.episode.pack` archives, validated by contract.episode,
 listed, downloaded and labelled."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 
-from control.episode import (
+from contract.episode import (
     EpisodeError,
     EpisodeMeta,
     read_meta,
@@ -130,7 +130,7 @@ def _ingest(factory: FactoryDep, store: ArtifactStore, staged: Staged, limit: in
 
 
 @router.post("/episodes", status_code=status.HTTP_201_CREATED,
-             summary="upload an episode archive (control.episode.pack); idempotent",
+             summary="upload an episode archive (contract.episode.pack); idempotent",
              responses={200: {"description": "already stored"}, 400: {}, 409: {},
                         413: {}, 415: {}, 422: {}},
              openapi_extra={"requestBody": {"required": True, "content": {

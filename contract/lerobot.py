@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -28,8 +29,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from av.video.stream import VideoStream
 
-from control.episode import EpisodeError, EpisodeSchema, Labels, Mode, Source, load_episode
-from control.recorder import EpisodeRecorder
+from contract.episode import EpisodeError, EpisodeSchema, Labels, Mode, Source, load_episode
+from contract.recorder import EpisodeRecorder
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -160,13 +161,14 @@ def _jsonable(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, An
 # Export
 
 
-def _robot_names() -> tuple[list[str], list[str]]:
-    """Joint names of our follower's state and of its action vector."""
-    from control.robot import models
-    from control.tasks.base import ActionLayout
+@dataclass(frozen=True)
+class JointNames:
+    """What each entry of the state (the follower's joints) and of the action vector is
+    called: LeRobot's `names` of observation.state and action. The robot's description
+    knows them (`control.recording.joint_names`); this package does not."""
 
-    layout = ActionLayout.for_robot(models.follower())
-    return list(layout.joint_names), list(layout.names)
+    state: tuple[str, ...]
+    action: tuple[str, ...]
 
 
 def _open_encoder(file: Path, fps: int, height: int, width: int
@@ -231,7 +233,7 @@ def _tasks_table(tasks: list[str]) -> pa.Table:
                      pa.array(tasks, pa.large_string())], schema=schema)
 
 
-def export_lerobot(episode_dirs: Sequence[Path], out_dir: Path, *,
+def export_lerobot(episode_dirs: Sequence[Path], out_dir: Path, *, names: JointNames,
                    robot_type: str = "robocopilot", task_text: str | None = None) -> Path:
     """Write our episodes, in the given order, as one LeRobot v3.0 dataset in out_dir
     (which must not exist or be empty). `task_text` replaces every episode's task name
@@ -254,7 +256,7 @@ def export_lerobot(episode_dirs: Sequence[Path], out_dir: Path, *,
             raise LeRobotError(f"episode {ep.meta.episode_id} has no follower_position or "
                                "action column")
     fps = first.fps
-    state_names, action_names = _robot_names()
+    state_names, action_names = list(names.state), list(names.action)
     state_size = episodes[0].steps["follower_position"].shape[1]
     action_size = episodes[0].steps["action"].shape[1]
     tasks: list[str] = []
@@ -426,18 +428,19 @@ def _column(table: pa.Table, name: str) -> np.ndarray:
     return col.to_numpy(zero_copy_only=False)
 
 
-def _field_columns(info: dict[str, Any], data: pa.Table) -> dict[str, str]:
+def _field_columns(info: dict[str, Any], data: pa.Table, names: JointNames
+                   ) -> dict[str, str]:
     """LeRobot feature key -> our column name, for the per-frame robot data."""
-    state_names, action_names = _robot_names()
+    state_names, action_names = list(names.state), list(names.action)
     ours = {STATE: ("follower_position", state_names), ACTION: ("action", action_names)}
     mapping = {}
     for key, ft in info["features"].items():
         if ft.get("dtype") in ("video", "image", "string") or key in DEFAULT_FEATURES \
                 or key == INTERVENTION or key not in data.column_names:
             continue
-        name, names = ours.get(key, (None, None))
+        column, expected = ours.get(key, (None, None))
         # Our robot's own columns only when the joint layout is ours, name for name.
-        mapping[key] = name if name and ft.get("names") == names else _safe_name(key)
+        mapping[key] = column if column and ft.get("names") == expected else _safe_name(key)
     if len(set(mapping.values())) != len(mapping):
         raise LeRobotError(f"feature names collide as columns: {sorted(mapping)}")
     return mapping
@@ -457,7 +460,7 @@ def _episode_frames(container: Any, start: float, end: float, fps: int) -> Itera
         yield frame.to_ndarray(format="rgb24")
 
 
-def import_lerobot(dataset_dir: Path, out_root: Path, *, session_id: str,
+def import_lerobot(dataset_dir: Path, out_root: Path, *, session_id: str, names: JointNames,
                    operator: str = "lerobot-import", task: str | None = None) -> list[Path]:
     """Write every episode of a LeRobot v3.0 dataset as one of ours under out_root, as
     warm-up demonstrations (no round). A step is human-driven where `intervention` is true,
@@ -472,7 +475,7 @@ def import_lerobot(dataset_dir: Path, out_root: Path, *, session_id: str,
                               "episodes metadata").sort_by("episode_index")
     data = _read_parquets(sorted((dataset_dir / "data").glob("*/*.parquet")), "data"
                           ).sort_by("index")
-    mapping = _field_columns(info, data)
+    mapping = _field_columns(info, data, names)
     columns = {key: _column(data, key) for key in mapping}
     schema = EpisodeSchema.of(**{mapping[k]: (str(v.dtype), v.shape[1:])
                                  for k, v in columns.items()})

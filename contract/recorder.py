@@ -39,7 +39,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from control.episode import (
+from contract.episode import (
     STEPS_FILE,
     VIDEO_DIR,
     EpisodeMeta,
