@@ -29,6 +29,7 @@ from control.robot import models
 from control.scripted_policy import ExpertPolicy
 from control.tasks.env import TaskEnv
 from control.tasks.pick import PickTask
+from control.timing import Timing
 
 
 def empty_loop(seconds: float, period: float) -> LoopMetrics:
@@ -52,7 +53,8 @@ def control_loop(seconds: float, period: float) -> LoopMetrics:
     runner.start()
     bus = InputBus()
     core = ControlCore(env.robot, sim.leader_robot, sim.follower, sim.leader, sim.base, bus,
-                       runner, lambda: env.task.objects(sim), ControllerConfig(period=period))
+                       runner, lambda: env.task.objects(sim),
+                       ControllerConfig(timing=Timing(joint_period=period)))
     bus.press(Button.START, "benchmark")
     loop = FixedRateLoop(period, realtime=True)
 

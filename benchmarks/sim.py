@@ -38,7 +38,7 @@ def _physics_only(env: TaskEnv, sim_seconds: float) -> float:
 
 
 def _env_run(env: TaskEnv, sim_seconds: float, expert: bool) -> tuple[float, int]:
-    steps = int(sim_seconds / env.config.control_dt)
+    steps = int(sim_seconds / env.config.timing.policy_period)
     done = 0
     seed = 0
     wall = 0.0
@@ -78,7 +78,7 @@ def main() -> None:
         for mode, env, expert in (("env, hold", plain, False), ("env + expert", plain, True),
                                   (f"env + expert + cams {args.camera}", cams, True)):
             wall, steps = _env_run(env, args.seconds, expert)
-            sim_s = steps * env.config.control_dt
+            sim_s = steps * env.config.timing.policy_period
             rows.append({"task": name, "mode": mode, "control_steps_per_s": steps / wall,
                          "physics_steps_per_s": steps * env.substeps / wall,
                          "realtime_factor": sim_s / wall})

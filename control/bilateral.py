@@ -10,6 +10,7 @@ its freshest encoder reading. Leader and follower arm joints share names and ord
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -21,6 +22,41 @@ from control.devices import JointState, MotorCommand
 # compliant on contact (QDD arms are meant to give).
 FOLLOWER_ARM_KP = (260.0, 260.0, 160.0, 160.0, 40.0, 40.0, 40.0)
 FOLLOWER_ARM_KD = (5.0, 5.0, 3.0, 3.0, 0.8, 0.8, 0.8)
+
+
+@dataclass(frozen=True)
+class FollowerGains:
+    """The follower's position-tracking gains, written once: the controller's and the task
+    environment's (the expert's replay) are these."""
+
+    arm_kp: tuple[float, ...] = FOLLOWER_ARM_KP  # per arm joint, shoulder to wrist
+    arm_kd: tuple[float, ...] = FOLLOWER_ARM_KD
+    gripper_kp: float = 3000.0  # N/m: saturates at the 25 N grip force when squeezing
+    gripper_kd: float = 30.0
+    torso_kp: float = 20000.0  # N/m: the gantry is a stiff position axis
+    torso_kd: float = 3000.0
+
+    def per_joint(self, names: Sequence[str], arm_suffixes: Sequence[str]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """kp and kd for each of ``names`` (the follower's joints): `*_gripper`,
+        `torso_lift`, else the arm joint `<side>_<suffix>` (``arm_suffixes``: one arm's
+        joints, shoulder to wrist, as the arm gains are)."""
+        if len(self.arm_kp) != len(arm_suffixes) or len(self.arm_kd) != len(arm_suffixes):
+            raise ValueError(f"{len(arm_suffixes)} arm joints, but {len(self.arm_kp)} kp "
+                             f"and {len(self.arm_kd)} kd")
+        kp, kd = [], []
+        for name in names:
+            if name.endswith("_gripper"):
+                kp.append(self.gripper_kp)
+                kd.append(self.gripper_kd)
+            elif name == "torso_lift":
+                kp.append(self.torso_kp)
+                kd.append(self.torso_kd)
+            else:
+                i = list(arm_suffixes).index(name.split("_", 1)[1])
+                kp.append(self.arm_kp[i])
+                kd.append(self.arm_kd[i])
+        return np.array(kp), np.array(kd)
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ from control.safety import (
 )
 from control.tasks.base import ActionLayout, Observation
 from control.tasks.motion import GRIPPER_OPEN
+from control.timing import Timing
 
 # Leader gains while it tracks the follower in POLICY mode: stiffer than the TELEOP
 # feedback (alpha·kp), so the two arms stay within milliradians and a take-over starts
@@ -44,8 +45,9 @@ POLICY_LEADER_KD = (2.0, 2.0, 1.2, 1.2, 0.3, 0.3, 0.3)
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    period: float = 0.002  # s: the 500 Hz joint loop (the bus limit, DESIGN §6)
-    policy_period: float = 0.05  # s: observations to the policy, and recorded steps (20 Hz)
+    # The joint loop's and the policy's periods (the session's one clock: control.timing).
+    timing: Timing = field(default_factory=Timing)
+    gains: bilateral.FollowerGains = field(default_factory=bilateral.FollowerGains)
     alpha: float = 0.15  # force feedback in TELEOP (paper eq. 1): light to move, still felt
     beta: float = 0.15
     inertia_compensation: float = 0.0  # fraction of the leader's inertia cancelled in TELEOP
@@ -53,10 +55,6 @@ class ControllerConfig:
     policy_leader_kd: tuple[float, ...] = POLICY_LEADER_KD
     handover_blend: float = 0.10  # s over which the follower's target moves to its new source
     policy_max_speed: float = 2.0  # rad/s cap on the arm targets a policy may ask for
-    gripper_kp: float = 3000.0  # N/m; saturates at the 25 N grip force
-    gripper_kd: float = 30.0
-    torso_kp: float = 20000.0
-    torso_kd: float = 3000.0
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     grab: GrabConfig = field(default_factory=GrabConfig)
     grab_takes_over: bool = True  # a detected grab switches POLICY → TELEOP by itself
@@ -119,16 +117,11 @@ class ControlCore:
                                                       / c.safety.velocity_factor)
         self.leader_limits = limits_for(self.arm_names, leader_robot.joint_limits())
         n_arms = len(ARM_SIDES)
-        self.gains = bilateral.BilateralGains(
-            np.tile(bilateral.FOLLOWER_ARM_KP, n_arms), np.tile(bilateral.FOLLOWER_ARM_KD, n_arms),
-            c.alpha, c.beta, c.inertia_compensation)
+        self._kp, self._kd = c.gains.per_joint(names, [j.suffix for j in robot.arm.joints])
+        self.gains = bilateral.BilateralGains(self._kp[self._arm], self._kd[self._arm],
+                                              c.alpha, c.beta, c.inertia_compensation)
         self._leader_kp = np.tile(c.policy_leader_kp, n_arms)
         self._leader_kd = np.tile(c.policy_leader_kd, n_arms)
-        self._kp = np.zeros(len(names))
-        self._kd = np.zeros(len(names))
-        self._kp[self._arm], self._kd[self._arm] = self.gains.kp, self.gains.kd
-        self._kp[self._grip], self._kd[self._grip] = c.gripper_kp, c.gripper_kd
-        self._kp[self._torso], self._kd[self._torso] = c.torso_kp, c.torso_kd
         self._open = GRIPPER_OPEN  # trigger released: the opening experts and policies use
         self.modes = ModeMachine()
         self.modes.policy_deployed = runner is not None
@@ -136,9 +129,10 @@ class ControlCore:
         self._accel_leader = bilateral.AccelerationEstimate(len(self.arm_names))
         self.observer = MomentumObserver(len(self.arm_names), c.grab.observer_gain,
                                          self.leader_model.damping())
-        self._watchdogs = {name: Watchdog(name, c.period, c.safety)
+        self._watchdogs = {name: Watchdog(name, c.timing.joint_period, c.safety)
                            for name in ("follower", "leader")}
-        self._watchdogs["base"] = Watchdog("base", c.period, c.safety, c.safety.base_watchdog)
+        self._watchdogs["base"] = Watchdog("base", c.timing.joint_period, c.safety,
+                                           c.safety.base_watchdog)
         self._fresh: dict[str, bool] = {}
         self.alerts: list[Alert] = []
         self.faults: list[Fault] = []
@@ -209,7 +203,7 @@ class ControlCore:
         if self.mode is Mode.SAFE:
             self._command_safe(f, lead)
         if now + 1e-9 >= self._next_obs:
-            self._next_obs = max(self._next_obs + self.config.policy_period, now)
+            self._next_obs = max(self._next_obs + self.config.timing.policy_period, now)
             try:
                 self._observe(now, f, lead, b, proposal)
             except Exception as exc:  # recorder or operator trouble never stops the motors
@@ -353,7 +347,8 @@ class ControlCore:
             target = self._held(f)
             arm_q = f.position[self._arm]
             start = lead.position if self._leader_setpoint is None else self._leader_setpoint
-            self._leader_setpoint = ramp_toward(start, arm_q, c.safety.align_speed * c.period)
+            self._leader_setpoint = ramp_toward(start, arm_q,
+                                                c.safety.align_speed * c.timing.joint_period)
             if (alignment_error(self._leader_setpoint, arm_q) < 1e-9
                     and alignment_error(lead.position, arm_q) < 0.02):
                 self._aligning = False
@@ -406,7 +401,7 @@ class ControlCore:
         if mode is Mode.POLICY:
             speed = speed.copy()
             speed[self._arm] = np.minimum(speed[self._arm], c.policy_max_speed)
-        step = speed * c.period
+        step = speed * c.timing.joint_period
         target = self._last_target + np.clip(target - self._last_target, -step, step)
         velocity[np.abs(target - wanted) > 1e-12] = 0.0  # no feed-forward into a clamp
         if self._blend_from is not None:
@@ -446,7 +441,7 @@ class ControlCore:
         s = self.config.safety
         kd_f = np.full(len(self.layout.joint_names), s.safe_kd_arm)
         kd_f[self._grip] = s.safe_kd_gripper
-        kd_f[self._torso] = self.config.torso_kd
+        kd_f[self._torso] = self.config.gains.torso_kd
         kd_l = np.full(len(self.arm_names), s.safe_kd_arm)
         for name, device, kd, state, model in (
                 ("follower", self.follower, kd_f, f, self.follower_model),

@@ -19,6 +19,7 @@ from control.devices import BaseDevice, JointDevice
 from control.sim.backend import SimBackend
 from control.tasks.base import Split
 from control.tasks.env import TaskEnv
+from control.timing import physics_steps
 
 
 class Plant(Protocol):
@@ -76,18 +77,16 @@ class Plant(Protocol):
 
 
 class SimPlant:
-    """The MuJoCo robot and leader, as many physics steps per joint cycle as make its
-    period: simulated time keeps the loop's clock at any joint rate."""
+    """The MuJoCo robot and leader, as many physics steps per joint cycle as make the
+    joint period of the env's timing: simulated time keeps the loop's clock at any rate."""
 
     continuous = False
 
     def __init__(self, env: TaskEnv, *, realtime: bool = False,
-                 image_size: tuple[int, int] | None = None, period: float | None = None
-                 ) -> None:
-        """``period``: the joint loop's, in s (default: one physics step)."""
+                 image_size: tuple[int, int] | None = None) -> None:
         if env.sim.leader is None:
             raise ValueError("the control session needs the simulated leader (with_leader)")
-        self.substeps = physics_steps(period, env.sim.timestep) if period is not None else 1
+        self.substeps = physics_steps(env.config.timing.joint_period, env.sim.timestep)
         self.env = env
         self.sim: SimBackend | None = env.sim
         self.follower, self.leader, self.base = env.sim.follower, env.sim.leader, env.sim.base
@@ -131,20 +130,6 @@ class SimPlant:
 
     def close(self) -> None:
         self.env.sim.close()
-
-
-def physics_steps(period: float, timestep: float) -> int:
-    """Physics steps of ``timestep`` in one joint cycle of ``period``; a period that is not
-    a whole number of them is refused (the simulated clock would drift from the loop's)."""
-    if not period > 0 or not timestep > 0:
-        raise ValueError(f"period {period} s and physics timestep {timestep} s must be positive")
-    n = round(period / timestep)
-    if n < 1 or abs(n * timestep - period) > 1e-9 * max(1.0, period):
-        raise ValueError(f"a joint period of {period * 1e3:g} ms is not a whole number of the "
-                         f"simulation's {timestep * 1e3:g} ms physics steps: choose a rate "
-                         f"whose period is a multiple of it (e.g. {1 / timestep:g} Hz, "
-                         f"{1 / (2 * timestep):g} Hz)")
-    return n
 
 
 def sync_leader(env: TaskEnv) -> None:

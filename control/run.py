@@ -143,17 +143,22 @@ class ControlSession:
         self.policy = policy
         self.sink_factory = sink_factory
         if plant is None:
-            env = TaskEnv(make_task(config.task), EnvConfig(image_size=config.image_size),
-                          with_leader=True)
-            plant = SimPlant(env, realtime=config.realtime, image_size=config.image_size,
-                             period=config.controller.period)
+            c = config.controller
+            env = TaskEnv(make_task(config.task), EnvConfig(
+                image_size=config.image_size, timing=c.timing, gains=c.gains), with_leader=True)
+            plant = SimPlant(env, realtime=config.realtime, image_size=config.image_size)
+        elif plant.env.config.timing.policy_period != config.controller.timing.policy_period:
+            # The task env acts and judges episodes on its own policy clock.
+            raise ValueError(f"the plant's task env acts every "
+                             f"{plant.env.config.timing.policy_period:g} s, the controller "
+                             f"every {config.controller.timing.policy_period:g} s")
         if config.operator == "simulated" and plant.sim is None:
             raise ValueError("the simulated operator needs a simulated world (a person holds "
                              "the real leader: operator keyboard or server)")
         self.plant: Plant = plant
         self.env = plant.env
         self.bus = bus or InputBus()
-        self.loop = FixedRateLoop(config.controller.period,
+        self.loop = FixedRateLoop(config.controller.timing.joint_period,
                                   realtime=config.realtime or plant.realtime)
         self._idle_core: ControlCore | None = None  # holds a continuous plant between episodes
         self._powered = False  # the plant's devices started (the first cycle ran)
@@ -193,7 +198,7 @@ class ControlSession:
         self.sink_factory = recorder_factory(
             out, self.env.robot, leader, self.plant.objects(),
             task=self.config.task, session_id=session_id, operator=operator,
-            fps=round(1.0 / self.config.controller.policy_period),
+            fps=self.config.controller.timing.fps,
             cameras=self.plant.camera_sizes(),
             realtime=self.config.realtime or self.plant.realtime, round_id=round_id)
         return recovered
@@ -320,7 +325,7 @@ class ControlSession:
         self.episode_id = getattr(sink, "episode_id", None)
         tally = _Tally()
         state = _EpisodeState(tuple(False for _ in env.task.subtask_names))
-        limit = cfg.episode_seconds or env.task.max_steps * env.config.control_dt
+        limit = cfg.episode_seconds or env.task.max_steps * env.config.timing.policy_period
 
         mouse = self.mouse
         if mouse is not None:
@@ -377,7 +382,7 @@ class ControlSession:
             return True
 
         start = time.perf_counter()
-        self.loop.run(cycle, max_cycles=int((limit + 5.0) / cfg.controller.period))
+        self.loop.run(cycle, max_cycles=int((limit + 5.0) / cfg.controller.timing.joint_period))
         wall = time.perf_counter() - start
         if core.mode is not Mode.IDLE and core.mode is not Mode.SAFE:
             core.modes.handle(Event.STOP)

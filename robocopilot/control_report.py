@@ -43,6 +43,7 @@ def _can_plant(args: argparse.Namespace) -> Plant:
     from control.hardware.plant import CanPlant, is_emulated
     from control.tasks import make_task
     from control.tasks.env import EnvConfig, TaskEnv
+    from control.timing import Timing
 
     try:
         robot = load_config(args.config)
@@ -61,8 +62,9 @@ def _can_plant(args: argparse.Namespace) -> Plant:
                          "--operator keyboard or server")
     if args.emulator_timing and not emulated:
         raise UsageError("--emulator-timing is for the emulated robot (interfaces 'virtual')")
-    env = TaskEnv(make_task(args.task), EnvConfig(image_size=args.cameras if emulated
-                                                  else None), with_leader=True)
+    env = TaskEnv(make_task(args.task), EnvConfig(image_size=args.cameras if emulated else None,
+                                                  timing=Timing.at(args.rate)),
+                  with_leader=True)
     log = Path(args.log_can) if args.log_can else None
     if log is not None and not log.parent.is_dir():
         raise UsageError(f"--log-can {log}: no such directory {log.parent}")
@@ -103,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
     from control.scripted_policy import Degradation, ExpertPolicy
     from control.server_link import ServerLink
     from control.tasks import TASKS, make_task
+    from control.timing import Timing
 
     if args.task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
@@ -140,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     config = SimRunConfig(task=args.task, episodes=args.episodes, seed=args.seed,
                           split=args.split, operator=args.operator,
                           realtime=args.realtime or args.operator in ("keyboard", "server"),
-                          controller=ControllerConfig(period=1.0 / args.rate,
+                          controller=ControllerConfig(timing=Timing.at(args.rate),
                                                       help_threshold=args.help_threshold,
                                                       safety=safety),
                           image_size=args.cameras,

@@ -21,6 +21,7 @@ from control.hardware.plant import CanPlant, is_emulated
 from control.run import ControlSession, SimRunConfig
 from control.tasks import make_task
 from control.tasks.env import TaskEnv
+from control.timing import Timing
 from tests.test_hardware_backend import EXAMPLE
 
 RATE = 100.0  # Hz: the emulators share this interpreter with the host (see issue notes)
@@ -94,7 +95,7 @@ def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
         return sinks[-1]
 
     config = SimRunConfig("pick", episodes=2, controller=ControllerConfig(
-        period=1 / RATE, safety=SafetyConfig(watchdog_periods=10.0)))
+        timing=Timing.at(RATE), safety=SafetyConfig(watchdog_periods=10.0)))
     session = ControlSession(config, None, sink, plant=plant)
     assert plant.coupling is not None
     try:
@@ -276,7 +277,7 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
     plant = emulated_plant(base_feedback_timeout=1.0)
     bus = InputBus()
     session = ControlSession(SimRunConfig("pick", controller=ControllerConfig(
-        period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0))), None, None, bus,
+        timing=Timing.at(RATE), safety=SafetyConfig(watchdog_periods=30.0))), None, None, bus,
         plant=plant)
     session.sink_factory = recorder_factory(
         outbox, models.follower(), models.leader(), plant.objects(), task="pick",
@@ -382,7 +383,7 @@ def test_an_e_stop_while_an_episode_is_set_up_stops_it_until_a_reset_at_the_robo
 
     plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
     config = SimRunConfig("pick", episode_seconds=1.0, controller=ControllerConfig(
-        period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0)))
+        timing=Timing.at(RATE), safety=SafetyConfig(watchdog_periods=30.0)))
     session = ControlSession(config, None, plant=plant)
     discarded: list[int] = []
 
@@ -448,7 +449,7 @@ def test_a_base_gone_silent_stops_the_robot_the_buttons_still_count_and_a_reset_
 
     plant = emulated_plant(base_feedback_timeout=0.2)
     config = SimRunConfig("pick", episode_seconds=4.0, controller=ControllerConfig(
-        period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0)))
+        timing=Timing.at(RATE), safety=SafetyConfig(watchdog_periods=30.0)))
     session = ControlSession(config, None, plant=plant)
     assert plant.coupling is not None and plant.coupling.emulators.base is not None
     base = plant.coupling.emulators.base
@@ -484,7 +485,7 @@ def test_a_motor_reporting_an_error_stops_the_robot():
 
     plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
     config = SimRunConfig("pick", episode_seconds=1.5, controller=ControllerConfig(
-        period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0)))
+        timing=Timing.at(RATE), safety=SafetyConfig(watchdog_periods=30.0)))
     session = ControlSession(config, None, plant=plant)
     assert plant.coupling is not None
     elbow = plant.coupling.emulators.motors["left_arm"]
@@ -516,7 +517,7 @@ def test_the_hold_after_each_episode_starts_where_it_left_the_robot_and_a_stop_s
 
     plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
     config = SimRunConfig("pick", episode_seconds=2.0, controller=ControllerConfig(
-        period=1 / RATE, safety=SafetyConfig(watchdog_periods=30.0)))
+        timing=Timing.at(RATE), safety=SafetyConfig(watchdog_periods=30.0)))
     session = ControlSession(config, None, plant=plant)
     starts: list[np.ndarray] = []
     try:

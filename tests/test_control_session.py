@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from contract.episode import Source, load_episode, validate_episode
+from control.bilateral import FollowerGains
 from control.controller import ControllerConfig
 from control.inputs import InputBus
+from control.plant import SimPlant
 from control.policy import RunnerConfig
 from control.recording import recorder_factory
 from control.robot import models
@@ -20,6 +22,8 @@ from control.scripted_policy import Degradation, ExpertPolicy
 from control.sim_operator import OperatorConfig, SimulatedOperator
 from control.tasks import make_task
 from control.tasks.base import ActionLayout, Observation
+from control.tasks.env import EnvConfig, TaskEnv
+from control.timing import Timing, physics_steps
 
 
 def _session(tmp_path: Path | None, seed: int = 1, policy: bool = True,
@@ -447,7 +451,7 @@ def test_simulated_time_keeps_the_joint_loops_clock_and_an_episode_lasts_its_lim
     of simulated time ends there (the cycle budget, limit + 5 s of cycles, would cut it at
     half its time if a 250 Hz cycle stepped the physics only once)."""
     config = SimRunConfig(task="pick", operator="none", episode_seconds=6.0,
-                          controller=ControllerConfig(period=1.0 / rate))
+                          controller=ControllerConfig(timing=Timing.at(rate)))
     session = ControlSession(config, _Still(ActionLayout.for_robot(models.follower()).size))
     try:
         summary = session.episode(0)
@@ -460,11 +464,41 @@ def test_simulated_time_keeps_the_joint_loops_clock_and_an_episode_lasts_its_lim
 
 
 def test_a_joint_period_that_is_not_whole_physics_steps_is_refused() -> None:
-    from control.plant import physics_steps
-
     assert physics_steps(0.002, 0.002) == 1 and physics_steps(0.004, 0.002) == 2
     for period in (0.003, 0.001):
         with pytest.raises(ValueError, match="not a whole number"):
             physics_steps(period, 0.002)
     with pytest.raises(ValueError, match="not a whole number"):
-        ControlSession(SimRunConfig(task="pick", controller=ControllerConfig(period=1 / 300)))
+        ControlSession(SimRunConfig(task="pick",
+                                    controller=ControllerConfig(timing=Timing.at(300))))
+
+
+def test_timing_refuses_periods_that_cannot_run() -> None:
+    assert Timing.at(250).joint_period == pytest.approx(0.004) and Timing().fps == 20
+    for bad in (dict(joint_period=0.0), dict(policy_period=-0.05),
+                dict(joint_period=0.01, policy_period=0.005)):
+        with pytest.raises(ValueError):
+            Timing(**bad)
+
+
+def test_the_session_owns_the_timing_and_the_gains_its_task_env_runs_on() -> None:
+    gains = FollowerGains(gripper_kp=2000.0, torso_kd=2500.0)
+    config = SimRunConfig(task="pick", operator="none", controller=ControllerConfig(
+        timing=Timing(joint_period=0.004, policy_period=0.1), gains=gains))
+    session = ControlSession(config)
+    try:
+        assert session.env.config.timing == config.controller.timing
+        assert session.env.config.gains == gains
+        assert session.env.substeps == 50  # 0.1 s of 2 ms physics steps per action
+        grip = session.env.layout.joint_names.index("left_gripper")
+        assert session.env._kp[grip] == 2000.0
+    finally:
+        session.close()
+    # A plant made elsewhere (the buses, the rollouts) must act on the controller's clock.
+    env = TaskEnv(make_task("pick"), EnvConfig(timing=Timing(policy_period=0.1)),
+                  with_leader=True)
+    try:
+        with pytest.raises(ValueError, match=r"acts every 0\.1 s"):
+            ControlSession(SimRunConfig(task="pick", operator="none"), plant=SimPlant(env))
+    finally:
+        env.sim.close()

@@ -168,7 +168,8 @@ def test_checkpoint_round_trip_policy_on_a_task_env(demos: Path, tmp_path: Path)
     np.testing.assert_array_equal(chunk, second.infer([obs]))  # identical actions
     lower, upper = env.joint_limits
     assert np.all(chunk[:, :17] >= lower) and np.all(chunk[:, :17] <= upper)
-    assert first.obs_horizon == 2 and first.action_dt == pytest.approx(env.config.control_dt)
+    assert first.obs_horizon == 2
+    assert first.action_dt == pytest.approx(env.config.timing.policy_period)
     # The chunk drives the simulated robot.
     step = env.step(chunk[0])
     assert first.infer([obs, step.observation]).shape == (16, 20)

@@ -11,26 +11,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.bilateral import FOLLOWER_ARM_KD, FOLLOWER_ARM_KP, tracking_command
+from control.bilateral import FollowerGains, tracking_command
 from control.robot import models
 from control.robot.description import RobotDescription
 from control.robot.dynamics import RobotModel
 from control.sim import world
 from control.sim.backend import SimBackend
 from control.tasks.base import ActionLayout, Observation, Split, Task
+from control.timing import Timing, physics_steps
 
 
 @dataclass(frozen=True)
 class EnvConfig:
-    control_dt: float = 0.05  # s between actions: 20 Hz, inside the 10–30 Hz policy band
+    # Actions every policy period (the session passes its own: control.timing).
+    timing: Timing = field(default_factory=Timing)
     image_size: tuple[int, int] | None = None  # (height, width) of wrist images; None: none
     realtime: bool = False  # pace simulated time to the wall clock (a person in the loop)
-    arm_kp: tuple[float, ...] = FOLLOWER_ARM_KP  # per arm joint, shoulder to wrist
-    arm_kd: tuple[float, ...] = FOLLOWER_ARM_KD
-    gripper_kp: float = 3000.0  # N/m: saturates at the 25 N grip force when squeezing
-    gripper_kd: float = 30.0
-    torso_kp: float = 20000.0  # N/m: the gantry is a stiff position axis
-    torso_kd: float = 3000.0
+    gains: FollowerGains = field(default_factory=FollowerGains)  # the controller's
     world: world.WorldConfig = field(default_factory=world.WorldConfig)
 
 
@@ -63,8 +60,9 @@ class TaskEnv:
         if self.layout.joint_names != self.sim.follower.joint_names:
             raise RuntimeError("action layout and follower device disagree on joint order")
         self.dynamics = RobotModel(self.robot, self.layout.joint_names)
-        self.substeps = max(1, round(self.config.control_dt / self.sim.timestep))
-        self._kp, self._kd = self._gains()
+        self.substeps = physics_steps(self.config.timing.policy_period, self.sim.timestep)
+        self._kp, self._kd = self.config.gains.per_joint(
+            self.layout.joint_names, [j.suffix for j in self.robot.arm.joints])
         limits = self.robot.joint_limits()
         self._lower = np.array([limits[n].lower for n in self.layout.joint_names])
         self._upper = np.array([limits[n].upper for n in self.layout.joint_names])
@@ -72,22 +70,6 @@ class TaskEnv:
         self._progress: list[bool] = []
         self.steps = 0
         self.episode: dict[str, object] = {}
-
-    def _gains(self) -> tuple[np.ndarray, np.ndarray]:
-        c = self.config
-        kp, kd = [], []
-        for name in self.layout.joint_names:
-            if name.endswith("_gripper"):
-                kp.append(c.gripper_kp)
-                kd.append(c.gripper_kd)
-            elif name == "torso_lift":
-                kp.append(c.torso_kp)
-                kd.append(c.torso_kd)
-            else:
-                i = [j.suffix for j in self.robot.arm.joints].index(name.split("_", 1)[1])
-                kp.append(c.arm_kp[i])
-                kd.append(c.arm_kd[i])
-        return np.array(kp), np.array(kd)
 
     @property
     def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +111,7 @@ class TaskEnv:
             raise ValueError("action holds NaN or inf")
         goal = np.clip(self.layout.joints(action), self._lower, self._upper)
         start = self._target
-        velocity = (goal - start) / self.config.control_dt
+        velocity = (goal - start) / self.config.timing.policy_period
         self.sim.base.write(*self.layout.base(action))
         for k in range(1, self.substeps + 1):
             target = start + (goal - start) * (k / self.substeps)
