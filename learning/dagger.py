@@ -20,10 +20,9 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from control.run import EpisodeSummary
 from control.sim_operator import OperatorConfig
 from control.tasks.base import Split
-from control.tasks.evaluation import Summary
+from control.tasks.evaluation import EpisodeResult, Summary
 from learning.config import StepRule, TrainConfig, small_config
 from learning.rollouts import RolloutSpec, run_episodes
 
@@ -135,7 +134,7 @@ Progress = Callable[[str], None]  # one line of news per stage and episode
 @dataclass(frozen=True)
 class Collected:
     folder: Path
-    episodes: list[EpisodeSummary]
+    episodes: list[EpisodeResult]
 
     @property
     def steps(self) -> int:
@@ -156,7 +155,7 @@ def collect(spec: RolloutSpec, seeds: range, workers: int, say: Progress) -> Col
     folder = spec.out
     mark = _summaries_path(folder)
     if mark.is_file():
-        return Collected(folder, [EpisodeSummary(**{**d, "subtasks": tuple(d["subtasks"]),
+        return Collected(folder, [EpisodeResult(**{**d, "subtasks": tuple(d["subtasks"]),
                                                     "alerts": tuple(d["alerts"])})
                                   for d in json.loads(mark.read_text())])
     if folder.exists():  # a collection cut short: its episodes would skew the round
@@ -164,7 +163,7 @@ def collect(spec: RolloutSpec, seeds: range, workers: int, say: Progress) -> Col
     folder.mkdir(parents=True)
     done = 0
 
-    def heard(e: EpisodeSummary) -> None:
+    def heard(e: EpisodeResult) -> None:
         nonlocal done
         done += 1
         say(f"  {folder.name} {done}/{len(seeds)}: seed {e.seed} "
@@ -202,7 +201,7 @@ def _evaluate(checkpoint: Path, c: TeachConfig, say: Progress) -> Summary:
     seeds = c.seeds("eval", c.eval_episodes)
     done = 0
 
-    def heard(e: EpisodeSummary) -> None:
+    def heard(e: EpisodeResult) -> None:
         nonlocal done
         done += 1
         say(f"  evaluating {checkpoint.name} {done}/{len(seeds)}: seed {e.seed} "

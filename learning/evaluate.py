@@ -7,7 +7,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from control.run import EpisodeSummary
 from control.tasks.base import Split
 from control.tasks.evaluation import EpisodeResult, Summary, summarize
 from learning.rollouts import RolloutSpec, run_episodes
@@ -15,7 +14,7 @@ from learning.rollouts import RolloutSpec, run_episodes
 
 def evaluate(policy_path: Path, task: str, episodes: int, seed: int = 0, split: Split = "test",
              workers: int = 2, num_inference_steps: int | None = None,
-             on_episode: Callable[[EpisodeSummary], None] | None = None,
+             on_episode: Callable[[EpisodeResult], None] | None = None,
              episode_seconds: float | None = None, side_by_side: int | None = None
              ) -> Summary:
     """Episodes ``seed`` … ``seed + episodes - 1`` with nobody at the leader, up to
@@ -24,10 +23,8 @@ def evaluate(policy_path: Path, task: str, episodes: int, seed: int = 0, split: 
     spec = RolloutSpec(task, Path(policy_path), split, "none",
                        num_inference_steps=num_inference_steps,
                        episode_seconds=episode_seconds)
-    runs = run_episodes(spec, range(seed, seed + episodes), workers, on_episode, side_by_side)
     # A take-over with nobody at the leader (a grab detected from contact forces) hands
     # the robot to no one: the episode counts as the failure it then is.
-    results = [EpisodeResult(r.seed, r.success, r.subtasks, r.steps, r.sim_time, r.wall_time,
-                             {"human_steps": r.human_steps, "alerts": list(r.alerts)})
-               for r in runs]
+    results = run_episodes(spec, range(seed, seed + episodes), workers, on_episode,
+                           side_by_side)
     return summarize(task, split, results)

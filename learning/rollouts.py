@@ -2,7 +2,7 @@
 policy's episodes stepped side by side in each with one forward pass for all of them
 (`learning.inference_batch`).
 
-The same path the robot runs (`control.run.ControlSession`: the control core at the joint rate,
+The same path the robot runs (`control.session.ControlSession`: the control core at the joint rate,
 the bilateral controller, the policy runner replanning every action horizon), so what is
 measured here is what the operator would see: the policy alone for evaluation, or the
 simulated operator watching it, taking over and recording for DAgger's data collection.
@@ -20,9 +20,10 @@ from queue import Empty
 from typing import TYPE_CHECKING, Literal
 
 from control.policy import Policy
-from control.run import ControlSession, EpisodeSummary, SimRunConfig
+from control.session import ControlSession, SimRunConfig
 from control.sim_operator import OperatorConfig
 from control.tasks.base import Split
+from control.tasks.evaluation import EpisodeResult
 
 if TYPE_CHECKING:
     from learning.inference_batch import BatchedPolicy, InferenceBatcher
@@ -83,7 +84,7 @@ class _Worker:
         self.sessions: list[tuple[ControlSession, BatchedPolicy | None]] = []
         self.batcher: InferenceBatcher | None = None
 
-    def episodes(self, seeds: Sequence[int], on_episode: Callable[[EpisodeSummary], None],
+    def episodes(self, seeds: Sequence[int], on_episode: Callable[[EpisodeResult], None],
                  side_by_side: int | None = None) -> None:
         """Every seed's episode, up to ``side_by_side`` at a time (default: all), each
         reported to ``on_episode`` as it ends."""
@@ -133,8 +134,8 @@ def _process(spec: RolloutSpec, seeds: list[int], side_by_side: int | None,
 
 
 def run_episodes(spec: RolloutSpec, seeds: Sequence[int], workers: int = 2,
-                 on_episode: Callable[[EpisodeSummary], None] | None = None,
-                 side_by_side: int | None = None) -> list[EpisodeSummary]:
+                 on_episode: Callable[[EpisodeResult], None] | None = None,
+                 side_by_side: int | None = None) -> list[EpisodeResult]:
     """One episode per seed, sorted by seed; ``on_episode`` hears each as it finishes.
 
     The seeds are shared out over ``workers`` processes; in each, a policy's episodes run
@@ -142,9 +143,9 @@ def run_episodes(spec: RolloutSpec, seeds: Sequence[int], workers: int = 2,
     for all of them."""
     seeds = list(seeds)
     workers = max(1, min(workers, len(seeds)))
-    results: list[EpisodeSummary] = []
+    results: list[EpisodeResult] = []
 
-    def heard(summary: EpisodeSummary) -> None:
+    def heard(summary: EpisodeResult) -> None:
         results.append(summary)
         if on_episode is not None:
             on_episode(summary)
@@ -177,7 +178,7 @@ def run_episodes(spec: RolloutSpec, seeds: Sequence[int], workers: int = 2,
                 continue
             if kind == "error":
                 raise RuntimeError(f"a rollout process failed:\n{payload}")
-            assert isinstance(payload, EpisodeSummary)
+            assert isinstance(payload, EpisodeResult)
             heard(payload)
         for p in procs:
             p.join()

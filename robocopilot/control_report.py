@@ -100,10 +100,10 @@ def run(args: argparse.Namespace) -> int:
     from control.controller import ControllerConfig
     from control.inputs import InputBus
     from control.robot import models
-    from control.run import ControlSession, SimRunConfig
     from control.safety import SafetyConfig
     from control.scripted_policy import Degradation, ExpertPolicy
     from control.server_link import ServerLink
+    from control.session import ControlSession, SimRunConfig
     from control.tasks import TASKS, make_task
     from control.timing import Timing
 
@@ -205,9 +205,9 @@ def run(args: argparse.Namespace) -> int:
     err = Console(stderr=True)
 
     def show(e: object) -> None:
-        from control.run import EpisodeSummary
+        from control.tasks.evaluation import EpisodeResult
 
-        assert isinstance(e, EpisodeSummary)
+        assert isinstance(e, EpisodeResult)
         rows.append(e)
         err.print(f"episode seed {e.seed}: {'success' if e.success else 'failure'}, "
                   f"{e.steps} steps, {e.human_steps} by the person, "

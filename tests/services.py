@@ -3,6 +3,7 @@ initdb/pg_ctl, and free loopback ports (importable: tests/ is on sys.path)."""
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import ipaddress
 import os
@@ -14,7 +15,7 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -147,3 +148,33 @@ def listening_addresses(port: int) -> set[str]:
                 words = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
                 found.add(str(ipaddress.ip_address(words)))
     return found
+
+
+def wait_while_moving(done: Callable[[], bool], progress: Callable[[], object], what: str,
+                      stall: float = 90.0, poll: float = 0.5) -> None:
+    """Wait until ``done()``. Fails only when ``progress()`` (a snapshot of what the work
+    changes as it goes: bytes written, a job's progress, the robot's mode) stays the same
+    for ``stall`` s: a hang, not a machine slowed down by other work."""
+    start = since = time.monotonic()
+    last = progress()
+    seen = [(0.0, last)]  # the last changes, for the failure's message
+    while not done():
+        now = progress()
+        if now != last:
+            last, since = now, time.monotonic()
+            seen = [*seen[-9:], (since - start, now)]
+        if time.monotonic() - since >= stall:
+            changes = "\n".join(f"  {t:7.1f} s: {snapshot!r}" for t, snapshot in seen)
+            raise AssertionError(f"{what}: nothing moved for {stall:.0f} s; the last "
+                                 f"changes:\n{changes}")
+        time.sleep(poll)
+
+
+def tree_size(root: Path) -> tuple[int, int]:
+    """Files and bytes under ``root`` (0, 0 when it does not exist): a recorder's progress."""
+    sizes = []
+    for path in root.rglob("*") if root.exists() else ():
+        with contextlib.suppress(FileNotFoundError):  # the recorder renames as it goes
+            if path.is_file():
+                sizes.append(path.stat().st_size)
+    return len(sizes), sum(sizes)

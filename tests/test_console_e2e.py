@@ -22,7 +22,7 @@ import httpx
 import numpy as np
 import pytest
 from playwright.sync_api import Page, expect
-from services import ServerThread, free_port
+from services import ServerThread, free_port, tree_size, wait_while_moving
 
 from server import manage
 from server.models import Role
@@ -104,6 +104,24 @@ def _path_pixels(image: np.ndarray) -> np.ndarray:
     return (b > 180) & (b - r > 100) & (b - g > 60)
 
 
+def _robot_progress(stack: dict[str, Any]) -> object:
+    """What an episode changes as it runs: the robot's mode and episode, and the recording
+    growing in the control process's outbox."""
+    [robot] = stack["api"].get("/robots").json()
+    return (robot["state"].get("mode"), robot["state"].get("episode_id"),
+            tree_size(stack["root"] / "outbox"))
+
+
+def _job_progress(api: httpx.Client) -> object:
+    jobs = api.get("/jobs").json()
+    return [(j["status"], j["progress"], j["attempts"], len(j["log_tail"])) for j in jobs]
+
+
+def _job_settled(api: httpx.Client) -> bool:
+    jobs = api.get("/jobs").json()
+    return bool(jobs) and jobs[0]["status"] not in ("queued", "running")
+
+
 def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: Path) -> None:
     api, url = stack["api"], stack["url"]
     page.goto(url + "/")
@@ -123,7 +141,10 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     expect(page.locator("#rounds .round.open")).to_have_count(1, timeout=20_000)
     page.click("#start-episode")
     rows = page.locator("#episodes-table tbody tr[data-id]")
-    expect(rows).to_have_count(1, timeout=90_000)  # live, over SSE
+    # As long as the robot records, a slow machine is only slow (a seed may run beside).
+    wait_while_moving(lambda: rows.count() >= 1, lambda: _robot_progress(stack),
+                      "the warm-up episode")
+    expect(rows).to_have_count(1)  # live, over SSE
     expect(page.locator("#statistics")).to_contain_text("1 episodes")
     # The recording came labelled by the simulated operator's own judgement; the person
     # overrules it from the keyboard.
@@ -144,7 +165,9 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     page.fill("#job-params", json.dumps(JOB_PARAMS))
     page.click("#enqueue button[type=submit]")
     job = page.locator("#jobs tbody tr").first
-    expect(job.locator(".badge")).to_have_text("succeeded", timeout=180_000)
+    wait_while_moving(lambda: _job_settled(api), lambda: _job_progress(api),
+                      "the training job")
+    expect(job.locator(".badge")).to_have_text("succeeded")
     policy_row = page.locator("#policies tbody tr").first
     expect(policy_row).not_to_contain_text("No policies yet")
     [policy] = api.get("/policies").json()
@@ -161,17 +184,18 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     page.click("#start-episode")
     # The tiny policy is poor, so the simulated operator takes over; the policy goes on
     # proposing either way, and the view draws it.
-    expect(page.locator("#robot-mode")).to_have_text(re.compile("policy|teleop"),
-                                                     timeout=60_000)
+    shown = page.locator("#robot-mode")  # its text, as the DOM holds it (CSS upper-cases it)
+    wait_while_moving(lambda: re.search("policy|teleop", shown.text_content() or "") is not None,
+                      lambda: (shown.text_content(), _robot_progress(stack)),
+                      "the DAgger episode's start")
     [robot] = api.get("/robots").json()
     running = robot["state"]
     assert running["episode_id"] and running["loop_hz"] > 50, running  # the panel shows both
-    # Frames of the view until the drawn proposal has changed (a loaded machine runs the
-    # robot's loop and the view slowly, so allow some time).
+    # Frames of the view until the drawn proposal has changed, while the episode runs (a
+    # loaded machine runs the robot's loop and the view slowly).
     first = _view(page)
-    deadline = time.monotonic() + 30
     moved = 0
-    while time.monotonic() < deadline:
+    while api.get("/robots").json()[0]["state"].get("episode_id"):
         page.wait_for_timeout(150)  # a screenshot takes longer than a chunk (0.4 s) here
         frame = _view(page)
         if _path_pixels(first).sum() < 50:
@@ -183,6 +207,8 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     page.screenshot(path=str(tmp_path / "dagger.png"), full_page=True)
     assert _path_pixels(first).sum() >= 50, "no proposed path was drawn"
     assert moved > 20, "the proposed path did not move"
-    expect(rows).to_have_count(2, timeout=120_000)
+    wait_while_moving(lambda: rows.count() >= 2, lambda: _robot_progress(stack),
+                      "the DAgger episode")
+    expect(rows).to_have_count(2)
     stored = api.get("/episodes", params={"session_id": session_id}).json()
     assert {e["policy_id"] for e in stored} == {None, policy["id"]}

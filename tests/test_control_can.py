@@ -18,7 +18,7 @@ from control.devices import MotorCommand
 from control.hardware.canlog import Decoder, parse_line
 from control.hardware.config import ConfigError, as_virtual, load_config
 from control.hardware.plant import CanPlant, is_emulated
-from control.run import ControlSession, SimRunConfig
+from control.session import ControlSession, SimRunConfig
 from control.tasks import make_task
 from control.tasks.env import TaskEnv
 from control.timing import Timing
@@ -378,8 +378,8 @@ def test_an_e_stop_while_an_episode_is_set_up_stops_it_until_a_reset_at_the_robo
     hold's core. A reset at the held robot then clears it for the next episode."""
     from control.controller import ControllerConfig
     from control.inputs import Button
-    from control.run import RobotInSafe
     from control.safety import SafetyConfig
+    from control.session import RobotInSafe
 
     plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
     config = SimRunConfig("pick", episode_seconds=1.0, controller=ControllerConfig(

@@ -16,8 +16,8 @@ from contract.episode import Source, load_episode
 from control.controller import ControllerConfig
 from control.policy import RunnerConfig
 from control.robot import models
-from control.run import ControlSession, SimRunConfig
 from control.scripted_policy import ExpertPolicy
+from control.session import ControlSession, SimRunConfig
 from control.sim_operator import OperatorConfig
 from control.tasks import make_task
 from control.tasks.base import Observation

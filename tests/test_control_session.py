@@ -17,8 +17,8 @@ from control.plant import SimPlant
 from control.policy import RunnerConfig
 from control.recording import recorder_factory
 from control.robot import models
-from control.run import ControlSession, SimRunConfig
 from control.scripted_policy import Degradation, ExpertPolicy
+from control.session import ControlSession, SimRunConfig
 from control.sim_operator import OperatorConfig, SimulatedOperator
 from control.tasks import make_task
 from control.tasks.base import ActionLayout, Observation

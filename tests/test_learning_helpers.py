@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from control.run import ControlSession, SimRunConfig
+from control.session import ControlSession, SimRunConfig
 from learning.config import PolicyConfig, TrainConfig
 
 # One thread per test process: pytest-xdist already runs one process per core, and

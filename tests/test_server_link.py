@@ -15,8 +15,8 @@ from services import ServerThread
 from control.inputs import Button, InputBus
 from control.recording import recorder_factory
 from control.robot import models
-from control.run import ControlSession, SimRunConfig
 from control.server_link import REJECTED_MARK, UPLOADED_MARK, LinkConfig, ServerLink
+from control.session import ControlSession, SimRunConfig
 from server.models import Role
 
 

@@ -53,7 +53,7 @@ def test_view_poses_the_robots_and_buttons_press_the_handle() -> None:
 
 
 def test_a_session_keeps_the_view_live_with_wrist_images() -> None:
-    from control.run import ControlSession, SimRunConfig
+    from control.session import ControlSession, SimRunConfig
 
     session = ControlSession(SimRunConfig(task="pick", image_size=(32, 32), episode_seconds=0.3))
     view = session.attach_view(port=0)
@@ -72,8 +72,8 @@ def test_dragging_a_hand_gizmo_takes_over_and_the_follower_follows() -> None:
     left hand 8 cm up takes over from the policy; IK on the leader and the bilateral law
     bring the follower's hand there; the right hand holds its place."""
     from control.robot.dynamics import RobotModel
-    from control.run import ControlSession, SimRunConfig
     from control.scripted_policy import ExpertPolicy
+    from control.session import ControlSession, SimRunConfig
     from control.tasks import make_task
 
     robot = models.follower()

@@ -17,13 +17,24 @@ from control.tasks.env import EnvConfig, TaskEnv
 
 @dataclass(frozen=True)
 class EpisodeResult:
+    """How one episode went: one of the scripted expert's, or one the control process ran
+    (`ControlSession.episode`), which also says who drove and what the copilot asked."""
+
     seed: int
     success: bool
     subtasks: tuple[bool, ...]
-    steps: int
+    steps: int  # recorded steps, at the policy rate
     sim_time: float
     wall_time: float
     info: dict[str, object] = field(default_factory=dict)
+    human_steps: int = 0
+    interventions: int = 0  # take-overs from the policy
+    saved: str | None = None  # the recording's folder, when it was kept
+    alerts: tuple[str, ...] = ()
+    help_requests: int = 0  # times the copilot asked for help
+    # take-overs that came within HELP_WINDOW s after a request: the requests that were right
+    interventions_after_help: int = 0
+    gave_up: bool = False  # the simulated operator ended it, stuck (OperatorConfig.give_up)
 
 
 @dataclass(frozen=True)
