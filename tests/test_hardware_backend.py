@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from services import wait_while_moving
 
 from control.devices import MotorCommand
 from control.hardware.backend import build_devices, start_emulators
@@ -72,9 +73,8 @@ def test_follower_leader_and_base_end_to_end(pipelined):
             # The torso drum: 0.1 m is 2 motor radians at 0.05 m/rad.
             torso = emulators.motors["torso"].snapshot(1)
             assert torso.position == pytest.approx(2.0, abs=0.1)
-            deadline = time.monotonic() + 2.0
-            while base.read().pose[0] < 0.05 and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_while_moving(lambda: base.read().pose[0] >= 0.05,
+                              lambda: base.read().pose[0], "the base driving", poll=0.05)
             assert base.read().pose[0] > 0.05
             assert f.faults() == [] and base.faults() == []
         finally:

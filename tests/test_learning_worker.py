@@ -17,7 +17,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from services import ServerThread, new_pg_database
+from services import ServerThread, new_pg_database, wait_while_moving
 from test_learning_helpers import TINY_POLICY, record_demos
 
 from contract.episode import pack
@@ -80,6 +80,12 @@ def _enqueue(server: dict[str, Any], **params: Any) -> str:
 def _job(server: dict[str, Any], job_id: str) -> dict[str, Any]:
     job: dict[str, Any] = server["operator"].get(f"/jobs/{job_id}").json()
     return job
+
+
+def _job_progress(server: dict[str, Any], job_id: str) -> object:
+    """What a job changes as it runs (not its heartbeat, which a hung job still sends)."""
+    job = _job(server, job_id)
+    return job["status"], job["progress"], job["attempts"], len(job["log_tail"])
 
 
 def _finetune(server: dict[str, Any], worker: Worker, base_policy_id: str) -> dict[str, Any]:
@@ -205,11 +211,12 @@ def test_two_workers_share_the_queue_and_stop_cleanly(server: dict[str, Any],
         for k in range(2)]
     try:
         jobs = [_enqueue(server, steps=200, seed=10 + k) for k in range(4)]
-        deadline = time.monotonic() + 240
-        while not all(_job(server, j)["status"] == "succeeded" for j in jobs):
-            assert time.monotonic() < deadline, [_job(server, j) for j in jobs]
+        def settled() -> bool:
             assert all(p.poll() is None for p in procs)
-            time.sleep(0.3)
+            return all(_job(server, j)["status"] == "succeeded" for j in jobs)
+
+        wait_while_moving(settled, lambda: [_job_progress(server, j) for j in jobs],
+                          "four jobs on two workers")
         done = [_job(server, j) for j in jobs]
         assert {j["worker"] for j in done} == {"scale-0", "scale-1"}
         assert all(j["attempts"] == 1 for j in done)
@@ -253,9 +260,8 @@ def test_cancelling_a_data_parallel_job_ends_every_rank(server: dict[str, Any],
                     ranks=2)
     runner = threading.Thread(target=worker.run_once)
     runner.start()
-    deadline = time.monotonic() + 120
-    while (_job(server, job_id)["progress"] or 0) <= 0 and time.monotonic() < deadline:
-        time.sleep(0.2)
+    wait_while_moving(lambda: (_job(server, job_id)["progress"] or 0) > 0,
+                      lambda: _job_progress(server, job_id), "the ranks' first progress")
     assert (_job(server, job_id)["progress"] or 0) > 0  # the ranks are training
     assert server["operator"].post(f"/jobs/{job_id}/cancel").status_code == 200
     runner.join(timeout=60)
