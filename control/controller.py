@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control import bilateral
+from control import bilateral, command
 from control.devices import BaseDevice, BaseState, JointDevice, JointState, MotorCommand
 from control.inputs import Button, InputBus
 from control.modes import Event, Mode, ModeMachine, Source, Transition
@@ -109,6 +109,7 @@ class ControlCore:
         self._arm = np.array([names.index(n) for n in self.arm_names])
         self._grip = np.array([names.index(robot.gripper_joint_name(s)) for s in ARM_SIDES])
         self._torso = names.index("torso_lift")
+        self._joints = command.Joints(self._arm, self._grip, self._torso)
         self.follower_model = RobotModel(robot, names)
         self.leader_model = RobotModel(leader_robot, self.arm_names)
         self.follower_limits = limits_for(names, robot.joint_limits())
@@ -145,8 +146,7 @@ class ControlCore:
         self.last_leader: JointState | None = None  # the leader's latest reading
         self._hold: np.ndarray | None = None  # follower target while holding still
         self._last_target: np.ndarray | None = None
-        self._blend_from: np.ndarray | None = None
-        self._blend_start = 0.0
+        self._blend: command.Blend | None = None  # a hand-over in progress
         self._aligning = False  # safe start: the leader ramps onto the follower first
         self._leader_setpoint: np.ndarray | None = None
         self._had_proposal = False
@@ -261,8 +261,8 @@ class ControlCore:
     def _start_blend(self, now: float) -> None:
         """The follower's target moves from where it was to the new source's over
         `handover_blend` (mode switch, or a policy resuming after a hold)."""
-        self._blend_from = self._last_target
-        self._blend_start = now
+        self._blend = (None if self._last_target is None
+                       else command.Blend(self._last_target, now, self.config.handover_blend))
 
     def _button(self, now: float, button: Button, f: JointState | None,
                 lead: JointState | None) -> None:
@@ -335,87 +335,84 @@ class ControlCore:
     def _command(self, now: float, f: JointState, lead: JointState, proposal: np.ndarray | None,
                  a_leader: np.ndarray) -> None:
         c = self.config
-        n = len(self.layout.joint_names)
-        velocity = np.zeros(n)
-        base = np.zeros(3)
+        wanted = self._wanted(now, f, lead, proposal, a_leader)
+        if self.mode is not Mode.POLICY:
+            self._had_proposal = False
+        if self._last_target is None:
+            self._last_target = f.position.copy()
+        # Never ask a joint to move faster than its motor is rated for (a trigger pulled all
+        # the way); a policy's targets, slower still (a jumpy policy must not whip the arm).
+        speed = self._rated_velocity
+        if self.mode is Mode.POLICY:
+            speed = speed.copy()
+            speed[self._arm] = np.minimum(speed[self._arm], c.policy_max_speed)
+        blend = self._blend
+        weight = blend.weight(now) if blend is not None else 0.0
+        if blend is not None and weight <= 0:
+            self._blend = None
+        limits = self.follower_limits
+        target, velocity = command.shape(wanted.target, wanted.velocity, self._last_target,
+                                         limits.lower, limits.upper,
+                                         speed * c.timing.joint_period, weight,
+                                         blend.origin if blend is not None else None)
+        self._last_target = target.copy()
         g_f = self.follower_model.gravity(f.position)
+        self.follower.write(bilateral.tracking_command(target, velocity, self._kp, self._kd, g_f))
+        self.leader.write(wanted.leader)
+        self.base.write(*wanted.base)
+        self.last_action = np.concatenate([target, wanted.base])
+
+    def _wanted(self, now: float, f: JointState, lead: JointState,
+                proposal: np.ndarray | None, a_leader: np.ndarray) -> command.Wanted:
+        """What the mode asks of the follower, the leader and the base this cycle."""
         g_l = self.leader_model.gravity(lead.position)
         mode = self.mode
         if self._aligning and mode in (Mode.TELEOP, Mode.POLICY):
             # Safe start: the follower holds while the leader's setpoint ramps onto it; only
             # then does the person (or the policy) get the arm.
-            target = self._held(f)
-            arm_q = f.position[self._arm]
-            start = lead.position if self._leader_setpoint is None else self._leader_setpoint
-            self._leader_setpoint = ramp_toward(start, arm_q,
-                                                c.safety.align_speed * c.timing.joint_period)
-            if (alignment_error(self._leader_setpoint, arm_q) < 1e-9
-                    and alignment_error(lead.position, arm_q) < 0.02):
-                self._aligning = False
-                self._leader_setpoint = None
-                self.observer.reset()
-            lead_cmd = bilateral.tracking_command(start if self._leader_setpoint is None
-                                                  else self._leader_setpoint,
-                                                  np.zeros(len(arm_q)), self._leader_kp,
-                                                  self._leader_kd, g_l)
-        elif mode is Mode.TELEOP:
+            return command.hold(self._held(f), self._align_leader(f, lead, g_l))
+        if mode is Mode.TELEOP:
             axes = self.bus.axes()
-            target = self._held(f)
-            target[self._arm] = lead.position
-            velocity[self._arm] = lead.velocity
-            target[self._grip] = self._open * (1.0 - axes.gripper)
-            if axes.torso is not None:
-                target[self._torso] = axes.torso
-            base = axes.base
             inertia = None
             if self.gains.inertia_compensation > 0:
                 inertia = bilateral.inertia_torque(self.leader_model.mass_matrix(lead.position),
                                                    a_leader, self.gains.inertia_compensation)
             arm_f = JointState(f.position[self._arm], f.velocity[self._arm],
                                f.torque[self._arm], f.stamp)
-            lead_cmd = bilateral.leader_command(arm_f, g_l, self.gains, inertia)
-        elif mode is Mode.POLICY:
-            if proposal is not None:
-                if not self._had_proposal:
-                    self._start_blend(now)  # resuming after a hold: no step
-                target = self.layout.joints(proposal).copy()
-                base = self.layout.base(proposal).copy()
-                self._hold = None
-            else:
-                target = self._held(f)
-            self._had_proposal = proposal is not None
-            lead_cmd = bilateral.tracking_command(f.position[self._arm], f.velocity[self._arm],
-                                              self._leader_kp, self._leader_kd, g_l)
-        else:  # IDLE: follower holds, the leader floats under gravity compensation
-            target = self._held(f)
-            lead_cmd = MotorCommand.torques(g_l)
-        if mode is not Mode.POLICY:
-            self._had_proposal = False
-        wanted = target
-        target = self.follower_limits.clamp(target)
-        if self._last_target is None:
-            self._last_target = f.position.copy()
-        # Never ask a joint to move faster than its motor is rated for (a trigger pulled all
-        # the way); a policy's targets, slower still (a jumpy policy must not whip the arm).
-        speed = self._rated_velocity
+            return command.teleop(self._held(f), lead, self._joints, gripper=axes.gripper,
+                                  torso=axes.torso, base=axes.base, open_width=self._open,
+                                  leader=bilateral.leader_command(arm_f, g_l, self.gains,
+                                                                  inertia))
         if mode is Mode.POLICY:
-            speed = speed.copy()
-            speed[self._arm] = np.minimum(speed[self._arm], c.policy_max_speed)
-        step = speed * c.timing.joint_period
-        target = self._last_target + np.clip(target - self._last_target, -step, step)
-        velocity[np.abs(target - wanted) > 1e-12] = 0.0  # no feed-forward into a clamp
-        if self._blend_from is not None:
-            w = 1.0 - (now - self._blend_start) / c.handover_blend if c.handover_blend > 0 else 0
-            if w > 0:
-                target = w * self._blend_from + (1 - w) * target
-                velocity *= 1 - w
-            else:
-                self._blend_from = None
-        self._last_target = target.copy()
-        self.follower.write(bilateral.tracking_command(target, velocity, self._kp, self._kd, g_f))
-        self.leader.write(lead_cmd)
-        self.base.write(*base)
-        self.last_action = np.concatenate([target, base])
+            leader = command.leader_tracking(f, self._joints, self._leader_kp,
+                                             self._leader_kd, g_l)
+            had, self._had_proposal = self._had_proposal, proposal is not None
+            if proposal is None:
+                return command.hold(self._held(f), leader)
+            if not had:
+                self._start_blend(now)  # resuming after a hold: no step
+            self._hold = None
+            return command.policy(proposal, self.layout.joints(proposal),
+                                  self.layout.base(proposal), leader)
+        # IDLE: the follower holds, the leader floats under gravity compensation
+        return command.hold(self._held(f), MotorCommand.torques(g_l))
+
+    def _align_leader(self, f: JointState, lead: JointState, g_l: np.ndarray
+                      ) -> MotorCommand:
+        """One step of the leader's ramp onto the follower's arms; alignment ends once it
+        is there and the leader with it."""
+        arm_q = f.position[self._arm]
+        start = lead.position if self._leader_setpoint is None else self._leader_setpoint
+        self._leader_setpoint = ramp_toward(
+            start, arm_q, self.config.safety.align_speed * self.config.timing.joint_period)
+        if (alignment_error(self._leader_setpoint, arm_q) < 1e-9
+                and alignment_error(lead.position, arm_q) < 0.02):
+            self._aligning = False
+            self._leader_setpoint = None
+            self.observer.reset()
+        return bilateral.tracking_command(start if self._leader_setpoint is None
+                                          else self._leader_setpoint, np.zeros(len(arm_q)),
+                                          self._leader_kp, self._leader_kd, g_l)
 
     @property
     def last_target(self) -> np.ndarray | None:
