@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import re
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from datetime import timedelta
@@ -27,7 +28,8 @@ from starlette.routing import Match, Mount
 from starlette.types import Scope
 
 from server import auth
-from server.api.guards import RefuseNulInUrls
+from server.api import deps
+from server.api.guards import BoundedBodies, RefuseNulInUrls
 from server.api.routes import (
     artifacts,
     console,
@@ -52,6 +54,10 @@ from server.settings import Settings
 
 log = logging.getLogger("robocopilot.server")
 API_PREFIX = "/api/v1"
+# The routes that take a raw upload (streamed to disk, under max_upload_bytes); every other
+# request body is JSON, under max_json_bytes.
+UPLOADS = (("POST", re.compile(API_PREFIX + "/episodes")),
+           ("PUT", re.compile(API_PREFIX + "/artifacts/[0-9a-f]{64}")))
 BOOTSTRAP_TOKEN_FILE = "admin-token"
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 
@@ -142,6 +148,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="Operator console service for human-in-the-loop robot "
                               "learning. Every route but /api/v1/health needs a bearer "
                               "token; mutating routes need a role.")
+    app.add_middleware(BoundedBodies, prefix=API_PREFIX + "/",
+                       json_limit=settings.max_json_bytes,
+                       upload_limit=settings.max_upload_bytes, uploads=UPLOADS,
+                       authenticate=deps.authenticate)
     app.add_middleware(RefuseNulInUrls)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,

@@ -27,6 +27,8 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(default=8420, ge=1, le=65535)
     max_upload_bytes: int = Field(default=4 << 30, gt=0)
+    # Every other request body is JSON: bounded small, before it is read or parsed.
+    max_json_bytes: int = Field(default=1 << 20, gt=0)
     # Browsers from other origins are refused unless listed here.
     cors_origins: list[str] = Field(default_factory=list)
     lease_seconds: float = Field(default=60.0, gt=0, description="training-job lease")

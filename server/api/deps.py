@@ -108,7 +108,19 @@ def _principal(request: Request, factory: sessionmaker[Session], secret: str | N
 def get_principal(request: Request, factory: FactoryDep,
                   credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
                   ) -> Principal:
+    # Found already, before the body was read (server.api.guards.BoundedBodies).
+    found = request.scope.get("state", {}).get("principal")
+    if isinstance(found, Principal):
+        return found
     return _principal(request, factory, credentials.credentials if credentials else None)
+
+
+def authenticate(request: Request) -> Principal:
+    """The request's principal from its bearer token, as `get_principal` finds it (401,
+    429); for the guard that checks it before a body is read."""
+    scheme, _, secret = request.headers.get("authorization", "").partition(" ")
+    return _principal(request, get_factory(request),
+                      secret.strip() if scheme.lower() == "bearer" else None)
 
 
 def get_stream_principal(

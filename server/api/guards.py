@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import re
+from collections.abc import Callable
 from typing import Any
 
+from fastapi import HTTPException, status
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import Request
 from starlette.responses import JSONResponse
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 NUL_REFUSED = "text may not contain NUL characters"
 
@@ -39,3 +44,72 @@ class RefuseNulInUrls:
             await JSONResponse({"detail": f"the URL: {NUL_REFUSED}"}, 422)(scope, receive, send)
             return
         await self.app(scope, receive, send)
+
+
+# Methods whose requests carry a body the API reads.
+BODY_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+class BoundedBodies:
+    """Every API request that carries a body is authenticated, and its size bounded,
+    before a byte of the body is read.
+
+    FastAPI reads and parses a JSON body before it runs a route's dependencies, so without
+    this an unauthenticated client could make the server buffer and parse any amount (a
+    50 MiB body to POST /jobs took 34 s and 1.2 GB to answer 401). Here the token is checked
+    first (in a worker thread: it is a database lookup), the declared Content-Length is held
+    against the route's cap, and the bytes as they stream in are counted against it too (a
+    chunked body declares none). Uploads (`uploads`: method and path pattern) get the
+    upload cap and stream to disk in their routes; every other body is JSON, under a small
+    cap, so parsing it on the event loop stays cheap. The principal found here is handed to
+    the route (`scope["state"]["principal"]`), which does not look the token up again.
+    """
+
+    def __init__(self, app: ASGIApp, *, prefix: str, json_limit: int, upload_limit: int,
+                 uploads: tuple[tuple[str, re.Pattern[str]], ...],
+                 authenticate: Callable[[Request], object]) -> None:
+        self.app, self.prefix = app, prefix
+        self.json_limit, self.upload_limit, self.uploads = json_limit, upload_limit, uploads
+        self.authenticate = authenticate
+
+    def limit(self, method: str, path: str) -> int:
+        upload = any(m == method and p.fullmatch(path) for m, p in self.uploads)
+        return self.upload_limit if upload else self.json_limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (scope["type"] != "http" or scope["method"] not in BODY_METHODS
+                or not scope["path"].startswith(self.prefix)):
+            await self.app(scope, receive, send)
+            return
+        request = Request(scope)
+        limit = self.limit(scope["method"], scope["path"])
+        try:
+            principal = await run_in_threadpool(self.authenticate, request)
+            declared = request.headers.get("content-length")
+            if declared is not None and declared.isdigit() and int(declared) > limit:
+                raise too_large(f"a body of {declared} bytes", limit)
+        except HTTPException as e:
+            # Answered without reading the body: the server closes the connection after.
+            await JSONResponse({"detail": e.detail}, e.status_code, e.headers)(
+                scope, receive, send)
+            return
+        scope.setdefault("state", {})["principal"] = principal
+        seen = 0
+
+        async def bounded() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > limit:
+                    # Raised where the route reads: FastAPI passes an HTTPException on as
+                    # it is, and the upload routes discard what they staged.
+                    raise too_large(f"a body of more than {seen} bytes", limit)
+            return message
+
+        await self.app(scope, bounded, send)
+
+
+def too_large(what: str, limit: int) -> HTTPException:
+    return HTTPException(status.HTTP_413_CONTENT_TOO_LARGE,
+                         f"{what} exceeds this route's limit of {limit} bytes")
