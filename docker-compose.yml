@@ -30,7 +30,10 @@ services:
     <<: *app
     build: {context: ., args: {ROLE: server}}
     image: robocopilot-server:latest
-    command: ["server", "--host", "0.0.0.0", "--port", "8420", "--no-access-log"]
+    # Clear HTTP inside the compose network only (ports are published on 127.0.0.1); a
+    # lab network reaches it through a TLS-terminating proxy (README, Deployment).
+    command: ["server", "--host", "0.0.0.0", "--port", "8420", "--no-access-log",
+              "--insecure"]
     environment:
       ROBOCOPILOT_DATABASE_URL: postgresql+psycopg://robocopilot:${POSTGRES_PASSWORD}@db/robocopilot
       ROBOCOPILOT_DATA_DIR: /data

@@ -81,9 +81,14 @@ def _cmd_token_create(args: argparse.Namespace) -> int:
 
 
 def _cmd_server(args: argparse.Namespace) -> int:
-    from server.manage import serve
+    from server.manage import exposure_problem, serve
 
-    serve(_settings(host=args.host, port=args.port), access_log=args.access_log)
+    settings = _settings(host=args.host, port=args.port, tls_certfile=args.tls_cert,
+                         tls_keyfile=args.tls_key)
+    problem = exposure_problem(settings, args.insecure)
+    if problem is not None:
+        raise UsageError(problem)
+    serve(settings, access_log=args.access_log)
     return 0
 
 
@@ -200,6 +205,12 @@ def build_parser() -> argparse.ArgumentParser:
     srv = sub.add_parser("server", help="run the API server (migrates the database first)")
     srv.add_argument("--host", help="bind address (default 127.0.0.1: loopback only)")
     srv.add_argument("--port", type=port)
+    srv.add_argument("--tls-cert", metavar="PEM", help="serve HTTPS with this certificate "
+                                                        "(ROBOCOPILOT_TLS_CERTFILE)")
+    srv.add_argument("--tls-key", metavar="PEM", help="and its private key "
+                                                      "(ROBOCOPILOT_TLS_KEYFILE)")
+    srv.add_argument("--insecure", action="store_true",
+                     help="serve clear HTTP off loopback (behind a TLS-terminating proxy)")
     srv.add_argument("--no-access-log", dest="access_log", action="store_false",
                      help="no line per request (the robot's polls would flood the log)")
     srv.set_defaults(func=_cmd_server)

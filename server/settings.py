@@ -26,6 +26,11 @@ class Settings(BaseSettings):
     # Loopback unless configured: the API moves a robot.
     host: str = "127.0.0.1"
     port: int = Field(default=8420, ge=1, le=65535)
+    # TLS served by the server itself (uvicorn's): a PEM certificate and its key, both or
+    # neither. Off loopback the server needs this, or a TLS-terminating reverse proxy in
+    # front of it and `robocopilot server --insecure` (server.manage.exposure_problem).
+    tls_certfile: Path | None = None
+    tls_keyfile: Path | None = None
     max_upload_bytes: int = Field(default=4 << 30, gt=0)
     # Every other request body is JSON: bounded small, before it is read or parsed.
     max_json_bytes: int = Field(default=1 << 20, gt=0)
@@ -47,6 +52,20 @@ class Settings(BaseSettings):
     # server answers 503 (the clients retry).
     worker_threads: int = Field(default=256, ge=8)
     max_concurrency: int = Field(default=192, ge=1)
+
+    @model_validator(mode="after")
+    def _tls_files_together(self) -> Settings:
+        if (self.tls_certfile is None) != (self.tls_keyfile is None):
+            raise ValueError("TLS needs both a certificate and its key (tls_certfile, "
+                             "tls_keyfile)")
+        for file in (self.tls_certfile, self.tls_keyfile):
+            if file is not None and not Path(file).is_file():
+                raise ValueError(f"TLS file {file} does not exist")
+        return self
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_certfile is not None
 
     @model_validator(mode="after")
     def _pool_exceeds_concurrency(self) -> Settings:

@@ -1,0 +1,78 @@
+"""`robocopilot server` off loopback: refused in clear text unless asked for, and served over
+TLS with a certificate of its own (uvicorn's), on a real process."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from services import free_port
+
+from server.manage import exposure_problem, is_loopback
+from server.settings import Settings
+
+
+def _server(tmp_path: Path, *args: str) -> subprocess.Popen[str]:
+    env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(tmp_path / "data")}
+    env.pop("ROBOCOPILOT_DATABASE_URL", None)
+    return subprocess.Popen([sys.executable, "-m", "robocopilot.cli", "server", *args],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def test_serving_off_loopback_in_clear_text_is_refused_unless_asked_for(
+        tmp_path: Path) -> None:
+    proc = _server(tmp_path, "--host", "0.0.0.0", "--port", str(free_port()))
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode != 0
+    assert "--tls-cert" in out and "--insecure" in out, out
+    loopback = Settings(data_dir=tmp_path)
+    assert exposure_problem(loopback, insecure=False) is None
+    lan = loopback.model_copy(update={"host": "192.168.1.20"})
+    assert exposure_problem(lan, insecure=False) is not None
+    assert exposure_problem(lan, insecure=True) is None
+    assert is_loopback("::1") and is_loopback("localhost") and not is_loopback("robot.lab")
+
+
+def test_half_a_tls_configuration_is_refused(tmp_path: Path) -> None:
+    cert = tmp_path / "cert.pem"
+    cert.write_text("not used")
+    with pytest.raises(ValueError, match="both a certificate and its key"):
+        Settings(data_dir=tmp_path, tls_certfile=cert)
+    with pytest.raises(ValueError, match="does not exist"):
+        Settings(data_dir=tmp_path, tls_certfile=cert, tls_keyfile=tmp_path / "missing.pem")
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl for a test cert")
+def test_the_server_serves_https_with_its_certificate(tmp_path: Path) -> None:
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+                    "-keyout", str(key), "-out", str(cert), "-subj", "/CN=127.0.0.1",
+                    "-addext", "subjectAltName=IP:127.0.0.1"], check=True,
+                   capture_output=True)
+    port = free_port()
+    proc = _server(tmp_path, "--port", str(port), "--tls-cert", str(cert), "--tls-key",
+                   str(key))
+    try:
+        hang = time.monotonic() + 180  # it migrates a fresh database first
+        with httpx.Client(verify=str(cert), timeout=5) as https:
+            while True:  # until it listens
+                assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+                assert time.monotonic() < hang, "the server never listened"
+                try:
+                    answer = https.get(f"https://127.0.0.1:{port}/api/v1/health")
+                    break
+                except httpx.ConnectError:
+                    time.sleep(0.2)
+        assert answer.status_code == 200
+        with pytest.raises(httpx.HTTPError):  # clear HTTP gets no answer from it
+            httpx.get(f"http://127.0.0.1:{port}/api/v1/health", timeout=5).raise_for_status()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
