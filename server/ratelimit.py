@@ -1,13 +1,12 @@
-"""Failed-login limiting: an address that presented too many unknown tokens is refused for
-a while.
+"""Failed-login limiting: an address that presented too many unknown tokens gets 429 for
+its unknown tokens a while.
 
 Pure logic (the caller passes the clock). Tokens carry 256 random bits, so the limit is not
-what keeps them secret; it stops a script or a misconfigured client hammering the token
-table, and makes a guessing attempt visible (429s in the log). Everything on the robot's
-computer talks to the server from the same loopback address, so a lock-out must not cut off
-the control process because someone mistyped a token in the browser: tokens that already
-authenticated from the address keep working while it is locked out. That leaks nothing,
-because a token can only be on that list if its holder already knew it.
+what keeps them secret; it makes a guessing attempt visible (429s in the log) and slows a
+misconfigured client down. A valid token is never refused (the caller looks it up first):
+everything on the robot's computer, and everyone behind one proxy, talks from one address,
+and a lock-out must not cut the control process or a colleague off because someone mistyped
+a token, nor let anyone who can guess badly lock the lab out on purpose.
 """
 
 from __future__ import annotations
@@ -21,34 +20,33 @@ from dataclasses import dataclass, field
 @dataclass
 class _Address:
     failures: deque[float] = field(default_factory=deque)
-    trusted: OrderedDict[str, float] = field(default_factory=OrderedDict)  # digest -> last seen
 
 
 class LoginLimiter:
     """At most ``max_failures`` unknown tokens per ``window_s`` seconds from one address."""
 
-    def __init__(self, max_failures: int, window_s: float, max_addresses: int = 10_000,
-                 trusted_per_address: int = 64) -> None:
+    def __init__(self, max_failures: int, window_s: float, max_addresses: int = 10_000
+                 ) -> None:
         if max_failures < 1 or window_s <= 0:
             raise ValueError("max_failures must be ≥ 1 and window_s > 0")
         self.max_failures = max_failures
         self.window_s = window_s
         self._max_addresses = max_addresses
-        self._trusted_per_address = trusted_per_address
         self._addresses: OrderedDict[str, _Address] = OrderedDict()
         self._lock = threading.Lock()  # the server's routes call in from a thread pool
 
-    def retry_after(self, address: str, digest: str, now: float) -> float:
-        """Seconds until ``address`` may try ``digest``; 0 when it may now."""
+    def retry_after(self, address: str, now: float) -> float:
+        """Seconds until an unknown token from ``address`` is answered 401 again rather
+        than 429; 0 when it is now."""
         with self._lock:
-            return self._retry_after(address, digest, now)
+            return self._retry_after(address, now)
 
-    def _retry_after(self, address: str, digest: str, now: float) -> float:
+    def _retry_after(self, address: str, now: float) -> float:
         entry = self._addresses.get(address)
         if entry is None:
             return 0.0
         self._expire(entry, now)
-        if len(entry.failures) < self.max_failures or digest in entry.trusted:
+        if len(entry.failures) < self.max_failures:
             return 0.0
         # Locked out until enough of the window's failures have aged out.
         oldest_that_counts = entry.failures[len(entry.failures) - self.max_failures]
@@ -64,14 +62,6 @@ class LoginLimiter:
             # Only the last max_failures matter for the lock-out; older ones can go.
             while len(entry.failures) > self.max_failures:
                 entry.failures.popleft()
-
-    def succeeded(self, address: str, digest: str, now: float) -> None:
-        with self._lock:
-            entry = self._entry(address)
-            entry.trusted[digest] = now
-            entry.trusted.move_to_end(digest)
-            while len(entry.trusted) > self._trusted_per_address:
-                entry.trusted.popitem(last=False)
 
     def _entry(self, address: str) -> _Address:
         entry = self._addresses.get(address)

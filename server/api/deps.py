@@ -86,23 +86,22 @@ def _principal(request: Request, factory: sessionmaker[Session], secret: str | N
                ) -> Principal:
     if not secret:
         raise _unauthorized("missing bearer token")
+    # A short session of its own, closed before the route's transaction begins.
+    with factory() as session:
+        token = auth.find_token(session, secret)
+        if token is not None:  # a valid token is never locked out (server/ratelimit.py)
+            name = token.operator.name if token.operator is not None else token.name
+            return Principal(token.id, Role(token.role), name)
     limiter: LoginLimiter = request.app.state.login_limiter
     address = request.client.host if request.client else "unknown"
-    digest, now = auth.hash_token(secret), time.monotonic()
-    wait = limiter.retry_after(address, digest, now)
+    now = time.monotonic()
+    wait = limiter.retry_after(address, now)
     if wait > 0:
         raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
                             f"too many unknown tokens from {address}; try again in "
                             f"{wait:.0f} s", headers={"Retry-After": retry_after_header(wait)})
-    # A short session of its own, closed before the route's transaction begins.
-    with factory() as session:
-        token = auth.find_token(session, secret)
-        if token is None:
-            limiter.failed(address, now)
-            raise _unauthorized("unknown or revoked token")
-        limiter.succeeded(address, digest, now)
-        name = token.operator.name if token.operator is not None else token.name
-        return Principal(token.id, Role(token.role), name)
+    limiter.failed(address, now)
+    raise _unauthorized("unknown or revoked token")
 
 
 def get_principal(request: Request, factory: FactoryDep,

@@ -132,11 +132,15 @@ def test_login_attempts_are_rate_limited(settings: Settings, tokens: dict[Role, 
         answers = [c.get("/api/v1/whoami", headers=auth(f"rcp_guess{i}")).status_code
                    for i in range(8)]
         assert answers == [401] * 5 + [429] * 3
-        locked = c.get("/api/v1/whoami", headers=auth(tokens[Role.OPERATOR]))
+        locked = c.get("/api/v1/whoami", headers=auth("rcp_another-guess"))
         assert locked.status_code == 429 and int(locked.headers["retry-after"]) >= 1
         assert "too many unknown tokens" in locked.json()["detail"]
-        # A token already used from this address keeps the robot's own processes working.
+        # The lock-out never denies a valid token: not one used from here before (the
+        # robot's own processes), nor one new to this address (a colleague behind the
+        # same proxy); so nobody can lock the lab out by guessing badly.
         assert c.get("/api/v1/whoami", headers=auth(tokens[Role.CONTROL])).status_code == 200
+        assert c.get("/api/v1/whoami", headers=auth(tokens[Role.OPERATOR])).status_code == 200
+        assert c.get("/api/v1/whoami", headers=auth("rcp_guess")).status_code == 429
         # The event stream's query-string token is limited the same way.
         assert c.get("/api/v1/events", params={"token": "rcp_guess"}).status_code == 429
 

@@ -1,4 +1,4 @@
-"""The failed-login limiter as pure logic: the window, the trusted tokens, bounded memory."""
+"""The failed-login limiter as pure logic: the window and bounded memory."""
 
 from __future__ import annotations
 
@@ -11,29 +11,18 @@ from server.ratelimit import LoginLimiter
 def test_lock_out_lasts_until_the_window_forgets_the_failures() -> None:
     limiter = LoginLimiter(max_failures=3, window_s=10)
     for t in (0.0, 1.0, 2.0):
-        assert limiter.retry_after("a", "x", t) == 0
+        assert limiter.retry_after("a", t) == 0
         limiter.failed("a", t)
-    assert limiter.retry_after("a", "x", 2.5) == 7.5  # the first failure ages out at 10
-    assert limiter.retry_after("b", "x", 2.5) == 0  # other addresses are not affected
-    assert limiter.retry_after("a", "x", 10.0) == 0
-
-
-def test_a_token_that_worked_from_the_address_passes_a_lock_out() -> None:
-    limiter = LoginLimiter(max_failures=1, window_s=60)
-    limiter.succeeded("a", "known", 0)
-    limiter.failed("a", 1)
-    assert limiter.retry_after("a", "known", 2) == 0
-    assert limiter.retry_after("a", "guess", 2) > 0
+    assert limiter.retry_after("a", 2.5) == 7.5  # the first failure ages out at 10
+    assert limiter.retry_after("b", 2.5) == 0  # other addresses are not affected
+    assert limiter.retry_after("a", 10.0) == 0
 
 
 def test_memory_stays_bounded_under_a_flood_of_addresses() -> None:
-    limiter = LoginLimiter(max_failures=2, window_s=60, max_addresses=100,
-                           trusted_per_address=4)
+    limiter = LoginLimiter(max_failures=2, window_s=60, max_addresses=100)
     for i in range(10_000):
         limiter.failed(f"10.0.{i // 256}.{i % 256}", i * 1e-3)
-        limiter.succeeded("a", f"d{i}", i * 1e-3)
     assert len(limiter._addresses) <= 100
-    assert len(limiter._addresses["a"].trusted) == 4
 
 
 @given(st.lists(st.floats(0, 1000, allow_nan=False), max_size=60).map(sorted),
@@ -44,7 +33,7 @@ def test_never_more_than_max_failures_in_any_window(times: list[float], limit: i
     limiter = LoginLimiter(max_failures=limit, window_s=window)
     admitted: list[float] = []
     for t in times:
-        if limiter.retry_after("a", "guess", t) == 0:
+        if limiter.retry_after("a", t) == 0:
             limiter.failed("a", t)
             admitted.append(t)
     for t in admitted:
