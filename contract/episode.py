@@ -39,6 +39,12 @@ SCHEMA_VERSION = 1
 META_FILE = "episode.json"
 STEPS_FILE = "steps.parquet"
 VIDEO_DIR = "videos"
+# An archive holds the metadata, the steps and one video per camera: more members than this
+# is not an episode (20,000 empty video entries took 158 s to refuse, one fsync each).
+MAX_ARCHIVE_MEMBERS = 64
+# Steps an episode may declare: over an hour at 100 Hz. Checked from the parquet footer
+# before a row is decoded (a 0.5 MB parquet of 30 M rows decoded to 1.8 GiB).
+MAX_STEPS = 400_000
 
 _NAME_RE = re.compile(r"[a-z][a-z0-9_]{0,63}")
 _CAMERA_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
@@ -574,18 +580,28 @@ def validate_episode(path: Path) -> list[str]:
 
 
 def _validate_steps(file: Path, meta: EpisodeMeta) -> list[str]:
+    if meta.num_steps > MAX_STEPS:
+        return [f"{meta.num_steps} steps declared, more than an episode may hold "
+                f"({MAX_STEPS})"]
+    expected = meta.schema.arrow_schema()
+    # The footer first: rows and schema are checked before a row is decoded.
     try:
-        table = pq.read_table(file)
+        footer = pq.ParquetFile(file)
+        rows, schema = footer.metadata.num_rows, footer.schema_arrow
     except (OSError, pa.ArrowException) as e:
         return [f"{STEPS_FILE} unreadable: {e}"]
-    expected = meta.schema.arrow_schema()
-    if not table.schema.equals(expected):
-        return [f"{STEPS_FILE} schema {table.schema.names} does not match the declared schema"
+    if not schema.equals(expected):
+        return [f"{STEPS_FILE} schema {schema.names} does not match the declared schema"
                 f" {expected.names} (or their types)"]
+    if rows > MAX_STEPS:
+        return [f"{STEPS_FILE} has {rows} rows, more than an episode may hold ({MAX_STEPS})"]
     problems = []
-    if table.num_rows != meta.num_steps:
-        problems.append(f"{STEPS_FILE} has {table.num_rows} rows, metadata says "
-                        f"{meta.num_steps}")
+    if rows != meta.num_steps:
+        problems.append(f"{STEPS_FILE} has {rows} rows, metadata says {meta.num_steps}")
+    try:
+        table = footer.read()
+    except (OSError, pa.ArrowException) as e:
+        return [f"{STEPS_FILE} unreadable: {e}"]
     if not np.array_equal(table.column("step").to_numpy(), np.arange(table.num_rows)):
         problems.append("step column is not 0, 1, 2, ...")
     source = table.column("source").to_numpy()
@@ -672,12 +688,15 @@ def _unpack_stream(source: IO[bytes], dest_dir: Path, max_bytes: int) -> Path:
                 names: set[str] = set()
                 total = 0
                 for member in tar:
+                    if len(names) == MAX_ARCHIVE_MEMBERS:
+                        raise UnpackError(f"archive has more than {MAX_ARCHIVE_MEMBERS} "
+                                          "members: not an episode")
                     _check_member(member, names)
-                    total += member.size
-                    if total > max_bytes:
-                        raise UnpackError(f"archive holds at least {total} bytes, more than "
-                                          f"the limit of {max_bytes}")
-                    _write_member(tar, member, tmp)
+                    if total + member.size > max_bytes:
+                        raise UnpackError(f"archive holds at least {total + member.size} "
+                                          f"bytes, more than the limit of {max_bytes}")
+                    # Counted on what is written, not only on what the header claims.
+                    total += _write_member(tar, member, tmp, max_bytes - total)
         except (tarfile.TarError, EOFError) as e:
             raise UnpackError(f"not an uncompressed tar archive: {e}") from e
         if META_FILE not in names:
@@ -692,15 +711,24 @@ def _unpack_stream(source: IO[bytes], dest_dir: Path, max_bytes: int) -> Path:
     return dest_dir
 
 
-def _write_member(tar: tarfile.TarFile, member: tarfile.TarInfo, tmp: Path) -> None:
+def _write_member(tar: tarfile.TarFile, member: tarfile.TarInfo, tmp: Path, budget: int
+                  ) -> int:
+    """Write one checked member; the bytes written, refused past ``budget``."""
     data = tar.extractfile(member)
     assert data is not None  # regular files only, checked before
     target = tmp / member.name
     target.parent.mkdir(exist_ok=True)
+    written = 0
     with open(target, "wb") as out:
-        shutil.copyfileobj(data, out, 256 << 10)
+        while block := data.read(256 << 10):
+            written += len(block)
+            if written > budget or written > member.size:
+                raise UnpackError(f"{member.name!r} holds more bytes than it declares or "
+                                  "the archive may hold")
+            out.write(block)
         out.flush()
         os.fsync(out.fileno())
+    return written
 
 
 def _check_member(m: tarfile.TarInfo, names: set[str]) -> None:
@@ -709,8 +737,13 @@ def _check_member(m: tarfile.TarInfo, names: set[str]) -> None:
     if ".." in m.name.split("/"):
         raise UnpackError(f"path traversal {m.name!r}")
     if m.type not in (tarfile.REGTYPE, tarfile.AREGTYPE):
-        kind = "symlink" if m.issym() else "hard link" if m.islnk() else "non-regular file"
+        kind = ("symlink" if m.issym() else "hard link" if m.islnk() else
+                "sparse file" if m.type == tarfile.GNUTYPE_SPARSE else "non-regular file")
         raise UnpackError(f"{kind} {m.name!r} refused")
+    # A PAX sparse entry is a regular file whose header claims a size it does not hold:
+    # extracting it writes that size of zeros (5 kB claimed 1 GiB).
+    if m.sparse is not None or any(k.startswith("GNU.sparse") for k in m.pax_headers):
+        raise UnpackError(f"sparse file {m.name!r} refused")
     if not _is_layout_path(m.name):
         raise UnpackError(f"{m.name!r} is not part of the episode layout")
     if m.name in names:

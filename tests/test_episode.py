@@ -17,6 +17,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from contract.episode import (
+    MAX_ARCHIVE_MEMBERS,
+    MAX_STEPS,
     SCHEMA_VERSION,
     EpisodeMeta,
     EpisodeSchema,
@@ -487,3 +489,48 @@ def test_unpack_file_memory_stays_far_below_the_archive_size(tmp_path: Path) -> 
     assert (copy / "videos" / "wrist.mp4").stat().st_size == video.stat().st_size
     print(f"unpack_file of {size / 1e6:.1f} MB: tracemalloc peak {peak / 1e6:.2f} MB")
     assert peak < size / 10, f"peak {peak} bytes for a {size}-byte archive"
+
+
+@pytest.mark.skipif(shutil.which("tar") is None, reason="needs GNU tar to write sparse files")
+@pytest.mark.parametrize("tar_format", ["gnu", "pax"])
+def test_a_sparse_bomb_is_refused_with_next_to_nothing_written(tmp_path: Path,
+                                                              tar_format: str) -> None:
+    """A few kB of archive whose steps.parquet claims 1 GiB of holes: refused before the
+    holes are written out."""
+    import subprocess
+
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "episode.json").write_text("{}")
+    with open(src / "steps.parquet", "wb") as f:
+        f.truncate(1 << 30)
+    archive = tmp_path / "bomb.tar"
+    subprocess.run(["tar", "--sparse", f"--format={tar_format}", "-cf", str(archive), "-C",
+                    str(src), "episode.json", "steps.parquet"], check=True)
+    assert archive.stat().st_size < 100_000
+    store = tmp_path / "store"
+    store.mkdir()
+    with pytest.raises(UnpackError, match=r"sparse file 'steps\.parquet' refused"):
+        unpack_file(archive, store / "episode", max_bytes=4 << 30)
+    assert list(store.iterdir()) == []  # nothing kept, and nothing of the holes written
+
+
+def test_an_archive_of_thousands_of_members_is_refused_at_the_cap(tmp_path: Path) -> None:
+    members = [file_member("episode.json", b"{}")]
+    members += [file_member(f"videos/cam{i}.mp4", b"") for i in range(20_000)]
+    store = tmp_path / "store"
+    store.mkdir()
+    with pytest.raises(UnpackError, match=f"more than {MAX_ARCHIVE_MEMBERS} members"):
+        unpack(tar_with(*members), store / "episode", max_bytes=1 << 30)
+    assert list(store.iterdir()) == []
+
+
+def test_steps_are_checked_from_the_footer_against_a_cap(recorded: Path, tmp_path: Path
+                                                         ) -> None:
+    copy = tmp_path / "copy"
+    shutil.copytree(recorded, copy)
+    meta = json.loads((copy / "episode.json").read_text())
+    meta["num_steps"] = MAX_STEPS + 1
+    (copy / "episode.json").write_text(json.dumps(meta))
+    problems = validate_episode(copy)
+    assert any(f"more than an episode may hold ({MAX_STEPS})" in p for p in problems), problems
