@@ -52,6 +52,29 @@ def yaw_rotation(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def toward_grasp(tcp: pin.SE3, rot: np.ndarray, point: np.ndarray, opening: float,
+                 half_section: float, approach_height: float, open_to: float = GRIPPER_OPEN
+                 ) -> tuple[pin.SE3, float]:
+    """One hand that holds nothing yet, on its way to a top-down grasp (``rot``, TCP at
+    ``point``) of a bar of ``half_section``: its next goal and gripper command.
+
+    Closed on nothing: open and back off upward. Over the grasp and turned to it: down
+    onto it, closing once there. Low and away from it: up before across. Else: to the
+    approach point ``approach_height`` above it, open (to ``open_to``)."""
+    pre = point + np.array([0, 0, approach_height])
+    here = tcp.translation
+    xy_off = np.linalg.norm(here[:2] - point[:2])
+    turned = np.linalg.norm(pin.log3(rot.T @ tcp.rotation))
+    if opening < half_section - 0.008:
+        return pin.SE3(rot, np.array([*here[:2], max(here[2], pre[2])])), open_to
+    if xy_off < 0.012 and turned < 0.15:
+        near = np.linalg.norm(here - point) < 0.012
+        return pin.SE3(rot, point), GRIPPER_CLOSED if near else open_to
+    if here[2] < pre[2] - 0.03 and xy_off > 0.03:
+        return pin.SE3(rot, np.array([*here[:2], pre[2]])), open_to
+    return pin.SE3(rot, pre), open_to
+
+
 def step_toward(current: pin.SE3, goal: pin.SE3, limits: MotionLimits) -> pin.SE3:
     """The pose one control period along the way from ``current`` to ``goal``."""
     delta = goal.translation - current.translation

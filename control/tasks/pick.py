@@ -26,6 +26,7 @@ from control.tasks.motion import (
     MotionLimits,
     step_toward,
     top_down,
+    toward_grasp,
     yaw_rotation,
 )
 
@@ -407,33 +408,21 @@ class PickExpert:
                 [*(bar[:2] + 0.05 * away), c.table_height + half + 0.01])), d.limits)
         for s in hands:
             rot, g, open_to, _ = plans[s]
-            pre = g + np.array([0, 0, self.approach_height])
-            here = tcp[s].translation
-            xy_off = np.linalg.norm(here[:2] - g[:2])
-            turned = np.linalg.norm(pin.log3(rot.T @ tcp[s].rotation))
             opening = d.gripper(obs, s)
             if held[s]:
                 # Hold still until the other hand has its grasp too (or drag the bar clear).
                 grippers[s] = GRIPPER_CLOSED
                 goals[s] = tcp[s] if drag_to is None else drag_to.act(bar_pose.actInv(tcp[s]))
-            elif opening < half - 0.008:
-                # Closed on nothing: open and back off upward.
-                grippers[s] = open_to
-                goals[s] = pin.SE3(rot, np.array([*here[:2], max(here[2], pre[2])]))
-            elif drag_to is not None and s in cramped:
+            elif drag_to is not None and s in cramped and opening >= half - 0.008:
+                # Wait above while the other hand drags the bar clear of the bin's wall.
+                pre = g + np.array([0, 0, self.approach_height])
+                here = tcp[s].translation
                 grippers[s] = open_to
                 goals[s] = pin.SE3(rot, np.array([*here[:2], pre[2]]) if here[2] < pre[2] - 0.03
                                    else pre)
-            elif xy_off < 0.012 and turned < 0.15:
-                near = np.linalg.norm(here - g) < 0.012
-                grippers[s] = GRIPPER_CLOSED if near else open_to
-                goals[s] = pin.SE3(rot, g)
-            elif here[2] < pre[2] - 0.03 and xy_off > 0.03:
-                grippers[s] = open_to
-                goals[s] = pin.SE3(rot, np.array([*here[:2], pre[2]]))  # up before across
             else:
-                grippers[s] = open_to
-                goals[s] = pin.SE3(rot, pre)
+                goals[s], grippers[s] = toward_grasp(tcp[s], rot, g, opening, half,
+                                                     self.approach_height, open_to)
         return d.act(obs, goals, grippers, torso=c.torso_height)
 
 

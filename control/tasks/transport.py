@@ -27,6 +27,7 @@ from control.tasks.motion import (
     MotionLimits,
     step_toward,
     top_down,
+    toward_grasp,
     yaw_rotation,
 )
 
@@ -336,28 +337,13 @@ class TransportExpert:
             # Of the two top-down grasps, the one nearer the hand's home pose as the base
             # stands now (home_rotation is for a base at yaw 0).
             rot = top_down(across, base.rotation @ d.home_rotation(s))
-            pre = g + np.array([0, 0, self.approach_height])
-            here = tcp[s].translation
-            xy_off = np.linalg.norm(here[:2] - g[:2])
-            turned = np.linalg.norm(pin.log3(rot.T @ tcp[s].rotation))
             if held[s]:
                 # Hold still until the other hand has its grasp too.
                 grippers[s] = GRIPPER_CLOSED
                 goals[s] = tcp[s]
-            elif d.gripper(obs, s) < half - 0.008:
-                # Closed on nothing: open and back off upward.
-                grippers[s] = GRIPPER_OPEN
-                goals[s] = pin.SE3(rot, np.array([*here[:2], max(here[2], pre[2])]))
-            elif xy_off < 0.012 and turned < 0.15:
-                near = np.linalg.norm(here - g) < 0.012
-                grippers[s] = GRIPPER_CLOSED if near else GRIPPER_OPEN
-                goals[s] = pin.SE3(rot, g)
-            elif here[2] < pre[2] - 0.03 and xy_off > 0.03:
-                grippers[s] = GRIPPER_OPEN
-                goals[s] = pin.SE3(rot, np.array([*here[:2], pre[2]]))  # up before across
             else:
-                grippers[s] = GRIPPER_OPEN
-                goals[s] = pin.SE3(rot, pre)
+                goals[s], grippers[s] = toward_grasp(tcp[s], rot, g, d.gripper(obs, s), half,
+                                                     self.approach_height)
         return d.act(obs, goals, grippers, torso=self._torso(obs, c.torso_grasp),
                      base=self._drive(obs, None))
 
