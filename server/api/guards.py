@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import re
 from collections.abc import Callable
 from typing import Any
@@ -88,10 +89,16 @@ class BoundedBodies:
             declared = request.headers.get("content-length")
             if declared is not None and declared.isdigit() and int(declared) > limit:
                 raise too_large(f"a body of {declared} bytes", limit)
-        except HTTPException as e:
-            # Answered without reading the body: the server closes the connection after.
-            await JSONResponse({"detail": e.detail}, e.status_code, e.headers)(
-                scope, receive, send)
+        except Exception as exc:
+            # Answered as the app answers it (401, 429, 413, and 503 for a database away),
+            # without reading the body: the server closes the connection after.
+            handler = _handler_for(scope, exc)
+            if handler is None:
+                raise
+            response = handler(request, exc)
+            if inspect.isawaitable(response):
+                response = await response
+            await response(scope, receive, send)
             return
         scope.setdefault("state", {})["principal"] = principal
         seen = 0
@@ -108,6 +115,12 @@ class BoundedBodies:
             return message
 
         await self.app(scope, bounded, send)
+
+
+def _handler_for(scope: Scope, exc: Exception) -> Callable[..., Any] | None:
+    """The app's own exception handler for ``exc`` (nearest class first), if it has one."""
+    handlers = getattr(scope.get("app"), "exception_handlers", {})
+    return next((handlers[cls] for cls in type(exc).__mro__ if cls in handlers), None)
 
 
 def too_large(what: str, limit: int) -> HTTPException:

@@ -148,3 +148,23 @@ def test_the_guard_stops_reading_a_streamed_body_at_the_cap() -> None:
     anyio.run(guard, scope, receive, send)
     assert answered == [413]
     assert JSON_LIMIT < pulled <= JSON_LIMIT + chunk
+
+
+def test_a_database_away_while_the_guard_checks_a_token_is_503_as_anywhere(
+        settings: Settings, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The guard answers its own errors as the app does: the database restarting gives the
+    503 the clients retry on, not a 500 (seen in the PostgreSQL restart test)."""
+    from fastapi.testclient import TestClient
+    from sqlalchemy.exc import OperationalError
+
+    from server.api import deps
+    from server.app import create_app
+
+    def database_away(request: object) -> None:
+        raise OperationalError("SELECT", {}, Exception("the database system is shutting down"))
+
+    monkeypatch.setattr(deps, "authenticate", database_away)
+    with TestClient(create_app(settings)) as c:
+        answer = c.post("/api/v1/sessions", json={"task": "pick", "name": "x"},
+                        headers={"Authorization": "Bearer rcp_whatever"})
+    assert answer.status_code == 503 and answer.headers["retry-after"] == "2", answer.text
