@@ -84,7 +84,7 @@ def _cmd_server(args: argparse.Namespace) -> int:
     from server.manage import exposure_problem, serve
 
     settings = _settings(host=args.host, port=args.port, tls_certfile=args.tls_cert,
-                         tls_keyfile=args.tls_key)
+                         tls_keyfile=args.tls_key, forwarded_allow_ips=args.trusted_proxy)
     problem = exposure_problem(settings, args.insecure)
     if problem is not None:
         raise UsageError(problem)
@@ -211,6 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "(ROBOCOPILOT_TLS_KEYFILE)")
     srv.add_argument("--insecure", action="store_true",
                      help="serve clear HTTP off loopback (behind a TLS-terminating proxy)")
+    srv.add_argument("--trusted-proxy", action="append", metavar="ADDRESS",
+                     help="a reverse proxy whose X-Forwarded-For is believed (repeat; "
+                          "ROBOCOPILOT_FORWARDED_ALLOW_IPS)")
     srv.add_argument("--no-access-log", dest="access_log", action="store_false",
                      help="no line per request (the robot's polls would flood the log)")
     srv.set_defaults(func=_cmd_server)

@@ -57,4 +57,6 @@ def serve(settings: Settings, access_log: bool = True) -> None:
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
                 log_level="debug" if settings.dev_mode else "info", access_log=access_log,
                 limit_concurrency=settings.max_concurrency,
-                ssl_certfile=settings.tls_certfile, ssl_keyfile=settings.tls_keyfile)
+                ssl_certfile=settings.tls_certfile, ssl_keyfile=settings.tls_keyfile,
+                proxy_headers=bool(settings.forwarded_allow_ips),
+                forwarded_allow_ips=settings.forwarded_allow_ips or None)

@@ -31,6 +31,10 @@ class Settings(BaseSettings):
     # front of it and `robocopilot server --insecure` (server.manage.exposure_problem).
     tls_certfile: Path | None = None
     tls_keyfile: Path | None = None
+    # Behind a reverse proxy every client has the proxy's address: the addresses (or "*")
+    # whose X-Forwarded-For / X-Forwarded-Proto are believed, so the login limiter counts
+    # each client on its own. Empty: none (a client could forge its address).
+    forwarded_allow_ips: list[str] = Field(default_factory=list)
     max_upload_bytes: int = Field(default=4 << 30, gt=0)
     # Every other request body is JSON: bounded small, before it is read or parsed.
     max_json_bytes: int = Field(default=1 << 20, gt=0)

@@ -1,10 +1,12 @@
-"""`robocopilot server` off loopback: refused in clear text unless asked for, and served over
-TLS with a certificate of its own (uvicorn's), on a real process."""
+"""`robocopilot server` off loopback: refused in clear text unless asked for, served over TLS
+with a certificate of its own (uvicorn's), and behind a trusted proxy each client counted
+at its own address; on real processes."""
 
 from __future__ import annotations
 
 import os
 import shutil
+import ssl
 import subprocess
 import sys
 import time
@@ -18,8 +20,8 @@ from server.manage import exposure_problem, is_loopback
 from server.settings import Settings
 
 
-def _server(tmp_path: Path, *args: str) -> subprocess.Popen[str]:
-    env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(tmp_path / "data")}
+def _server(tmp_path: Path, *args: str, **env_extra: str) -> subprocess.Popen[str]:
+    env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(tmp_path / "data"), **env_extra}
     env.pop("ROBOCOPILOT_DATABASE_URL", None)
     return subprocess.Popen([sys.executable, "-m", "robocopilot.cli", "server", *args],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -60,19 +62,49 @@ def test_the_server_serves_https_with_its_certificate(tmp_path: Path) -> None:
     proc = _server(tmp_path, "--port", str(port), "--tls-cert", str(cert), "--tls-key",
                    str(key))
     try:
-        hang = time.monotonic() + 180  # it migrates a fresh database first
-        with httpx.Client(verify=str(cert), timeout=5) as https:
-            while True:  # until it listens
-                assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-                assert time.monotonic() < hang, "the server never listened"
-                try:
-                    answer = https.get(f"https://127.0.0.1:{port}/api/v1/health")
-                    break
-                except httpx.ConnectError:
-                    time.sleep(0.2)
+        trust = ssl.create_default_context(cafile=str(cert))
+        _until_healthy(proc, f"https://127.0.0.1:{port}", verify=trust)
+        answer = httpx.get(f"https://127.0.0.1:{port}/api/v1/health", verify=trust)
         assert answer.status_code == 200
         with pytest.raises(httpx.HTTPError):  # clear HTTP gets no answer from it
             httpx.get(f"http://127.0.0.1:{port}/api/v1/health", timeout=5).raise_for_status()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def _until_healthy(proc: subprocess.Popen[str], url: str, **client: object) -> None:
+    hang = time.monotonic() + 180  # it migrates a fresh database first
+    with httpx.Client(timeout=5, **client) as c:  # type: ignore[arg-type]
+        while True:
+            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+            assert time.monotonic() < hang, "the server never listened"
+            try:
+                if c.get(url + "/api/v1/health").status_code == 200:
+                    return
+            except httpx.ConnectError:
+                pass
+            time.sleep(0.2)
+
+
+@pytest.mark.parametrize("trusted", [True, False])
+def test_behind_a_trusted_proxy_the_limiter_counts_each_client_on_its_own(
+        tmp_path: Path, trusted: bool) -> None:
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    args = ["--port", str(port), *(["--trusted-proxy", "127.0.0.1"] if trusted else [])]
+    proc = _server(tmp_path, *args, ROBOCOPILOT_LOGIN_MAX_FAILURES="2")
+    try:
+        _until_healthy(proc, url)
+
+        def guess(client: str) -> int:
+            return httpx.get(url + "/api/v1/whoami", timeout=10, headers={
+                "Authorization": "Bearer rcp_guess", "X-Forwarded-For": client}).status_code
+
+        assert [guess("10.0.0.1") for _ in range(3)] == [401, 401, 429]
+        # Another client behind the proxy has its own count when the proxy is trusted;
+        # else the header is not believed (anyone could forge it) and all are one address.
+        assert guess("10.0.0.2") == (401 if trusted else 429)
     finally:
         proc.terminate()
         proc.wait(timeout=30)
