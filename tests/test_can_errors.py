@@ -16,6 +16,10 @@ from control.hardware.can_errors import stopping_error
 from control.hardware.emulator import EmulatedMotor, MotorEmulator
 from control.hardware.mit import MotorReply, model_named, pack_reply
 
+# Generous: the emulator's thread shares the machine with whatever else runs (a suite, an
+# experiment), and these tests are about error frames, not about reply timing.
+REPLY_TIMEOUT = 0.5
+
 
 def _error(error_class: int, detail: int = 0) -> can.Message:
     return can.Message(arbitration_id=error_class, is_error_frame=True, dlc=8,
@@ -46,7 +50,8 @@ def test_a_recovered_event_on_a_motor_bus_is_skipped_and_bus_off_stops_it() -> N
     motors = [EmulatedMotor(i + 1, model_named("qdd_3nm_10to1")) for i in range(2)]
     with MotorEmulator(channel, motors) as emu, \
             MitMotorBus(channel, "virtual", [MotorSpec(i + 1, "qdd_3nm_10to1", f"j{i}")
-                                             for i in range(2)]) as bus, \
+                                             for i in range(2)],
+                        reply_timeout=REPLY_TIMEOUT) as bus, \
             can.Bus(channel=channel, interface="virtual") as controller:
         bus.enable()
         controller.send(_error(0x100))  # restarted: the cycle goes on, both motors answer
@@ -69,7 +74,8 @@ def test_a_recovered_event_does_not_stop_the_drain_of_late_replies() -> None:
     channel = f"errors-{uuid.uuid4().hex}"
     model = model_named("qdd_3nm_10to1")
     with MotorEmulator(channel, [EmulatedMotor(1, model)]) as emu, \
-            MitMotorBus(channel, "virtual", [MotorSpec(1, model, "j0")]) as bus, \
+            MitMotorBus(channel, "virtual", [MotorSpec(1, model, "j0")],
+                        reply_timeout=REPLY_TIMEOUT) as bus, \
             can.Bus(channel=channel, interface="virtual") as controller:
         bus.enable()
         bus.write(MotorCommand.damping(1, 0.5))
