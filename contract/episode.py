@@ -407,10 +407,11 @@ def atomic_write(target: Path, data: bytes) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, target)
-    fsync_dir(target.parent)
+    fsync_path(target.parent)
 
 
-def fsync_dir(path: Path) -> None:
+def fsync_path(path: Path) -> None:
+    """Flush a file, or a directory's entries (a rename, a new file), to disk."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -707,7 +708,7 @@ def _unpack_stream(source: IO[bytes], dest_dir: Path, max_bytes: int) -> Path:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    fsync_dir(dest_dir.parent)
+    fsync_path(dest_dir.parent)
     return dest_dir
 
 

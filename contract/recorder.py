@@ -48,7 +48,7 @@ from contract.episode import (
     MetadataError,
     Source,
     Status,
-    fsync_dir,
+    fsync_path,
     intervention_segments,
     read_meta,
     seal,
@@ -191,7 +191,7 @@ class EpisodeRecorder:
         (staging / VIDEO_DIR).mkdir()
         write_meta(staging, self.meta)
         os.rename(staging, self.path)
-        fsync_dir(self.root)
+        fsync_path(self.root)
         for cam, (h, w) in self.meta.cameras.items():
             encoder = _VideoEncoder(self.path / VIDEO_DIR / f"{cam}.mp4", self.meta.fps, h, w)
             frames: queue.Queue[Any] = queue.Queue(self._queue_frames)
@@ -260,9 +260,9 @@ class EpisodeRecorder:
         # or a power cut leaves a sealed episode whose videos do not verify.
         for cam in self.meta.cameras:
             if (video := self.path / VIDEO_DIR / f"{cam}.mp4").exists():
-                _fsync_file(video)
+                fsync_path(video)
         if (self.path / VIDEO_DIR).is_dir():
-            fsync_dir(self.path / VIDEO_DIR)
+            fsync_path(self.path / VIDEO_DIR)
         self._state = "finished"
         self.meta.labels = labels or Labels()
         self.meta.info.update(info or {})
@@ -317,28 +317,20 @@ class EpisodeRecorder:
         chunk_dir = self.path / CHUNK_DIR
         tmp = chunk_dir / f".{index:06d}.tmp"
         pq.write_table(table, tmp)
-        _fsync_file(tmp)
+        fsync_path(tmp)
         os.replace(tmp, chunk_dir / f"{index:06d}.parquet")
-        fsync_dir(chunk_dir)
+        fsync_path(chunk_dir)
         # Bring the video fragments written so far to disk too, so steps and frames of the
         # same second survive a power loss together. (A video appears with its first packet.)
         for cam in self.meta.cameras:
             if (video := self.path / VIDEO_DIR / f"{cam}.mp4").exists():
-                _fsync_file(video)
+                fsync_path(video)
 
     def _stop_workers(self) -> None:
         for items in [*self._frame_queues.values(), self._chunks]:
             items.put(None)  # blocks while a frame queue is full: the encoder drains it
         for worker in self._workers.values():
             worker.join()
-
-
-def _fsync_file(file: Path) -> None:
-    fd = os.open(file, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _read_chunks(partial: Path) -> tuple[pa.Table | None, dict[str, int]]:
@@ -368,7 +360,7 @@ def _finalise(partial: Path, meta: EpisodeMeta, table: pa.Table) -> Path:
     """Write steps.parquet and the sealed metadata, then move the episode into place."""
     tmp = partial / f".{STEPS_FILE}.tmp"
     pq.write_table(table, tmp, compression="zstd")
-    _fsync_file(tmp)
+    fsync_path(tmp)
     os.replace(tmp, partial / STEPS_FILE)
     source = table.column("source").to_numpy()
     meta.num_steps = table.num_rows
@@ -385,7 +377,7 @@ def _move_into_place(partial: Path, meta: EpisodeMeta) -> Path:
     os.rename(partial, final)
     # Only after the rename: until then the lock tells recovery the episode is in hand.
     (final / WRITER_LOCK).unlink(missing_ok=True)
-    fsync_dir(partial.parent)
+    fsync_path(partial.parent)
     return final
 
 
@@ -490,9 +482,9 @@ def _rewrite_video(file: Path, fps: int, height: int, width: int, num_frames: in
         encoder.write(index, image)
     decoded = encoder.count
     encoder.close(num_frames)
-    _fsync_file(tmp)
+    fsync_path(tmp)
     os.replace(tmp, file)
-    fsync_dir(file.parent)
+    fsync_path(file.parent)
     return num_frames - decoded
 
 

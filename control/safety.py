@@ -35,12 +35,6 @@ class JointLimits:
     velocity: np.ndarray
     torque: np.ndarray
 
-    def clamp(self, position: np.ndarray) -> np.ndarray:
-        return np.clip(position, self.lower, self.upper)
-
-    def contains(self, position: np.ndarray) -> bool:
-        return bool(np.all(position >= self.lower) and np.all(position <= self.upper))
-
 
 @dataclass(frozen=True)
 class SafetyConfig:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import anyio
 
-from contract.episode import fsync_dir
+from contract.episode import fsync_path
 
 log = logging.getLogger(__name__)
 
@@ -153,11 +153,11 @@ class ArtifactStore:
         with room_errors(self.root):
             if not target.parent.is_dir():
                 target.parent.mkdir(exist_ok=True)
-                fsync_dir(self.root)
+                fsync_path(self.root)
         os.replace(staged.path, target)  # same file system: a rename needs no room
         # The rename is on disk only once its directory is: before, a power cut could take
         # the blob of an upload already answered 201 (the robot then never sends it again).
-        fsync_dir(target.parent)
+        fsync_path(target.parent)
         return target
 
     @staticmethod

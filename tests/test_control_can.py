@@ -184,10 +184,16 @@ def test_before_start_brings_a_drifted_simulated_leader_back_to_the_follower():
 
         assert plant.coupling is not None
         plant.coupling.world(sink)
-        for group in (plant.follower, plant.leader):
-            group.write(MotorCommand.damping(len(group.joint_names), 0.5))
-        follower = plant.follower.exchange().position[arm]
-        assert alignment_error(plant.leader.exchange().position, follower) > 0.6
+        # A loaded host may answer the first exchanges from before the sink (replies the
+        # emulator threads sent late): exchange until the readings are the sunk leader's.
+        for _ in range(100):
+            for group in (plant.follower, plant.leader):
+                group.write(MotorCommand.damping(len(group.joint_names), 0.5))
+            follower = plant.follower.exchange().position[arm]
+            drift = alignment_error(plant.leader.exchange().position, follower)
+            if drift > 0.6:
+                break
+        assert drift > 0.6
         plant.before_start()
         assert alignment_error(plant.leader.state().position, follower) < 0.05
     finally:

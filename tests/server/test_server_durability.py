@@ -28,7 +28,7 @@ def test_a_kept_blob_is_synced_with_the_directories_that_name_it(
     store = ArtifactStore(tmp_path / "artifacts")
     events: list[tuple[str, Path]] = []
     rename = os.replace
-    monkeypatch.setattr(artifacts, "fsync_dir", lambda path: events.append(("sync", Path(path))))
+    monkeypatch.setattr(artifacts, "fsync_path", lambda path: events.append(("sync", Path(path))))
     monkeypatch.setattr(artifacts.os, "replace", lambda source, target: (
         events.append(("rename", Path(target).parent)), rename(source, target))[-1])
     first = store.keep(_staged(store, b"first"))
