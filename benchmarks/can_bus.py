@@ -1,7 +1,7 @@
 """The full bimanual joint cycle on CAN: 4 buses × 8 MIT motors (two arms, two leaders)
 against the motor emulators, at the highest rate it sustains.
 
-Each cycle does what the control core does on its joint groups (control/controller.py,
+Each cycle does what the control core does on its joint groups (control/core/controller.py,
 control.hardware.backend.JointGroup): it reads the replies to the previous cycle's
 commands, then sends all 32 new commands, 8 per bus and a frame per bus in turn
 (control.hardware.bus.write_buses), so the four buses work in parallel and the replies
@@ -56,12 +56,12 @@ from can.interfaces.socketcan.socketcan import build_can_frame, capture_message
 from rich.console import Console
 from rich.table import Table
 
-from control.devices import MotorCommand
+from control.core.devices import MotorCommand
+from control.core.loop import FixedRateLoop
 from control.hardware.bus import MitMotorBus, MotorSpec, flush_buses, write_buses
 from control.hardware.emulator import EmulatedMotor, EmulatorGroup, MotorEmulator
 from control.hardware.mit import MotorReply, frame_bits, model_named, pack_reply
 from control.hardware.unixcan import UnixCanBus
-from control.loop import FixedRateLoop
 
 BUSES = ("left_arm", "right_arm", "left_leader", "right_leader")
 MODELS = ["qdd_20nm_9to1"] * 2 + ["qdd_12nm_40to1"] * 2 + ["qdd_3nm_10to1"] * 4

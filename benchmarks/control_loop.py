@@ -3,9 +3,11 @@ overruns and compute per cycle as a fraction of the period.
 
 Baseline, same run, same runtime: the fixed-rate loop with an empty cycle — the jitter and
 rate the scheduler itself gives on this machine, below which the control code cannot go.
-The measured row runs the full control core (devices, safety, grab observer, bilateral /
-policy commands) in POLICY mode with the scripted policy on its worker thread, plus the
-MuJoCo step of follower and leader (on hardware the motors do that part).
+The measured row runs the control process as `robocopilot control` builds it
+(`control.process`): the full control core (devices, safety, grab observer, bilateral /
+policy commands) in POLICY mode with the scripted policy on its worker thread, the MuJoCo
+step of follower and leader (on hardware the motors do that part) and the session around
+them, for `pick` episodes back to back.
 
 Usage: python benchmarks/control_loop.py [--seconds 60] [--rate 500] [--out benchmarks/results]
 """
@@ -21,15 +23,8 @@ from rich.console import Console
 from rich.table import Table
 
 import control  # noqa: F401  (offscreen GL backend before MuJoCo loads)
-from control.controller import ControlCore, ControllerConfig
-from control.inputs import Button, InputBus
-from control.loop import FixedRateLoop, LoopMetrics
-from control.policy import PolicyRunner, RunnerConfig
-from control.robot import models
-from control.scripted_policy import ExpertPolicy
-from control.tasks.env import TaskEnv
-from control.tasks.pick import PickTask
-from control.timing import Timing
+from control.core.loop import FixedRateLoop, LoopMetrics
+from control.process import ControlProcessConfig, build_control_process
 
 
 def empty_loop(seconds: float, period: float) -> LoopMetrics:
@@ -37,37 +32,18 @@ def empty_loop(seconds: float, period: float) -> LoopMetrics:
     return loop.run(lambda k: True, max_cycles=int(seconds / period))
 
 
-def control_loop(seconds: float, period: float) -> LoopMetrics:
-    env = TaskEnv(PickTask(task_type="long_both"), with_leader=True)
-    env.reset(0)
-    sim = env.sim
-    assert sim.leader is not None and sim.leader_robot is not None
-    arm = [env.layout.index(n) for n in sim.leader.joint_names]
-    q = sim.follower.read().position[arm]
-    sim.set_leader_positions(dict(zip(sim.leader.joint_names, q, strict=True)))
-    sim.forward()
-    lower, upper = env.joint_limits
-    runner = PolicyRunner(ExpertPolicy(PickTask(task_type="long_both"), models.follower()),
-                          env.layout.size, lower, upper,
-                          RunnerConfig(replan_every=1, lockstep=False))
-    runner.start()
-    bus = InputBus()
-    core = ControlCore(env.robot, sim.leader_robot, sim.follower, sim.leader, sim.base, bus,
-                       runner, lambda: env.task.objects(sim),
-                       ControllerConfig(timing=Timing(joint_period=period)))
-    bus.press(Button.START, "benchmark")
-    loop = FixedRateLoop(period, realtime=True)
-
-    def cycle(_: int) -> bool:
-        core.cycle(sim.time)
-        sim.step(1)
-        return True
-
+def control_process(seconds: float, rate: float) -> LoopMetrics:
+    """The control process as `robocopilot control` builds it, on the simulated robot in
+    real time, its scripted policy on the worker thread: episodes of `pick` back to back
+    for about ``seconds`` of wall time."""
+    config = ControlProcessConfig(task="pick", policy="scripted", operator="none", rate=rate,
+                                  realtime=True, episodes=max(1, round(seconds / 6)))
+    process = build_control_process(config)
     try:
-        metrics = loop.run(cycle, max_cycles=int(seconds / period))
+        process.run(lambda e: None)
+        return process.session.metrics()
     finally:
-        runner.close()
-    return metrics
+        process.close()
 
 
 def main() -> None:
@@ -78,7 +54,8 @@ def main() -> None:
     args = parser.parse_args()
     period = 1.0 / args.rate
     rows = {"empty loop (baseline)": empty_loop(args.seconds, period),
-            "control core + sim step": control_loop(args.seconds, period)}
+            "control process (pick, scripted policy)": control_process(args.seconds,
+                                                                       args.rate)}
     table = Table(title=f"Joint loop at {args.rate:g} Hz, {args.seconds:g} s wall each "
                         f"({platform.machine()})")
     for col in ("loop", "achieved Hz", "jitter p50 ms", "p99 ms", "max ms", "overruns",

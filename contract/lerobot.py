@@ -165,7 +165,7 @@ def _jsonable(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, An
 class JointNames:
     """What each entry of the state (the follower's joints) and of the action vector is
     called: LeRobot's `names` of observation.state and action. The robot's description
-    knows them (`control.recording.joint_names`); this package does not."""
+    knows them (`control.session.recording.joint_names`); this package does not."""
 
     state: tuple[str, ...]
     action: tuple[str, ...]

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from control.sim_operator import OperatorConfig
+from control.operators.simulated import OperatorConfig
 from control.tasks.base import Split
 from control.tasks.evaluation import EpisodeResult, Summary
 from learning.config import StepRule, TrainConfig, small_config

@@ -3,7 +3,7 @@
 A sample at step t of an episode: the observations of steps t-To+1 .. t and the actions of
 steps t .. t+Tp-1 (obs horizon To, prediction horizon Tp), padded at the episode's ends by
 repeating its first observation and last action, as diffusion policy does; so action 0 of a
-predicted chunk is the action for the newest observation, which is what `control.policy`
+predicted chunk is the action for the newest observation, which is what `control.policy.runner`
 expects of a chunk. The low-dim observation is follower_position, base_pose and every
 object_* column the episode has (the same vector as `Observation.low_dim`).
 """

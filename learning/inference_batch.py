@@ -2,7 +2,7 @@
 instead of one per episode.
 
 Each episode's control session runs in a greenlet of its own, all on one thread, and sees
-a `BatchedPolicy` (the `control.policy.Policy` it would otherwise get from the checkpoint).
+a `BatchedPolicy` (the `control.policy.runner.Policy` it would otherwise get from the checkpoint).
 Its ``infer`` hands the observation history to the `InferenceBatcher` and switches away.
 Once every episode still running waits for a chunk, one batched pass answers them all. An
 episode that is not due for a chunk keeps stepping until it is, or until it ends, so the
@@ -129,7 +129,7 @@ class InferenceBatcher:
 
 
 class BatchedPolicy:
-    """One episode's view of the shared policy (a `control.policy.Policy`)."""
+    """One episode's view of the shared policy (a `control.policy.runner.Policy`)."""
 
     def __init__(self, batcher: InferenceBatcher) -> None:
         self._batcher = batcher

@@ -1,4 +1,4 @@
-"""A trained checkpoint as a `control.policy.Policy`: observation history in, action chunk
+"""A trained checkpoint as a `control.policy.runner.Policy`: observation history in, action chunk
 in the robot's action layout out (denormalised, joints within their limits)."""
 
 from __future__ import annotations
@@ -130,7 +130,7 @@ def doubt(chunks: np.ndarray, arm_indices: Sequence[int], horizon: int) -> float
 def load_policy(checkpoint_path: Path, num_inference_steps: int | None = None,
                 device: str = "auto", seed: int = 0, doubt_samples: int = 1
                 ) -> DiffusionPolicy:
-    """The checkpoint as a policy the control process runs (`control.policy.Policy`)."""
+    """The checkpoint as a policy the control process runs (`control.policy.runner.Policy`)."""
     checkpoint = load_checkpoint(checkpoint_path)
     if checkpoint.layout.action_size != len(checkpoint.robot.action_names):
         raise CheckpointError(f"{checkpoint_path}: action size {checkpoint.layout.action_size} "

@@ -19,9 +19,10 @@ from pathlib import Path
 from queue import Empty
 from typing import TYPE_CHECKING, Literal
 
-from control.policy import Policy
-from control.session import ControlSession, SimRunConfig
-from control.sim_operator import OperatorConfig
+from control.operators.simulated import OperatorConfig
+from control.policy.runner import Policy
+from control.process import ControlProcessConfig, build_control_process
+from control.session import ControlSession
 from control.tasks.base import Split
 from control.tasks.evaluation import EpisodeResult
 
@@ -50,14 +51,11 @@ def _session(spec: RolloutSpec, policy: Policy | None, image_size: tuple[int, in
              ) -> ControlSession:
     if policy is None and spec.operator != "simulated":
         raise ValueError("episodes without a policy need the simulated operator")
-    session = ControlSession(SimRunConfig(
-        task=spec.task, split=spec.split, operator=spec.operator,
-        operator_config=spec.operator_config, image_size=image_size,
-        episode_seconds=spec.episode_seconds), policy)
-    if spec.out is not None:
-        session.record_to(spec.out, session_id=spec.session_id, round_id=spec.round_id,
-                          operator="simulated" if spec.operator == "simulated" else "policy")
-    return session
+    config = ControlProcessConfig(task=spec.task, split=spec.split, operator=spec.operator,
+                                  cameras=image_size, out=spec.out)
+    return build_control_process(config, policy=policy, operator=spec.operator_config,
+                                 episode_seconds=spec.episode_seconds,
+                                 session_id=spec.session_id, round_id=spec.round_id).session
 
 
 class _Worker:

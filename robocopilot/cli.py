@@ -16,7 +16,7 @@ if TYPE_CHECKING:
     from server.settings import Settings
 
 
-from robocopilot.args import UsageError, image_size, port, positive_float, positive_int, rate, seed
+from robocopilot.args import UsageError, image_size, port, positive_int, seed
 
 
 def _cmd_urdf(args: argparse.Namespace) -> int:
@@ -40,7 +40,7 @@ def _cmd_expert(args: argparse.Namespace) -> int:
 def _cmd_control(args: argparse.Namespace) -> int:
     from robocopilot.control_report import run
 
-    return run(args)
+    return run(args.rest)
 
 
 def _settings(**overrides: object) -> Settings:
@@ -129,62 +129,11 @@ def build_parser() -> argparse.ArgumentParser:
     expert.add_argument("--json", action="store_true", help="print one JSON object last")
     expert.set_defaults(func=_cmd_expert)
 
-    ctl = sub.add_parser("control", help="run the control process headless (simulation or "
-                                         "the robot's CAN buses)")
-    ctl.add_argument("--backend", choices=("sim", "can"), default="sim",
-                     help="sim: the MuJoCo robot and leader; can: the motors and base on the "
-                          "buses of --config (interfaces all 'virtual': emulated motors with "
-                          "the simulation behind them)")
-    ctl.add_argument("--config", help="robot config (TOML) for --backend can")
-    ctl.add_argument("--log-can", metavar="FILE",
-                     help="write every CAN frame in candump format (--backend can)")
-    ctl.add_argument("--emulate", action="store_true",
-                     help="--backend can on emulated motors and base, with the simulation "
-                          "behind them: the config's buses switched to 'virtual'")
-    ctl.add_argument("--emulator-timing", action="store_true",
-                     help="emulated buses model 1 Mbit/s frame times (--backend can, virtual)")
-    ctl.add_argument("--task", required=True, help="pick, transport or kitchen")
-    ctl.add_argument("--operator", choices=("simulated", "keyboard", "server"),
-                     default="simulated",
-                     help="who holds the leader: the simulated operator, you (keys), or the "
-                          "console's buttons (needs --server)")
-    ctl.add_argument("--policy", help="policy driving the robot: scripted | scripted-degraded "
-                                      "| a checkpoint file; none: the operator teleoperates "
-                                      "(warm-up demos)")
-    ctl.add_argument("--doubt-samples", type=positive_int, default=1,
-                     help="chunks sampled per observation; their spread is the policy's doubt")
-    ctl.add_argument("--help-threshold", type=float,
-                     help="ask the operator for help above this doubt (robocopilot "
-                          "calibrate-help)")
-    ctl.add_argument("--answer-help", action="store_true",
-                     help="the simulated operator takes over when asked")
-    ctl.add_argument("--operator-epsilon", type=positive_float, metavar="RAD",
-                     help="the simulated operator steps in once the policy's proposal and "
-                          "its own action differ by more than this at an arm joint "
-                          "(default 0.35)")
-    ctl.add_argument("--operator-patience", type=positive_float, metavar="SECONDS",
-                     help="the simulated operator takes over a policy that has got no "
-                          "subtask done for this long (default 5)")
-    ctl.add_argument("--episodes", type=positive_int, default=1)
-    ctl.add_argument("--seed", type=seed, default=0)
-    ctl.add_argument("--split", choices=("train", "test"), default="train")
-    ctl.add_argument("--rate", type=rate, default=500.0, help="joint loop rate (Hz)")
-    ctl.add_argument("--realtime", action="store_true",
-                     help="pace to the wall clock (always so with the keyboard)")
-    ctl.add_argument("--out", help="record every episode into this directory")
-    ctl.add_argument("--cameras", type=image_size, metavar="HxW",
-                     help="record both wrist cameras at this size (with --out)")
-    ctl.add_argument("--server", metavar="URL",
-                     help="take episodes from the console's commands, report state, upload "
-                          "recordings (they wait in --out while the server is away)")
-    ctl.add_argument("--token", help="control-role API token for --server "
-                                     "(or ROBOCOPILOT_CONTROL_TOKEN)")
-    ctl.add_argument("--robot-name", default="sim-1", help="name this robot registers under")
-    ctl.add_argument("--viser", type=seed, metavar="PORT",
-                     help="serve the Viser 3D view (with handle buttons) on PORT")
-    ctl.add_argument("--viser-host", default="127.0.0.1",
-                     help="address the 3D view binds to (default: loopback only)")
-    ctl.add_argument("--json", action="store_true", help="print one JSON object last")
+    # Its flags are generated from the control process's config (robocopilot.control_report):
+    # everything after `control` goes to that parser, --help included.
+    ctl = sub.add_parser("control", add_help=False,
+                         help="run the control process headless (simulation or the robot's "
+                              "CAN buses); robocopilot control --help lists its flags")
     ctl.set_defaults(func=_cmd_control)
 
     db = sub.add_parser("db", help="the server's database (ROBOCOPILOT_DATABASE_URL)")
@@ -251,7 +200,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, rest = parser.parse_known_args(argv)
+    if args.command == "control":
+        args.rest = rest  # the control process's own parser reads them
+    elif rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
     func: Callable[[argparse.Namespace], int] = args.func
     # SIGTERM (docker stop, systemd, a supervisor) stops a command as Ctrl-C does: the
     # control process finishes cleanly, drains its uploads and leaves the robot safe.

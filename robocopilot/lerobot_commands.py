@@ -66,8 +66,8 @@ def _session_task(factory: sessionmaker[Session], session_id: str) -> str:
 
 
 def _joint_names() -> JointNames:
-    from control.recording import joint_names
     from control.robot import models
+    from control.session.recording import joint_names
 
     return joint_names(models.follower())
 

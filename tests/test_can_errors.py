@@ -10,7 +10,7 @@ import can
 import numpy as np
 import pytest
 
-from control.devices import MotorCommand
+from control.core.devices import MotorCommand
 from control.hardware.bus import BusFault, MitMotorBus, MotorSpec
 from control.hardware.can_errors import stopping_error
 from control.hardware.emulator import EmulatedMotor, MotorEmulator

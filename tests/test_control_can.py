@@ -14,14 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from control.devices import MotorCommand
+from control.core.devices import MotorCommand
+from control.core.timing import Timing
 from control.hardware.canlog import Decoder, parse_line
 from control.hardware.config import ConfigError, as_virtual, load_config
 from control.hardware.plant import CanPlant, is_emulated
 from control.session import ControlSession, SimRunConfig
 from control.tasks import make_task
 from control.tasks.env import TaskEnv
-from control.timing import Timing
 from tests.test_hardware_backend import EXAMPLE
 
 RATE = 100.0  # Hz: the emulators share this interpreter with the host (see issue notes)
@@ -83,8 +83,8 @@ class _SlowToStopRunner:
 
 
 def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
-    from control.controller import ControllerConfig
-    from control.safety import SafetyConfig
+    from control.core.controller import ControllerConfig
+    from control.core.safety import SafetyConfig
 
     plant = emulated_plant()
     sinks: list[SlowSink] = []
@@ -168,7 +168,7 @@ def test_a_reset_reads_the_new_pose_before_the_episode_holds_it():
 def test_before_start_brings_a_drifted_simulated_leader_back_to_the_follower():
     """A leader that sank while the robot was held (a loaded host's late cycles) starts the
     episode where the follower is, as a person would bring it, not refused 0.6 rad away."""
-    from control.safety import alignment_error
+    from control.core.safety import alignment_error
 
     plant = emulated_plant()
     try:
@@ -267,12 +267,12 @@ def test_the_emulated_robot_serves_the_console_and_stays_held_while_it_waits(sta
     import httpx
     from services import ServerThread
 
-    from control.controller import ControllerConfig
-    from control.inputs import Button, InputBus
-    from control.recording import recorder_factory
+    from control.core.controller import ControllerConfig
+    from control.core.safety import SafetyConfig
+    from control.link.server import LinkConfig, ServerLink
+    from control.operators.inputs import Button, InputBus
     from control.robot import models
-    from control.safety import SafetyConfig
-    from control.server_link import LinkConfig, ServerLink
+    from control.session.recording import recorder_factory
     from server.models import Role
 
     tokens, url = stack["tokens"], stack["url"]
@@ -382,9 +382,9 @@ def test_an_e_stop_while_an_episode_is_set_up_stops_it_until_a_reset_at_the_robo
     """The robot is held while an episode is set up (a policy download, the recorder
     opening its files); an e-stop meanwhile must stop the robot, not be dropped with that
     hold's core. A reset at the held robot then clears it for the next episode."""
-    from control.controller import ControllerConfig
-    from control.inputs import Button
-    from control.safety import SafetyConfig
+    from control.core.controller import ControllerConfig
+    from control.core.safety import SafetyConfig
+    from control.operators.inputs import Button
     from control.session import RobotInSafe
 
     plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
@@ -449,9 +449,9 @@ def test_a_base_gone_silent_stops_the_robot_the_buttons_still_count_and_a_reset_
     until the control process restarted)."""
     import threading
 
-    from control.controller import ControllerConfig
-    from control.inputs import Button
-    from control.safety import SafetyConfig
+    from control.core.controller import ControllerConfig
+    from control.core.safety import SafetyConfig
+    from control.operators.inputs import Button
 
     plant = emulated_plant(base_feedback_timeout=0.2)
     config = SimRunConfig("pick", episode_seconds=4.0, controller=ControllerConfig(
@@ -485,9 +485,9 @@ def test_a_base_gone_silent_stops_the_robot_the_buttons_still_count_and_a_reset_
 def test_a_motor_reporting_an_error_stops_the_robot():
     """A motor's error code (here an encoder fault, byte 7 of its replies) is a fault of the
     control core, not only something the bus could tell if asked."""
-    from control.controller import ControllerConfig
+    from control.core.controller import ControllerConfig
+    from control.core.safety import SafetyConfig
     from control.hardware.mit import MotorError
-    from control.safety import SafetyConfig
 
     plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
     config = SimRunConfig("pick", episode_seconds=1.5, controller=ControllerConfig(
@@ -517,9 +517,9 @@ def test_the_hold_after_each_episode_starts_where_it_left_the_robot_and_a_stop_s
     damping only: the episode ending must not turn it into a stiff hold. From the second
     episode on, the robot is also held while the episode's parts are made; that hold, at the
     episode's start, must not be the one that holds the robot after it."""
-    from control.controller import ControllerConfig
-    from control.inputs import Button
-    from control.safety import SafetyConfig
+    from control.core.controller import ControllerConfig
+    from control.core.safety import SafetyConfig
+    from control.operators.inputs import Button
 
     plant = emulated_plant(base_feedback_timeout=1.0)  # a loaded machine starves it
     config = SimRunConfig("pick", episode_seconds=2.0, controller=ControllerConfig(

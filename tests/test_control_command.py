@@ -1,4 +1,4 @@
-"""The one shaping step every mode's follower target goes through (control.command.shape):
+"""The one shaping step every mode's follower target goes through (control.core.command.shape):
 properties over random targets, limits and speeds."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from control.command import Blend, shape
+from control.core.command import Blend, shape
 
 N = 5
 finite = st.floats(-10.0, 10.0, allow_nan=False)

@@ -13,12 +13,12 @@ from hypothesis import strategies as st
 from test_learning_helpers import record_demos, tiny
 
 from contract.episode import Source, load_episode
-from control.controller import ControllerConfig
-from control.policy import RunnerConfig
+from control.core.controller import ControllerConfig
+from control.operators.simulated import OperatorConfig
+from control.policy.runner import RunnerConfig
+from control.policy.scripted import ExpertPolicy
 from control.robot import models
-from control.scripted_policy import ExpertPolicy
 from control.session import ControlSession, SimRunConfig
-from control.sim_operator import OperatorConfig
 from control.tasks import make_task
 from control.tasks.base import Observation
 from learning.doubt import calibrate, choose_threshold

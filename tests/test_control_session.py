@@ -10,20 +10,20 @@ import numpy as np
 import pytest
 
 from contract.episode import Source, load_episode, validate_episode
-from control.bilateral import FollowerGains
-from control.controller import ControllerConfig
-from control.inputs import InputBus
-from control.plant import SimPlant
-from control.policy import RunnerConfig
-from control.recording import recorder_factory
+from control.core.bilateral import FollowerGains
+from control.core.controller import ControllerConfig
+from control.core.timing import Timing, physics_steps
+from control.operators.inputs import InputBus
+from control.operators.simulated import OperatorConfig, SimulatedOperator
+from control.policy.runner import RunnerConfig
+from control.policy.scripted import Degradation, ExpertPolicy
 from control.robot import models
-from control.scripted_policy import Degradation, ExpertPolicy
 from control.session import ControlSession, SimRunConfig
-from control.sim_operator import OperatorConfig, SimulatedOperator
+from control.session.plant import SimPlant
+from control.session.recording import recorder_factory
 from control.tasks import make_task
 from control.tasks.base import ActionLayout, Observation
 from control.tasks.env import EnvConfig, TaskEnv
-from control.timing import Timing, physics_steps
 
 
 def _session(tmp_path: Path | None, seed: int = 1, policy: bool = True,
@@ -84,7 +84,7 @@ def test_a_simulated_dagger_episode_records_who_drove_and_what_the_policy_propos
 def test_a_reset_after_an_e_stop_leaves_safe_and_keeps_the_episode(tmp_path: Path) -> None:
     """RESET in SAFE only leaves SAFE; outside it, RESET resets the scene and drops the
     episode. Both are the one button: the one after an e-stop must not lose the recording."""
-    from control.inputs import Button
+    from control.operators.inputs import Button
 
     session = _session(tmp_path, policy=False)
     session.config = replace(session.config, episode_seconds=2.0)
@@ -171,7 +171,7 @@ def test_paper_rule_drives_the_blend_and_gated_rule_has_hysteresis() -> None:
     arm = [layout.index(n) for n in models.leader().actuated_joint_names]
     expert_action = np.zeros(layout.size)
     obs = session.env.reset(0)
-    from control.modes import Mode
+    from control.core.modes import Mode
 
     paper = SimulatedOperator(_FixedExpert(expert_action), robot, InputBus(), sim,
                               OperatorConfig(rule="paper", epsilon=0.2, beta=0.25))
@@ -205,7 +205,7 @@ def test_paper_rule_drives_the_blend_and_gated_rule_has_hysteresis() -> None:
 def test_a_non_finite_proposal_counts_as_off_track(bad: str) -> None:
     session = _session(None, policy=False)
     obs = session.env.reset(0)
-    from control.modes import Mode
+    from control.core.modes import Mode
 
     op = SimulatedOperator(_FixedExpert(np.zeros(session.env.layout.size)), session.env.robot,
                            InputBus(), session.env.sim,
@@ -221,7 +221,7 @@ def test_the_operator_waits_for_the_first_proposal(rule: str) -> None:
     # take over, and for the paper rule no reason to let go either.
     session = _session(None, policy=False)
     obs = session.env.reset(0)
-    from control.modes import Mode
+    from control.core.modes import Mode
 
     op = SimulatedOperator(_FixedExpert(np.zeros(session.env.layout.size)), session.env.robot,
                            InputBus(), session.env.sim,
@@ -252,7 +252,7 @@ def test_a_policy_that_gets_nothing_done_is_taken_over_after_the_patience(rule: 
     # nothing: a person gives it `patience` seconds, then drives to the next subtask.
     from dataclasses import replace
 
-    from control.modes import Mode
+    from control.core.modes import Mode
 
     session, obs, action, op = _watching(InputBus(), OperatorConfig(rule=rule, patience=2.0))  # type: ignore[arg-type]
 
@@ -280,8 +280,8 @@ def test_the_operator_drives_when_the_robot_went_over_to_it_unasked(rule: str) -
     # jerky policy's leader lags behind it and can read as one). The person's hand is on
     # the handle: they drive, rather than leave a standing leader to be recorded as their
     # labels up to the step limit; under the paper rule they hand back at once.
-    from control.inputs import Button
-    from control.modes import Mode
+    from control.core.modes import Mode
+    from control.operators.inputs import Button
 
     bus = InputBus()
     session, obs, action, op = _watching(bus, OperatorConfig(rule=rule, epsilon=10.0,  # type: ignore[arg-type]
@@ -332,8 +332,8 @@ def test_a_person_whose_commands_stand_still_with_a_subtask_left_gives_up(
     # that move, or a subtask getting done, restart the wait.
     from dataclasses import replace
 
-    from control.inputs import Button
-    from control.modes import Mode
+    from control.core.modes import Mode
+    from control.operators.inputs import Button
 
     session = _session(None, policy=False)
     obs = session.env.reset(0)
@@ -370,8 +370,8 @@ def test_a_person_driving_without_getting_anything_done_gives_up() -> None:
     # `give_up` s of driving with no subtask done since they took over, they end it.
     from dataclasses import replace
 
-    from control.inputs import Button
-    from control.modes import Mode
+    from control.core.modes import Mode
+    from control.operators.inputs import Button
 
     session = _session(None, policy=False)
     obs = session.env.reset(0)
@@ -395,12 +395,11 @@ def test_a_person_driving_without_getting_anything_done_gives_up() -> None:
 
 
 def test_the_simulated_operator_is_set_from_the_control_command() -> None:
-    from robocopilot.cli import build_parser
-    from robocopilot.control_report import _operator_config
+    from control.process import check, operator_config
+    from robocopilot.control_report import parse
 
     def config(*extra: str) -> OperatorConfig:
-        return _operator_config(build_parser().parse_args(["control", "--task", "pick",
-                                                           *extra]))
+        return operator_config(check(parse(["--task", "pick", *extra])))
 
     assert config() == OperatorConfig()
     tolerant = config("--operator-epsilon", "1.5", "--operator-patience", "12",
@@ -411,9 +410,9 @@ def test_the_simulated_operator_is_set_from_the_control_command() -> None:
 @pytest.mark.parametrize(("extra", "message"), [
     (["--operator-epsilon", "0.1"], "must be above the release threshold of 0.12 rad"),
     (["--operator", "keyboard", "--operator-patience", "3"], "are for the simulated operator"),
-    (["--operator-patience", "-1"], "must be a positive number, got '-1'"),
-    (["--operator-epsilon", "nan"], "must be a positive number, got 'nan'"),
-    (["--operator-epsilon", "wide"], "not a number: 'wide'"),
+    (["--operator-patience", "-1"], "--operator-patience must be a positive number, got -1"),
+    (["--operator-epsilon", "nan"], "--operator-epsilon must be a positive number, got nan"),
+    (["--operator-epsilon", "wide"], "Error parsing --operator-epsilon"),
 ])
 def test_bad_simulated_operator_settings_are_refused(extra: list[str], message: str,
                                                       capsys: pytest.CaptureFixture[str]

@@ -7,14 +7,14 @@ import time
 import numpy as np
 import pytest
 
-from control.controller import ControlCore, ControllerConfig
-from control.devices import JointState, MotorCommand
-from control.inputs import Button, InputBus
-from control.modes import Mode
-from control.policy import PolicyRunner, RunnerConfig
-from control.scripted_policy import ExpertPolicy
+from control.core.controller import ControlCore, ControllerConfig
+from control.core.devices import JointState, MotorCommand
+from control.core.modes import Mode
+from control.operators.inputs import Button, InputBus
+from control.operators.simulated import HAND_KD, HAND_KP
+from control.policy.runner import PolicyRunner, RunnerConfig
+from control.policy.scripted import ExpertPolicy
 from control.sim.backend import SimJointDevice
-from control.sim_operator import HAND_KD, HAND_KP
 from control.tasks.env import TaskEnv
 from control.tasks.pick import PickTask
 
@@ -100,7 +100,7 @@ def test_contact_force_on_the_follower_is_felt_at_alpha_on_the_leader(alpha: flo
     f = rig.sim.follower.read()
     lead = rig.sim.leader.read()  # type: ignore[union-attr]
     g_f = core.follower_model.gravity(f.position)[core._arm]
-    g_l = core.leader_model.gravity(lead.position)
+    g_l = core.leader_arm.model.gravity(lead.position)
     felt_by_follower = f.torque[core._arm] - g_f
     felt_by_leader = lead.torque - g_l
     left = [i for i, n in enumerate(core.arm_names) if n.startswith("left_")]
@@ -229,7 +229,7 @@ class _FrozenAfter(SimJointDevice):
 def test_missed_replies_move_to_safe_within_one_period() -> None:
     rig = Rig(policy=_expert_policy())
     frozen = _FrozenAfter(rig.sim.follower, 0.5)
-    rig.core.follower = frozen
+    rig.core.devices.follower = frozen
     rig.press(Button.START)
     rig.run(0.5)
     assert rig.core.mode is Mode.POLICY
@@ -302,9 +302,9 @@ def test_safe_start_refuses_far_apart_and_ramps_when_close() -> None:
     follower_before = rig.sim.follower.read().position.copy()
     rig.press(Button.START)
     rig.run(0.01)
-    assert rig.core.mode is Mode.TELEOP and rig.core._aligning
+    assert rig.core.mode is Mode.TELEOP and rig.core.leader_arm.aligning
     cycles = 0
-    while rig.core._aligning and cycles < 1000:
+    while rig.core.leader_arm.aligning and cycles < 1000:
         rig.run(0.002)
         cycles += 1
     # 0.3 rad at the 0.5 rad/s alignment speed: about 0.6 s, not a snap and not forever.

@@ -10,13 +10,11 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from control import bilateral
-from control.devices import JointState, base_command
-from control.inputs import Button, InputBus, keyboard_thread
-from control.loop import FixedRateLoop
-from control.modes import Event, Mode, ModeMachine, Source
-from control.robot import models
-from control.safety import (
+from control.core import bilateral
+from control.core.devices import JointState, base_command
+from control.core.loop import FixedRateLoop
+from control.core.modes import Event, Mode, ModeMachine, Source
+from control.core.safety import (
     GrabConfig,
     GrabDetector,
     SafetyConfig,
@@ -25,6 +23,8 @@ from control.safety import (
     limits_for,
     ramp_toward,
 )
+from control.operators.inputs import Button, InputBus, keyboard_thread
+from control.robot import models
 
 finite = st.floats(-3.0, 3.0, allow_nan=False)
 
@@ -192,7 +192,7 @@ def test_fixed_rate_loop_keeps_the_period_and_counts_overruns() -> None:
 
 
 def test_comms_watch_stops_a_robot_only_the_console_could_stop() -> None:
-    from control.comms import CommsWatch
+    from control.link.outage import CommsWatch
 
     console = CommsWatch(timeout_s=2.0, console_is_operator=True)
     assert console.check(1.0, Mode.POLICY) is None
@@ -215,7 +215,7 @@ def _observer_on_a_pendulum(dt: float, seconds: float, external: float, *,
     on a setpoint swinging at (amplitude rad, frequency Hz), with a constant hand torque from
     t = 0, integrated finely and sampled by the observer every ``dt``; the observer is told
     ``known_friction``."""
-    from control.safety import MomentumObserver
+    from control.core.safety import MomentumObserver
 
     inertia, kp, kd, h = 0.05, 20.0, 1.0, 1e-4
     q = v = 0.0

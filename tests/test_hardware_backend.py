@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from services import wait_while_moving
 
-from control.devices import MotorCommand
+from control.core.devices import MotorCommand
 from control.hardware.backend import build_devices, start_emulators
 from control.hardware.canlog import CandumpWriter, Decoder, LoggedBus, parse_line
 from control.hardware.config import ConfigError, as_virtual, load_config

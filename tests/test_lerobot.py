@@ -19,8 +19,8 @@ from contract import lerobot
 from contract.episode import EpisodeSchema, Source, load_episode, pack
 from contract.lerobot import LeRobotError, export_lerobot, import_lerobot
 from contract.recorder import EpisodeRecorder
-from control.recording import joint_names
 from control.robot import models
+from control.session.recording import joint_names
 from control.tasks.base import ActionLayout
 from robocopilot.args import UsageError
 from robocopilot.lerobot_commands import add_commands

@@ -13,7 +13,8 @@ import can
 import numpy as np
 import pytest
 
-from control.devices import MotorCommand
+from control.core.devices import MotorCommand
+from control.core.safety import SafetyConfig, Watchdog
 from control.hardware.bus import (
     BusFault,
     CalibrationError,
@@ -30,7 +31,6 @@ from control.hardware.mit import (
     model_named,
     pack_command,
 )
-from control.safety import SafetyConfig, Watchdog
 
 # One follower arm, shoulder to gripper (DESIGN §4).
 ARM = ["qdd_20nm_9to1"] * 2 + ["qdd_12nm_40to1"] * 2 + ["qdd_3nm_10to1"] * 4

@@ -12,11 +12,11 @@ import httpx
 import pytest
 from services import ServerThread
 
-from control.inputs import Button, InputBus
-from control.recording import recorder_factory
+from control.link.server import REJECTED_MARK, UPLOADED_MARK, LinkConfig, ServerLink
+from control.operators.inputs import Button, InputBus
 from control.robot import models
-from control.server_link import REJECTED_MARK, UPLOADED_MARK, LinkConfig, ServerLink
 from control.session import ControlSession, SimRunConfig
+from control.session.recording import recorder_factory
 from server.models import Role
 
 
@@ -161,7 +161,7 @@ def test_losing_the_server_mid_episode_stops_a_console_driven_robot(stack, tmp_p
     """With the console as the only way to stop it, the robot goes to SAFE when the server
     goes away; with a person (here the simulated one) at the leader it is only reported.
     Either way the episode is recorded."""
-    from control.scripted_policy import ExpertPolicy
+    from control.policy.scripted import ExpertPolicy
     from control.tasks import make_task
 
     op = {"Authorization": f"Bearer {stack['tokens'][Role.OPERATOR]}"}

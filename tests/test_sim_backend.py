@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from control.devices import MotorCommand
+from control.core.devices import MotorCommand
 from control.robot import models
 from control.robot.dynamics import RobotModel
 from control.sim import world

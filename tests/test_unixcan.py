@@ -18,7 +18,7 @@ from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_fram
 from hypothesis import given
 from hypothesis import strategies as st
 
-from control.devices import MotorCommand
+from control.core.devices import MotorCommand
 from control.hardware.bus import BusFault, MitMotorBus, MotorSpec
 from control.hardware.canframe import ERR_FLAG, RTR_FLAG, decode, encode, encode_message
 from control.hardware.emulator import EmulatedMotor, EmulatorGroup, MotorEmulator

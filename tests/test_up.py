@@ -179,8 +179,8 @@ def test_up_on_a_port_in_use_exits_with_a_clear_error_and_starts_nothing(
 def test_a_3d_view_whose_port_is_taken_refuses_to_move(tmp_path: Path) -> None:
     import socket
 
-    from control.inputs import InputBus
-    from control.viser_view import PortTaken, RobotView
+    from control.operators.inputs import InputBus
+    from control.view.viser import PortTaken, RobotView
 
     with socket.socket() as holder:
         holder.bind(("127.0.0.1", 0))

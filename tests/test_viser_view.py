@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from control.inputs import Button, InputBus
+from control.operators.inputs import Button, InputBus
 from control.robot import models
 from control.robot.dynamics import RobotModel
 from control.tasks.base import ActionLayout
-from control.viser_view import BUTTONS, RobotView
+from control.view.viser import BUTTONS, RobotView
 
 
 def test_view_poses_the_robots_and_buttons_press_the_handle() -> None:
@@ -71,8 +71,8 @@ def test_dragging_a_hand_gizmo_takes_over_and_the_follower_follows() -> None:
     """A person at the console, no leader arm: the 3D view's gizmo teleoperates. Dragging the
     left hand 8 cm up takes over from the policy; IK on the leader and the bilateral law
     bring the follower's hand there; the right hand holds its place."""
+    from control.policy.scripted import ExpertPolicy
     from control.robot.dynamics import RobotModel
-    from control.scripted_policy import ExpertPolicy
     from control.session import ControlSession, SimRunConfig
     from control.tasks import make_task
 

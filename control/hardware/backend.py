@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from control.devices import JointState, MotorCommand
+from control.core.devices import JointState, MotorCommand
+from control.core.safety import Fault
 from control.hardware.bus import (
     BusStats,
     MitMotorBus,
@@ -35,7 +36,6 @@ from control.hardware.config import (
 from control.hardware.emulator import EmulatedMotor, MotorEmulator, Physics
 from control.hardware.ranger import RangerBase
 from control.hardware.ranger_emulator import RangerEmulator
-from control.safety import Fault
 
 BusWrapper = Callable[[can.BusABC, str], can.BusABC]  # (bus, bus name) -> logged bus
 

@@ -1,4 +1,4 @@
-"""One CAN bus of MIT-protocol motors as a JointDevice (control/devices.py).
+"""One CAN bus of MIT-protocol motors as a JointDevice (control/core/devices.py).
 
 Per control cycle ``write()`` sends every motor's command, then ``read()`` collects the
 replies against a deadline. A cycle then costs the host's time before its first send plus
@@ -23,9 +23,10 @@ from typing import NamedTuple
 import can
 import numpy as np
 
-from control.devices import JointState, MotorCommand
+from control.core.devices import JointState, MotorCommand
+from control.core.safety import Fault
 from control.hardware.can_errors import stopping_error
-from control.hardware.canframe import MessageLink, link_for
+from control.hardware.canframe import FrameLink, MessageLink, link_for
 from control.hardware.mit import (
     CommandPacker,
     MitError,
@@ -37,7 +38,6 @@ from control.hardware.mit import (
     special_frame,
     unpack_reply,
 )
-from control.safety import Fault
 
 
 class BusFault(RuntimeError):
@@ -154,7 +154,7 @@ class MitMotorBus:
         zero to wherever the arm happens to rest.
         """
         self._special(Special.ENTER_MOTOR_MODE, require_all=True)
-        self.check_ranges()
+        check_ranges(self.state(), self._names, self.joint_limits)
 
     def disable(self) -> None:
         """Leave motor mode; best effort, since it runs on shutdown and after faults."""
@@ -166,21 +166,6 @@ class MitMotorBus:
             raise CalibrationError(f"bus {self.channel} is calibrated; refusing to re-zero "
                                    "(pass force=True during calibration)")
         self._special(Special.SET_ZERO, require_all=True)
-
-    def check_ranges(self) -> None:
-        """A wrong model range mis-scales every reading; off zero, it usually puts a joint
-        outside its limits, which a correctly configured motor never reports at rest."""
-        state = self.state()
-        bad = []
-        for i, name in enumerate(self._names):
-            if name in self.joint_limits:
-                lower, upper = self.joint_limits[name]
-                if not lower <= state.position[i] <= upper:
-                    bad.append(f"{name} reads {state.position[i]:.3f} outside "
-                               f"[{lower:.3f}, {upper:.3f}]")
-        if bad:
-            raise CalibrationError("motor reading outside joint limits (wrong motor model "
-                                   "range, direction or zero offset?): " + "; ".join(bad))
 
     def faults(self) -> list[Fault]:
         """Motor-reported error codes, for the control core's safety checks."""
@@ -263,22 +248,7 @@ class MitMotorBus:
             raise BusFault(f"CAN send to motor {motor_id} on {self.channel} failed: {e}") from e
 
     def _recv(self, timeout: float) -> can.Message | None:
-        while True:
-            try:
-                msg = self._link.recv(timeout)
-            except can.CanError as e:
-                raise BusFault(f"CAN receive on {self.channel} failed: {e}") from e
-            if msg is None or not msg.is_error_frame:
-                break
-            if (why := stopping_error(msg)) is not None:
-                raise BusFault(f"error frame on {self.channel}: {why} "
-                               f"(class 0x{msg.arbitration_id:x})")
-            # An event the bus recovers from (control.hardware.can_errors): skipped, not
-            # taken for "nothing queued", or the drain of late replies would stop at it.
-            timeout = 0.0
-        if self._bus.state is can.BusState.ERROR:
-            raise BusFault(f"bus {self.channel} is off")
-        return msg
+        return receive(self._link, self._bus, self.channel, timeout)
 
     def _collect(self) -> None:
         """The replies to the last write; the control core reads a cycle after it writes,
@@ -344,6 +314,44 @@ class MitMotorBus:
         self._torque[i] = reply.torque
         self._errors[i] = reply.error
         self._stamps[i] = self._sent_at
+
+
+def check_ranges(state: JointState, names: Sequence[str],
+                 joint_limits: Mapping[str, tuple[float, float]]) -> None:
+    """A wrong model range mis-scales every reading; off zero, it usually puts a joint
+    outside its limits, which a correctly configured motor never reports at rest."""
+    bad = []
+    for i, name in enumerate(names):
+        if name in joint_limits:
+            lower, upper = joint_limits[name]
+            if not lower <= state.position[i] <= upper:
+                bad.append(f"{name} reads {state.position[i]:.3f} outside "
+                           f"[{lower:.3f}, {upper:.3f}]")
+    if bad:
+        raise CalibrationError("motor reading outside joint limits (wrong motor model "
+                               "range, direction or zero offset?): " + "; ".join(bad))
+
+
+def receive(link: FrameLink, bus: can.BusABC, channel: str, timeout: float
+            ) -> can.Message | None:
+    """The next frame that is not an error frame, or None after ``timeout``; an error frame
+    the bus does not recover from, or a bus gone off, is a fault."""
+    while True:
+        try:
+            msg = link.recv(timeout)
+        except can.CanError as e:
+            raise BusFault(f"CAN receive on {channel} failed: {e}") from e
+        if msg is None or not msg.is_error_frame:
+            break
+        if (why := stopping_error(msg)) is not None:
+            raise BusFault(f"error frame on {channel}: {why} "
+                           f"(class 0x{msg.arbitration_id:x})")
+        # An event the bus recovers from (control.hardware.can_errors): skipped, not taken
+        # for "nothing queued", or the drain of late replies would stop at it.
+        timeout = 0.0
+    if bus.state is can.BusState.ERROR:
+        raise BusFault(f"bus {channel} is off")
+    return msg
 
 
 def write_buses(commands: Sequence[tuple[MitMotorBus, MotorCommand]]) -> None:

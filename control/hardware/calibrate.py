@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from control.devices import MotorCommand
+from control.core.devices import MotorCommand
 from control.hardware.bus import BusFault, CalibrationError, MitMotorBus, MotorSpec
 from control.hardware.config import BusConfig, ConfigError, load_config, write_calibration
 

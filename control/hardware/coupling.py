@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.devices import MotorCommand
+from control.core.devices import MotorCommand
 from control.hardware.backend import Emulators, start_emulators
 from control.hardware.config import BusConfig, RobotConfig
 from control.hardware.emulator import Physics

@@ -86,6 +86,39 @@ class EmulatedMotor:
         tau = c.kp * (c.position - self.position) + c.kd * (c.velocity - self.velocity) + c.torque
         return self.model.torque.clamp(tau)
 
+    def watch(self, now: float) -> None:
+        """The firmware's watchdog at ``now`` (emulator clock)."""
+        if (self.enabled and self.last_command is not None and not self.watchdog_tripped
+                and now - self.last_command > WATCHDOG_S):
+            # Firmware behaviour: silence zeroes the gains and the arm goes limp.
+            self.command = replace(self.command, kp=0.0, kd=0.0, torque=0.0)
+            self.watchdog_tripped = True
+
+    def integrate(self, start: float, dt: float, steps: int) -> None:
+        """The built-in physics (inertia and damping under the MIT law) over ``steps``
+        steps of ``dt`` from ``start``: the same arithmetic as a step at a time through
+        `watch` and `control_torque`, in local variables, because 32 motors at 2 kHz are
+        most of what the emulators cost beside the host."""
+        t, c = start, self.command
+        kp, kd, tff, target, target_velocity = c.kp, c.kd, c.torque, c.position, c.velocity
+        low, high = self.model.torque.low, self.model.torque.high
+        angle, velocity, zero, enabled = self.angle, self.velocity, self.zero, self.enabled
+        damping, inertia = self.damping, self.inertia
+        watching = enabled and self.last_command is not None and not self.watchdog_tripped
+        last = self.last_command if self.last_command is not None else 0.0
+        tau = self.applied_torque
+        for _ in range(steps):
+            t += dt
+            if watching and t - last > WATCHDOG_S:
+                self.watch(t)
+                kp = kd = tff = 0.0
+                watching = False
+            tau = (min(max(kp * (target - (angle - zero)) + kd * (target_velocity - velocity)
+                           + tff, low), high) if enabled else 0.0)
+            velocity += dt * (tau - damping * velocity) / inertia
+            angle += dt * velocity
+        self.angle, self.velocity, self.applied_torque = angle, velocity, tau
+
 
 class MotorEmulator:
     """Motors on virtual channel ``channel``; replies go to ``master_id``.
@@ -252,14 +285,14 @@ class MotorEmulator:
                 end += self.step
                 steps += 1
             for m in self.motors.values():
-                self._integrate(m, steps)
+                m.integrate(self._now, self.step, steps)
             self._now = end
             return
         while now - self._now >= self.step:
             dt = self.step
             self._now += dt
             for m in self.motors.values():
-                self._watch(m, self._now)
+                m.watch(self._now)
                 m.applied_torque = m.control_torque()
             states = self.physics({i: m.applied_torque for i, m in self.motors.items()}, dt)
             for i, state in states.items():
@@ -267,39 +300,6 @@ class MotorEmulator:
                 m.angle, m.velocity = state[0], state[1]
                 if len(state) > 2:
                     m.applied_torque = self._simulated_torque[i] = state[2]
-
-    @staticmethod
-    def _watch(m: EmulatedMotor, now: float) -> None:
-        if (m.enabled and m.last_command is not None and not m.watchdog_tripped
-                and now - m.last_command > WATCHDOG_S):
-            # Firmware behaviour: silence zeroes the gains and the arm goes limp.
-            m.command = replace(m.command, kp=0.0, kd=0.0, torque=0.0)
-            m.watchdog_tripped = True
-
-    def _integrate(self, m: EmulatedMotor, steps: int) -> None:
-        """The built-in physics (inertia and damping under the MIT law) over ``steps`` steps
-        from ``self._now``: the same arithmetic as a step at a time through ``_watch`` and
-        ``control_torque``, in local variables, because 32 motors at 2 kHz are most of what
-        the emulators cost beside the host."""
-        dt, t, c = self.step, self._now, m.command
-        kp, kd, tff, target, target_velocity = c.kp, c.kd, c.torque, c.position, c.velocity
-        low, high = m.model.torque.low, m.model.torque.high
-        angle, velocity, zero, enabled = m.angle, m.velocity, m.zero, m.enabled
-        damping, inertia = m.damping, m.inertia
-        watching = enabled and m.last_command is not None and not m.watchdog_tripped
-        last = m.last_command if m.last_command is not None else 0.0
-        tau = m.applied_torque
-        for _ in range(steps):
-            t += dt
-            if watching and t - last > WATCHDOG_S:
-                self._watch(m, t)
-                kp = kd = tff = 0.0
-                watching = False
-            tau = (min(max(kp * (target - (angle - zero)) + kd * (target_velocity - velocity)
-                           + tff, low), high) if enabled else 0.0)
-            velocity += dt * (tau - damping * velocity) / inertia
-            angle += dt * velocity
-        m.angle, m.velocity, m.applied_torque = angle, velocity, tau
 
     def _receive(self, msg: can.Message, now: float, sent: float) -> None:
         m = self.motors.get(msg.arbitration_id)

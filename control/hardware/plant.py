@@ -1,4 +1,4 @@
-"""The robot on its CAN buses as the control session's plant (`control.plant.Plant`).
+"""The robot on its CAN buses as the control session's plant (`control.session.plant.Plant`).
 
 Real buses (socketcan) drive the real robot: nothing measures the task, so an episode ends
 with the operator's save or discard and its label. With every interface of the config set to
@@ -17,14 +17,14 @@ from typing import IO
 
 import numpy as np
 
-from control.devices import MotorCommand
+from control.core.devices import MotorCommand
+from control.core.safety import SafetyConfig
 from control.hardware.backend import BusWrapper, build_devices
 from control.hardware.cameras import CameraSet, open_cameras
 from control.hardware.canlog import CandumpWriter, LoggedBus
 from control.hardware.config import ConfigError, RobotConfig
 from control.hardware.coupling import SimCoupling
-from control.plant import sync_leader
-from control.safety import SafetyConfig
+from control.session.plant import sync_leader
 from control.sim.backend import SimBackend
 from control.tasks.base import Split
 from control.tasks.env import TaskEnv

@@ -21,9 +21,9 @@ from enum import IntEnum
 import can
 import numpy as np
 
-from control.devices import BaseState, base_command
+from control.core.devices import BaseState, base_command
+from control.core.safety import Fault
 from control.hardware.can_errors import stopping_error
-from control.safety import Fault
 
 ENABLE_ID = 0x421  # b0 = 0x01: take commands from CAN (not the RC transmitter)
 MOTION_ID = 0x111

@@ -8,9 +8,9 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from control.controller import ControllerConfig, StepRecord
-from control.policy import RunnerConfig
-from control.sim_operator import OperatorConfig
+from control.core.controller import ControllerConfig, StepRecord
+from control.operators.simulated import OperatorConfig
+from control.policy.runner import RunnerConfig
 from control.tasks.base import Split
 
 # Who holds the leader: the simulated operator, a person at the keyboard, the console's

@@ -11,14 +11,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.controller import ControlCore, StepRecord
-from control.inputs import Button, InputBus
-from control.loop import FixedRateLoop
-from control.modes import Event, Mode, Source
-from control.mouse_operator import MouseOperator
-from control.plant import Plant
+from control.core.controller import ControlCore, StepRecord
+from control.core.loop import FixedRateLoop
+from control.core.modes import Event, Mode, Source
+from control.operators.inputs import Button, InputBus
+from control.operators.mouse import MouseOperator
+from control.operators.simulated import SimulatedOperator
 from control.session.config import HELP_WINDOW, EpisodeSink, OperatorKind
-from control.sim_operator import SimulatedOperator
+from control.session.plant import Plant
 from control.tasks.base import Observation
 from control.tasks.evaluation import EpisodeResult
 
@@ -82,14 +82,14 @@ class EpisodeRun:
         progress = self.plant.progress()
         takeovers = [t for t, tr in core.transitions
                      if tr.accepted and tr.before is Mode.POLICY and tr.after is Mode.TELEOP]
-        after_help = sum(any(0.0 <= t - h <= HELP_WINDOW for h in core.help_requests)
+        after_help = sum(any(0.0 <= t - h <= HELP_WINDOW for h in core.policy_watch.help_requests)
                          for t in takeovers)
         return EpisodeResult(
             seed=self.seed, success=bool(all(progress)), subtasks=progress, steps=self.steps,
             sim_time=self.plant.now(), wall_time=wall, human_steps=self.human_steps,
             interventions=len(takeovers),
             alerts=tuple(f"{a.kind}: {a.message}" for a in core.alerts),
-            help_requests=len(core.help_requests), interventions_after_help=after_help,
+            help_requests=len(core.policy_watch.help_requests), interventions_after_help=after_help,
             gave_up=operator is not None and operator.gave_up)
 
     @property
@@ -102,7 +102,7 @@ class EpisodeRun:
         with plant.world():
             if operator is not None:
                 operator.observe(obs, proposal, core.mode, self.progress,
-                                 core.help_requested)
+                                 core.policy_watch.help_requested)
             if mouse is not None:
                 mouse.observe(obs, core.mode)
         if self._report is not None:

@@ -11,11 +11,11 @@ from typing import TypeVar
 
 import numpy as np
 
-from control.controller import ControlCore
-from control.loop import FixedRateLoop
-from control.modes import Event, Mode
-from control.plant import Plant
+from control.core.controller import ControlCore
+from control.core.loop import FixedRateLoop
+from control.core.modes import Event, Mode
 from control.session.config import RobotInSafe
+from control.session.plant import Plant
 
 _T = TypeVar("_T")
 

@@ -12,10 +12,10 @@ from collections.abc import Callable
 from dataclasses import replace
 from typing import TYPE_CHECKING
 
-from control.comms import CommsWatch
-from control.controller import ControlCore
-from control.safety import Fault
-from control.server_link import RobotStatus, ServerLink
+from control.core.controller import ControlCore
+from control.core.safety import Fault
+from control.link.outage import CommsWatch
+from control.link.server import RobotStatus, ServerLink
 from control.session.config import PolicyLoadError, RobotInSafe
 from control.tasks.evaluation import EpisodeResult
 

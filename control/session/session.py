@@ -1,7 +1,7 @@
 """A control process on one plant, reused across episodes.
 
 Wires the pieces the way the control process does on the robot: devices from the plant
-(follower, leader, base; `control.plant`), the input bus, an optional policy runner, the
+(follower, leader, base; `control.session.plant`), the input bus, an optional policy runner, the
 control core at the joint rate, and an operator (simulated, or a person at the keyboard).
 The episode itself is `episode.EpisodeRun`, the hold between episodes `hold.RobotHold`,
 the server's command loop `serving.serve`; this class owns the plant, the policy and the
@@ -16,23 +16,23 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from control.controller import ControlCore
-from control.inputs import InputBus
-from control.loop import FixedRateLoop, LoopMetrics
-from control.mouse_operator import MouseOperator
-from control.plant import Plant, SimPlant
-from control.policy import Policy, PolicyRunner
-from control.server_link import ServerLink, StartRequest
+from control.core.controller import ControlCore
+from control.core.loop import FixedRateLoop, LoopMetrics
+from control.link.server import ServerLink, StartRequest
+from control.operators.inputs import InputBus
+from control.operators.mouse import MouseOperator
+from control.operators.simulated import SimulatedOperator
+from control.policy.runner import Policy, PolicyRunner
 from control.session.config import PolicyLoadError, RobotInSafe, SimRunConfig, SinkFactory
 from control.session.episode import EpisodeParts, EpisodeRun
 from control.session.hold import RobotHold
+from control.session.plant import Plant, SimPlant
 from control.session.serving import serve
-from control.sim_operator import SimulatedOperator
 from control.tasks import make_task
 from control.tasks.base import Observation
 from control.tasks.env import EnvConfig, TaskEnv
 from control.tasks.evaluation import EpisodeResult
-from control.viser_view import RobotView
+from control.view.viser import RobotView
 
 
 class ControlSession:
@@ -117,7 +117,7 @@ class ControlSession:
         """Record every episode from now on under ``out``. Episodes a crash left there
         half-written are recovered first (kept, marked partial); returns them."""
         from contract.recorder import recover_partials
-        from control.recording import recorder_factory
+        from control.session.recording import recorder_factory
 
         recovered = recover_partials(out) if out.is_dir() else []
         leader = self.env.sim.leader_robot

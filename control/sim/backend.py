@@ -1,6 +1,6 @@
 """Simulation backend: the follower in its world and the leader on its stand, stepped together.
 
-The devices it hands out implement `control.devices.JointDevice` / `BaseDevice`, the same
+The devices it hands out implement `control.core.devices.JointDevice` / `BaseDevice`, the same
 interface as the CAN hardware, so the control loop cannot tell them apart. Simulated time is
 MuJoCo's; `RealtimePacer` ties it to the wall clock only when a person is in the loop.
 """
@@ -15,9 +15,9 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
-from control.devices import BaseState, JointState, MotorCommand, base_command
+from control.core.devices import BaseState, JointState, MotorCommand, base_command
+from control.core.safety import Fault
 from control.robot.description import RobotDescription
-from control.safety import Fault
 from control.sim.world import HAND_PREFIX
 
 

@@ -11,19 +11,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.bilateral import FollowerGains, tracking_command
+from control.core.bilateral import FollowerGains, tracking_command
+from control.core.timing import Timing, physics_steps
 from control.robot import models
 from control.robot.description import RobotDescription
 from control.robot.dynamics import RobotModel
 from control.sim import world
 from control.sim.backend import SimBackend
 from control.tasks.base import ActionLayout, Observation, Split, Task
-from control.timing import Timing, physics_steps
 
 
 @dataclass(frozen=True)
 class EnvConfig:
-    # Actions every policy period (the session passes its own: control.timing).
+    # Actions every policy period (the session passes its own: control.core.timing).
     timing: Timing = field(default_factory=Timing)
     image_size: tuple[int, int] | None = None  # (height, width) of wrist images; None: none
     realtime: bool = False  # pace simulated time to the wall clock (a person in the loop)

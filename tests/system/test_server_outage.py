@@ -19,7 +19,7 @@ import pytest
 from services import free_port
 
 from contract.recorder import PARTIAL_PREFIX
-from control.server_link import UPLOADED_MARK
+from control.link.server import UPLOADED_MARK
 from server import manage
 from server.models import Role
 from server.settings import Settings

@@ -22,7 +22,7 @@ export async function sendCommand(robot, kind, payload = {}) {
   return api(`/robots/${robot.id}/commands`, { method: "POST", body: { kind, payload } });
 }
 
-// The control process reports alerts as "kind: detail" (control/controller.py).
+// The control process reports alerts as "kind: detail" (control/core/controller.py).
 const ALERT_TITLES = {
   comms: "The control process cannot reach the server",
   safe: "Robot in SAFE mode",

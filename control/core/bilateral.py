@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from control.devices import JointState, MotorCommand
+from control.core.devices import JointState, MotorCommand
 
 # Follower position-tracking gains per arm joint, shoulder to wrist (MIT kp ≤ 500, kd ≤ 5):
 # stiff enough to track within millimetres under the arm's own load, soft enough to stay

@@ -15,11 +15,11 @@ from typing import Protocol
 
 import numpy as np
 
-from control.devices import BaseDevice, JointDevice
+from control.core.devices import BaseDevice, JointDevice
+from control.core.timing import physics_steps
 from control.sim.backend import SimBackend
 from control.tasks.base import Split
 from control.tasks.env import TaskEnv
-from control.timing import physics_steps
 
 
 class Plant(Protocol):

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control import bilateral
-from control.devices import JointState, MotorCommand
+from control.core import bilateral
+from control.core.devices import JointState, MotorCommand
 
 
 @dataclass(frozen=True)
@@ -23,6 +23,11 @@ class Joints:
     arm: np.ndarray  # both arms' joints, in the leader's order
     grip: np.ndarray  # the grippers, one per arm
     torso: int
+
+    def arms_of(self, state: JointState) -> JointState:
+        """The arm joints' part of a follower reading (what the leader mirrors)."""
+        a = self.arm
+        return JointState(state.position[a], state.velocity[a], state.torque[a], state.stamp)
 
 
 @dataclass
@@ -100,3 +105,53 @@ def shape(wanted: np.ndarray, velocity: np.ndarray, last: np.ndarray, lower: np.
         target = blend_weight * blend_origin + (1 - blend_weight) * target
         velocity = velocity * (1 - blend_weight)
     return target, velocity
+
+
+class FollowerTarget:
+    """The follower's target from cycle to cycle: where it holds still, the hand-over blend
+    in progress, and the last target sent, from which the next one is rate-limited."""
+
+    def __init__(self, lower: np.ndarray, upper: np.ndarray, blend_seconds: float) -> None:
+        self._lower, self._upper = lower, upper
+        self._blend_seconds = blend_seconds
+        self.last: np.ndarray | None = None  # None: nothing sent since the start or SAFE
+        self._hold: np.ndarray | None = None
+        self._blend: Blend | None = None
+        self.blend_weight = 0.0  # the previous source's share in the last target sent
+
+    def start_blend(self, now: float) -> None:
+        """From now on the target moves from the last one to the new source's (a mode
+        switch, or a policy resuming after a hold)."""
+        self._blend = None if self.last is None else Blend(self.last, now, self._blend_seconds)
+
+    def held(self, position: np.ndarray) -> np.ndarray:
+        """Where to hold still: the last target, or the reading when there is none."""
+        if self._hold is None:
+            self._hold = (self.last if self.last is not None else position).copy()
+        return self._hold.copy()
+
+    def let_go(self) -> None:
+        """Stop holding: the next hold starts wherever the target is by then."""
+        self._hold = None
+
+    def hold_at(self, target: np.ndarray) -> None:
+        self.last = np.array(target, float)
+        self._hold = None
+
+    def clear(self) -> None:
+        """SAFE: nothing is commanded; a restart begins from the readings."""
+        self.last = None
+
+    def shape(self, now: float, wanted: Wanted, position: np.ndarray, max_step: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """The target and feed-forward velocity sent this cycle (`shape`)."""
+        last = self.last if self.last is not None else position.copy()
+        blend = self._blend
+        self.blend_weight = blend.weight(now) if blend is not None else 0.0
+        if blend is not None and self.blend_weight <= 0:
+            self._blend = None
+        target, velocity = shape(wanted.target, wanted.velocity, last, self._lower,
+                                 self._upper, max_step, self.blend_weight,
+                                 blend.origin if blend is not None else None)
+        self.last = target.copy()
+        return target, velocity

@@ -23,7 +23,7 @@ import httpx
 
 from contract.client import ApiClient
 from contract.episode import EpisodeError, pack
-from control.inputs import Button, InputBus
+from control.operators.inputs import Button, InputBus
 
 UPLOADED_MARK = ".uploaded"  # written into an episode dir once the server has it
 REJECTED_MARK = ".rejected"  # the server refused it for good: kept, not retried
@@ -63,7 +63,7 @@ class LinkConfig:
     retry_min: float = 0.5  # s: first retry after the server failed to answer
     retry_max: float = 10.0  # s: backoff cap while the server stays away
     timeout: float = 5.0  # s per request (uploads stream for longer: see `upload_timeout`)
-    comms_timeout: float = 2.0  # s without an answer: the server counts as gone (comms.py)
+    comms_timeout: float = 2.0  # s without an answer: the server counts as gone (outage.py)
     upload_timeout: float = 120.0
 
 

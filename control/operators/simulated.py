@@ -20,9 +20,9 @@ from typing import Literal
 
 import numpy as np
 
-from control.devices import MotorCommand
-from control.inputs import Button, InputBus
-from control.modes import Mode
+from control.core.devices import MotorCommand
+from control.core.modes import Mode
+from control.operators.inputs import Button, InputBus
 from control.robot.description import ARM_SIDES, RobotDescription
 from control.sim.backend import SimBackend
 from control.tasks.base import ActionLayout, Expert, Observation

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from control.modes import Mode
+from control.core.modes import Mode
 
 MOVING = frozenset({Mode.POLICY, Mode.TELEOP})
 

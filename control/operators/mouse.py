@@ -16,11 +16,11 @@ import threading
 import numpy as np
 import pinocchio as pin
 
-from control.inputs import Button, InputBus
-from control.modes import Mode
+from control.core.modes import Mode
+from control.operators.inputs import Button, InputBus
+from control.operators.simulated import LeaderHand
 from control.robot.description import ARM_SIDES, RobotDescription
 from control.sim.backend import SimBackend
-from control.sim_operator import LeaderHand
 from control.tasks.base import Observation
 from control.tasks.motion import ArmDriver
 

@@ -2,7 +2,7 @@
 ghost, the policy's proposal as a second ghost with the hands' paths over its action chunk,
 and the handle's buttons, which push into the same `InputBus` as every other input. In
 simulation with a person at the console, a gizmo per hand teleoperates with the mouse
-(`control.mouse_operator`).
+(`control.operators.mouse`).
 
 Updated from the control process at the policy rate (never from the joint loop). Binds to
 127.0.0.1 unless told otherwise.
@@ -16,14 +16,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pinocchio as pin
 
-from control.inputs import Button, InputBus
+from control.operators.inputs import Button, InputBus
 from control.robot import models
 from control.robot.description import ARM_SIDES, RobotDescription
 from control.robot.dynamics import RobotModel
 from control.tasks.base import ActionLayout
 
 if TYPE_CHECKING:
-    from control.mouse_operator import MouseOperator
+    from control.operators.mouse import MouseOperator
 
 BUTTONS = (("Start", Button.START), ("Take over", Button.TAKE_OVER),
            ("Release", Button.RELEASE), ("Save", Button.SAVE), ("Discard", Button.DISCARD),

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.devices import JointState
+from control.core.devices import JointState
 from control.robot.description import JointLimit
 
 

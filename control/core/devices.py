@@ -13,8 +13,8 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:  # control.safety reads JointState from here
-    from control.safety import Fault
+if TYPE_CHECKING:  # control.core.safety reads JointState from here
+    from control.core.safety import Fault
 
 
 @dataclass(frozen=True)
