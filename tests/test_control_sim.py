@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -12,7 +13,7 @@ from control.core.devices import JointState, MotorCommand
 from control.core.modes import Mode
 from control.operators.inputs import Button, InputBus
 from control.operators.simulated import HAND_KD, HAND_KP
-from control.policy.runner import PolicyRunner, RunnerConfig
+from control.policy.runner import PolicyRunner, ProposalStatus, RunnerConfig
 from control.policy.scripted import ExpertPolicy
 from control.sim.backend import SimJointDevice
 from control.tasks.env import TaskEnv
@@ -49,6 +50,7 @@ class Rig:
         self.actions: list[np.ndarray] = []
         self.leader_velocity: list[float] = []
         self.modes: list[Mode] = []
+        self.statuses: list[str | None] = []  # the runner's, each cycle
 
     def leader_q(self) -> np.ndarray:
         assert self.sim.leader is not None
@@ -69,6 +71,7 @@ class Rig:
             self.actions.append(self.core.last_action.copy())
             self.leader_velocity.append(float(np.abs(leader.read().velocity).max()))
             self.modes.append(self.core.mode)
+            self.statuses.append(self.runner.status if self.runner is not None else None)
 
     def press(self, button: Button) -> None:
         self.bus.press(button, "test")
@@ -169,6 +172,7 @@ class _BadPolicy:
 
     def __init__(self, kind: str, good: ExpertPolicy) -> None:
         self.kind, self.good, self.calls = kind, good, 0
+        self.release = threading.Event()  # a late policy's chunk comes once this is set
 
     def infer(self, history):
         self.calls += 1
@@ -182,7 +186,9 @@ class _BadPolicy:
         elif self.kind == "raises":
             raise RuntimeError("CUDA out of memory")
         elif self.kind == "late":
-            time.sleep(0.4)
+            # Late whatever the machine's speed: a chunk that took 0.4 s of wall clock was
+            # on time on a loaded machine, whose simulation ran slower than the clock.
+            self.release.wait(timeout=60)
         return chunk
 
 
@@ -203,9 +209,12 @@ def test_a_broken_policy_makes_the_robot_hold_and_alerts(kind: str) -> None:
     assert fallbacks, rig.core.alerts
     acts = np.array(rig.actions)
     assert np.all(np.isfinite(acts))
+    assert np.all(np.abs(acts[:, 0]) < 3.2)
+    assert rig.statuses[-1] == (ProposalStatus.LATE if kind == "late"
+                                else ProposalStatus.INVALID)
     tail = acts[-30:, :17]
     assert np.abs(tail - tail[-1]).max() < 1e-9  # holding position
-    assert np.all(np.abs(acts[:, 0]) < 3.2)
+    policy.release.set()
     rig.close()
 
 

@@ -71,3 +71,16 @@ def test_a_forbidden_import_is_found_wherever_it_hides(tmp_path: Path, line: str
         f"from . import sibling\nfrom contract.episode import pack\nimport numpy\n{line}\n")
     found = violations(tmp_path, {"contract": frozenset()})
     assert len(found) == 1 and found[0].startswith("contract/sub/mod.py imports "), found
+
+
+def test_no_class_in_control_outgrows_one_concern() -> None:
+    """Classes in control/ stay at about 250 lines: past that, one holds several concerns
+    (ControlSession was 419 lines, ControlCore 398, before they were split)."""
+    too_long = []
+    for file in sorted((ROOT / "control").rglob("*.py")):
+        for node in ast.walk(ast.parse(file.read_text())):
+            if isinstance(node, ast.ClassDef):
+                lines = (node.end_lineno or node.lineno) - node.lineno + 1
+                if lines > 260:
+                    too_long.append(f"{file.relative_to(ROOT)}:{node.name} {lines} lines")
+    assert too_long == []

@@ -3,20 +3,24 @@
 `ControlCore` owns no thread and no clock: the loop runtime calls `cycle(now)` at the joint
 rate. It is the same on simulation and hardware — it sees only the device interface, the
 input bus, an optional policy runner, and callables for task object state and camera frames.
+Its parts: the devices read with their checks and damped in SAFE (`guarded`), the leader's
+alignment and grab watch (`leader`), what each mode asks for and its shaping (`command`),
+what the operator is told about the policy (`policy_watch`), and the work at the policy
+rate, observing and recording (`policy_rate`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from control.core import bilateral, command
-from control.core.devices import BaseDevice, BaseState, JointDevice, JointState, MotorCommand
+from control.core.devices import BaseDevice, JointDevice, JointState, MotorCommand
 from control.core.guarded import GuardedDevices, Readings
 from control.core.leader import LeaderArm
-from control.core.modes import Event, Mode, ModeMachine, Source, Transition
+from control.core.modes import Event, Mode, ModeMachine, Transition
+from control.core.policy_rate import ObjectsFn, PolicyRate
 from control.core.policy_watch import PolicyWatch
 from control.core.safety import Fault, GrabConfig, SafetyConfig, alignment_error, limits_for
 from control.core.timing import Timing
@@ -24,7 +28,7 @@ from control.operators.inputs import Button, InputBus
 from control.policy.runner import PolicyRunner
 from control.robot.description import ARM_SIDES, RobotDescription
 from control.robot.dynamics import RobotModel
-from control.tasks.base import ActionLayout, Observation
+from control.tasks.base import ActionLayout
 from control.tasks.motion import GRIPPER_OPEN
 
 # Leader gains while it tracks the follower in POLICY mode: stiffer than the TELEOP
@@ -62,23 +66,6 @@ class Alert:
     message: str
 
 
-@dataclass
-class StepRecord:
-    """What one recorded step holds (DESIGN §9); `fields()` is the recorder's row."""
-
-    t: float
-    observation: Observation
-    follower: JointState
-    leader: JointState
-    action: np.ndarray  # what the follower was commanded (ActionLayout)
-    proposal: np.ndarray  # what the policy proposed (NaN when it had nothing)
-    source: Source
-    mode: Mode
-    doubt: float = float("nan")  # the policy's doubt about the chunk it ran (NaN: none)
-
-
-ObjectsFn = Callable[[], dict[str, np.ndarray]]
-
 # Presses that are a mode event, and what the operator is told when it changes the mode
 # (an e-stop is reported even in SAFE: the press was seen).
 _PRESSES = {
@@ -97,7 +84,6 @@ class ControlCore:
         self.config = c = config or ControllerConfig()
         self.robot, self.leader_robot = robot, leader_robot
         self.bus, self.runner = bus, runner
-        self._objects = objects or dict
         self.layout = ActionLayout.for_robot(robot)
         if tuple(follower.joint_names) != self.layout.joint_names:
             raise ValueError("follower device joints differ from the action layout")
@@ -131,6 +117,8 @@ class ControlCore:
         self.modes = ModeMachine()
         self.modes.policy_deployed = runner is not None
         self.policy_watch = PolicyWatch(c.help_threshold)
+        self.policy_rate = PolicyRate(c.timing.policy_period, self.layout.size, objects or dict,
+                                      self.policy_watch, self.alert)
         self.alerts: list[Alert] = []
         self.faults: list[Fault] = []
         self._faults_in_safe: set[Fault] = set()
@@ -141,12 +129,7 @@ class ControlCore:
         self.target = command.FollowerTarget(self.follower_limits.lower,
                                              self.follower_limits.upper, c.handover_blend)
         self._had_proposal = False
-        self._next_obs = 0.0
         self.last_action = np.zeros(self.layout.size)
-        self.last_proposal = np.full(self.layout.size, np.nan)
-        self.on_step: Callable[[StepRecord], None] | None = None
-        # Called at the policy rate with the observation and the policy's current proposal.
-        self.on_observation: Callable[[Observation, np.ndarray | None], None] | None = None
 
     # -- public controls ------------------------------------------------------------------
     @property
@@ -195,10 +178,10 @@ class ControlCore:
         if self.mode is Mode.SAFE:
             self.devices.write_safe(f, lead)
             self._stopped()
-        if now + 1e-9 >= self._next_obs:
-            self._next_obs = max(self._next_obs + self.config.timing.policy_period, now)
+        if self.policy_rate.due(now):
             try:
-                self._observe(now, f, lead, b, proposal)
+                self.policy_rate.tick(now, (f, lead, b), proposal, self.runner, self.mode,
+                                      self.modes.source, self.last_action)
             except Exception as exc:  # recorder or operator trouble never stops the motors
                 self.alert(now, "error", f"observation/recording failed: {exc!r}")
 
@@ -234,7 +217,7 @@ class ControlCore:
             self.target.let_go()
             if tr.after is Mode.POLICY and self.runner is not None:
                 self.runner.reset()  # the next chunk must start from the current state
-                self._next_obs = now  # and is asked for in this very cycle
+                self.policy_rate.next_at = now  # and is asked for in this very cycle
         return tr
 
     def _button(self, now: float, button: Button, f: JointState | None,
@@ -343,25 +326,3 @@ class ControlCore:
         """SAFE: nothing commanded any more, and a restart begins from the readings."""
         self.last_action = np.full(self.layout.size, np.nan)
         self.target.clear()
-
-    # -- observation and record -------------------------------------------------------------
-    def _observe(self, now: float, f: JointState, lead: JointState, b: BaseState,
-                 proposal: np.ndarray | None) -> None:
-        obs = Observation(now, f.position.copy(), f.velocity.copy(), b.pose.copy(),
-                          b.velocity.copy(), self._objects())
-        if self.runner is not None:
-            self.runner.observe(obs)
-            proposal = self.runner.proposal(now)
-        chunk = self.runner.current_chunk() if self.runner is not None else None
-        doubt = chunk.doubt if chunk is not None and chunk.doubt is not None else float("nan")
-        message = self.policy_watch.help(now, self.mode is Mode.POLICY, doubt)
-        if message is not None:
-            self.alert(now, "help", message)
-        if self.on_observation is not None:
-            self.on_observation(obs, proposal)
-        self.last_proposal = (proposal.copy() if proposal is not None
-                              else np.full(self.layout.size, np.nan))
-        if self.on_step is not None:
-            self.on_step(StepRecord(now, obs, f, lead, self.last_action.copy(),
-                                    self.last_proposal.copy(), self.modes.source, self.mode,
-                                    doubt))

@@ -8,7 +8,8 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from control.core.controller import ControllerConfig, StepRecord
+from control.core.controller import ControllerConfig
+from control.core.policy_rate import StepRecord
 from control.operators.simulated import OperatorConfig
 from control.policy.runner import RunnerConfig
 from control.tasks.base import Split

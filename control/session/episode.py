@@ -11,9 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.core.controller import ControlCore, StepRecord
+from control.core.controller import ControlCore
 from control.core.loop import FixedRateLoop
 from control.core.modes import Event, Mode, Source
+from control.core.policy_rate import StepRecord
 from control.operators.inputs import Button, InputBus
 from control.operators.mouse import MouseOperator
 from control.operators.simulated import SimulatedOperator
@@ -57,8 +58,8 @@ class EpisodeRun:
         core, plant = self.parts.core, self.plant
         if self.mouse is not None:
             self.mouse.let_go(press=False)  # a new episode starts with hands off
-        core.on_observation = self._observe
-        core.on_step = self._step
+        core.policy_rate.on_observation = self._observe
+        core.policy_rate.on_step = self._step
         self.bus.drain()
         self.bus.reset_axes()
         plant.before_start()

@@ -12,7 +12,7 @@ import numpy as np
 from contract.episode import EpisodeSchema, Labels
 from contract.lerobot import JointNames
 from contract.recorder import EpisodeRecorder
-from control.core.controller import StepRecord
+from control.core.policy_rate import StepRecord
 from control.robot.description import RobotDescription
 from control.tasks.base import ActionLayout
 
