@@ -169,6 +169,16 @@ def build_parser() -> argparse.ArgumentParser:
     up = sub.add_parser("up", help="the whole stack on this machine: server, control process "
                                    "on the simulated robot (supervised; Ctrl-C stops)")
     up.add_argument("--port", type=port, default=8420, help="console and API port")
+    up.add_argument("--host", help="address the console binds to (default 127.0.0.1: "
+                                   "loopback only; off loopback needs TLS or --insecure)")
+    up.add_argument("--tls-cert", metavar="PEM", help="serve the console over HTTPS with "
+                                                      "this certificate")
+    up.add_argument("--tls-key", metavar="PEM", help="and its private key")
+    up.add_argument("--tls-ca", metavar="PEM",
+                    help="the CA that signed --tls-cert, for the stack's own processes "
+                         "(default: the certificate itself, self-signed)")
+    up.add_argument("--insecure", action="store_true",
+                    help="serve clear HTTP off loopback (behind a TLS-terminating proxy)")
     up.add_argument("--viser-port", type=port, default=8080, help="3D view port")
     up.add_argument("--task", default="pick", help="pick, transport or kitchen")
     up.add_argument("--operator", choices=("simulated", "server"), default="simulated",

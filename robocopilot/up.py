@@ -201,11 +201,15 @@ def _port_free(host: str, port: int) -> bool:
     return True
 
 
-def _wait_healthy(url: str, timeout: float) -> bool:
+def _wait_healthy(url: str, timeout: float, cafile: str | None = None) -> bool:
+    import ssl
+
+    context = ssl.create_default_context(cafile=cafile) if url.startswith("https") else None
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
-            with urllib.request.urlopen(f"{url}/api/v1/health", timeout=2) as r:
+            with urllib.request.urlopen(f"{url}/api/v1/health", timeout=2,
+                                        context=context) as r:
                 if r.status == 200:
                     return True
         except OSError:
@@ -220,13 +224,18 @@ def run(args: argparse.Namespace) -> int:
     from server import manage
     from server.settings import Settings
 
-    overrides = {"port": args.port}
-    if args.data_dir is not None:
-        overrides["data_dir"] = args.data_dir
+    overrides = {"port": args.port, "host": args.host, "data_dir": args.data_dir,
+                 "tls_certfile": args.tls_cert, "tls_keyfile": args.tls_key}
     try:
-        settings = Settings.model_validate(overrides)
+        settings = Settings.model_validate({k: v for k, v in overrides.items()
+                                            if v is not None})
     except ValidationError as exc:
         raise UsageError(str(exc)) from None
+    problem = manage.exposure_problem(settings, args.insecure)
+    if problem is not None:
+        raise UsageError(problem)
+    if args.tls_ca is not None and not settings.tls:
+        raise UsageError("--tls-ca is for --tls-cert and --tls-key")
     data_dir = Path(settings.data_dir)
     # Before anything starts: a port in use (a second `up`, say) would otherwise pass the
     # health check on the other stack's server, and the 3D view would move to another port.
@@ -238,14 +247,27 @@ def run(args: argparse.Namespace) -> int:
                              f"{'--port' if what == 'console' else '--viser-port'}")
     manage.db_upgrade(settings)
     tokens, fresh_operator = _tokens(settings, data_dir)
-    url = f"http://{settings.host}:{settings.port}"
+    # The stack's own processes reach the server here: over loopback when it listens on
+    # every address, by the name its certificate carries otherwise.
+    reach = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else settings.host
+    url = f"{'https' if settings.tls else 'http'}://{reach}:{settings.port}"
     env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(data_dir),
            "ROBOCOPILOT_PORT": str(settings.port), "PYTHONUNBUFFERED": "1"}
+    server_argv = ["--host", settings.host, "--port", str(settings.port), "--no-access-log"]
+    cafile = None
+    if settings.tls:
+        assert settings.tls_certfile is not None and settings.tls_keyfile is not None
+        server_argv += ["--tls-cert", str(settings.tls_certfile),
+                        "--tls-key", str(settings.tls_keyfile)]
+        # The children trust the certificate (self-signed) or the CA that signed it.
+        cafile = str(args.tls_ca or settings.tls_certfile)
+        env["SSL_CERT_FILE"] = cafile
+    if args.insecure:
+        server_argv.append("--insecure")
     me = [sys.executable, "-m", "robocopilot.cli"]
     sup = Supervisor()
-    sup.add(Child("server", [*me, "server", "--port", str(settings.port), "--no-access-log"],
-                  env))
-    if not _wait_healthy(url, 60):
+    sup.add(Child("server", [*me, "server", *server_argv], env))
+    if not _wait_healthy(url, 60, cafile):
         sup.stop()
         raise UsageError(f"the server did not come up on {url}")
     sup.add(Child("control", [

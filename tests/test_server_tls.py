@@ -14,7 +14,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from services import free_port
+from services import free_port, self_signed_cert
 
 from server.manage import exposure_problem, is_loopback
 from server.settings import Settings
@@ -53,11 +53,7 @@ def test_half_a_tls_configuration_is_refused(tmp_path: Path) -> None:
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl for a test cert")
 def test_the_server_serves_https_with_its_certificate(tmp_path: Path) -> None:
-    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
-    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
-                    "-keyout", str(key), "-out", str(cert), "-subj", "/CN=127.0.0.1",
-                    "-addext", "subjectAltName=IP:127.0.0.1"], check=True,
-                   capture_output=True)
+    cert, key = self_signed_cert(tmp_path)
     port = free_port()
     proc = _server(tmp_path, "--port", str(port), "--tls-cert", str(cert), "--tls-key",
                    str(key))

@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import signal
+import ssl
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import httpx
-from services import free_port, listening_addresses
+import pytest
+from services import free_port, listening_addresses, self_signed_cert, wait_while_moving
 
 
 def _alive(pid: int) -> bool:
@@ -192,3 +196,51 @@ def test_a_3d_view_whose_port_is_taken_refuses_to_move(tmp_path: Path) -> None:
             assert str(taken) in str(exc) and "--viser" in str(exc)
         else:
             raise AssertionError("the view moved to another port")
+
+
+def test_up_off_loopback_in_clear_text_is_refused_and_starts_nothing(tmp_path: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "robocopilot.cli", "up", "--host", "0.0.0.0", "--data-dir",
+         str(tmp_path / "data"), "--port", str(free_port()), "--viser-port", str(free_port()),
+         "--exit-after", "30"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "clear text" in out.stderr and "--insecure" in out.stderr, out.stderr
+    assert not (tmp_path / "data").exists()
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl for a test cert")
+def test_up_serves_the_console_over_tls_and_its_processes_connect_through_it(
+        tmp_path: Path) -> None:
+    cert, key = self_signed_cert(tmp_path)
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir", str(tmp_path / "data"),
+         "--port", str(port), "--viser-port", str(free_port()), "--tls-cert", str(cert),
+         "--tls-key", str(key), "--exit-after", "300"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+    assert proc.stdout is not None
+    lines: list[str] = []
+    try:
+        token = None
+        while token is None:
+            line = proc.stdout.readline()
+            assert line, "".join(lines)
+            lines.append(line)
+            if m := re.search(r"operator token \(shown once\): (\S+)", line):
+                token = m.group(1)
+        assert any(f"console:  https://127.0.0.1:{port}/" in x for x in lines), lines
+        stream = proc.stdout
+        threading.Thread(target=lambda: lines.extend(stream), daemon=True).start()
+        trust = ssl.create_default_context(cafile=str(cert))
+        api = httpx.Client(base_url=f"https://127.0.0.1:{port}/api/v1", verify=trust,
+                           headers={"Authorization": f"Bearer {token}"}, timeout=10)
+        # The control process and the worker reach the server only over HTTPS: the robot
+        # registering is the control process's link through TLS.
+        wait_while_moving(lambda: bool(api.get("/robots").json()), lambda: len(lines),
+                          "the robot to register over TLS")
+        assert api.get("/robots").json()[0]["name"] == "sim-1"
+        with pytest.raises(httpx.HTTPError):
+            httpx.get(f"http://127.0.0.1:{port}/api/v1/health", timeout=5).raise_for_status()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=120)
