@@ -37,10 +37,11 @@ import sys
 import tempfile
 import time
 import uuid
+from collections import Counter
 from collections.abc import Awaitable, Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import timedelta
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -335,8 +336,12 @@ async def measure_latency(base: str, routes: dict[str, Callable[[httpx.AsyncClie
 
 
 async def measure_claims(base: str, token: str, workers: int) -> dict[str, Any]:
-    """Workers claim until the queue answers 204; returns what each one got."""
+    """Workers claim until the queue answers 204; returns what each one got. A run longer
+    than the lease, without heartbeats, sees leases expire and their jobs claimed again:
+    that is the queue working. A double claim is a claim made while another claim's lease
+    on the same job was still live (the server's own timestamps)."""
     claimed: dict[str, list[str]] = {f"bench-worker-{i}": [] for i in range(workers)}
+    leases: list[tuple[str, datetime, datetime]] = []  # job, claimed at, lease expiry
     errors = 0
     headers = {"Authorization": f"Bearer {token}"}
 
@@ -356,7 +361,10 @@ async def measure_claims(base: str, token: str, workers: int) -> dict[str, Any]:
             if response.status_code != 200:
                 errors += 1
                 continue
-            claimed[name].append(response.json()["id"])
+            job = response.json()
+            claimed[name].append(job["id"])
+            leases.append((job["id"], datetime.fromisoformat(job["heartbeat_at"]),
+                           datetime.fromisoformat(job["lease_expires_at"])))
 
     limits = httpx.Limits(max_connections=workers, max_keepalive_connections=workers)
     async with httpx.AsyncClient(base_url=base, limits=limits, timeout=60) as client:
@@ -364,15 +372,23 @@ async def measure_claims(base: str, token: str, workers: int) -> dict[str, Any]:
         await asyncio.gather(*(worker(client, name) for name in claimed))
         wall = time.perf_counter() - start
     ids = [j for got in claimed.values() for j in got]
+    live_until: dict[str, datetime] = {}
+    double = 0
+    for job_id, at, expires in sorted(leases, key=lambda lease: lease[1]):
+        if job_id in live_until and at < live_until[job_id]:
+            double += 1
+        live_until[job_id] = expires
     return {"workers": workers, "claimed": len(ids), "errors": errors, "seconds": wall,
-            "claims_per_s": len(ids) / wall, "double_claims": len(ids) - len(set(ids)),
+            "claims_per_s": len(ids) / wall, "double_claims": double,
+            "reclaimed_after_expiry": len(ids) - len(set(ids)) - double,
             "by_worker": claimed}
 
 
 def check_claims(settings: Settings, job_ids: list[str], by_worker: dict[str, list[str]]
                  ) -> dict[str, int]:
-    """Every job is running, leased to exactly the worker that was told it got it."""
-    owner = {j: w for w, got in by_worker.items() for j in got}
+    """Every job is running, leased to exactly the worker that was told it got it last,
+    on as many attempts as it was claimed."""
+    claims = Counter(j for got in by_worker.values() for j in got)
     engine = make_engine(settings.sqlalchemy_url)
     try:
         with session_factory(engine)() as session:
@@ -383,8 +399,14 @@ def check_claims(settings: Settings, job_ids: list[str], by_worker: dict[str, li
                 TrainingJob.status == JobStatus.RUNNING))
     finally:
         engine.dispose()
+    # A lease that expired may have gone to another worker: the row names one claimant.
+    claimants: dict[str, set[str]] = {}
+    for w, got in by_worker.items():
+        for j in got:
+            claimants.setdefault(j, set()).add(w)
     mismatched = sum(1 for j, status, w, attempts in rows
-                     if status != JobStatus.RUNNING or owner.get(j) != w or attempts != 1)
+                     if status != JobStatus.RUNNING or attempts != claims[j]
+                     or w not in claimants.get(j, ()))
     return {"unclaimed_or_mismatched": mismatched, "running": int(running or 0)}
 
 

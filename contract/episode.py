@@ -188,19 +188,30 @@ def table_to_steps(schema: EpisodeSchema, table: pa.Table) -> dict[str, np.ndarr
 
 
 def intervention_segments(source: Sequence[int] | np.ndarray) -> list[tuple[int, int]]:
-    """Human-control segments as [start, end) row ranges.
+    """Take-overs, as [start, end) row ranges of HUMAN steps.
 
-    A segment is a maximal run of HUMAN steps that starts the episode or directly follows a
-    POLICY step: a take-over. Human runs after NONE (e.g. after a safe stop) are not
-    counted as interventions, since no policy was overruled.
+    A take-over is a maximal run of HUMAN steps that directly follows a POLICY step: a
+    person overruled the policy. A demonstration (human from the first step) overrules
+    nothing, and neither does a human run after NONE (e.g. after a safe stop).
     """
     src = np.asarray(source)
     human = np.concatenate([[False], src == Source.HUMAN, [False]])
     edges = np.flatnonzero(np.diff(human.astype(np.int8)))
     segments = []
     for start, end in zip(edges[::2], edges[1::2], strict=True):
-        if start == 0 or src[start - 1] == Source.POLICY:
+        if start > 0 and src[start - 1] == Source.POLICY:
             segments.append((int(start), int(end)))
+    return segments
+
+
+def _segments_before_demonstrations_stopped_counting(source: np.ndarray
+                                                     ) -> list[tuple[int, int]]:
+    """What recordings made before 2026-12-20 declare: a human run from the first step
+    counted as a take-over too. Such recordings (waiting in an outbox) stay valid."""
+    segments = intervention_segments(source)
+    if len(source) and source[0] == Source.HUMAN:
+        human = np.flatnonzero(source != Source.HUMAN)
+        segments.insert(0, (0, int(human[0]) if len(human) else len(source)))
     return segments
 
 
@@ -610,7 +621,8 @@ def _validate_steps(file: Path, meta: EpisodeMeta) -> list[str]:
         problems.append("source column has unknown codes")
     if int((source == Source.HUMAN).sum()) != meta.num_human_steps:
         problems.append("num_human_steps does not match the source column")
-    if intervention_segments(source) != meta.interventions:
+    if meta.interventions not in (intervention_segments(source),
+                                  _segments_before_demonstrations_stopped_counting(source)):
         problems.append("interventions do not match the source column")
     return problems
 

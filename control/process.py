@@ -321,7 +321,7 @@ def _link(c: ControlProcessConfig, session: ControlSession, bus: InputBus, out: 
     """The server link, with policies the console deploys fetched and loaded through it."""
     assert c.server is not None and c.token is not None
     link = ServerLink(c.server, c.token, c.robot_name,
-                      "hardware" if c.backend == "can" else "sim", bus, out)
+                      "hardware" if c.backend == "can" else "sim", bus, out, task=c.task)
     policies_dir = out / ".policies"
 
     def fetch_policy(policy_id: str) -> Policy:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import os
 import shutil
 import signal
@@ -28,6 +29,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import fields, replace
 from pathlib import Path
@@ -175,7 +177,7 @@ class Worker:
     def _settle(self, job: dict[str, Any], verb: str, **body: Any) -> None:
         try:
             self._request("POST", f"/jobs/{job['id']}/{verb}",
-                          json={"worker": self.name, "attempt": job["attempts"], **body})
+                          json={"lease": job["lease"], **body})
         except httpx.HTTPStatusError as e:
             # 409: the lease went to someone else meanwhile; their result counts.
             log.warning("job %s: %s refused: %s", job["id"], verb, e.response.text)
@@ -225,11 +227,18 @@ class Worker:
             init = self._download(f"/artifacts/{sha}", self.workdir / "checkpoints" / f"{sha}.pt")
         dirs = self._episodes(job, lease)
 
+        started = time.monotonic()
+
         def on_progress(p: Progress) -> None:
             line = f"step {p.step}/{p.total} loss {p.loss:.5f}"
             if p.val_loss is not None:
                 line += f" val_loss {p.val_loss:.5f}"
-            lease.report(progress=p.step / p.total, log_line=line)
+            point = None
+            if math.isfinite(p.loss):  # a diverged step is in the log, not on the curve
+                val = p.val_loss if p.val_loss is not None and math.isfinite(p.val_loss) else None
+                point = {"step": p.step, "total": p.total, "loss": p.loss, "val_loss": val,
+                         "elapsed_s": time.monotonic() - started}
+            lease.report(progress=p.step / p.total, log_line=line, point=point)
             lease.check()
 
         out = self.workdir / "jobs" / job["id"] / "policy.pt"
@@ -321,6 +330,7 @@ class _Lease:
         self._lock = threading.Lock()
         self._progress: float | None = None
         self._lines: list[str] = []
+        self._points: list[dict[str, Any]] = []  # the training curve since the last beat
         self._closed = threading.Event()
         self.cancelled = threading.Event()
         self.lost = threading.Event()
@@ -338,12 +348,15 @@ class _Lease:
         if not self.lost.is_set():
             self.beat()
 
-    def report(self, progress: float | None = None, log_line: str = "") -> None:
+    def report(self, progress: float | None = None, log_line: str = "",
+               point: dict[str, Any] | None = None) -> None:
         with self._lock:
             if progress is not None:
                 self._progress = progress
             if log_line:
                 self._lines.append(log_line)
+            if point is not None:
+                self._points.append(point)
 
     def check(self) -> None:
         """Raise _Stopped if training should end now."""
@@ -361,7 +374,8 @@ class _Lease:
     def beat(self) -> None:
         with self._lock:
             progress, lines, self._lines = self._progress, self._lines, []
-        body: dict[str, Any] = {"worker": self.worker.name, "attempt": self.job["attempts"],
+            points, self._points = self._points[-1000:], []  # the server takes 1000 a beat
+        body: dict[str, Any] = {"lease": self.job["lease"], "points": points,
                                 "log": "".join(f"{line}\n" for line in lines)[-64_000:]}
         if progress is not None:
             body["progress"] = min(1.0, max(0.0, progress))

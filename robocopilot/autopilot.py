@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -29,7 +30,10 @@ from typing import Any
 import httpx
 
 from contract.client import ApiClient
+from contract.progress import pace
 from robocopilot.args import UsageError
+
+PROGRESS_EVERY_S = 5.0  # a training job's live line, at most this often
 
 log = logging.getLogger("robocopilot.autopilot")
 
@@ -145,11 +149,16 @@ class Autopilot:
                                        "session_id": session["id"],
                                        "base_policy_id": base_policy_id, "params": params})
             self.say(f"training {name}: job {job['id'][:8]} queued")
-        shown = -1.0
+        shown, shown_at = "", -math.inf
         while job["status"] not in ("succeeded", "failed", "cancelled"):
-            if job["progress"] - shown >= 0.25:
-                self.say(f"training {name}: {job['status']}, {job['progress']:.0%}")
-                shown = job["progress"]
+            # A live line every few seconds, as the worker's curve comes in (it used to be
+            # every 25 %: a terminal sat on "queued, 0%" for 7 minutes of training).
+            line = f"training {name}: {job['status']}, {job['progress']:.0%}"
+            if (p := pace(job.get("curve") or [])) is not None:
+                line += f" · {p.describe()}"
+            if line != shown and time.monotonic() - shown_at >= PROGRESS_EVERY_S:
+                self.say(line)
+                shown, shown_at = line, time.monotonic()
             time.sleep(self.c.poll)
             job = self._get(f"/jobs/{job['id']}")
         if job["status"] != "succeeded":

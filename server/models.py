@@ -145,6 +145,9 @@ class Robot(Base):
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
     name: Mapped[str] = mapped_column(String(128), unique=True)
     backend: Mapped[str] = mapped_column(String(32))
+    # The task the control process runs (it registers with it): a session for another task
+    # may not start episodes on it.
+    task: Mapped[str | None] = mapped_column(String(64))
     registered_at: Mapped[datetime] = mapped_column(default=utcnow)
     last_heartbeat_at: Mapped[datetime | None]
     state: Mapped[dict[str, Any]] = mapped_column(default=dict)
@@ -256,9 +259,15 @@ class TrainingJob(Base):
     run_after: Mapped[datetime] = mapped_column(default=utcnow)
     worker: Mapped[str | None] = mapped_column(String(128))
     lease_expires_at: Mapped[datetime | None]
+    # The running attempt's lease (server.queue): its token's hash, never the token, and the
+    # API token id it was issued to.
+    lease_token_hash: Mapped[str | None] = mapped_column(String(64))
+    lease_holder: Mapped[str | None] = mapped_column(String(36))
     heartbeat_at: Mapped[datetime | None]
     progress: Mapped[float] = mapped_column(Float, default=0.0)
     log_tail: Mapped[str] = mapped_column(Text, default="")
+    # The training curve the worker reports (server.queue.extend_curve keeps it bounded).
+    curve: Mapped[list[Any]] = mapped_column(default=list)
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     error: Mapped[str | None] = mapped_column(Text)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)

@@ -48,8 +48,15 @@ def browser() -> Iterator[Browser]:
 
 
 @pytest.fixture
-def page(browser: Browser) -> Iterator[Page]:
-    """A fresh page; the test fails if the browser logged an error."""
+def expected_console_errors() -> list[str]:
+    """Parts of browser errors a test provokes on purpose: the browser logs every refused
+    request ("... status of 409 (Conflict)") even when the page shows it as it should."""
+    return []
+
+
+@pytest.fixture
+def page(browser: Browser, expected_console_errors: list[str]) -> Iterator[Page]:
+    """A fresh page; the test fails if the browser logged an error it did not expect."""
     context = browser.new_context(viewport={"width": 1400, "height": 1000})
     pg = context.new_page()
     errors: list[str] = []
@@ -57,4 +64,4 @@ def page(browser: Browser) -> Iterator[Page]:
     pg.on("pageerror", lambda e: errors.append(str(e)))
     yield pg
     context.close()
-    assert errors == [], errors
+    assert [e for e in errors if not any(x in e for x in expected_console_errors)] == [], errors

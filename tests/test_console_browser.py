@@ -53,8 +53,8 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
         for _ in range(EPISODES):
             c.episode_ids.append(c.api("POST", "/episodes", Role.CONTROL,
                                        content=record_episode(root, c.session_id, round_id))["id"])
-        c.robot_id = c.api("POST", "/robots", Role.CONTROL, json={"name": "sim-1", "backend": "sim"}
-                           )["id"]
+        c.robot_id = c.api("POST", "/robots", Role.CONTROL,
+                           json={"name": "sim-1", "backend": "sim", "task": "pick"})["id"]
         heartbeat(c, mode="policy", in_control="policy")
         yield c
 
@@ -64,12 +64,20 @@ def heartbeat(c: Console, **state: Any) -> None:
           json={"loop_hz": 500.0, "alerts": [], **state})
 
 
+def badge_colour(page: Page) -> str:
+    return page.locator("#live").evaluate("e => getComputedStyle(e).backgroundColor")
+
+
 def login(page: Page, console: Console, role: Role) -> None:
     page.goto(console.url + "/")
+    expect(page.locator("#live")).to_have_text("offline")
+    offline = badge_colour(page)
     page.fill("#token", console.tokens[role])
     page.click("#login button[type=submit]")
     expect(page.locator("#who")).to_contain_text(role.value)
     expect(page.locator("#live")).to_have_text("live")
+    # "offline" in the colour of "live" read as all is well (the class was always "live").
+    assert badge_colour(page) != offline
 
 
 def test_viewer_sees_but_cannot_act(page: Page, console: Console) -> None:
@@ -90,10 +98,15 @@ def test_viewer_sees_but_cannot_act(page: Page, console: Console) -> None:
 def test_operator_teaches_through_the_session_page(page: Page, console: Console,
                                                    tmp_path: Path) -> None:
     login(page, console, Role.OPERATOR)
+    # The task is one the robots run, not typed in.
+    expect(page.locator("#new-session-task option")).to_have_count(1)
+    expect(page.locator("#new-session-task")).to_have_value("pick")
+    expect(page.locator("#no-robot-task")).to_be_hidden()
     page.fill("#new-session-name", "fresh session")
     page.click("#create-session button[type=submit]")
     expect(page.locator("h1")).to_have_text("fresh session")
-    assert any(s["name"] == "fresh session" for s in console.api("GET", "/sessions"))
+    assert any(s["name"] == "fresh session" and s["task"] == "pick"
+               for s in console.api("GET", "/sessions"))
 
     page.goto(f"{console.url}/#/sessions/{console.session_id}")
     rows = page.locator("#episodes-table tbody tr")
@@ -183,11 +196,19 @@ def test_training_queue_is_live_and_cancellable(page: Page, console: Console,
     claimed = console.api("POST", "/jobs/claim", Role.WORKER, json={"worker": "w1"})
     assert claimed["id"] == queued["id"]  # oldest first
     page.locator(f"#jobs tr[data-id='{queued['id']}']").click()
+    # The curve is what the worker reports as structured points, not parsed from its log
+    # (whose lines, "step 1/3000 loss 1.16689", the console's pattern never matched).
+    points = [{"step": s, "total": 200, "loss": 1.0 / s, "elapsed_s": s / 2.0,
+               "val_loss": 1.5 / s if s % 50 == 0 else None} for s in range(1, 101)]
     console.api("POST", f"/jobs/{queued['id']}/heartbeat", Role.WORKER,
-                json={"worker": "w1", "attempt": 1, "progress": 0.5,
-                      "log": "epoch 1 loss=0.90\nepoch 2 loss=0.40\n"})
+                json={"lease": claimed["lease"], "progress": 0.5, "points": points,
+                      "log": "step 100/200 loss 0.01000\n"})
     expect(page.locator(f"#jobs tr[data-id='{queued['id']}']")).to_contain_text("50 %")
-    expect(page.locator("#job-detail path.trace")).to_have_count(1)
+    expect(page.locator("#job-detail path.trace")).to_have_count(2)  # loss, validation loss
+    # 2 steps/s over the last minute; 100 steps left.
+    expect(page.locator("#job-pace")).to_have_text("step 100/200 · 2.00 steps/s · 50 s left")
+    expect(page.locator(f"#jobs tr[data-id='{queued['id']}'] .pace")).to_contain_text(
+        "50 s left")
 
     page.locator(f"#jobs tr[data-id='{running['id']}'] button.cancel").click()
     expect(page.locator(f"#jobs tr[data-id='{running['id']}'] .badge")).to_have_text("cancelled")
@@ -195,6 +216,20 @@ def test_training_queue_is_live_and_cancellable(page: Page, console: Console,
     page.locator(f"#jobs tr[data-id='{running['id']}'] button.retry").click()
     expect(jobs).to_have_count(3)
     page.screenshot(path=str(tmp_path / "training.png"), full_page=True)
+
+
+def test_an_episode_for_another_task_is_refused_with_words(
+        page: Page, console: Console, expected_console_errors: list[str]) -> None:
+    expected_console_errors.append("status of 409 (Conflict)")
+    kitchen = console.api("POST", "/sessions", json={"name": "cooking", "task": "kitchen"})
+    before = console.api("GET", f"/robots/{console.robot_id}/commands")
+    login(page, console, Role.OPERATOR)
+    page.goto(f"{console.url}/#/sessions/{kitchen['id']}")
+    page.click("#start-episode")
+    alert = page.locator("[role=alert]")
+    expect(alert).to_contain_text("is for task 'kitchen'")
+    expect(alert).to_contain_text("runs 'pick'")
+    assert console.api("GET", f"/robots/{console.robot_id}/commands") == before  # nothing sent
 
 
 def test_a_policy_is_deployed_to_the_robot_from_the_browser(page: Page, console: Console,

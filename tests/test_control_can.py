@@ -453,7 +453,10 @@ def test_a_base_gone_silent_stops_the_robot_the_buttons_still_count_and_a_reset_
     from control.core.safety import SafetyConfig
     from control.operators.inputs import Button
 
-    plant = emulated_plant(base_feedback_timeout=0.2)
+    # The feedback timeout well above a loaded host's stalls (0.2 s was outlasted beside an
+    # experiment and two test processes, failing the second episode), still well before
+    # the save at 2.5 s.
+    plant = emulated_plant(base_feedback_timeout=0.6)
     config = SimRunConfig("pick", episode_seconds=4.0, controller=ControllerConfig(
         timing=Timing.at(RATE), safety=SafetyConfig(watchdog_periods=30.0)))
     session = ControlSession(config, None, plant=plant)
@@ -465,7 +468,7 @@ def test_a_base_gone_silent_stops_the_robot_the_buttons_still_count_and_a_reset_
         for timer in timers:
             timer.start()
         summary = session.episode(0)
-        # The base's watchdog (0.1 s) or its feedback timeout (0.2 s, latched) speaks first.
+        # The base's watchdog (0.1 s) or its feedback timeout (0.6 s, latched) speaks first.
         assert any(a.startswith("safe: ") and "base" in a for a in summary.alerts), summary.alerts
         assert summary.sim_time < 3.5  # ended by the save, not the 4 s limit
         assert session.in_safe

@@ -7,6 +7,7 @@ import json
 import shutil
 import tarfile
 import tracemalloc
+from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -32,6 +33,7 @@ from contract.episode import (
     load_episode,
     pack,
     read_meta,
+    seal,
     unpack,
     unpack_file,
     validate_episode,
@@ -145,7 +147,7 @@ def test_video_frames_are_lazy_and_aligned_with_steps(recorded: Path) -> None:
 def reference_segments(source: list[int]) -> list[tuple[int, int]]:
     segments, start = [], None
     for i, s in enumerate([*source, Source.NONE]):
-        if s == Source.HUMAN and start is None and (i == 0 or source[i - 1] == Source.POLICY):
+        if s == Source.HUMAN and start is None and i > 0 and source[i - 1] == Source.POLICY:
             start = i
         elif s != Source.HUMAN and start is not None:
             segments.append((start, i))
@@ -160,13 +162,14 @@ def test_intervention_segments_match_a_step_by_step_reading(source: list[Source]
     for start, end in segments:
         assert all(s == Source.HUMAN for s in source[start:end])
         assert end == len(source) or source[end] != Source.HUMAN  # maximal
-        assert start == 0 or source[start - 1] == Source.POLICY
+        assert start > 0 and source[start - 1] == Source.POLICY
 
 
 def test_intervention_segments_examples() -> None:
     H, P, N = Source.HUMAN, Source.POLICY, Source.NONE
     assert intervention_segments([]) == []
-    assert intervention_segments([H, H, P, H, N, H, P, P, H]) == [(0, 2), (3, 4), (8, 9)]
+    assert intervention_segments([H, H, H]) == []  # a demonstration overrules no policy
+    assert intervention_segments([H, H, P, H, N, H, P, P, H]) == [(3, 4), (8, 9)]
 
 
 json_values = st.recursive(
@@ -277,6 +280,25 @@ def test_validate_reports_a_schema_mismatch(episode: Path, tmp_path: Path) -> No
     raw["schema"][0]["shape"] = [16]
     (episode / "episode.json").write_text(json.dumps(raw))
     assert_problem(episode, "does not match the declared schema")
+
+
+def test_a_recording_that_counted_its_demonstration_as_a_take_over_stays_valid(
+        tmp_path: Path) -> None:
+    """Before 2026-12-20 a human run from the first step counted as an intervention; such
+    recordings may still wait in an outbox and must not be refused on upload."""
+    H, P = Source.HUMAN, Source.POLICY
+    recorder = EpisodeRecorder(tmp_path, SCHEMA, task="pick", session_id="s", fps=FPS,
+                               operator="alice", cameras={}, realtime=False)
+    recorder.start()
+    for i, source in enumerate([H, H, H, P, P, H, H]):
+        recorder.append({**make_step(i), "source": source}, {})
+    demo = recorder.finish(Labels(success=True))
+    assert read_meta(demo).interventions == [(5, 7)]
+    for declared, valid in (([(0, 3), (5, 7)], True), ([(0, 2), (5, 7)], False)):
+        seal(demo, replace(read_meta(demo), interventions=declared))  # as it was recorded
+        problems = validate_episode(demo)
+        assert (problems == []) is valid, problems
+        assert valid or "interventions do not match the source column" in problems
 
 
 def test_validate_reports_tampered_counts(episode: Path) -> None:

@@ -39,13 +39,18 @@ TINY_PARAMS: dict[str, Any] = {
                         "lowdim_feature_dim")}}
 
 
+LEASE_S = 8.0
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory, pg_server: str
            ) -> Iterator[dict[str, Any]]:
     # PostgreSQL, as a lab scales out (the compose file); `up`'s SQLite has the autopilot test.
     data = tmp_path_factory.mktemp("server")
+    # A lease of some seconds: expiry is enforced on every touch, so on a loaded machine
+    # a 2 s lease was lost between two heartbeats (a third of it apart) and the job re-run.
     settings = Settings(data_dir=data, database_url=new_pg_database(pg_server),
-                        lease_seconds=2.0, backoff_seconds=0.0)
+                        lease_seconds=LEASE_S, backoff_seconds=0.0)
     manage.db_upgrade(settings)
     tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
                                         operator=f"{role.value}-person")
@@ -157,9 +162,12 @@ def test_a_killed_worker_loses_its_lease_and_the_job_runs_again(server: dict[str
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    # A second worker, after the lease (2 s) ran out, gets the job again and finishes it
-    # (a shorter run: the same params would only cost time).
-    time.sleep(2.5)
+    # A second worker, after the lease ran out, gets the job again and finishes it (a
+    # shorter run: the same params would only cost time). A read shows the expiry.
+    deadline = time.monotonic() + LEASE_S + 60
+    while _job(server, job_id)["status"] != "queued":
+        assert time.monotonic() < deadline, _job(server, job_id)
+        time.sleep(0.2)
     rescuer = Worker(server["url"], server["worker_token"], name="rescuer", workdir=tmp_path)
     claimed = rescuer.client.post("/jobs/claim", {"worker": "rescuer"})
     assert claimed["id"] == job_id and claimed["attempts"] == 2

@@ -85,7 +85,7 @@ def test_finish_writes_the_layout_and_removes_the_partial(tmp_path: Path) -> Non
     assert validate_episode(path) == [] and verify(path)
     ep = load_episode(path)
     assert ep.meta.status is Status.COMPLETE and ep.meta.num_steps == 25
-    assert ep.meta.interventions == [(0, 3), (10, 13), (20, 23)]
+    assert ep.meta.interventions == [(10, 13), (20, 23)]  # 0-3: from the start, no take-over
     np.testing.assert_array_equal(ep.steps["follower_position"][:, 0], np.arange(25))
     assert np.isnan(ep.steps["proposal"]).all()
 

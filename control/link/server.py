@@ -70,7 +70,10 @@ class LinkConfig:
 class ServerLink:
     def __init__(self, url: str, token: str, robot_name: str, backend: str, bus: InputBus,
                  outbox: Path, config: LinkConfig | None = None,
-                 transport: httpx.BaseTransport | None = None) -> None:
+                 transport: httpx.BaseTransport | None = None, task: str | None = None
+                 ) -> None:
+        """``task``: what this process runs, registered with the robot: the server refuses
+        episodes for a session of another task."""
         self.config = c = config or LinkConfig()
         self.bus = bus
         self.outbox = outbox
@@ -79,7 +82,7 @@ class ServerLink:
         # the comms watch sees a server gone within its timeout.
         self._api = ApiClient(url, token, timeout=c.timeout, read_timeout=None, retries=1,
                               transport=transport)
-        self.robot_name, self.backend = robot_name, backend
+        self.robot_name, self.backend, self.task = robot_name, backend, task
         self.robot_id: str | None = None
         self.status = RobotStatus()
         self.starts: queue.SimpleQueue[StartRequest] = queue.SimpleQueue()
@@ -242,7 +245,8 @@ class ServerLink:
 
     def _register(self) -> None:
         out = self._call("POST", "/robots", json={"name": self.robot_name,
-                                                  "backend": self.backend}).json()
+                                                  "backend": self.backend,
+                                                  "task": self.task}).json()
         self.robot_id = out["id"]
 
     def _heartbeat(self) -> None:

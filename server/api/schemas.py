@@ -211,6 +211,14 @@ class JobCreate(Body):
     max_attempts: Integer = Field(default=3, ge=1, le=100)
 
 
+class CurvePoint(Out):
+    step: int
+    total: int
+    loss: float
+    val_loss: float | None
+    elapsed_s: float
+
+
 class JobOut(Out):
     id: str
     kind: JobKind
@@ -227,6 +235,7 @@ class JobOut(Out):
     heartbeat_at: datetime | None
     progress: float
     log_tail: str
+    curve: list[CurvePoint]
     result: dict[str, Any] | None
     error: str | None
     cancel_requested: bool
@@ -240,30 +249,50 @@ class Claim(Body):
     kinds: list[JobKind] | None = None
 
 
-class Lease(Body):
-    worker: str = Name
-    attempt: Integer = Field(ge=1, description="the job's attempts value when it was claimed")
+class ClaimedJob(JobOut):
+    lease: str = Field(description="this attempt's lease token: heartbeats, completion and "
+                                   "failure carry it; only the claiming credential may")
 
 
-class Heartbeat(Lease):
+class LeaseBody(Body):
+    model_config = ConfigDict(json_schema_extra={"examples": [{"lease": "token-from-claim"}]})
+    lease: str = Field(min_length=1, max_length=128,
+                       description="the lease token the claim returned")
+
+
+class TrainingPoint(Body):
+    step: Integer = Field(ge=0)
+    total: Integer = Field(ge=1)
+    loss: Number = Field(allow_inf_nan=False)
+    val_loss: Number | None = Field(default=None, allow_inf_nan=False)
+    elapsed_s: Number = Field(ge=0, allow_inf_nan=False,
+                              description="seconds since the attempt started training")
+
+
+class Heartbeat(LeaseBody):
     progress: Number | None = Field(default=None, ge=0, le=1)
     log: str = Field(default="", max_length=64_000, description="new log lines")
+    points: list[TrainingPoint] = Field(default_factory=list, max_length=1000,
+                                        description="the training curve's new points")
 
 
-class Complete(Lease):
+class Complete(LeaseBody):
     result: dict[str, Any] = Field(default_factory=dict)
 
 
-class Fail(Lease):
+class Fail(LeaseBody):
     error: str = Field(min_length=1, max_length=8000)
     retryable: bool = True
 
 
 class RobotRegister(Body):
     model_config = ConfigDict(json_schema_extra={"examples": [
-        {"name": "sim-1", "backend": "sim"}]})
+        {"name": "sim-1", "backend": "sim", "task": "pick"}]})
     name: str = Name
     backend: str = Field(pattern=r"^(sim|hardware)$")
+    task: str | None = Field(default=None, min_length=1, max_length=64,
+                             pattern=r"^[a-z][a-z0-9_]*$",
+                             description="the task this control process runs")
 
 
 class RobotState(Body):
@@ -283,6 +312,7 @@ class RobotOut(Out):
     id: str
     name: str
     backend: str
+    task: str | None
     registered_at: datetime
     last_heartbeat_at: datetime | None
     state: dict[str, Any]

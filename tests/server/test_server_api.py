@@ -12,9 +12,11 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from pydantic import ValidationError
 from srvtest import auth, episode_archive
 
 from server.api.guards import has_nul
+from server.api.schemas import RobotRegister
 from server.models import Role
 from server.settings import Settings
 
@@ -194,6 +196,8 @@ def test_teaching_flow(client: TestClient, tokens: dict[Role, str], session_id: 
     assert stats["session"]["human_step_fraction"] == pytest.approx(4 / 25)
     assert stats["rounds"][0]["stats"]["success"]["n"] == 1
     assert stats["recommendation"]["stop"] is False
+    assert "judged on" in stats["recommendation"]["reason"]
+    assert "DAgger round" in stats["recommendation"]["reason"]
 
 
 def test_jobs_and_policies_over_http(client: TestClient, tokens: dict[Role, str],
@@ -205,9 +209,19 @@ def test_jobs_and_policies_over_http(client: TestClient, tokens: dict[Role, str]
     assert lease.status_code == 200 and lease.json()["id"] == job["id"]
     assert client.post("/api/v1/jobs/claim", headers=wrk, json={"worker": "w2"}
                        ).status_code == 204
+    token = lease.json()["lease"]
+    listed = client.get("/api/v1/jobs", headers=wrk).json()
+    assert all("lease" not in j for j in listed)  # only the claimant ever sees the token
     beat = client.post(f"/api/v1/jobs/{job['id']}/heartbeat", headers=wrk,
-                       json={"worker": "w1", "attempt": 1, "progress": 0.5, "log": "ep 1\n"})
+                       json={"lease": token, "progress": 0.5, "log": "ep 1\n"})
     assert beat.json()["progress"] == 0.5
+    other = auth(tokens[Role.ADMIN])  # another credential holding the same token
+    stolen = client.post(f"/api/v1/jobs/{job['id']}/heartbeat", headers=other,
+                         json={"lease": token})
+    assert stolen.status_code == 409 and "another credential" in stolen.json()["detail"]
+    forged = client.post(f"/api/v1/jobs/{job['id']}/complete", headers=wrk,
+                         json={"lease": "guessed", "result": {}})
+    assert forged.status_code == 409 and "not this job's lease" in forged.json()["detail"]
     blob = b"checkpoint bytes"
     sha = hashlib.sha256(blob).hexdigest()
     put = client.put(f"/api/v1/artifacts/{sha}", content=blob, headers=wrk)
@@ -225,10 +239,10 @@ def test_jobs_and_policies_over_http(client: TestClient, tokens: dict[Role, str]
         "job_id": job["id"], "episode_ids": episodes})
     assert again.status_code == 200 and again.json()["id"] == policy.json()["id"]
     done = client.post(f"/api/v1/jobs/{job['id']}/complete", headers=wrk, json={
-        "worker": "w1", "attempt": 1, "result": {"policy_id": policy.json()["id"]}})
+        "lease": token, "result": {"policy_id": policy.json()["id"]}})
     assert done.json()["status"] == "succeeded"
     twice = client.post(f"/api/v1/jobs/{job['id']}/complete", headers=wrk, json={
-        "worker": "w1", "attempt": 1, "result": {}})
+        "lease": token, "result": {}})
     assert twice.status_code == 409 and "succeeded" in twice.json()["detail"]
     ev = client.post("/api/v1/evaluations", headers=wrk, json={
         "policy_id": policy.json()["id"], "split": "test", "episodes": 10, "successes": 7})
@@ -249,6 +263,34 @@ def test_robot_protocol(client: TestClient, tokens: dict[Role, str]) -> None:
     taken = client.post(f"/api/v1/robots/{robot['id']}/commands/next", headers=ctl).json()
     assert [c["kind"] for c in taken] == ["take_over", "estop"]
     assert client.post(f"/api/v1/robots/{robot['id']}/commands/next", headers=ctl).json() == []
+
+
+def test_an_episode_for_a_session_of_another_task_is_refused(
+        client: TestClient, tokens: dict[Role, str]) -> None:
+    """A "kitchen" session on the pick robot recorded pick episodes without a word."""
+    ctl, op = auth(tokens[Role.CONTROL]), auth(tokens[Role.OPERATOR])
+    robot = client.post("/api/v1/robots", headers=ctl, json={
+        "name": "pick-robot", "backend": "sim", "task": "pick"}).json()
+    assert robot["task"] == "pick"
+    kitchen = client.post("/api/v1/sessions", headers=op,
+                          json={"name": "cooking", "task": "kitchen"}).json()
+    picking = client.post("/api/v1/sessions", headers=op,
+                          json={"name": "picking", "task": "pick"}).json()
+    commands = f"/api/v1/robots/{robot['id']}/commands"
+    refused = client.post(commands, headers=op, json={
+        "kind": "start_episode", "payload": {"session_id": kitchen["id"]}})
+    assert refused.status_code == 409
+    assert "'kitchen'" in refused.json()["detail"] and "'pick'" in refused.json()["detail"]
+    missing = client.post(commands, headers=op, json={
+        "kind": "start_episode", "payload": {"session_id": "no-such-session"}})
+    assert missing.status_code == 422
+    assert client.post(commands, headers=op, json={
+        "kind": "start_episode", "payload": {"session_id": picking["id"]}}).status_code == 201
+    # Nothing refused reached the robot.
+    taken = client.post(f"{commands}/next", headers=ctl).json()
+    assert [c["payload"]["session_id"] for c in taken] == [picking["id"]]
+    with pytest.raises(ValidationError):
+        RobotRegister(name="x", backend="sim", task="Pick Task")
 
 
 def tar_with(name: str, data: bytes) -> bytes:
@@ -330,7 +372,7 @@ def test_bad_requests_get_clear_4xx(client: TestClient, tokens: dict[Role, str],
                  {"name": "p", "checkpoint_sha256": "xyz"}):
         assert client.post("/api/v1/policies", json=body, headers=wrk).status_code == 422
     assert client.post(f"/api/v1/jobs/{X}/complete", headers=wrk,
-                       json={"worker": "w", "attempt": 1}).status_code == 404
+                       json={"lease": "t"}).status_code == 404
     assert client.post("/api/v1/sessions", content=b"{not json", headers={
         **op, "Content-Type": "application/json"}).status_code == 422
     # Not UTF-8 under a content type that is not JSON: echoed back with replacements.

@@ -80,3 +80,38 @@ def test_token_create_against_a_database_it_cannot_reach_says_so_plainly() -> No
     assert "cannot create a token in the database at" in out.stderr
     assert "127.0.0.1:1" in out.stderr and "Traceback" not in out.stderr
     assert "hunter2" not in out.stderr  # the password is not printed
+
+
+def test_stored_demonstrations_stop_counting_as_interventions(database_url: str) -> None:
+    """Migration 0004: the human run that started an episode was stored as a take-over."""
+    from datetime import UTC, datetime
+
+    from sqlalchemy.orm import Session
+
+    from server.models import Artifact, Episode, TeachingSession
+
+    migrate.downgrade(database_url, "base")
+    migrate.upgrade(database_url, "0003")
+    engine = create_engine(database_url)
+    stored = {"demo": [[0, 40]], "dagger": [[0, 3], [10, 12]], "clean": [[5, 9]], "none": []}
+    try:
+        with Session(engine) as s:
+            s.add(TeachingSession(id="s1", name="n", task="pick", created_by="t"))
+            s.add(Artifact(sha256="a" * 64, size=1))
+            s.flush()
+            for name, segments in stored.items():
+                s.add(Episode(id=name, session_id="s1", artifact_sha256="a" * 64,
+                              content_hash="c" * 64, size_bytes=1, task="pick", operator="o",
+                              num_steps=40, num_human_steps=1, interventions=segments,
+                              recorded_at=datetime.now(UTC)))
+            s.commit()
+        migrate.upgrade(database_url)
+        with Session(engine) as s:
+            after = {e.id: e.interventions for e in s.query(Episode)}
+            assert after == {"demo": [], "dagger": [[10, 12]], "clean": [[5, 9]], "none": []}
+            s.query(Episode).delete()
+            s.query(Artifact).delete()
+            s.query(TeachingSession).delete()
+            s.commit()
+    finally:
+        engine.dispose()

@@ -31,6 +31,14 @@ def enqueue(store: JobStore, n: int, **kw: object) -> list[str]:
         return [j.id for j in jobs]
 
 
+def claim(store: JobStore, worker: str, holder: str | None = None
+          ) -> tuple[TrainingJob, queue.Lease] | None:
+    """A claim by ``worker`` on a credential of its own (``holder``, default its name)."""
+    holder = holder or worker
+    got = store.claim(worker, holder)
+    return None if got is None else (got[0], queue.Lease(got[1], holder))
+
+
 def clear(store: JobStore) -> None:
     with store.factory() as session:
         session.query(TrainingJob).delete()
@@ -45,9 +53,9 @@ def test_concurrent_claims_never_share_a_job(store: JobStore) -> None:
 
     def worker(name: str) -> None:
         barrier.wait()
-        while (job := store.claim(name)) is not None:
+        while (got := claim(store, name)) is not None:
             with lock:
-                claimed.append(job.id)
+                claimed.append(got[0].id)
 
     threads = [threading.Thread(target=worker, args=(f"w{i}",)) for i in range(8)]
     for t in threads:
@@ -65,8 +73,8 @@ def test_priority_then_age_order(store: JobStore) -> None:
     clear(store)
     low = enqueue(store, 1, priority=0)[0]
     high = enqueue(store, 1, priority=5)[0]
-    assert [store.claim("w").id, store.claim("w").id] == [high, low]  # type: ignore[union-attr]
-    assert store.claim("w") is None
+    assert [claim(store, "w")[0].id, claim(store, "w")[0].id] == [high, low]  # type: ignore[index]
+    assert claim(store, "w") is None
 
 
 def test_dead_worker_loses_its_lease_and_the_result_is_recorded_once(store: JobStore) -> None:
@@ -74,20 +82,54 @@ def test_dead_worker_loses_its_lease_and_the_result_is_recorded_once(store: JobS
     job_id = enqueue(store, 1)[0]
     now = [utcnow()]
     clocked = JobStore(store.factory, store.policy, clock=lambda: now[0])
-    first = clocked.claim("dead")
-    assert first is not None and first.attempts == 1
-    assert clocked.claim("other") is None  # leased
+    first = claim(clocked, "dead")
+    assert first is not None and first[0].attempts == 1
+    assert claim(clocked, "other") is None  # leased
     now[0] += timedelta(seconds=31)
-    second = clocked.claim("alive")
-    assert second is not None and second.id == job_id and second.attempts == 2
+    second = claim(clocked, "alive")
+    assert second is not None and second[0].id == job_id and second[0].attempts == 2
     with pytest.raises(queue.QueueError, match="held by alive"):
-        clocked.complete(job_id, "dead", 1, {"from": "dead"})
-    done = clocked.complete(job_id, "alive", 2, {"from": "alive"})
+        clocked.complete(job_id, first[1], {"from": "dead"})
+    with pytest.raises(queue.QueueError, match="another credential"):
+        clocked.complete(job_id, queue.Lease(second[1].token, "dead"), {"from": "dead"})
+    done = clocked.complete(job_id, second[1], {"from": "alive"})
     assert done.status == JobStatus.SUCCEEDED and done.result == {"from": "alive"}
     with pytest.raises(queue.QueueError):
-        clocked.complete(job_id, "alive", 2, {"again": True})
+        clocked.complete(job_id, second[1], {"again": True})
     with store.factory() as session:
         assert session.get(TrainingJob, job_id).result == {"from": "alive"}  # type: ignore[union-attr]
+
+
+def test_a_late_report_finds_the_lease_expired_and_the_job_back_in_the_queue(
+        store: JobStore) -> None:
+    clear(store)
+    job_id = enqueue(store, 1)[0]
+    now = [utcnow()]
+    clocked = JobStore(store.factory, store.policy, clock=lambda: now[0])
+    got = claim(clocked, "slow")
+    assert got is not None
+    now[0] += timedelta(seconds=31)  # nobody claimed meanwhile: expiry is found on touch
+    with pytest.raises(queue.QueueError, match="not running"):
+        clocked.heartbeat(job_id, got[1], 0.5, "")
+    with pytest.raises(queue.QueueError, match="not running"):
+        clocked.complete(job_id, got[1], {"late": True})
+    with store.factory() as session:
+        job = session.get(TrainingJob, job_id)
+        assert job is not None and job.status == JobStatus.QUEUED and job.result is None
+        assert job.lease_token_hash is None and "lease expired" in (job.error or "")
+
+
+def test_a_read_sees_an_expired_lease_as_what_it_is(store: JobStore) -> None:
+    clear(store)
+    job_id = enqueue(store, 1, max_attempts=1)[0]
+    now = [utcnow()]
+    clocked = JobStore(store.factory, store.policy, clock=lambda: now[0])
+    assert claim(clocked, "w") is not None
+    assert clocked.sweep() == 0
+    now[0] += timedelta(seconds=31)
+    assert clocked.sweep() == 1
+    with store.factory() as session:
+        assert session.get(TrainingJob, job_id).status == JobStatus.FAILED  # type: ignore[union-attr]
 
 
 def test_heartbeat_keeps_the_lease_and_fail_backs_off(store: JobStore) -> None:
@@ -95,22 +137,24 @@ def test_heartbeat_keeps_the_lease_and_fail_backs_off(store: JobStore) -> None:
     job_id = enqueue(store, 1, max_attempts=2)[0]
     now = [utcnow()]
     clocked = JobStore(store.factory, store.policy, clock=lambda: now[0])
-    assert clocked.claim("w") is not None
+    got = claim(clocked, "w")
+    assert got is not None
     for _ in range(3):
         now[0] += timedelta(seconds=20)
-        clocked.heartbeat(job_id, "w", 1, 0.5, "epoch\n")
-        assert clocked.claim("thief") is None
-    failed = clocked.fail(job_id, "w", 1, "CUDA OOM", retryable=True)
+        clocked.heartbeat(job_id, got[1], 0.5, "epoch\n")
+        assert claim(clocked, "thief") is None
+    failed = clocked.fail(job_id, got[1], "CUDA OOM", retryable=True)
     assert failed.status == JobStatus.QUEUED and failed.log_tail == "epoch\n" * 3
-    assert clocked.claim("w") is None  # backing off
+    assert claim(clocked, "w") is None  # backing off
     now[0] = failed.run_after
-    assert clocked.claim("w") is not None
-    assert clocked.fail(job_id, "w", 2, "again", True).status == JobStatus.FAILED
+    again = claim(clocked, "w")
+    assert again is not None
+    assert clocked.fail(job_id, again[1], "again", True).status == JobStatus.FAILED
 
 
 def test_timestamps_are_aware(store: JobStore) -> None:
     clear(store)
     enqueue(store, 1)
-    job = store.claim("w")
-    assert job is not None and isinstance(job.lease_expires_at, datetime)
-    assert job.lease_expires_at.tzinfo is not None
+    got = claim(store, "w")
+    assert got is not None and isinstance(got[0].lease_expires_at, datetime)
+    assert got[0].lease_expires_at.tzinfo is not None

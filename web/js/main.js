@@ -44,7 +44,7 @@ async function render() {
 function setLive(state) {
   const el = document.getElementById("live");
   el.textContent = state;
-  el.className = `live ${state}`;
+  el.className = `live is-${state}`;
 }
 
 function loginPage() {

@@ -16,13 +16,26 @@ export async function sessionsPage(view, { onLeave }) {
   };
   const name = h("input", { id: "new-session-name", required: true, maxlength: 128,
                             placeholder: "beam picking, week 3" });
-  const task = h("input", { id: "new-session-task", required: true, value: "pick",
-                            pattern: "[a-z][a-z0-9_]*", maxlength: 64 });
+  // The task is chosen from those the robots run (each control process registers its
+  // own): a typed "pik" made a session no robot could teach.
+  const task = h("select", { id: "new-session-task", required: true });
+  const create = h("button", { type: "submit", class: "primary" }, "Create session");
+  const noRobot = h("p", { class: "muted", id: "no-robot-task" },
+    "No robot has registered yet: start the control process (robocopilot up does) and its "
+    + "task appears here.");
+  const drawTasks = async () => {
+    const tasks = [...new Set((await api("/robots")).map((r) => r.task).filter(Boolean))].sort();
+    const chosen = task.value;
+    task.replaceChildren(...tasks.map((t) => h("option", { value: t }, t)));
+    if (tasks.includes(chosen)) task.value = chosen;
+    create.disabled = !tasks.length;
+    noRobot.hidden = tasks.length > 0;
+  };
   const form = h("form", { class: "card op", id: "create-session" },
     h("h2", {}, "New teaching session"),
     h("div", { class: "row" },
-      h("label", {}, "Name", name), h("label", {}, "Task", task),
-      h("button", { type: "submit", class: "primary" }, "Create session")));
+      h("label", {}, "Name", name), h("label", {}, "Task", task), create),
+    noRobot);
   form.addEventListener("submit", async (e) => {
     e.preventDefault();
     try {
@@ -38,5 +51,6 @@ export async function sessionsPage(view, { onLeave }) {
       h("thead", {}, h("tr", {}, h("th", {}, "Name"), h("th", {}, "Task"),
                        h("th", {}, "Created by"), h("th", {}, "Created"))), list)));
   onLeave(on("session", () => draw().catch((err) => showError(view, err))));
-  await draw();
+  onLeave(on("robot", () => drawTasks().catch((err) => showError(view, err))));
+  await Promise.all([draw(), drawTasks()]);
 }

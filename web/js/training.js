@@ -5,13 +5,33 @@ import { fmtTime, h, pct, shortId, showError } from "./dom.js";
 import { lineChart } from "./plot.js";
 import { chooseRobot, rememberRobot, sendCommand } from "./robot.js";
 
-// Workers report training loss in their log as "loss=<number>" (or "loss: <number>").
-const LOSS_RE = /\bloss\s*[=:]\s*([-+]?\d*\.?\d+(?:e[-+]?\d+)?)/i;
 const FINISHED = ["succeeded", "failed", "cancelled"];
 
-export function lossCurve(logTail) {
-  return logTail.split("\n").map((line) => line.match(LOSS_RE)).filter(Boolean)
-    .map((m) => Number(m[1]));
+// The rate and the time left, from the newest points of the curve the worker reports
+// (step, total, loss, val_loss, elapsed_s): over the last minute of training, so a
+// slow start (data loading, compilation) does not linger in the estimate.
+export function pace(curve) {
+  if (curve.length < 2) return null;
+  const last = curve[curve.length - 1];
+  const window = curve.filter((p) => p.elapsed_s >= last.elapsed_s - 60);
+  const first = window.length >= 2 ? window[0] : curve[curve.length - 2];
+  const seconds = last.elapsed_s - first.elapsed_s;
+  if (seconds <= 0 || last.step <= first.step) return null;
+  const rate = (last.step - first.step) / seconds;
+  return { step: last.step, total: last.total, rate, eta: (last.total - last.step) / rate };
+}
+
+function fmtDuration(seconds) {
+  if (seconds < 90) return `${Math.round(seconds)} s`;
+  if (seconds < 5400) return `${Math.round(seconds / 60)} min`;
+  return `${(seconds / 3600).toFixed(1)} h`;
+}
+
+export function paceText(job) {
+  const p = pace(job.curve ?? []);
+  if (!p) return "";
+  const left = FINISHED.includes(job.status) ? "" : ` · ${fmtDuration(p.eta)} left`;
+  return `step ${p.step}/${p.total} · ${p.rate.toFixed(p.rate < 10 ? 2 : 0)} steps/s${left}`;
 }
 
 export async function trainingPage(view, { onLeave }) {
@@ -47,11 +67,15 @@ export async function trainingPage(view, { onLeave }) {
       detail.replaceChildren(h("p", { class: "muted" }, "Select a job to see its loss and log."));
       return;
     }
-    const loss = lossCurve(j.log_tail);
+    const curve = j.curve ?? [];
+    const val = curve.filter((p) => p.val_loss !== null);
     detail.replaceChildren(...[h("h2", {}, `Job ${shortId(j.id)} · ${j.kind} · ${j.status}`),
-      lineChart("Training loss (from the job log)",
-        [{ name: "loss", xs: loss.map((_, i) => i), ys: loss }],
-        { width: 1200, height: 220, xLabel: "report" }),
+      h("p", { class: "muted", id: "job-pace" }, paceText(j) || "no training step reported yet"),
+      lineChart("Training loss",
+        [{ name: "loss", xs: curve.map((p) => p.step), ys: curve.map((p) => p.loss) },
+         ...(val.length ? [{ name: "validation loss", xs: val.map((p) => p.step),
+                             ys: val.map((p) => p.val_loss) }] : [])],
+        { width: 1200, height: 220, xLabel: "step" }),
       j.error ? h("p", { class: "error" }, j.error) : null,
       j.result ? h("pre", { class: "log" }, JSON.stringify(j.result, null, 2)) : null,
       h("pre", { class: "log", id: "job-log" }, j.log_tail || "no log yet")].filter(Boolean));
@@ -64,7 +88,8 @@ export async function trainingPage(view, { onLeave }) {
       h("td", {}, shortId(j.id)), h("td", {}, j.kind),
       h("td", {}, h("span", { class: `badge job-${j.status}` },
         j.cancel_requested && !FINISHED.includes(j.status) ? "cancelling" : j.status)),
-      h("td", {}, h("progress", { max: 1, value: j.progress }), ` ${pct(j.progress)}`),
+      h("td", {}, h("progress", { max: 1, value: j.progress }), ` ${pct(j.progress)}`,
+        h("div", { class: "muted pace" }, paceText(j))),
       h("td", { class: "num" }, `${j.attempts}/${j.max_attempts}`),
       h("td", {}, j.worker ?? "—"), h("td", {}, shortId(j.base_policy_id)),
       h("td", {}, fmtTime(j.created_at)),

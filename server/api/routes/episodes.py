@@ -117,7 +117,9 @@ def _ingest(factory: FactoryDep, store: ArtifactStore, staged: Staged, limit: in
         content_hash=meta.content_hash, size_bytes=artifact.size, task=meta.task,
         operator=meta.operator, seed=meta.seed, num_steps=meta.num_steps,
         num_human_steps=meta.num_human_steps,
-        interventions=[list(s) for s in meta.interventions], duration_s=duration,
+        # A run from the first step is a demonstration, not a take-over; recordings made
+        # before 2026-12-20 declared it as one (contract.episode.intervention_segments).
+        interventions=[list(s) for s in meta.interventions if s[0] > 0], duration_s=duration,
         success=meta.labels.success, subtasks=dict(meta.labels.subtasks),
         discarded=meta.labels.discarded, notes=meta.labels.notes,
         partial=meta.status.value == "partial", recorded_at=meta.created_at)

@@ -11,6 +11,7 @@ from server.api.deps import (
     BrokerDep,
     JobsDep,
     OperatorRole,
+    Principal,
     Reader,
     SessionDep,
     WorkerRole,
@@ -18,8 +19,18 @@ from server.api.deps import (
     not_found,
     unprocessable,
 )
-from server.api.schemas import Claim, Complete, Fail, Heartbeat, JobCreate, JobOut
+from server.api.schemas import (
+    Claim,
+    ClaimedJob,
+    Complete,
+    Fail,
+    Heartbeat,
+    JobCreate,
+    JobOut,
+    LeaseBody,
+)
 from server.models import JobKind, JobStatus, Policy, TeachingSession, TrainingJob
+from server.queue import Lease
 
 router = APIRouter(tags=["jobs"])
 
@@ -49,9 +60,10 @@ def enqueue(body: JobCreate, session: WriteSessionDep, who: OperatorRole, broker
 
 
 @router.get("/jobs")
-def list_jobs(session: SessionDep, _: Reader,
+def list_jobs(session: SessionDep, jobs: JobsDep, _: Reader,
               job_status: Annotated[JobStatus | None, Query(alias="status")] = None,
               limit: Annotated[int, Query(ge=1, le=10_000)] = 1000) -> list[JobOut]:
+    jobs.sweep()  # a lease that ran out reads as what it is: back in the queue
     query = select(TrainingJob).order_by(TrainingJob.created_at.desc()).limit(limit)
     if job_status is not None:
         query = query.where(TrainingJob.status == job_status)
@@ -59,7 +71,8 @@ def list_jobs(session: SessionDep, _: Reader,
 
 
 @router.get("/jobs/{job_id}")
-def get_job(job_id: str, session: SessionDep, _: Reader) -> JobOut:
+def get_job(job_id: str, session: SessionDep, jobs: JobsDep, _: Reader) -> JobOut:
+    jobs.sweep()
     job = session.get(TrainingJob, job_id)
     if job is None:
         raise not_found("job", job_id)
@@ -67,33 +80,42 @@ def get_job(job_id: str, session: SessionDep, _: Reader) -> JobOut:
 
 
 @router.post("/jobs/claim", summary="lease the next runnable job; 204 when none waits",
-             response_model=JobOut, responses={204: {"description": "nothing to do"}})
-def claim(body: Claim, jobs: JobsDep, _: WorkerRole, broker: BrokerDep
-          ) -> JobOut | Response:
-    job = jobs.claim(body.worker, [k.value for k in body.kinds] if body.kinds else None)
-    if job is None:
+             response_model=ClaimedJob, responses={204: {"description": "nothing to do"}})
+def claim(body: Claim, jobs: JobsDep, who: WorkerRole, broker: BrokerDep
+          ) -> ClaimedJob | Response:
+    claimed = jobs.claim(body.worker, who.token_id,
+                         [k.value for k in body.kinds] if body.kinds else None)
+    if claimed is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
-    return _publish(broker, job)
+    job, token = claimed
+    out = _publish(broker, job)  # the lease token goes to the claimant only
+    return ClaimedJob(**out.model_dump(), lease=token)
+
+
+def _lease(body: LeaseBody, who: Principal) -> Lease:
+    return Lease(body.lease, who.token_id)
 
 
 @router.post("/jobs/{job_id}/heartbeat",
-             summary="extend the lease, report progress and log; read cancel_requested")
-def heartbeat(job_id: str, body: Heartbeat, jobs: JobsDep, _: WorkerRole, broker: BrokerDep
+             summary="extend the lease, report progress and log; read cancel_requested",
+             responses={409: {"description": "not the holder of a live lease"}})
+def heartbeat(job_id: str, body: Heartbeat, jobs: JobsDep, who: WorkerRole, broker: BrokerDep
               ) -> JobOut:
-    return _publish(broker, jobs.heartbeat(job_id, body.worker, body.attempt, body.progress,
-                                           body.log))
+    return _publish(broker, jobs.heartbeat(job_id, _lease(body, who), body.progress, body.log,
+                                           [p.model_dump() for p in body.points]))
 
 
-@router.post("/jobs/{job_id}/complete", summary="record the result (exactly once)")
-def complete(job_id: str, body: Complete, jobs: JobsDep, _: WorkerRole, broker: BrokerDep
+@router.post("/jobs/{job_id}/complete", summary="record the result (exactly once)",
+             responses={409: {"description": "not the holder of a live lease"}})
+def complete(job_id: str, body: Complete, jobs: JobsDep, who: WorkerRole, broker: BrokerDep
              ) -> JobOut:
-    return _publish(broker, jobs.complete(job_id, body.worker, body.attempt, body.result))
+    return _publish(broker, jobs.complete(job_id, _lease(body, who), body.result))
 
 
-@router.post("/jobs/{job_id}/fail", summary="give up this attempt; retried with backoff")
-def fail(job_id: str, body: Fail, jobs: JobsDep, _: WorkerRole, broker: BrokerDep) -> JobOut:
-    return _publish(broker, jobs.fail(job_id, body.worker, body.attempt, body.error,
-                                      body.retryable))
+@router.post("/jobs/{job_id}/fail", summary="give up this attempt; retried with backoff",
+             responses={409: {"description": "not the holder of a live lease"}})
+def fail(job_id: str, body: Fail, jobs: JobsDep, who: WorkerRole, broker: BrokerDep) -> JobOut:
+    return _publish(broker, jobs.fail(job_id, _lease(body, who), body.error, body.retryable))
 
 
 @router.post("/jobs/{job_id}/cancel")

@@ -3,7 +3,7 @@ operator's commands to a robot (the only way the API moves one)."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, status
+from fastapi import APIRouter, HTTPException, status
 from sqlalchemy import select
 
 from server.api.deps import (
@@ -14,9 +14,10 @@ from server.api.deps import (
     SessionDep,
     WriteSessionDep,
     not_found,
+    unprocessable,
 )
 from server.api.schemas import CommandCreate, CommandOut, RobotOut, RobotRegister, RobotState
-from server.models import CommandStatus, Robot, RobotCommand, utcnow
+from server.models import CommandKind, CommandStatus, Robot, RobotCommand, TeachingSession, utcnow
 
 router = APIRouter(tags=["robots"])
 
@@ -34,7 +35,7 @@ def register(body: RobotRegister, session: WriteSessionDep, _: ControlRole) -> R
     if row is None:
         row = Robot(name=body.name, backend=body.backend)
         session.add(row)
-    row.backend = body.backend
+    row.backend, row.task = body.backend, body.task
     session.commit()
     return RobotOut.model_validate(row)
 
@@ -64,7 +65,9 @@ def heartbeat(robot_id: str, body: RobotState, session: WriteSessionDep, _: Cont
 @router.post("/robots/{robot_id}/commands", status_code=status.HTTP_201_CREATED)
 def issue_command(robot_id: str, body: CommandCreate, session: WriteSessionDep,
                   who: OperatorRole, broker: BrokerDep) -> CommandOut:
-    _robot(session, robot_id)
+    robot = _robot(session, robot_id)
+    if body.kind is CommandKind.START_EPISODE:
+        _check_task(session, robot, body.payload.get("session_id"))
     row = RobotCommand(robot_id=robot_id, kind=body.kind, payload=body.payload,
                        issued_by=who.name)
     session.add(row)
@@ -72,6 +75,22 @@ def issue_command(robot_id: str, body: CommandCreate, session: WriteSessionDep,
     out = CommandOut.model_validate(row)
     broker.publish("command", out.model_dump(mode="json"))
     return out
+
+
+def _check_task(session: SessionDep, robot: Robot, session_id: object) -> None:
+    """An episode for a session of another task would be recorded under the wrong task (a
+    kitchen session filling with pick episodes): refused before the robot moves."""
+    if not isinstance(session_id, str):
+        return  # an episode outside any session (the robot's own test runs)
+    teaching = session.get(TeachingSession, session_id)
+    if teaching is None:
+        raise unprocessable(f"session {session_id} does not exist")
+    if robot.task is not None and teaching.task != robot.task:
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"session {teaching.name!r} is for task {teaching.task!r}, but "
+                            f"robot {robot.name} runs {robot.task!r}: start a session for "
+                            f"{robot.task!r}, or run the control process with --task "
+                            f"{teaching.task}")
 
 
 @router.post("/robots/{robot_id}/commands/next",

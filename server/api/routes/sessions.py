@@ -140,11 +140,17 @@ def session_statistics(session: SessionDep, session_id: str) -> SessionStats:
     # The stopping rule judges the rounds where a policy drove (DAgger rounds).
     judged = [per_round[r.id] for r in rounds if r.kind == "dagger"]
     rec = stopping.recommend(stopping.StoppingRule.model_validate(row.stopping_rule), judged)
+    # Say which rounds: a banner "no round has 5 episodes" over 10 warm-up episodes reads
+    # as a bug when it is the rule.
+    warmups = sum(1 for r in rounds if r.kind != "dagger")
+    scope = (f"judged on {len(judged)} DAgger round{'' if len(judged) == 1 else 's'}"
+             + (f"; the {warmups} warm-up round{'' if warmups == 1 else 's'} of "
+                "demonstrations not judged" if warmups else ""))
     return SessionStats(
         session=_stats_out(statistics.summarize(summaries)),
         rounds=[RoundStats(round_id=r.id, index=r.index, kind=r.kind,
                            stats=_stats_out(per_round[r.id])) for r in rounds],
-        recommendation=RecommendationOut(stop=rec.stop, reason=rec.reason,
+        recommendation=RecommendationOut(stop=rec.stop, reason=f"{rec.reason} ({scope})",
                                          criterion=rec.criterion))
 
 
