@@ -291,6 +291,49 @@ def test_loading_a_policy_does_not_hold_up_the_link(tmp_path) -> None:
         link.close()
 
 
+def test_a_policy_asked_for_twice_at_once_is_downloaded_once_and_both_get_it(tmp_path
+                                                                           ) -> None:
+    """A start command naming the policy a load command is still fetching (the round's
+    first episode, as the autopilot starts it) waited on nothing: both downloads wrote the
+    same partial file, and the second found it renamed away."""
+    import hashlib
+
+    blob = b"checkpoint " * 50_000
+    sha = hashlib.sha256(blob).hexdigest()
+    downloads: list[float] = []
+
+    def server(request: httpx.Request) -> httpx.Response:
+        path = request.url.path.removeprefix("/api/v1")
+        if path == "/policies/p1":
+            return httpx.Response(200, json={"id": "p1", "checkpoint_sha256": sha})
+        if path == f"/artifacts/{sha}":
+            downloads.append(time.monotonic())
+            time.sleep(0.3)  # a download in flight when the second request comes
+            return httpx.Response(200, content=blob)
+        return httpx.Response(404, json={"detail": "no"})
+
+    link = ServerLink("http://robocopilot.test", "token", "loads", "sim", InputBus(),
+                      tmp_path / "outbox", transport=httpx.MockTransport(server))
+    got: list[Path | BaseException] = []
+
+    def fetch() -> None:
+        try:
+            got.append(link.download_policy("p1", tmp_path / "policies"))
+        except BaseException as exc:
+            got.append(exc)
+
+    threads = [threading.Thread(target=fetch) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=30)
+    assert len(got) == 2 and all(isinstance(g, Path) for g in got), got
+    assert got[0] == got[1] and got[0].read_bytes() == blob  # type: ignore[union-attr]
+    assert len(downloads) == 1  # the second waited and took the first one's file
+    assert sorted(p.name for p in (tmp_path / "policies").iterdir()) == [f"{sha}.ckpt"]
+    link.close()
+
+
 @pytest.mark.parametrize(("answers", "mark"), [
     ([429, 201], UPLOADED_MARK),  # the login limiter: tried again, then stored
     ([401, 201], UPLOADED_MARK),  # a token being fixed

@@ -11,6 +11,7 @@ and a control process restarted later still uploads what its outbox holds.
 from __future__ import annotations
 
 import hashlib
+import os
 import queue
 import threading
 import time
@@ -83,6 +84,7 @@ class ServerLink:
         self._api = ApiClient(url, token, timeout=c.timeout, read_timeout=None, retries=1,
                               transport=transport)
         self.robot_name, self.backend, self.task = robot_name, backend, task
+        self._download_lock = threading.Lock()
         self.robot_id: str | None = None
         self.status = RobotStatus()
         self.starts: queue.SimpleQueue[StartRequest] = queue.SimpleQueue()
@@ -132,14 +134,23 @@ class ServerLink:
         self._api.close()
 
     def download_policy(self, policy_id: str, dest_dir: Path) -> Path:
-        """The policy's checkpoint, fetched once into ``dest_dir`` (verified by its hash)."""
+        """The policy's checkpoint, fetched once into ``dest_dir`` (verified by its hash).
+
+        One download at a time: a start command naming the policy that a load command is
+        still fetching waits for that download and takes its file. Before, both wrote the
+        same partial file and the second found it renamed away ("No such file or
+        directory"), so the round's first episode was refused."""
         policy = self._call("GET", f"/policies/{policy_id}").json()
         sha = policy["checkpoint_sha256"]
-        target = dest_dir / f"{sha}.ckpt"
+        with self._download_lock:
+            return self._download(sha, dest_dir / f"{sha}.ckpt")
+
+    def _download(self, sha: str, target: Path) -> Path:
         if target.exists() and _sha256_file(target) == sha:
             return target
-        dest_dir.mkdir(parents=True, exist_ok=True)
-        partial = target.with_suffix(".part")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        # Named for this process: another control process may share the directory.
+        partial = target.with_name(f".{target.name}.{os.getpid()}.part")
         digest = hashlib.sha256()
         try:
             with self._api.stream("GET", f"/artifacts/{sha}",
