@@ -86,7 +86,9 @@ def test_teleop_episodes_through_the_buses_hold_the_robot_between_them():
     from control.core.controller import ControllerConfig
     from control.core.safety import SafetyConfig
 
-    plant = emulated_plant()
+    # The base's feedback may lag on a loaded machine (210 ms seen beside a training run):
+    # this test is about the hold between episodes, not the base's deadline.
+    plant = emulated_plant(base_feedback_timeout=1.0)
     sinks: list[SlowSink] = []
 
     def sink(seed, info):

@@ -246,7 +246,7 @@ def test_a_worker_with_two_ranks_trains_data_parallel_under_torchrun(
                     ranks=2)
     assert worker.run_once()
     job = _job(server, job_id)
-    assert job["status"] == "succeeded", job
+    assert job["status"] == "succeeded", job.get("error") or job
     assert job["progress"] == 1.0 and "loss" in job["log_tail"]
     policy = server["operator"].get(f"/policies/{job['result']['policy_id']}").json()
     assert len(policy["episode_ids"]) == 2 and server["discarded"] not in policy["episode_ids"]

@@ -35,10 +35,10 @@ from control.hardware.mit import (
 # One follower arm, shoulder to gripper (DESIGN §4).
 ARM = ["qdd_20nm_9to1"] * 2 + ["qdd_12nm_40to1"] * 2 + ["qdd_3nm_10to1"] * 4
 NAMES = [f"j{i}" for i in range(1, 8)] + ["gripper"]
-# Generous so that a loaded machine (pytest -n) never misses a deadline by scheduling
-# alone; the deadline logic is the same at the 3 ms default, and a cycle whose replies are
-# all in returns at once.
-TIMEOUT = 0.1
+# Generous so that a loaded machine (pytest -n, a training run beside it) never misses a
+# deadline by scheduling alone; the deadline logic is the same at the 3 ms default, and a
+# cycle whose replies are all in returns at once.
+TIMEOUT = 0.25
 
 
 @pytest.fixture(params=["virtual", "unixcan"])
@@ -103,7 +103,7 @@ def test_enable_command_read_eight_motors(interface: str):
             time.sleep(0.002)
         assert state.stamp > first.stamp
         assert np.allclose(state.position, target, atol=0.03)
-        # A reply the emulator's thread could not send within 0.1 s on a loaded machine (the
+        # A reply the emulator's thread could not send within the deadline on a loaded machine (the
         # browser tests beside this one) is scheduling, not protocol: a few in 1200.
         assert bus.stats.cycles == 150 and bus.stats.missing <= 6
         # Direction and zero offset are applied on the way out and on the way back.
@@ -391,25 +391,29 @@ def test_physics_callback_sees_clamped_control_torque(interface: str):
 def test_replies_read_after_the_deadline_count_as_on_time_if_they_came_before_it(interface: str):
     """The control core reads a cycle after it writes: at a slow loop the deadline has
     passed by then, but replies that were already queued were on time, not late."""
-    with rig(interface, reply_timeout=0.01) as (bus, emu):
+    # The deadline is wide enough that a loaded machine still replies inside it (lateness is
+    # the next test's subject); the reads come well after it.
+    with rig(interface, reply_timeout=0.2) as (bus, emu):
         bus.enable()
         command = MotorCommand.damping(8, 0.5)
-        for _ in range(5):
+        for _ in range(3):
             bus.write(command)
             assert eventually(lambda: all(emu.snapshot(i + 1).last_command is not None
                                           for i in range(8)))
-            time.sleep(0.05)  # past the deadline: the replies wait in the queue
+            time.sleep(0.3)  # past the deadline: the replies wait in the queue
             state = bus.read()
         assert bus.stats.missing == 0 and bus.stats.late == 0
         assert np.all(np.isfinite(state.position))
 
 
 def test_a_reply_that_comes_after_the_deadline_is_late_even_when_read_later(interface: str):
-    with rig(interface, reply_timeout=0.005) as (bus, emu):
+    # Margins of several hundred milliseconds: the seven prompt replies are in by the
+    # deadline even on a loaded machine, and the delayed one is surely after it.
+    with rig(interface, reply_timeout=0.2) as (bus, emu):
         bus.enable()
-        emu.inject(3, delay=0.03)
+        emu.inject(3, delay=0.6)
         bus.write(MotorCommand.damping(8, 0.5))
-        time.sleep(0.1)  # the delayed reply is queued by now, but it came after the deadline
+        time.sleep(0.9)  # the delayed reply is queued by now, but it came after the deadline
         bus.read()
         assert bus.stats.missing == 1 and bus.stats.late == 1
 
@@ -418,7 +422,9 @@ def test_a_pipelined_bus_sends_at_the_next_read_and_reads_the_exchange_before(in
     """``write`` keeps the commands; the next ``read`` sends them first thing and returns the
     replies to the exchange before, stamped with that exchange's send: the bus works while
     the host computes, and a reading is one cycle older."""
-    with rig(interface, pipelined=True, emulator_bitrate=1e6) as (bus, emu):
+    # A deadline far above any scheduling delay: this test is about which exchange a read
+    # returns, and an emulator thread descheduled for 0.1 s on a busy machine is not a fault.
+    with rig(interface, pipelined=True, emulator_bitrate=1e6, reply_timeout=1.0) as (bus, emu):
         bus.enable()
         bus.write(MotorCommand.pd(np.full(8, 0.3), kp=np.full(8, 2.0), kd=np.full(8, 0.1)))
         time.sleep(0.05)
