@@ -42,6 +42,9 @@ class Child:
     readers: list[threading.Thread] = field(default_factory=list)
     once: bool = False  # a job with an end: exit status 0 means done, not restart
     done: bool = False
+    # The others talk to it (the server): it is stopped once they have let go, so the
+    # control process's last uploads and the worker's last report still reach it.
+    stops_last: bool = False
 
 
 class Supervisor:
@@ -115,13 +118,20 @@ class Supervisor:
         self._stopping = True
 
     def stop(self, grace: float = 10.0) -> None:
+        """SIGINT to every child but those that stop last, and a wait for them (within
+        ``grace``, then SIGKILL); then the same for those that stop last."""
         self._stopping = True
-        for child in reversed(self.children):  # control first, the server last
+        first = [c for c in self.children if not c.stops_last]
+        self._stop_all(first[::-1], grace)  # the autopilot, the worker, control
+        self._stop_all([c for c in self.children if c.stops_last], grace)
+
+    def _stop_all(self, children: list[Child], grace: float) -> None:
+        for child in children:
             p = child.process
             if p is not None and p.poll() is None:
                 _signal_group(p, signal.SIGINT)
         deadline = time.monotonic() + grace
-        for child in self.children:
+        for child in children:
             p = child.process
             if p is None:
                 continue
@@ -266,7 +276,7 @@ def run(args: argparse.Namespace) -> int:
         server_argv.append("--insecure")
     me = [sys.executable, "-m", "robocopilot.cli"]
     sup = Supervisor()
-    sup.add(Child("server", [*me, "server", *server_argv], env))
+    sup.add(Child("server", [*me, "server", *server_argv], env, stops_last=True))
     if not _wait_healthy(url, 60, cafile):
         sup.stop()
         raise UsageError(f"the server did not come up on {url}")

@@ -244,3 +244,40 @@ def test_up_serves_the_console_over_tls_and_its_processes_connect_through_it(
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=120)
+
+
+def test_the_server_is_stopped_after_the_processes_that_talk_to_it(tmp_path: Path) -> None:
+    """Ctrl-C: the control process drains its last uploads and the worker reports its
+    job's end to the server, so the server gets its signal only once they have exited."""
+    import io
+
+    from robocopilot.up import Child, Supervisor
+
+    log = tmp_path / "order.log"
+    # Each child writes when it is told to stop and, the client, when it has let go (after
+    # a moment's work: with both signalled at once the server's line would come first).
+    script = ("import signal, sys, time\n"
+              "name, work = sys.argv[1], float(sys.argv[2])\n"
+              "def bye(*_):\n"
+              "    open(sys.argv[3], 'a').write(f'{name} told\\n')\n"
+              "    time.sleep(work)\n"
+              "    open(sys.argv[3], 'a').write(f'{name} gone\\n')\n"
+              "    sys.exit(0)\n"
+              "signal.signal(signal.SIGINT, bye)\n"
+              "open(sys.argv[3], 'a').write(f'{name} up\\n')\n"
+              "while True: time.sleep(0.05)\n")
+    sup = Supervisor(io.StringIO())
+    env = dict(os.environ)
+    sup.add(Child("server", [sys.executable, "-c", script, "server", "0", str(log)], env,
+                  stops_last=True))
+    for name in ("control", "worker"):
+        sup.add(Child(name, [sys.executable, "-c", script, name, "0.5", str(log)], env))
+    deadline = time.monotonic() + 60
+    while not (log.is_file() and log.read_text().count(" up") == 3):
+        assert time.monotonic() < deadline, "the children did not start"
+        time.sleep(0.05)
+    sup.stop(grace=30)
+    lines = log.read_text().splitlines()
+    told = lines.index("server told")
+    assert lines.index("control gone") < told and lines.index("worker gone") < told, lines
+    assert lines[-1] == "server gone"
