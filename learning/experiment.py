@@ -133,13 +133,15 @@ class ExperimentResult:
     config: ExperimentConfig
     cells: list[Cell]
     runs: list[TeachResult]
+    # This invocation's wall time only: a resumed experiment's seeds each keep their own
+    # total in ``seeds``, and the whole experiment's is the report's ``wall_seconds_total``.
     wall_seconds: float
     machines: list[str] = field(default_factory=list)  # where the seeds ran, each once
     # Per seed on record: its number, the machine it ran on, its wall time (s).
     seeds: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"config": self.config.to_dict(), "wall_seconds": self.wall_seconds,
+        return {"config": self.config.to_dict(), "invocation_wall_seconds": self.wall_seconds,
                 "machines": self.machines, "seeds": self.seeds,
                 "cells": [c.to_dict() for c in self.cells],
                 "runs": [r.to_dict() for r in self.runs]}
