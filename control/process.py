@@ -35,6 +35,7 @@ from control.session.config import OperatorKind
 from control.session.plant import Plant
 from control.tasks import TASKS, make_task
 from control.tasks.evaluation import EpisodeResult
+from control.view.login import ViewLogin, nobody
 
 BUILTIN_POLICIES = ("scripted", "scripted-degraded")
 CheckpointLoader = Callable[[Path, int], Policy]  # (file, doubt samples) -> policy
@@ -228,10 +229,6 @@ class ControlProcess:
     link: ServerLink | None = None
     recovered: list[Path] = field(default_factory=list)  # partial episodes kept at start
 
-    @property
-    def viser_url(self) -> str | None:
-        return self.session.viser_url
-
     def start(self) -> None:
         """Connect to the server (if any): heartbeats and commands begin."""
         if self.link is not None:
@@ -304,7 +301,8 @@ def build_control_process(config: ControlProcessConfig, *, policy: Policy | None
             from control.view.viser import PortTaken
 
             try:
-                session.attach_view(host=c.viser_host, port=c.viser)
+                session.attach_view(host=c.viser_host, port=c.viser,
+                                    login=_view_login(c, process))
             except PortTaken as exc:
                 raise BuildError(str(exc)) from None
         if c.server is not None:
@@ -314,6 +312,19 @@ def build_control_process(config: ControlProcessConfig, *, policy: Policy | None
         session.close()
         raise
     return process
+
+
+def _view_login(c: ControlProcessConfig, process: ControlProcess) -> ViewLogin | None:
+    """Who may act in the 3D view: operators the console logs in, when there is a server
+    to issue their logins; nobody but the E-stop when the view is served beyond this
+    machine with no server; anyone on loopback alone (the person at the machine)."""
+    if c.server is not None:
+        return ViewLogin(lambda: process.link.view_credentials() if process.link else None)
+    if c.viser_host not in ("127.0.0.1", "localhost", "::1"):
+        return nobody(f"the view is served on {c.viser_host} with no server to log "
+                      "operators in: serve it on 127.0.0.1, or link the control process "
+                      "to a server")
+    return None
 
 
 def _link(c: ControlProcessConfig, session: ControlSession, bus: InputBus, out: Path,

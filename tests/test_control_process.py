@@ -132,3 +132,25 @@ def test_the_built_process_runs_and_records_its_episodes(tmp_path: Path) -> None
     metas = [read_meta(d) for d in saved]
     assert {m.task for m in metas} == {"pick"} and {m.num_steps for m in metas} == {
         e.steps for e in results}
+
+
+def test_who_may_act_in_the_3d_view_follows_where_it_is_served(tmp_path: Path) -> None:
+    """On loopback alone, the person at the machine; beyond it with no server, nobody but
+    the E-stop (no one can issue a login); with a server, the operators it logs in."""
+    from contract.view_token import ViewTokenError
+    from control.process import ControlProcess, _view_login
+
+    local = ControlProcessConfig(task="pick", viser=0)
+    assert _view_login(local, ControlProcess(local, None)) is None  # type: ignore[arg-type]
+    exposed = ControlProcessConfig(task="pick", viser=0, viser_host="0.0.0.0")
+    login = _view_login(exposed, ControlProcess(exposed, None))  # type: ignore[arg-type]
+    assert login is not None
+    with pytest.raises(ViewTokenError, match="no server to log operators in"):
+        login.check("/login/rcv1.anything.at-all")
+    linked = ControlProcessConfig(task="pick", viser=0, viser_host="0.0.0.0",
+                                  server="http://127.0.0.1:1", token="t")
+    process = ControlProcess(linked, None)  # type: ignore[arg-type]
+    login = _view_login(linked, process)
+    assert login is not None
+    with pytest.raises(ViewTokenError, match="not registered"):
+        login.check("/login/rcv1.anything.at-all")  # the link has not registered yet

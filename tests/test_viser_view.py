@@ -109,3 +109,84 @@ def test_dragging_a_hand_gizmo_takes_over_and_the_follower_follows() -> None:
         assert np.linalg.norm(tcp("right") - start["right"]) < 0.03
     finally:
         session.close()
+
+
+def _connect(port: int, path: str):
+    """A browser's websocket to the view, as Viser's page opens it (its protocol named)."""
+    import msgspec
+    import viser
+    from viser._messages import ViewerCameraMessage
+    from websockets.sync.client import connect
+
+    socket = connect(f"ws://127.0.0.1:{port}{path}", open_timeout=30, max_size=None,
+                     subprotocols=[f"viser-v{viser.__version__}"])  # type: ignore[list-item]
+    # Viser counts a browser as connected once it reports its camera.
+    camera = ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(2.0, 0.0, 1.0),
+                                 fov=1.0, near=0.01, far=100.0, image_height=480,
+                                 image_width=640, look_at=(0.0, 0.0, 0.0),
+                                 up_direction=(0.0, 0.0, 1.0))
+    socket.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+    return socket
+
+
+def _click(view: RobotView, button: Button, client_id: int) -> None:
+    """What Viser does when that browser clicks the button."""
+    from viser._gui_handles import GuiEvent
+
+    handle = view.buttons[button]
+    client = view.server.get_clients()[client_id]
+    for callback in handle._impl.update_cb:
+        callback(GuiEvent(client, client_id, handle))
+
+
+def _wait_for(predicate, what: str) -> None:
+    import time
+
+    end = time.monotonic() + 60
+    while not predicate():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.01)
+
+
+def test_off_loopback_only_a_logged_in_operator_acts_and_anyone_may_stop() -> None:
+    """The console opens the view with a login from the server; a browser that reaches the
+    port without one watches: its Start and Take over are refused, its E-stop is not."""
+    import time
+
+    from contract.view_token import ViewGrant, issue, new_key
+    from control.view.login import ViewLogin
+
+    key, robot_id = new_key(), "robot-1"
+    bus = InputBus()
+    view = RobotView(bus, port=0, login=ViewLogin(lambda: (robot_id, key)))
+    try:
+        token = issue(key, ViewGrant(robot_id, "ada", time.time() + 300))
+        with _connect(view.port, f"/login/{token}"), _connect(view.port, "/"), \
+                _connect(view.port, f"/login/{issue(new_key(), ViewGrant(robot_id, 'eve', 9e9))}"):
+            _wait_for(lambda: len(view.server.get_clients()) == 3, "three browsers")
+            operator = next(i for i, who in view.gate.operators.items() if who == "ada")
+            assert list(view.gate.operators.values()) == ["ada"]  # eve's was forged
+            strangers = [i for i in view.server.get_clients() if i != operator]
+            for stranger in strangers:
+                _click(view, Button.START, stranger)
+                _click(view, Button.TAKE_OVER, stranger)
+            assert bus.drain() == []
+            _click(view, Button.ESTOP, strangers[0])
+            _click(view, Button.START, operator)
+            assert [e.button for e in bus.drain()] == [Button.ESTOP, Button.START]
+        _wait_for(lambda: not view.gate.operators, "the login to end with its connection")
+    finally:
+        view.close()
+
+
+def test_the_login_path_is_read_from_viser_connections() -> None:
+    """The view reads the websocket's path from Viser's connection object, which Viser has
+    no public way to: if a Viser release moves it, this says so (nobody could log in)."""
+    view = RobotView(InputBus(), port=0)
+    try:
+        with _connect(view.port, "/login/some-token"):
+            _wait_for(lambda: len(view.server.get_clients()) == 1, "the browser")
+            [client_id] = view.server.get_clients()
+            assert view._websocket_path(client_id) == "/login/some-token"
+    finally:
+        view.close()

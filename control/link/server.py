@@ -86,6 +86,7 @@ class ServerLink:
         self.robot_name, self.backend, self.task = robot_name, backend, task
         self._download_lock = threading.Lock()
         self.robot_id: str | None = None
+        self.view_key: str | None = None
         self.status = RobotStatus()
         self.starts: queue.SimpleQueue[StartRequest] = queue.SimpleQueue()
         self.on_load_policy: Callable[[str], None] | None = None
@@ -259,6 +260,12 @@ class ServerLink:
                                                   "backend": self.backend,
                                                   "task": self.task}).json()
         self.robot_id = out["id"]
+        self.view_key = out.get("view_key")  # checks the 3D view's operator logins
+
+    def view_credentials(self) -> tuple[str, str] | None:
+        """The robot's id and view key, once registered (control.view.login)."""
+        robot_id, key = self.robot_id, self.view_key
+        return (robot_id, key) if robot_id is not None and key is not None else None
 
     def _heartbeat(self) -> None:
         s = self.status

@@ -32,6 +32,7 @@ from control.tasks import make_task
 from control.tasks.base import Observation
 from control.tasks.env import EnvConfig, TaskEnv
 from control.tasks.evaluation import EpisodeResult
+from control.view.login import ViewLogin
 from control.view.viser import RobotView
 
 
@@ -130,10 +131,11 @@ class ControlSession:
             realtime=self.config.realtime or self.plant.realtime, round_id=round_id)
         return recovered
 
-    def attach_view(self, host: str = "127.0.0.1", port: int = 8080) -> RobotView:
+    def attach_view(self, host: str = "127.0.0.1", port: int = 8080,
+                    login: ViewLogin | None = None) -> RobotView:
         """A Viser view of this session, kept up to date at the policy rate; its buttons
-        press this session's handle."""
-        self.view = RobotView(self.bus, self.env.robot, host, port)
+        press this session's handle, for those ``login`` lets act."""
+        self.view = RobotView(self.bus, self.env.robot, host, port, login)
         if self.config.operator != "simulated" and self.plant.sim is not None:
             # A person at the console: the view's gizmos teleoperate the simulated leader.
             self.mouse = MouseOperator(self.env.robot, self.bus, self.plant.sim)

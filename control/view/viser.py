@@ -5,7 +5,8 @@ simulation with a person at the console, a gizmo per hand teleoperates with the 
 (`control.operators.mouse`).
 
 Updated from the control process at the policy rate (never from the joint loop). Binds to
-127.0.0.1 unless told otherwise.
+127.0.0.1 unless told otherwise; served beyond it, its actions need an operator's login
+(control.view.login), all but the E-stop.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from control.robot import models
 from control.robot.description import ARM_SIDES, RobotDescription
 from control.robot.dynamics import RobotModel
 from control.tasks.base import ActionLayout
+from control.view.login import ViewGate, ViewLogin
 
 if TYPE_CHECKING:
     from control.operators.mouse import MouseOperator
@@ -37,7 +39,10 @@ class PortTaken(OSError):
 
 class RobotView:
     def __init__(self, bus: InputBus, robot: RobotDescription | None = None,
-                 host: str = "127.0.0.1", port: int = 8080) -> None:
+                 host: str = "127.0.0.1", port: int = 8080,
+                 login: ViewLogin | None = None) -> None:
+        """``login``: who may act (control.view.login); None, anyone who reaches the port,
+        for a view on loopback alone."""
         import viser
         from viser.extras import ViserUrdf
 
@@ -66,6 +71,9 @@ class RobotView:
                                         mesh_color_override=(0.3, 0.5, 1.0, 0.3))
         self._order = list(self.follower.get_actuated_joint_names())
         self._kin = RobotModel(self.robot)
+        self.gate = ViewGate(login)
+        self.server.on_client_connect(self._connected)
+        self.server.on_client_disconnect(lambda client: self.gate.disconnect(client.client_id))
         self.status = self.server.gui.add_markdown("**mode** —")
         self.buttons: dict[Button, Any] = {}
         for label, button in BUTTONS:
@@ -80,10 +88,33 @@ class RobotView:
         self.gizmos: dict[str, Any] = {}
         self._mouse: MouseOperator | None = None
 
-    @staticmethod
-    def _press_cb(bus: InputBus, button: Button) -> Callable[[object], None]:
-        def cb(_event: object) -> None:
-            bus.press(button, "viser")
+    def _connected(self, client: Any) -> None:
+        said = self.gate.connect(client.client_id, self._websocket_path(client.client_id))
+        client.add_notification("3D view", said, auto_close_seconds=8.0)
+
+    def _websocket_path(self, client_id: int) -> str | None:
+        """The path the browser's websocket asked for, where the console puts the login.
+        Viser keeps it on the connection but has no public way to it: if that changes, no
+        one logs in (refused, not let through), and tests/test_viser_view.py says so."""
+        connection = getattr(self.server._websock_server, "_live_connections", {}).get(client_id)
+        request = getattr(connection, "request", None)
+        return getattr(request, "path", None)
+
+    def _allowed(self, event: Any, estop: bool = False) -> bool:
+        client_id = getattr(event, "client_id", None)
+        if self.gate.may_act(client_id, estop):
+            return True
+        client = getattr(event, "client", None)
+        if client is not None:
+            client.add_notification("Not logged in", "Open the 3D view from the console as "
+                                    "an operator to act; the E-stop works for anyone.",
+                                    auto_close_seconds=6.0, color="red")
+        return False
+
+    def _press_cb(self, bus: InputBus, button: Button) -> Callable[[object], None]:
+        def cb(event: object) -> None:
+            if self._allowed(event, estop=button is Button.ESTOP):
+                bus.press(button, "viser")
 
         return cb
 
@@ -99,21 +130,25 @@ class RobotView:
             slider = self.server.gui.add_slider(f"{side} gripper (closed →)", 0.0, 1.0, 0.05,
                                                 0.0)
             slider.on_update(self._trigger_cb(operator, side, slider))
-        release = self.buttons[Button.RELEASE]
-        release.on_click(lambda _event: operator.let_go(press=False))
+        def let_go(event: object) -> None:
+            if self._allowed(event):
+                operator.let_go(press=False)
 
-    @staticmethod
-    def _drag_cb(operator: MouseOperator, side: str, handle: Any) -> Callable[[object], None]:
-        def cb(_event: object) -> None:
-            operator.drag(side, np.asarray(handle.position), np.asarray(handle.wxyz))
+        self.buttons[Button.RELEASE].on_click(let_go)
+
+    def _drag_cb(self, operator: MouseOperator, side: str, handle: Any
+                 ) -> Callable[[object], None]:
+        def cb(event: object) -> None:
+            if self._allowed(event):
+                operator.drag(side, np.asarray(handle.position), np.asarray(handle.wxyz))
 
         return cb
 
-    @staticmethod
-    def _trigger_cb(operator: MouseOperator, side: str, slider: Any
+    def _trigger_cb(self, operator: MouseOperator, side: str, slider: Any
                     ) -> Callable[[object], None]:
-        def cb(_event: object) -> None:
-            operator.set_trigger(side, float(slider.value))
+        def cb(event: object) -> None:
+            if self._allowed(event):
+                operator.set_trigger(side, float(slider.value))
 
         return cb
 
