@@ -10,19 +10,20 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from datetime import timedelta
 from pathlib import Path
+from typing import Any
 
 import anyio.to_thread
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from fastapi import APIRouter, FastAPI, Request, status
-from fastapi.encoders import jsonable_encoder
+from fastapi import APIRouter, Depends, FastAPI, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import JSONResponse
+from fastapi.openapi.utils import get_openapi
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
 from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 from starlette.routing import Match, Mount
 from starlette.types import Scope
@@ -30,6 +31,7 @@ from starlette.types import Scope
 from server import auth
 from server.api import deps
 from server.api.guards import BoundedBodies, RefuseNulInUrls
+from server.api.problems import allowed_methods, document, problem, validation_problem
 from server.api.routes import (
     artifacts,
     console,
@@ -157,7 +159,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["*"], allow_headers=["Authorization",
                                                                "Content-Type"])
-    api = APIRouter(prefix=API_PREFIX)
+    api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(deps.json_body)])
     for module in (health, tokens, sessions, episodes, artifacts, policies, jobs, robots,
                    events, console):
         api.include_router(module.router)
@@ -166,40 +168,52 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.router.routes.append(ConsoleMount("/", ConsoleFiles(directory=WEB_DIR, html=True),
                                           name="console"))
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        headers = dict(exc.headers or {})
+        if exc.status_code == status.HTTP_405_METHOD_NOT_ALLOWED:
+            allowed = allowed_methods(app.openapi(), request.url.path)
+            if allowed:
+                headers["Allow"] = ", ".join(allowed)
+        return problem(exc.status_code, exc.detail, headers)
+
     @app.exception_handler(QueueError)
-    async def _queue_error(_: Request, exc: QueueError) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status.HTTP_409_CONFLICT)
+    async def _queue_error(_: Request, exc: QueueError) -> Response:
+        return problem(status.HTTP_409_CONFLICT, str(exc))
 
     @app.exception_handler(JobNotFound)
-    async def _job_not_found(_: Request, exc: JobNotFound) -> JSONResponse:
-        return JSONResponse({"detail": f"job {exc} not found"}, status.HTTP_404_NOT_FOUND)
+    async def _job_not_found(_: Request, exc: JobNotFound) -> Response:
+        return problem(status.HTTP_404_NOT_FOUND, f"job {exc} not found")
 
     @app.exception_handler(RequestValidationError)
-    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
-        # FastAPI's own handler echoes the input back and fails (500) on a body that is
-        # not UTF-8; echo such bytes with replacement characters instead.
-        detail = jsonable_encoder(exc.errors(), custom_encoder={
-            bytes: lambda b: b.decode("utf-8", "replace")})
-        return JSONResponse({"detail": detail}, status.HTTP_422_UNPROCESSABLE_CONTENT)
+    async def _invalid(_: Request, exc: RequestValidationError) -> Response:
+        return validation_problem(exc.errors())
 
     @app.exception_handler(StoreFull)
-    async def _store_full(_: Request, exc: StoreFull) -> JSONResponse:
+    async def _store_full(_: Request, exc: StoreFull) -> Response:
         log.error("%s", exc)
-        return JSONResponse({"detail": str(exc)}, status.HTTP_507_INSUFFICIENT_STORAGE)
+        return problem(status.HTTP_507_INSUFFICIENT_STORAGE, str(exc))
 
-    async def _database_unavailable(_: Request, exc: Exception) -> JSONResponse:
+    async def _database_unavailable(_: Request, exc: Exception) -> Response:
         # The database restarting or unreachable (or SQLite busy past its timeout): nothing
         # was committed, so the client may simply retry, which contract.client does on 5xx.
         log.error("database unavailable: %s", getattr(exc, "orig", exc))
-        return JSONResponse({"detail": "the database is unavailable; retry shortly"},
-                            status.HTTP_503_SERVICE_UNAVAILABLE, headers={"Retry-After": "2"})
+        return problem(status.HTTP_503_SERVICE_UNAVAILABLE,
+                       "the database is unavailable; retry shortly", {"Retry-After": "2"})
 
     app.add_exception_handler(OperationalError, _database_unavailable)
     app.add_exception_handler(InterfaceError, _database_unavailable)
 
     @app.exception_handler(IntegrityError)
-    async def _integrity(_: Request, exc: IntegrityError) -> JSONResponse:
-        return JSONResponse({"detail": f"conflicts with stored data: {exc.orig}"},
-                            status.HTTP_409_CONFLICT)
+    async def _integrity(_: Request, exc: IntegrityError) -> Response:
+        return problem(status.HTTP_409_CONFLICT, f"conflicts with stored data: {exc.orig}")
 
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            spec = get_openapi(title=app.title, version=app.version,
+                               description=app.description, routes=app.routes)
+            app.openapi_schema = document(spec)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app

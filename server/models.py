@@ -148,6 +148,9 @@ class Robot(Base):
     # The task the control process runs (it registers with it): a session for another task
     # may not start episodes on it.
     task: Mapped[str | None] = mapped_column(String(64))
+    # Signs the 3D view's operator logins (contract.view_token); given to the control
+    # process when it registers, never shown to readers.
+    view_key: Mapped[str | None] = mapped_column(String(64))
     registered_at: Mapped[datetime] = mapped_column(default=utcnow)
     last_heartbeat_at: Mapped[datetime | None]
     state: Mapped[dict[str, Any]] = mapped_column(default=dict)
@@ -174,6 +177,8 @@ class TeachingSession(Base):
     task: Mapped[str] = mapped_column(String(64))
     settings: Mapped[dict[str, Any]] = mapped_column(default=dict)
     stopping_rule: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    # What follows each round (server.rounds.TrainingPlan); None: training by hand.
+    training: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     created_by: Mapped[str] = mapped_column(String(128))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
@@ -189,6 +194,12 @@ class Round(Base):
     status: Mapped[RoundStatus] = mapped_column(_enum(RoundStatus), default=RoundStatus.OPEN)
     started_at: Mapped[datetime] = mapped_column(default=utcnow)
     ended_at: Mapped[datetime | None]
+    # A round that runs itself (server.rounds): its episodes, the robot that runs them,
+    # and the training that followed it.
+    target_episodes: Mapped[int | None]
+    robot_id: Mapped[str | None] = mapped_column(ForeignKey("robots.id", ondelete="SET NULL"))
+    training_job_id: Mapped[str | None] = mapped_column(
+        ForeignKey("training_jobs.id", ondelete="SET NULL"))
 
 
 class Artifact(Base):

@@ -43,6 +43,9 @@ class Settings(BaseSettings):
     lease_seconds: float = Field(default=60.0, gt=0, description="training-job lease")
     backoff_seconds: float = Field(default=10.0, ge=0, description="first retry delay")
     backoff_max_seconds: float = Field(default=900.0, ge=0)
+    # How long a 3D view login the console asks for opens the view's actions to a new
+    # connection (one already open stays so until it closes).
+    view_token_seconds: float = Field(default=300.0, gt=0)
     sse_queue_size: int = Field(default=256, gt=0, description="events buffered per client")
     # Failed logins: an address that presents this many unknown tokens within the window
     # gets 429 for tokens it has not already used successfully (server/ratelimit.py).

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, Strict
+from pydantic import BaseModel, ConfigDict, Field
 
+from server.json_types import Integer, Number, PositiveInteger
 from server.statistics import Stats
 
 
@@ -16,20 +16,20 @@ class StoppingRule(BaseModel):
     """Per-session settings (stored as JSON on the teaching session)."""
 
     model_config = ConfigDict(extra="forbid")
-    # Numbers are strict: a JSON true or false is refused, not taken for 1 or 0.
+    # Numbers as JSON Schema means them (server.json_types): true or "1" is not one.
 
     # Stop when the upper 95 % bound of the intervened-episode fraction stays below this ...
-    max_intervention_upper: Annotated[float, Strict()] | None = Field(default=0.2, ge=0, le=1)
+    max_intervention_upper: Number | None = Field(default=0.2, ge=0, le=1)
     # ... for this many consecutive rounds.
-    intervention_rounds: Annotated[int, Strict()] = Field(default=2, ge=1)
+    intervention_rounds: Integer = Field(default=2, ge=1)
     # Stop when the lower 95 % bound of labelled success in the last round exceeds this.
-    min_success_lower: Annotated[float, Strict()] | None = Field(default=None, ge=0, le=1)
+    min_success_lower: Number | None = Field(default=None, ge=0, le=1)
     # Stop when the human-step fraction has not fallen by min_improvement in this many
     # rounds since its best value: more teaching no longer pays.
-    no_improvement_rounds: Annotated[int, Strict()] | None = Field(default=3, ge=1)
-    min_improvement: Annotated[float, Strict()] = Field(default=0.01, ge=0, le=1)
+    no_improvement_rounds: PositiveInteger | None = 3
+    min_improvement: Number = Field(default=0.01, ge=0, le=1)
     # Rounds with fewer episodes say too little to act on and are ignored.
-    min_episodes_per_round: Annotated[int, Strict()] = Field(default=5, ge=1)
+    min_episodes_per_round: Integer = Field(default=5, ge=1)
 
 
 @dataclass(frozen=True)

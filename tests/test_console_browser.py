@@ -261,3 +261,28 @@ def test_a_policy_is_deployed_to_the_robot_from_the_browser(page: Page, console:
     page.goto(f"{console.url}/#/sessions/{console.session_id}")
     expect(page.locator("#deployed-policy")).to_have_text(policy["id"][:8])
     page.screenshot(path=str(tmp_path / "deployed.png"), full_page=True)
+
+
+def test_a_round_that_runs_itself_is_started_from_the_console(page: Page, console: Console,
+                                                              tmp_path: Path) -> None:
+    """A session with a training preset, and a warm-up round of 3 episodes started from
+    its page: the robot is told to start the first (the next ones follow as each is
+    stored, and the round closes and trains by itself: tests/server/test_server_rounds)."""
+    login(page, console, Role.OPERATOR)
+    expect(page.locator("#new-session-preset option")).to_have_count(4)  # by hand + 3
+    page.fill("#new-session-name", "self-running")
+    page.select_option("#new-session-preset", "quick")
+    page.select_option("#new-session-method", "batched")
+    page.click("#create-session button[type=submit]")
+    expect(page.locator("h1")).to_have_text("self-running")
+    [made] = [s for s in console.api("GET", "/sessions") if s["name"] == "self-running"]
+    assert made["training"] == {"preset": "quick", "method": "batched", "auto": True}
+    page.fill("#round-episodes", "3")
+    page.click("#start-warmup")
+    expect(page.locator("#rounds .round.open")).to_contain_text("runs 3 episodes")
+    [rnd] = console.api("GET", f"/sessions/{made['id']}/rounds")
+    assert (rnd["target_episodes"], rnd["robot_id"]) == (3, console.robot_id)
+    starts = [c for c in console.api("GET", f"/robots/{console.robot_id}/commands")
+              if c["payload"].get("round_id") == rnd["id"]]
+    assert [c["kind"] for c in starts] == ["start_episode"]  # one at a time
+    page.screenshot(path=str(tmp_path / "self-running-round.png"), full_page=True)

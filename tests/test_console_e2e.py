@@ -87,6 +87,16 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
                 log.close()
 
 
+def _view_loaded(page: Page) -> None:
+    """The 3D view opens once the console has its login, and then loads its page: a click
+    while that page loads waits for it, which on a loaded machine took past a click's
+    timeout. Waiting for it here is waiting on the event, with a hang's bound."""
+    expect(page.locator("#viser-login")).to_contain_text("Logged in", timeout=120_000)
+    frame = page.locator("#viser").element_handle(timeout=120_000).content_frame()
+    assert frame is not None
+    frame.wait_for_load_state("load", timeout=120_000)
+
+
 def _view(page: Page) -> np.ndarray:
     from PIL import Image
 
@@ -135,7 +145,11 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     page.click("#create-session button[type=submit]")
     expect(page.locator("h1")).to_have_text("e2e teaching")
     session_id = page.evaluate("location.hash").rsplit("/", 1)[-1]
+    # The operator's 3D view opens with a login, its websocket at /login/<token>.
+    _view_loaded(page)
     expect(page.locator("#viser")).to_be_visible()
+    expect(page.locator("#viser-login")).to_contain_text("Logged in to the 3D view as")
+    assert "%2Flogin%2Frcv1." in (page.locator("#viser").get_attribute("src") or "")
     expect(page.locator("#rounds")).to_contain_text("No rounds yet")
     page.click("#start-warmup")
     expect(page.locator("#rounds .round.open")).to_have_count(1, timeout=20_000)
@@ -175,6 +189,7 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
 
     # A DAgger round with that policy: its proposal moves in the 3D view.
     page.goto(f"{url}/#/sessions/{session_id}")
+    _view_loaded(page)
     page.select_option("#round-policy", policy["id"])
     page.click("#start-dagger")
     expect(page.locator("#rounds .round.open.kind-dagger")).to_have_count(1, timeout=20_000)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
-from fastapi import Depends, HTTPException, Query, Request, status
+from fastapi import Depends, HTTPException, Query, Request, Security, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -135,8 +135,11 @@ def get_stream_principal(
 def require(*roles: Role) -> Callable[[Principal], Principal]:
     """A dependency admitting the given roles (and admin, which may do everything)."""
     allowed = frozenset(roles) | {Role.ADMIN}
+    # As Security scopes, the roles appear in the operation's security requirement of the
+    # OpenAPI document (3.1: role names for a non-OAuth scheme), which declares its 403.
+    scopes = sorted(r.value for r in allowed)
 
-    def check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+    def check(principal: Principal = Security(get_principal, scopes=scopes)) -> Principal:
         if principal.role not in allowed:
             raise HTTPException(status.HTTP_403_FORBIDDEN,
                                 f"role {principal.role.value} may not do this; needs one of "
@@ -156,8 +159,49 @@ ArtifactWriter = Annotated[Principal, Depends(require(Role.WORKER, Role.CONTROL)
 StreamReader = Annotated[Principal, Depends(get_stream_principal)]
 
 
+def json_body(request: Request) -> None:
+    """415 for a body that is not JSON on a route that reads JSON. A dependency of every
+    API route, so that it runs once the route is found (a method the path does not take
+    is a 405, whatever its body) and before the body is validated against the model."""
+    route = request.scope.get("route")
+    if getattr(route, "body_field", None) is None:
+        return  # takes no JSON body (the uploads check their own types)
+    headers = request.headers
+    if headers.get("content-length") in (None, "0") and "transfer-encoding" not in headers:
+        return  # no body: the model says whether one was needed
+    media = headers.get("content-type", "").split(";")[0].strip()
+    if not is_json(media):
+        raise HTTPException(status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
+                            "this route takes a JSON body (application/json), not "
+                            f"{media or 'one without a Content-Type'}")
+
+
+def is_json(media_type: str) -> bool:
+    """application/json, or a structured +json type (RFC 6839)."""
+    media_type = media_type.lower()
+    return media_type == "application/json" or (media_type.startswith("application/")
+                                                and media_type.endswith("+json"))
+
+
 def not_found(what: str, ident: str) -> HTTPException:
     return HTTPException(status.HTTP_404_NOT_FOUND, f"{what} {ident} not found")
+
+
+# For the routes whose body names other resources: their 409 (see ``unknown_reference``).
+NAMES_RESOURCES: dict[int | str, dict[str, Any]] = {
+    409: {"description": "a resource the body names does not exist"}}
+
+
+def unknown_reference(what: str, ident: str) -> HTTPException:
+    return conflict(f"{what} {ident} does not exist")
+
+
+def conflict(detail: str) -> HTTPException:
+    """409, for a body that names what the server does not hold. Not 404, which says the
+    path's own resource is missing (a round opened in a session that exists, naming a
+    policy that does not, is not a missing session); not 422, which says the request is
+    malformed, when it is the server's state that lacks."""
+    return HTTPException(status.HTTP_409_CONFLICT, detail)
 
 
 def unprocessable(detail: str) -> HTTPException:

@@ -10,8 +10,9 @@ from typing import Any
 from fastapi import HTTPException, status
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
-from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from server.api.problems import problem
 
 NUL_REFUSED = "text may not contain NUL characters"
 
@@ -42,7 +43,7 @@ class RefuseNulInUrls:
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http" and ("\x00" in scope["path"]
                                         or b"%00" in scope["query_string"].lower()):
-            await JSONResponse({"detail": f"the URL: {NUL_REFUSED}"}, 422)(scope, receive, send)
+            await problem(422, f"the URL: {NUL_REFUSED}")(scope, receive, send)
             return
         await self.app(scope, receive, send)
 
@@ -73,9 +74,8 @@ class BoundedBodies:
         self.json_limit, self.upload_limit, self.uploads = json_limit, upload_limit, uploads
         self.authenticate = authenticate
 
-    def limit(self, method: str, path: str) -> int:
-        upload = any(m == method and p.fullmatch(path) for m, p in self.uploads)
-        return self.upload_limit if upload else self.json_limit
+    def is_upload(self, scope: Scope) -> bool:
+        return any(m == scope["method"] and p.fullmatch(scope["path"]) for m, p in self.uploads)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if (scope["type"] != "http" or scope["method"] not in BODY_METHODS
@@ -83,7 +83,7 @@ class BoundedBodies:
             await self.app(scope, receive, send)
             return
         request = Request(scope)
-        limit = self.limit(scope["method"], scope["path"])
+        limit = self.upload_limit if self.is_upload(scope) else self.json_limit
         try:
             principal = await run_in_threadpool(self.authenticate, request)
             declared = request.headers.get("content-length")

@@ -5,16 +5,16 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, Strict, model_validator
+from annotated_types import Ge, Le
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from server.api.guards import NUL_REFUSED, has_nul
+from server.json_types import INTEGER, Integer, Number
 from server.models import CommandKind, CommandStatus, JobKind, JobStatus, Role, RoundKind
+from server.rounds import TrainingPlan
 from server.stopping import StoppingRule
 
 Name = Field(min_length=1, max_length=128, pattern=r"^[\w .@:-]+$")
-# Numbers in request bodies: a JSON true or false is not one (lax mode took it as 1 or 0).
-Number = Annotated[float, Strict()]
-Integer = Annotated[int, Strict()]
 Id = Field(min_length=1, max_length=36)
 
 
@@ -75,12 +75,15 @@ class SessionCreate(Body):
     task: str = Field(min_length=1, max_length=64, pattern=r"^[a-z][a-z0-9_]*$")
     settings: dict[str, Any] = Field(default_factory=dict)
     stopping_rule: StoppingRule = Field(default_factory=StoppingRule)
+    training: TrainingPlan | None = Field(
+        default=None, description="the training after each round; none: by hand")
 
 
 class SessionUpdate(Body):
     name: str | None = Name
     settings: dict[str, Any] | None = None
     stopping_rule: StoppingRule | None = None
+    training: TrainingPlan | None = None
 
 
 class SessionOut(Out):
@@ -89,16 +92,47 @@ class SessionOut(Out):
     task: str
     settings: dict[str, Any]
     stopping_rule: dict[str, Any]
+    training: dict[str, Any] | None
     created_by: str
     created_at: datetime
 
 
+# "then" of a rule the round's fields must keep: the field present and not null.
+def _needs(name: str) -> dict[str, Any]:
+    return {"required": [name], "properties": {name: {"type": "string"}}}
+
+
+_RUNS_ITSELF: dict[str, Any] = {"properties": {"episodes": {"type": "integer"}},
+                                "required": ["episodes"]}
+
+
 class RoundCreate(Body):
     model_config = ConfigDict(json_schema_extra={"examples": [
-        {"kind": "dagger", "policy_id": "0b6f8f2e-6d0c-4f7e-9a55-3f7c2b8d9e10"}]})
+        {"kind": "dagger", "policy_id": "0b6f8f2e-6d0c-4f7e-9a55-3f7c2b8d9e10"}],
+        # The rules of _driven below, for clients (and the fuzz run) to read.
+        "allOf": [{"if": _RUNS_ITSELF, "then": _needs("robot_id")},
+                  {"if": {"allOf": [_RUNS_ITSELF, {"properties": {
+                      "kind": {"const": RoundKind.DAGGER.value}}, "required": ["kind"]}]},
+                   "then": _needs("policy_id")}]})
     kind: RoundKind
     policy_id: str | None = Field(default=None, max_length=36,
                                   description="the policy that drives this round")
+    episodes: Annotated[int, Ge(1), Le(10_000), INTEGER] | None = Field(
+        default=None, description="run this many episodes one after another, then close; "
+                                  "none: run by hand")
+    robot_id: str | None = Field(default=None, max_length=36,
+                                 description="the robot that runs the episodes")
+
+    @model_validator(mode="after")
+    def _driven(self) -> RoundCreate:
+        if self.episodes is None:
+            return self  # run by hand
+        if self.robot_id is None:
+            raise ValueError("a round that runs its episodes needs the robot (robot_id)")
+        if self.kind is RoundKind.DAGGER and self.policy_id is None:
+            raise ValueError("a DAgger round needs the policy that drives it (policy_id): "
+                             "train one on the warm-up first")
+        return self
 
 
 class RoundOut(Out):
@@ -110,6 +144,9 @@ class RoundOut(Out):
     status: str
     started_at: datetime
     ended_at: datetime | None
+    target_episodes: int | None
+    robot_id: str | None
+    training_job_id: str | None
 
 
 class EpisodeOut(Out):
@@ -157,8 +194,15 @@ class PolicyCreate(Body):
     checkpoint_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
     parent_id: str | None = Field(default=None, max_length=36)
     job_id: str | None = Field(default=None, max_length=36)
-    episode_ids: list[str] = Field(default_factory=list, max_length=1_000_000)
+    episode_ids: list[str] = Field(default_factory=list, max_length=1_000_000,
+                                   json_schema_extra={"uniqueItems": True})
     metrics: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _unique_episodes(self) -> PolicyCreate:
+        if len(set(self.episode_ids)) != len(self.episode_ids):
+            raise ValueError("episode_ids has duplicates")
+        return self
 
 
 class PolicyOut(Out):
@@ -182,8 +226,16 @@ class EvaluationCreate(Body):
     split: str = Field(pattern=r"^(train|test)$")
     episodes: Integer = Field(ge=0)
     successes: Integer = Field(ge=0)
-    subtask_successes: dict[str, int] = Field(default_factory=dict)
+    subtask_successes: dict[str, Integer] = Field(default_factory=dict)
     metrics: dict[str, Any] = Field(default_factory=dict)
+
+    # The one rule here that JSON Schema cannot say (the fuzz test knows it too).
+    @model_validator(mode="after")
+    def _within_episodes(self) -> EvaluationCreate:
+        if self.successes > self.episodes or any(
+                not 0 <= v <= self.episodes for v in self.subtask_successes.values()):
+            raise ValueError("successes must lie within 0..episodes")
+        return self
 
 
 class EvaluationOut(Out):
@@ -202,13 +254,30 @@ class JobCreate(Body):
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"kind": "finetune", "session_id": "5d1c7a9e-2f4b-4c8d-8e1a-6b3f9d2c7e40",
          "base_policy_id": "0b6f8f2e-6d0c-4f7e-9a55-3f7c2b8d9e10",
-         "params": {"epochs": 50}, "priority": 0}]})
+         "params": {"epochs": 50}, "priority": 0}],
+        # Only training from scratch starts from no policy.
+        "if": {"properties": {"kind": {"not": {"const": JobKind.FROM_SCRATCH.value}}}},
+        "then": {"required": ["base_policy_id"],
+                 "properties": {"base_policy_id": {"type": "string"}}}})
     kind: JobKind
     session_id: str | None = Field(default=None, max_length=36)
     base_policy_id: str | None = Field(default=None, max_length=36)
     params: dict[str, Any] = Field(default_factory=dict)
     priority: Integer = Field(default=0, ge=-1000, le=1000)
     max_attempts: Integer = Field(default=3, ge=1, le=100)
+
+    @model_validator(mode="after")
+    def _base_policy(self) -> JobCreate:
+        if self.kind is not JobKind.FROM_SCRATCH and self.base_policy_id is None:
+            raise ValueError(f"a {self.kind.value} job needs base_policy_id")
+        return self
+
+
+class PresetOut(BaseModel):
+    name: str
+    description: str
+    params: dict[str, Any]
+    finetune_steps: int | None
 
 
 class CurvePoint(Out):
@@ -316,6 +385,18 @@ class RobotOut(Out):
     registered_at: datetime
     last_heartbeat_at: datetime | None
     state: dict[str, Any]
+
+
+class RobotRegistered(RobotOut):
+    view_key: str = Field(description="signs this robot's 3D view logins; for the control "
+                                      "process alone")
+
+
+class ViewTokenOut(BaseModel):
+    token: str = Field(description="opens the robot's 3D view with its actions, until "
+                                   "expires_at")
+    operator: str
+    expires_at: datetime
 
 
 class CommandCreate(Body):

@@ -55,6 +55,7 @@ MATRIX: dict[tuple[str, str], frozenset[Role] | set[Role] | None] = {
     ("POST", "/api/v1/evaluations"): WRK,
     ("POST", "/api/v1/jobs"): OP,
     ("GET", "/api/v1/jobs"): ANY,
+    ("GET", "/api/v1/training/presets"): ANY,
     ("GET", "/api/v1/jobs/{job_id}"): ANY,
     ("POST", "/api/v1/jobs/claim"): WRK,
     ("POST", "/api/v1/jobs/{job_id}/heartbeat"): WRK,
@@ -68,6 +69,7 @@ MATRIX: dict[tuple[str, str], frozenset[Role] | set[Role] | None] = {
     ("POST", "/api/v1/robots/{robot_id}/commands"): OP,
     ("POST", "/api/v1/robots/{robot_id}/commands/next"): CTL,
     ("GET", "/api/v1/robots/{robot_id}/commands"): ANY,
+    ("POST", "/api/v1/robots/{robot_id}/view-token"): OP,
     ("GET", "/api/v1/events"): ANY,
 }
 
@@ -85,8 +87,10 @@ def call(client: TestClient, method: str, path: str, headers: dict[str, str]) ->
         url += "?token=" + headers.pop("Authorization", "Bearer ").split(" ", 1)[1]
         with client.stream(method, url, headers=headers) as response:
             return response.status_code  # refused before streaming, or streaming
-    return client.request(method, url, headers=headers, content=b"{}" if method != "GET"
-                          else None).status_code
+    if method == "GET":
+        return client.request(method, url, headers=headers).status_code
+    return client.request(method, url, content=b"{}", headers={
+        **headers, "Content-Type": "application/json"}).status_code
 
 
 @pytest.mark.parametrize("route", sorted(MATRIX), ids=lambda r: f"{r[0]} {r[1]}")
@@ -283,7 +287,7 @@ def test_an_episode_for_a_session_of_another_task_is_refused(
     assert "'kitchen'" in refused.json()["detail"] and "'pick'" in refused.json()["detail"]
     missing = client.post(commands, headers=op, json={
         "kind": "start_episode", "payload": {"session_id": "no-such-session"}})
-    assert missing.status_code == 422
+    assert missing.status_code == 409
     assert client.post(commands, headers=op, json={
         "kind": "start_episode", "payload": {"session_id": picking["id"]}}).status_code == 201
     # Nothing refused reached the robot.
@@ -321,7 +325,7 @@ def test_bad_uploads_are_refused_and_store_nothing(
         "foreign file": (tar_with("evil.sh", b"rm -rf /"), None, 422),
         "not a tar": (b"hello", None, 422),
         "empty": (b"", None, 400),
-        "unknown session": (other_session, None, 422),
+        "unknown session": (other_session, None, 409),
         "oversize": (b"\0" * 2_000_001, None, 413),
     }
     for name, (data, sha, expected) in cases.items():
@@ -339,13 +343,13 @@ def test_bad_requests_get_clear_4xx(client: TestClient, tokens: dict[Role, str],
     cases = [
         ("POST", "/api/v1/jobs", {"kind": "bogus"}, 422),
         ("POST", "/api/v1/jobs", {"kind": "finetune"}, 422),
-        ("POST", "/api/v1/jobs", {"kind": "evaluate", "base_policy_id": X}, 422),
-        ("POST", "/api/v1/jobs", {"kind": "from_scratch", "session_id": X}, 422),
+        ("POST", "/api/v1/jobs", {"kind": "evaluate", "base_policy_id": X}, 409),
+        ("POST", "/api/v1/jobs", {"kind": "from_scratch", "session_id": X}, 409),
         ("POST", f"/api/v1/jobs/{X}/cancel", None, 404),
         ("POST", "/api/v1/sessions", {"name": "x", "task": "Bad Task"}, 422),
         ("POST", "/api/v1/sessions", {"name": "x", "task": "pick",
                                       "stopping_rule": {"intervention_rounds": 0}}, 422),
-        ("POST", f"/api/v1/sessions/{X}/rounds", {"kind": "dagger"}, 404),
+        ("POST", f"/api/v1/sessions/{X}/rounds", {"kind": "dagger", "policy_id": X}, 404),
         ("POST", f"/api/v1/sessions/{session_id}/rounds", {"kind": "nope"}, 422),
         ("PATCH", f"/api/v1/episodes/{X}/labels", {"success": True}, 404),
         ("POST", f"/api/v1/robots/{X}/commands", {"kind": "dance"}, 422),
@@ -368,17 +372,22 @@ def test_bad_requests_get_clear_4xx(client: TestClient, tokens: dict[Role, str],
         assert response.json()["detail"]
         if "%00" in path or has_nul(body):
             assert "NUL" in response.text, response.text
-    for body in ({"name": "p", "checkpoint_sha256": SHA},
-                 {"name": "p", "checkpoint_sha256": "xyz"}):
-        assert client.post("/api/v1/policies", json=body, headers=wrk).status_code == 422
+    # A checkpoint never uploaded is a reference to nothing (409); a malformed hash, 422.
+    for body, expected in (({"name": "p", "checkpoint_sha256": SHA}, 409),
+                           ({"name": "p", "checkpoint_sha256": "xyz"}, 422)):
+        assert client.post("/api/v1/policies", json=body, headers=wrk).status_code == expected
     assert client.post(f"/api/v1/jobs/{X}/complete", headers=wrk,
                        json={"lease": "t"}).status_code == 404
     assert client.post("/api/v1/sessions", content=b"{not json", headers={
         **op, "Content-Type": "application/json"}).status_code == 422
-    # Not UTF-8 under a content type that is not JSON: echoed back with replacements.
+    # A body that is not JSON by its content type is refused before it is read (415); one
+    # that says it is JSON but is not UTF-8 gets 422, not a 500 from decoding the echo.
     odd = client.post("/api/v1/sessions", content=b'"v\xa18\xff', headers={
         **op, "Content-Type": "text/odd"})
-    assert odd.status_code == 422 and "\ufffd" in odd.json()["detail"][0]["input"]
+    assert odd.status_code == 415 and "text/odd" in odd.json()["detail"], odd.text
+    odd = client.post("/api/v1/sessions", content=b'"v\xa18\xff', headers={
+        **op, "Content-Type": "application/json"})
+    assert odd.status_code in (400, 422) and odd.json()["detail"], odd.text
     assert client.get("/api/v1/jobs", headers=op).json() == jobs_before
 
 
@@ -512,3 +521,34 @@ def test_an_upload_declared_as_another_content_type_is_415_and_stores_nothing(
     put = client.put(f"/api/v1/artifacts/{sha}", content=blob,
                      headers={**wrk, "Content-Type": "Application/Octet-Stream; x=1"})
     assert put.status_code == 201, put.text
+
+
+def test_an_operator_gets_a_short_login_for_a_robots_3d_view(client: TestClient,
+                                                             tokens: dict[Role, str]) -> None:
+    """The robot's key goes to its control process alone; an operator's console gets a
+    token signed with it, naming the operator, that the control process checks offline."""
+    import time
+
+    from contract.view_token import ViewTokenError, verify
+
+    robot = client.post("/api/v1/robots", headers=auth(tokens[Role.CONTROL]), json={
+        "name": "view-robot", "backend": "sim", "task": "pick"}).json()
+    key = robot["view_key"]
+    again = client.post("/api/v1/robots", headers=auth(tokens[Role.CONTROL]), json={
+        "name": "view-robot", "backend": "sim", "task": "pick"}).json()
+    assert again["view_key"] == key  # a restart keeps the logins the console holds
+    for read in (client.get(f"/api/v1/robots/{robot['id']}", headers=auth(tokens[Role.VIEWER])),
+                 client.get("/api/v1/robots", headers=auth(tokens[Role.VIEWER]))):
+        assert read.status_code == 200 and "view_key" not in read.text
+    url = f"/api/v1/robots/{robot['id']}/view-token"
+    assert client.post(url, headers=auth(tokens[Role.VIEWER])).status_code == 403
+    grant = client.post(url, headers=auth(tokens[Role.OPERATOR]))
+    assert grant.status_code == 200, grant.text
+    body = grant.json()
+    checked = verify(key, robot["id"], body["token"], now=time.time())
+    assert checked.operator == body["operator"] == "operator-person"
+    assert 250 < checked.expires_at - time.time() <= 300
+    with pytest.raises(ViewTokenError):
+        verify(key, "another-robot", body["token"], now=time.time())
+    assert client.post(f"/api/v1/robots/{X}/view-token",
+                       headers=auth(tokens[Role.OPERATOR])).status_code == 404

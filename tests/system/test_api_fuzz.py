@@ -1,17 +1,28 @@
-"""Property-based fuzzing of the whole REST API from its own OpenAPI schema (schemathesis):
-valid and invalid bodies, parameters and headers on every operation, against a real
-uvicorn server on SQLite and on PostgreSQL. Whatever the input, no answer is a 5xx."""
+"""The whole REST API fuzzed from its own OpenAPI document by schemathesis, with every
+check it has, against a real uvicorn server on SQLite and on PostgreSQL.
+
+All four phases run: the schema's examples, coverage (boundary and negated values for
+each keyword), property-based fuzzing of valid and invalid requests, and the stateful
+phase, which chains operations through the links it infers (create a session, open a
+round in it, close it; enqueue a job, cancel it; ...). Every check is on: no 5xx, every
+status and body as documented (the one problem shape included), valid requests accepted
+and invalid ones refused, no unsupported method answered but with 405, auth not ignored,
+a deleted resource gone. The run fails on any failure of any check, and on fewer cases
+than it is meant to send.
+"""
 
 from __future__ import annotations
 
 import os
+import re
+import subprocess
+import sys
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
-import schemathesis
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 from services import ServerThread, new_pg_database
 
 from server import manage
@@ -20,61 +31,54 @@ from server.settings import Settings
 
 pytestmark = pytest.mark.system
 
-# Per operation and database; raise it for a longer hunt (ROBOCOPILOT_FUZZ_EXAMPLES=1000).
-EXAMPLES_PER_OPERATION = int(os.environ.get("ROBOCOPILOT_FUZZ_EXAMPLES", "40"))
+HERE = Path(__file__).resolve().parent
+# Per operation and phase; raise it for a longer hunt (ROBOCOPILOT_FUZZ_EXAMPLES=200).
+EXAMPLES_PER_OPERATION = int(os.environ.get("ROBOCOPILOT_FUZZ_EXAMPLES", "50"))
+MIN_CASES = 3000  # per database, over the four phases
 STREAMS = "/api/v1/events"  # never ends by design; its inputs are covered in the role matrix
+SEED = 20261221  # the same cases every run; a failure is reproduced by running it again
 
 
-@schemathesis.serializer("application/x-tar")
-def _raw_bytes(ctx: Any, value: Any) -> bytes:
-    """Episode archives go up as raw bytes: whatever was generated, sent as it is."""
-    return value if isinstance(value, bytes) else str(value).encode()
-
-
-@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
-def fuzzed(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
-           ) -> Iterator[dict[str, Any]]:
-    data = tmp_path_factory.mktemp("fuzz")
-    url = (f"sqlite:///{data / 'robocopilot.db'}" if request.param == "sqlite"
+@pytest.fixture(params=["sqlite", "postgresql"])
+def fuzzed(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[dict[str, Any]]:
+    url = (f"sqlite:///{tmp_path / 'robocopilot.db'}" if request.param == "sqlite"
            else new_pg_database(request.getfixturevalue("pg_server")))
-    s = Settings(data_dir=data, database_url=url, max_upload_bytes=1_000_000,
+    s = Settings(data_dir=tmp_path / "data", database_url=url, max_upload_bytes=1_000_000,
                  login_max_failures=1_000_000)
     manage.db_upgrade(s)
     admin = manage.create_token(s, Role.ADMIN, "fuzz", operator="fuzzer")
     with ServerThread(s) as server:
-        yield {"url": server.url, "headers": {"Authorization": f"Bearer {admin}"}}
+        me = httpx.get(f"{server.url}/api/v1/whoami",
+                       headers={"Authorization": f"Bearer {admin}"}).json()
+        yield {"url": server.url, "token": admin, "token_id": me["token_id"]}
 
 
-def _operations() -> dict[str, Any]:
-    """Every operation of the app's OpenAPI schema, by label; the schema is static, so it is
-    read at collection time from an app that is never started."""
-    from server.app import create_app
-
-    spec = create_app(Settings(data_dir="unused")).openapi()
-    found = (r.ok() for r in schemathesis.openapi.from_dict(spec).get_all_operations())
-    return {op.label: op for op in found if op.path != STREAMS}
-
-
-OPERATIONS = _operations()
-MODES = [schemathesis.GenerationMode.POSITIVE, schemathesis.GenerationMode.NEGATIVE]
-
-
-@pytest.mark.parametrize("label", sorted(OPERATIONS))
-def test_no_input_gets_a_server_error(label: str, fuzzed: dict[str, Any]) -> None:
-    """Valid and schema-violating requests alike: the answer is never a 5xx."""
-    operation = OPERATIONS[label]
-    strategy = st.one_of(*(operation.as_strategy(mode) for mode in MODES))
-    sent = []
-
-    @given(strategy)
-    @settings(max_examples=EXAMPLES_PER_OPERATION, deadline=None, database=None,
-              suppress_health_check=list(HealthCheck))
-    def check(case: Any) -> None:
-        # The admin token reaches every route, so inputs get past authentication.
-        response = case.call_and_validate(base_url=fuzzed["url"], headers=fuzzed["headers"],
-                                          checks=[schemathesis.checks.not_a_server_error])
-        sent.append(response.status_code)
-
-    check()
-    assert sent, "no request was generated"
-    print(f"fuzzed {label}: {len(sent)} requests, answers {sorted(set(sent))}")
+def test_every_check_of_every_phase_passes(fuzzed: dict[str, Any], tmp_path: Path) -> None:
+    command = [str(Path(sys.executable).with_name("schemathesis")),
+               "--config-file", str(HERE / "schemathesis.toml"), "run",
+               f"{fuzzed['url']}/openapi.json",
+               "--header", f"Authorization: Bearer {fuzzed['token']}",
+               "--checks", "all", "--phases", "examples,coverage,fuzzing,stateful",
+               "--max-examples", str(EXAMPLES_PER_OPERATION), "--seed", str(SEED),
+               "--exclude-path", STREAMS, "--workers", "1", "--no-color",
+               "--generation-database", "none", "--request-timeout", "60",
+               # NUL is refused everywhere by design (PostgreSQL text cannot hold it; see
+               # server.api.guards), which the schema cannot say of free-form JSON such as
+               # a command's payload; tests/server sends it to body, path and query.
+               "--generation-allow-x00", "false",
+               "--suppress-health-check", "all"]
+    env = {**os.environ, "SCHEMATHESIS_HOOKS": "fuzz_hooks",
+           "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]),
+           "ROBOCOPILOT_FUZZ_TOKEN_ID": fuzzed["token_id"]}
+    run = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tmp_path,
+                         timeout=1800)
+    out = run.stdout + run.stderr
+    (tmp_path / "schemathesis.log").write_text(out)
+    assert run.returncode == 0, out[-20_000:]
+    generated = re.search(r"(\d+) generated", out)
+    assert generated is not None, out[-5000:]
+    cases = int(generated.group(1))
+    print(f"schemathesis: {cases} cases, every check passed")
+    assert cases >= MIN_CASES, out[-5000:]
+    # Not one operation authenticated only to be refused: the fuzzer's token stayed valid.
+    assert "Authentication failed" not in out, out[-5000:]

@@ -167,26 +167,59 @@ export async function robotPanel(onLeave, { onRobot } = {}) {
 
 // The Viser 3D view in an iframe. The URL comes from the robot's state when the control
 // process reports one, else from what this browser was told; absent, the slot says so.
+// An operator's view opens with a short-lived login from the server (its websocket at
+// /login/<token>), without which the view's buttons are refused, all but the E-stop.
 export function viserSlot(getRobot, onLeave) {
   const frameBox = h("div", { class: "viser-frame" });
+  const login = h("p", { class: "muted", id: "viser-login" });
   const input = h("input", { id: "viser-url", type: "url", placeholder: "http://127.0.0.1:8080",
                              value: localStorage.getItem(VISER_KEY) ?? "" });
   let shown = null;
-  const draw = () => {
-    const url = getRobot()?.state?.viser_url || localStorage.getItem(VISER_KEY) || "";
-    if (url === shown) return;
-    shown = url;
+  const open = async (url) => {
+    const robotId = getRobot()?.id;
+    let src = url;
+    if (url && robotId && auth.canAct) {
+      try {
+        const grant = await api(`/robots/${robotId}/view-token`, { method: "POST" });
+        src = withLogin(url, grant.token);
+        login.textContent = `Logged in to the 3D view as ${grant.operator}.`;
+      } catch (e) {
+        login.textContent = `Watching only: ${e.message}`;
+      }
+    } else {
+      login.textContent = url ? "Watching only: the 3D view's buttons need an operator." : "";
+    }
+    if (url !== shown) return; // another URL arrived while the login was on its way
     frameBox.replaceChildren(url
-      ? h("iframe", { src: url, title: "3D view of the robot", id: "viser" })
+      ? h("iframe", { src, title: "3D view of the robot", id: "viser" })
       : h("p", { class: "no-view", id: "no-viser" }, "No 3D view"));
+  };
+  const draw = (force = false) => {
+    const url = getRobot()?.state?.viser_url || localStorage.getItem(VISER_KEY) || "";
+    if (url === shown && !force) return;
+    shown = url;
+    open(url);
   };
   const form = h("form", { class: "row compact", onsubmit: (e) => {
     e.preventDefault();
     if (input.value) localStorage.setItem(VISER_KEY, input.value);
     else localStorage.removeItem(VISER_KEY);
     draw();
-  } }, input, h("button", { type: "submit", class: "quiet" }, "Set 3D view URL"));
-  onLeave(on("robot", draw));
+  } }, input, h("button", { type: "submit", class: "quiet" }, "Set 3D view URL"),
+     h("button", { type: "button", class: "quiet", id: "viser-relogin",
+                   onclick: () => draw(true) }, "Log in again"));
+  onLeave(on("robot", () => draw()));  // not draw(event): that would force a reload
   draw();
-  return h("section", { class: "card viser" }, h("h2", {}, "3D view"), frameBox, form);
+  return h("section", { class: "card viser" }, h("h2", {}, "3D view"), frameBox, login,
+           form);
+}
+
+// The view's page with its websocket pointed at /login/<token> on the same host (Viser's
+// page takes its websocket's address from the `websocket` search parameter).
+export function withLogin(url, token) {
+  const page = new URL(url);
+  const scheme = page.protocol === "https:" ? "wss:" : "ws:";
+  const base = page.pathname.replace(/\/$/, "");
+  page.searchParams.set("websocket", `${scheme}//${page.host}${base}/login/${token}`);
+  return page.toString();
 }

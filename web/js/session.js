@@ -16,6 +16,10 @@ export async function sessionPage(view, { params: [sessionId], onLeave }) {
   const statsCard = h("section", { class: "card", id: "statistics" });
   const roundsBox = h("div", { class: "timeline", id: "rounds" });
   const roundMessage = h("div");
+  // A number: the round runs that many episodes one after another on the robot and
+  // closes; empty: each episode is started by hand.
+  const roundEpisodes = h("input", { id: "round-episodes", type: "number", min: 1, max: 10000,
+                                     placeholder: "by hand", class: "narrow" });
   const policySelect = h("select", { id: "round-policy" },
     h("option", { value: "" }, "no policy (warm-up)"),
     ...policies.slice().reverse().map((p) => h("option", { value: p.id },
@@ -45,7 +49,11 @@ export async function sessionPage(view, { params: [sessionId], onLeave }) {
       h("strong", {}, `Round ${r.index}`), h("span", {}, r.kind),
       h("span", { class: "muted" }, r.status === "open" ? "running since" : "ran"),
       h("span", { class: "muted" }, fmtTime(r.started_at)),
-      r.policy_id ? h("span", { class: "muted" }, `policy ${shortId(r.policy_id)}`) : null)));
+      r.policy_id ? h("span", { class: "muted" }, `policy ${shortId(r.policy_id)}`) : null,
+      r.target_episodes ? h("span", { class: "muted" }, `runs ${r.target_episodes} episodes`)
+                        : null,
+      r.training_job_id ? h("a", { href: "#/training", class: "muted" },
+                            `trained by job ${shortId(r.training_job_id)}`) : null)));
     if (!rounds.length) roundsBox.append(h("p", { class: "muted" }, "No rounds yet."));
     table.refreshRounds(rounds);
   };
@@ -59,8 +67,13 @@ export async function sessionPage(view, { params: [sessionId], onLeave }) {
     class: "op start-round", id: `start-${kind}`, onclick: async () => {
       try {
         const policyId = kind === "warmup" ? null : policySelect.value || null;
-        await api(`/sessions/${sessionId}/rounds`, { method: "POST",
-                                                     body: { kind, policy_id: policyId } });
+        const body = { kind, policy_id: policyId };
+        if (roundEpisodes.value) {
+          const current = robot.robot();
+          if (!current) throw new Error("no robot has registered to run the episodes");
+          Object.assign(body, { episodes: Number(roundEpisodes.value), robot_id: current.id });
+        }
+        await api(`/sessions/${sessionId}/rounds`, { method: "POST", body });
         // The round's policy drives the robot from its next episode on.
         const current = robot.robot();
         if (policyId && current) await sendCommand(current, "load_policy", { policy_id: policyId });
@@ -105,6 +118,7 @@ export async function sessionPage(view, { params: [sessionId], onLeave }) {
           h("div", { class: "buttons op" }, ...startButtons, stopButton),
           episodeButtons,
           h("label", { class: "op" }, "Policy for DAgger / evaluation ", policySelect),
+          h("label", { class: "op" }, "Episodes in the round ", roundEpisodes),
           roundMessage)),
       viserSlot(robot.robot, onLeave)),
     h("h2", { class: "section" }, "Statistics"), statsCard, table.card);

@@ -19,6 +19,13 @@ export async function sessionsPage(view, { onLeave }) {
   // The task is chosen from those the robots run (each control process registers its
   // own): a typed "pik" made a session no robot could teach.
   const task = h("select", { id: "new-session-task", required: true });
+  // What follows each round: a preset trained by itself when the round closes, or
+  // training by hand on the Training page.
+  const preset = h("select", { id: "new-session-preset" },
+    h("option", { value: "" }, "by hand (Training page)"));
+  const method = h("select", { id: "new-session-method" },
+    h("option", { value: "continual" }, "Continual DAgger (fine-tune)"),
+    h("option", { value: "batched" }, "Batched DAgger (from scratch)"));
   const create = h("button", { type: "submit", class: "primary" }, "Create session");
   const noRobot = h("p", { class: "muted", id: "no-robot-task" },
     "No robot has registered yet: start the control process (robocopilot up does) and its "
@@ -35,12 +42,16 @@ export async function sessionsPage(view, { onLeave }) {
     h("h2", {}, "New teaching session"),
     h("div", { class: "row" },
       h("label", {}, "Name", name), h("label", {}, "Task", task), create),
+    h("div", { class: "row" },
+      h("label", {}, "Training after each round", preset),
+      h("label", {}, "After a DAgger round", method)),
     noRobot);
   form.addEventListener("submit", async (e) => {
     e.preventDefault();
     try {
-      const created = await api("/sessions", { method: "POST",
-                                               body: { name: name.value, task: task.value } });
+      const body = { name: name.value, task: task.value };
+      if (preset.value) body.training = { preset: preset.value, method: method.value };
+      const created = await api("/sessions", { method: "POST", body });
       location.hash = `#/sessions/${created.id}`;
     } catch (err) {
       showError(form, err);
@@ -52,5 +63,10 @@ export async function sessionsPage(view, { onLeave }) {
                        h("th", {}, "Created by"), h("th", {}, "Created"))), list)));
   onLeave(on("session", () => draw().catch((err) => showError(view, err))));
   onLeave(on("robot", () => drawTasks().catch((err) => showError(view, err))));
-  await Promise.all([draw(), drawTasks()]);
+  const drawPresets = async () => {
+    for (const p of await api("/training/presets")) {
+      preset.append(h("option", { value: p.name, title: p.description }, p.name));
+    }
+  };
+  await Promise.all([draw(), drawTasks(), drawPresets()]);
 }

@@ -88,7 +88,9 @@ def record(factory: FactoryDep, store: ArtifactStore, staged: Staged) -> Artifac
 
 
 @router.put("/artifacts/{sha256}", summary="upload a blob (raw body); idempotent by hash",
-            responses={201: {"model": ArtifactOut}, 400: {}, 413: {}, 415: {}},
+            responses={201: {"model": ArtifactOut},
+                       507: {"description": "no room left on the server's disk; nothing "
+                                            "was stored"}},
             openapi_extra={"requestBody": {"required": True, "content": {
                 "application/octet-stream": {"schema": {"type": "string",
                                                         "format": "binary"}}}}})

@@ -20,6 +20,7 @@ from contract.episode import (
     unpack_file,
     validate_episode,
 )
+from server import round_driver
 from server.api.deps import (
     BrokerDep,
     FactoryDep,
@@ -30,10 +31,12 @@ from server.api.deps import (
     StoreDep,
     Uploader,
     WriteSessionDep,
+    conflict,
     not_found,
     unprocessable,
 )
 from server.api.routes.artifacts import OCTET_STREAM, receive, record
+from server.api.routes.sessions import publish
 from server.api.schemas import EpisodeOut, LabelsUpdate
 from server.artifacts import ArtifactStore, Staged, room_errors
 from server.db import writing
@@ -60,14 +63,14 @@ def _read_archive(store: ArtifactStore, staged: Staged, limit: int) -> EpisodeMe
 
 def _check_references(session: SessionDep, meta: EpisodeMeta) -> None:
     if session.get(TeachingSession, meta.session_id) is None:
-        raise unprocessable(f"episode's session {meta.session_id} does not exist")
+        raise conflict(f"episode's session {meta.session_id} does not exist")
     if meta.round_id is not None:
         rnd = session.get(Round, meta.round_id)
         if rnd is None or rnd.session_id != meta.session_id:
-            raise unprocessable(f"episode's round {meta.round_id} is not a round of "
-                                f"session {meta.session_id}")
+            raise conflict(f"episode's round {meta.round_id} is not a round of "
+                          f"session {meta.session_id}")
     if meta.policy_id is not None and session.get(Policy, meta.policy_id) is None:
-        raise unprocessable(f"episode's policy {meta.policy_id} does not exist")
+        raise conflict(f"episode's policy {meta.policy_id} does not exist")
 
 
 def _ingest(factory: FactoryDep, store: ArtifactStore, staged: Staged, limit: int
@@ -131,10 +134,23 @@ def _ingest(factory: FactoryDep, store: ArtifactStore, staged: Staged, limit: in
     return row, True
 
 
+def _advance(factory: FactoryDep, round_id: str) -> list[round_driver.Event]:
+    with writing(factory) as session:
+        events = round_driver.advance(session, round_id)
+        session.commit()
+        for _, row in events:
+            session.refresh(row)  # read before the session closes, for publishing
+        return events
+
+
 @router.post("/episodes", status_code=status.HTTP_201_CREATED,
              summary="upload an episode archive (contract.episode.pack); idempotent",
-             responses={200: {"description": "already stored"}, 400: {}, 409: {},
-                        413: {}, 415: {}, 422: {}},
+             responses={200: {"description": "already stored"},
+                        409: {"description": "another episode is stored under this id, or "
+                                             "the session, round or policy the episode "
+                                             "names does not exist"},
+                        507: {"description": "no room left on the server's disk; nothing "
+                                             "was stored"}},
              openapi_extra={"requestBody": {"required": True, "content": {
                  "application/x-tar": {"schema": {"type": "string", "format": "binary"}}}}})
 async def upload_episode(
@@ -152,6 +168,8 @@ async def upload_episode(
         broker.publish("episode", out.model_dump(mode="json"))
         # A new episode changes its session's statistics as much as a label does.
         broker.publish("statistics", {"session_id": row.session_id})
+        if row.round_id is not None:  # a round that runs itself starts its next episode
+            publish(broker, await anyio.to_thread.run_sync(_advance, factory, row.round_id))
     else:
         response.status_code = status.HTTP_200_OK
     return out

@@ -7,7 +7,9 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response, status
 from sqlalchemy import select
 
+from contract.training_presets import PRESETS
 from server.api.deps import (
+    NAMES_RESOURCES,
     BrokerDep,
     JobsDep,
     OperatorRole,
@@ -17,7 +19,7 @@ from server.api.deps import (
     WorkerRole,
     WriteSessionDep,
     not_found,
-    unprocessable,
+    unknown_reference,
 )
 from server.api.schemas import (
     Claim,
@@ -28,8 +30,9 @@ from server.api.schemas import (
     JobCreate,
     JobOut,
     LeaseBody,
+    PresetOut,
 )
-from server.models import JobKind, JobStatus, Policy, TeachingSession, TrainingJob
+from server.models import JobStatus, Policy, TeachingSession, TrainingJob
 from server.queue import Lease
 
 router = APIRouter(tags=["jobs"])
@@ -41,15 +44,14 @@ def _publish(broker: BrokerDep, job: TrainingJob) -> JobOut:
     return out
 
 
-@router.post("/jobs", status_code=status.HTTP_201_CREATED, summary="enqueue a job")
+@router.post("/jobs", status_code=status.HTTP_201_CREATED, summary="enqueue a job",
+             responses=NAMES_RESOURCES)
 def enqueue(body: JobCreate, session: WriteSessionDep, who: OperatorRole, broker: BrokerDep
             ) -> JobOut:
     if body.session_id is not None and session.get(TeachingSession, body.session_id) is None:
-        raise unprocessable(f"session {body.session_id} does not exist")
-    if body.kind is not JobKind.FROM_SCRATCH and body.base_policy_id is None:
-        raise unprocessable(f"a {body.kind.value} job needs base_policy_id")
+        raise unknown_reference("session", body.session_id)
     if body.base_policy_id is not None and session.get(Policy, body.base_policy_id) is None:
-        raise unprocessable(f"policy {body.base_policy_id} does not exist")
+        raise unknown_reference("policy", body.base_policy_id)
     job = TrainingJob(kind=body.kind, session_id=body.session_id,
                       base_policy_id=body.base_policy_id, params=body.params,
                       priority=body.priority, max_attempts=body.max_attempts,
@@ -57,6 +59,13 @@ def enqueue(body: JobCreate, session: WriteSessionDep, who: OperatorRole, broker
     session.add(job)
     session.commit()
     return _publish(broker, job)
+
+
+@router.get("/training/presets", summary="the named training settings a session's plan "
+                                         "and a job may use")
+def list_presets(_: Reader) -> list[PresetOut]:
+    return [PresetOut(name=p.name, description=p.description, params=p.params,
+                      finetune_steps=p.finetune_steps) for p in PRESETS.values()]
 
 
 @router.get("/jobs")
@@ -118,6 +127,7 @@ def fail(job_id: str, body: Fail, jobs: JobsDep, who: WorkerRole, broker: Broker
     return _publish(broker, jobs.fail(job_id, _lease(body, who), body.error, body.retryable))
 
 
-@router.post("/jobs/{job_id}/cancel")
+@router.post("/jobs/{job_id}/cancel",
+             responses={409: {"description": "the job has ended already"}})
 def cancel(job_id: str, jobs: JobsDep, _: OperatorRole, broker: BrokerDep) -> JobOut:
     return _publish(broker, jobs.cancel(job_id))

@@ -6,12 +6,14 @@ from fastapi import APIRouter, Query, Response, status
 from sqlalchemy import func, select
 
 from server.api.deps import (
+    NAMES_RESOURCES,
     Reader,
     SessionDep,
     WorkerRole,
     WriteSessionDep,
+    conflict,
     not_found,
-    unprocessable,
+    unknown_reference,
 )
 from server.api.schemas import EvaluationCreate, EvaluationOut, PolicyCreate, PolicyOut
 from server.models import (
@@ -27,7 +29,8 @@ router = APIRouter(tags=["policies"])
 
 
 @router.post("/policies", status_code=status.HTTP_201_CREATED,
-             summary="register a trained checkpoint (upload the artifact first)")
+             summary="register a trained checkpoint (upload the artifact first)",
+             responses=NAMES_RESOURCES)
 def create_policy(body: PolicyCreate, session: WriteSessionDep, _: WorkerRole,
                   response: Response) -> PolicyOut:
     if body.job_id is not None:
@@ -39,19 +42,17 @@ def create_policy(body: PolicyCreate, session: WriteSessionDep, _: WorkerRole,
             response.status_code = status.HTTP_200_OK
             return PolicyOut.model_validate(existing)
     if session.get(Artifact, body.checkpoint_sha256) is None:
-        raise unprocessable(f"artifact {body.checkpoint_sha256} has not been uploaded")
+        raise conflict(f"artifact {body.checkpoint_sha256} has not been uploaded")
     for model, ident, what in ((TeachingSession, body.session_id, "session"),
                                (Policy, body.parent_id, "parent policy"),
                                (TrainingJob, body.job_id, "job")):
         if ident is not None and session.get(model, ident) is None:
-            raise unprocessable(f"{what} {ident} does not exist")
-    wanted = set(body.episode_ids)
-    if len(wanted) != len(body.episode_ids):
-        raise unprocessable("episode_ids has duplicates")
+            raise unknown_reference(what, ident)
+    wanted = set(body.episode_ids)  # no duplicates (PolicyCreate)
     found = session.scalar(select(func.count()).select_from(Episode)
                            .where(Episode.id.in_(wanted))) if wanted else 0
     if found != len(wanted):
-        raise unprocessable(f"{len(wanted) - (found or 0)} of episode_ids do not exist")
+        raise conflict(f"{len(wanted) - (found or 0)} of episode_ids do not exist")
     row = Policy(**body.model_dump())
     session.add(row)
     session.commit()
@@ -76,16 +77,13 @@ def get_policy(policy_id: str, session: SessionDep, _: Reader) -> PolicyOut:
     return PolicyOut.model_validate(row)
 
 
-@router.post("/evaluations", status_code=status.HTTP_201_CREATED)
+@router.post("/evaluations", status_code=status.HTTP_201_CREATED, responses=NAMES_RESOURCES)
 def create_evaluation(body: EvaluationCreate, session: WriteSessionDep, _: WorkerRole
                       ) -> EvaluationOut:
     if session.get(Policy, body.policy_id) is None:
-        raise unprocessable(f"policy {body.policy_id} does not exist")
+        raise unknown_reference("policy", body.policy_id)
     if body.job_id is not None and session.get(TrainingJob, body.job_id) is None:
-        raise unprocessable(f"job {body.job_id} does not exist")
-    if body.successes > body.episodes or any(
-            not 0 <= v <= body.episodes for v in body.subtask_successes.values()):
-        raise unprocessable("successes must lie within 0..episodes")
+        raise unknown_reference("job", body.job_id)
     row = Evaluation(**body.model_dump())
     session.add(row)
     session.commit()

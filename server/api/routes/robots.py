@@ -3,20 +3,33 @@ operator's commands to a robot (the only way the API moves one)."""
 
 from __future__ import annotations
 
+from datetime import timedelta
+
 from fastapi import APIRouter, HTTPException, status
 from sqlalchemy import select
 
+from contract import view_token
+from server import round_driver
 from server.api.deps import (
     BrokerDep,
     ControlRole,
     OperatorRole,
     Reader,
     SessionDep,
+    SettingsDep,
     WriteSessionDep,
     not_found,
-    unprocessable,
+    unknown_reference,
 )
-from server.api.schemas import CommandCreate, CommandOut, RobotOut, RobotRegister, RobotState
+from server.api.schemas import (
+    CommandCreate,
+    CommandOut,
+    RobotOut,
+    RobotRegister,
+    RobotRegistered,
+    RobotState,
+    ViewTokenOut,
+)
 from server.models import CommandKind, CommandStatus, Robot, RobotCommand, TeachingSession, utcnow
 
 router = APIRouter(tags=["robots"])
@@ -30,14 +43,33 @@ def _robot(session: SessionDep, robot_id: str) -> Robot:
 
 
 @router.post("/robots", summary="register a control process; idempotent by name")
-def register(body: RobotRegister, session: WriteSessionDep, _: ControlRole) -> RobotOut:
+def register(body: RobotRegister, session: WriteSessionDep, _: ControlRole) -> RobotRegistered:
     row = session.scalar(select(Robot).where(Robot.name == body.name))
     if row is None:
         row = Robot(name=body.name, backend=body.backend)
         session.add(row)
     row.backend, row.task = body.backend, body.task
+    if row.view_key is None:
+        row.view_key = view_token.new_key()
     session.commit()
-    return RobotOut.model_validate(row)
+    return RobotRegistered(**RobotOut.model_validate(row).model_dump(), view_key=row.view_key)
+
+
+@router.post("/robots/{robot_id}/view-token",
+             summary="a short-lived login for the robot's 3D view, for this operator",
+             responses={409: {"description": "the robot has not registered since the "
+                                             "server began issuing view logins"}})
+def view_login(robot_id: str, session: SessionDep, who: OperatorRole,
+               settings: SettingsDep) -> ViewTokenOut:
+    row = _robot(session, robot_id)
+    if row.view_key is None:
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"robot {row.name} has no view key yet: restart its control "
+                            "process, which registers it again")
+    expires = utcnow() + timedelta(seconds=settings.view_token_seconds)
+    token = view_token.issue(row.view_key, view_token.ViewGrant(
+        row.id, who.name, expires.timestamp()))
+    return ViewTokenOut(token=token, operator=who.name, expires_at=expires)
 
 
 @router.get("/robots")
@@ -62,7 +94,9 @@ def heartbeat(robot_id: str, body: RobotState, session: WriteSessionDep, _: Cont
     return out
 
 
-@router.post("/robots/{robot_id}/commands", status_code=status.HTTP_201_CREATED)
+@router.post("/robots/{robot_id}/commands", status_code=status.HTTP_201_CREATED,
+             responses={409: {"description": "the session named does not exist, or is for "
+                                             "another task than the robot runs"}})
 def issue_command(robot_id: str, body: CommandCreate, session: WriteSessionDep,
                   who: OperatorRole, broker: BrokerDep) -> CommandOut:
     robot = _robot(session, robot_id)
@@ -78,19 +112,12 @@ def issue_command(robot_id: str, body: CommandCreate, session: WriteSessionDep,
 
 
 def _check_task(session: SessionDep, robot: Robot, session_id: object) -> None:
-    """An episode for a session of another task would be recorded under the wrong task (a
-    kitchen session filling with pick episodes): refused before the robot moves."""
     if not isinstance(session_id, str):
         return  # an episode outside any session (the robot's own test runs)
     teaching = session.get(TeachingSession, session_id)
     if teaching is None:
-        raise unprocessable(f"session {session_id} does not exist")
-    if robot.task is not None and teaching.task != robot.task:
-        raise HTTPException(status.HTTP_409_CONFLICT,
-                            f"session {teaching.name!r} is for task {teaching.task!r}, but "
-                            f"robot {robot.name} runs {robot.task!r}: start a session for "
-                            f"{robot.task!r}, or run the control process with --task "
-                            f"{teaching.task}")
+        raise unknown_reference("session", session_id)
+    round_driver.check_task(robot, teaching)
 
 
 @router.post("/robots/{robot_id}/commands/next",

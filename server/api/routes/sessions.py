@@ -7,17 +7,21 @@ from dataclasses import asdict
 from fastapi import APIRouter, status
 from sqlalchemy import func, select
 
-from server import statistics, stopping
+from server import round_driver, statistics, stopping
 from server.api.deps import (
+    NAMES_RESOURCES,
     BrokerDep,
     OperatorRole,
     Reader,
     SessionDep,
     WriteSessionDep,
     not_found,
-    unprocessable,
+    unknown_reference,
 )
 from server.api.schemas import (
+    CommandOut,
+    JobOut,
+    Out,
     RateOut,
     RecommendationOut,
     RoundCreate,
@@ -29,7 +33,7 @@ from server.api.schemas import (
     SessionUpdate,
     StatsOut,
 )
-from server.models import Episode, Policy, Round, RoundStatus, TeachingSession, utcnow
+from server.models import Episode, Policy, Robot, Round, TeachingSession
 
 router = APIRouter(tags=["sessions"])
 
@@ -45,7 +49,9 @@ def _session(session: SessionDep, session_id: str) -> TeachingSession:
 def create_session(body: SessionCreate, session: WriteSessionDep, who: OperatorRole,
                    broker: BrokerDep) -> SessionOut:
     row = TeachingSession(name=body.name, task=body.task, settings=body.settings,
-                          stopping_rule=body.stopping_rule.model_dump(), created_by=who.name)
+                          stopping_rule=body.stopping_rule.model_dump(),
+                          training=body.training.model_dump() if body.training else None,
+                          created_by=who.name)
     session.add(row)
     session.commit()
     out = SessionOut.model_validate(row)
@@ -74,24 +80,45 @@ def update_session(session_id: str, body: SessionUpdate, session: WriteSessionDe
         row.settings = body.settings
     if body.stopping_rule is not None:
         row.stopping_rule = body.stopping_rule.model_dump()
+    if body.training is not None:
+        row.training = body.training.model_dump()
     session.commit()
     return SessionOut.model_validate(row)
 
 
-@router.post("/sessions/{session_id}/rounds", status_code=status.HTTP_201_CREATED)
+@router.post("/sessions/{session_id}/rounds", status_code=status.HTTP_201_CREATED,
+             responses=NAMES_RESOURCES)
 def create_round(session_id: str, body: RoundCreate, session: WriteSessionDep,
                  _: OperatorRole, broker: BrokerDep) -> RoundOut:
-    _session(session, session_id)
+    """A round; given ``episodes`` and ``robot_id``, it runs them one after another and
+    closes (server.rounds), its first episode started now."""
+    teaching = _session(session, session_id)
     if body.policy_id is not None and session.get(Policy, body.policy_id) is None:
-        raise unprocessable(f"policy {body.policy_id} does not exist")
+        raise unknown_reference("policy", body.policy_id)
+    if body.robot_id is not None:
+        robot = session.get(Robot, body.robot_id)
+        if robot is None:
+            raise unknown_reference("robot", body.robot_id)
+        round_driver.check_task(robot, teaching)
     last = session.scalar(select(func.max(Round.index)).where(Round.session_id == session_id))
     row = Round(session_id=session_id, index=0 if last is None else last + 1, kind=body.kind,
-                policy_id=body.policy_id)
+                policy_id=body.policy_id, target_episodes=body.episodes,
+                robot_id=body.robot_id)
     session.add(row)
+    session.flush()
+    events = round_driver.advance(session, row.id)
     session.commit()
     out = RoundOut.model_validate(row)
     broker.publish("round", out.model_dump(mode="json"))
+    publish(broker, events)
     return out
+
+
+def publish(broker: BrokerDep, events: list[round_driver.Event]) -> None:
+    """The rounds' events, once committed, as the routes that make them publish them."""
+    outs: dict[str, type[Out]] = {"round": RoundOut, "job": JobOut, "command": CommandOut}
+    for kind, row in events:
+        broker.publish(kind, outs[kind].model_validate(row).model_dump(mode="json"))
 
 
 @router.get("/sessions/{session_id}/rounds")
@@ -103,13 +130,15 @@ def list_rounds(session_id: str, session: SessionDep, _: Reader) -> list[RoundOu
 
 
 @router.post("/rounds/{round_id}/close")
-def close_round(round_id: str, session: WriteSessionDep, _: OperatorRole) -> RoundOut:
-    row = session.get(Round, round_id)
+def close_round(round_id: str, session: WriteSessionDep, _: OperatorRole,
+                broker: BrokerDep) -> RoundOut:
+    """Closes the round; with the session's training plan, its training is enqueued."""
+    row = session.get(Round, round_id, with_for_update=True)
     if row is None:
         raise not_found("round", round_id)
-    if row.status != RoundStatus.CLOSED:
-        row.status, row.ended_at = RoundStatus.CLOSED, utcnow()
-        session.commit()
+    events = round_driver.close(session, row)
+    session.commit()
+    publish(broker, events)
     return RoundOut.model_validate(row)
 
 

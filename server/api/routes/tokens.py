@@ -29,7 +29,8 @@ def list_tokens(session: SessionDep, _: Admin) -> list[TokenOut]:
     return [TokenOut.model_validate(t) for t in rows]
 
 
-@router.delete("/tokens/{token_id}")
+@router.delete("/tokens/{token_id}",
+                responses={409: {"description": "the last admin token is not revoked"}})
 def revoke_token(token_id: str, session: WriteSessionDep, _: Admin) -> TokenOut:
     token = session.get(ApiToken, token_id)
     if token is None:

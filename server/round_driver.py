@@ -1,0 +1,91 @@
+"""Runs the rounds that run themselves (server.rounds decides, this acts): in the request
+whose event moves a round on, in its transaction. A round opened with episodes and a
+robot gets its first start command; each episode stored gets the next or closes the
+round; a round that closes gets its training job. The server keeps no loop and no state
+of its own, so any server process may handle any event (the round's row is locked while
+it is moved on, so two episodes stored at once start one episode, not two).
+
+Each function returns the events to publish once the caller has committed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import HTTPException, status
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from server.models import (
+    CommandKind,
+    Episode,
+    Robot,
+    RobotCommand,
+    Round,
+    RoundStatus,
+    TeachingSession,
+    TrainingJob,
+    utcnow,
+)
+from server.rounds import RoundState, Step, TrainingPlan, job_name, next_step, training_after
+
+Event = tuple[str, Any]  # (kind, row) for the broker, serialised by the caller
+
+
+def check_task(robot: Robot, teaching: TeachingSession) -> None:
+    """An episode for a session of another task would be recorded under the wrong task (a
+    kitchen session filling with pick episodes): refused before the robot moves."""
+    if robot.task is not None and teaching.task != robot.task:
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"session {teaching.name!r} is for task {teaching.task!r}, but "
+                            f"robot {robot.name} runs {robot.task!r}: start a session for "
+                            f"{robot.task!r}, or run the control process with --task "
+                            f"{teaching.task}")
+
+
+def advance(db: Session, round_id: str) -> list[Event]:
+    """Whatever follows the round's last event: start its next episode, or close it."""
+    rnd = db.get(Round, round_id, with_for_update=True)
+    if rnd is None:
+        return []
+    kept = db.scalar(select(func.count()).select_from(Episode).where(
+        Episode.round_id == rnd.id, Episode.discarded.is_not(True))) or 0
+    step = next_step(RoundState(rnd.kind, RoundStatus(rnd.status), rnd.target_episodes,
+                                kept, rnd.robot_id))
+    if step is Step.START_EPISODE:
+        assert rnd.robot_id is not None
+        command = RobotCommand(robot_id=rnd.robot_id, kind=CommandKind.START_EPISODE,
+                               payload={"session_id": rnd.session_id, "round_id": rnd.id,
+                                        "policy_id": rnd.policy_id},
+                               issued_by=f"round {rnd.index} ({kept + 1} of "
+                                         f"{rnd.target_episodes})")
+        db.add(command)
+        return [("command", command)]
+    if step is Step.CLOSE:
+        return close(db, rnd)
+    return []
+
+
+def close(db: Session, rnd: Round) -> list[Event]:
+    """Closes ``rnd`` (if open) and enqueues the training that follows it (once)."""
+    events: list[Event] = []
+    if rnd.status != RoundStatus.CLOSED:
+        rnd.status, rnd.ended_at = RoundStatus.CLOSED, utcnow()
+        events.append(("round", rnd))
+    teaching = db.get(TeachingSession, rnd.session_id)
+    if teaching is None or teaching.training is None or rnd.training_job_id is not None:
+        return events
+    has_episodes = db.scalar(select(func.count()).select_from(Episode).where(
+        Episode.round_id == rnd.id, Episode.discarded.is_not(True))) or 0
+    if not has_episodes:
+        return events  # nothing new to learn from
+    spec = training_after(rnd.kind, rnd.policy_id, TrainingPlan(**teaching.training),
+                          job_name(teaching.name, rnd.index))
+    if spec is None:
+        return events
+    job = TrainingJob(kind=spec.kind, session_id=teaching.id, base_policy_id=spec.base_policy_id,
+                      params=spec.params, created_by=f"round {rnd.index}")
+    db.add(job)
+    db.flush()  # the job's id, for the round
+    rnd.training_job_id = job.id
+    return [*events, ("job", job)]
