@@ -72,6 +72,27 @@ def _joint_names() -> JointNames:
     return joint_names(models.follower())
 
 
+def _episode_folders(paths: list[Path]) -> list[Path]:
+    """The recorded episodes under ``paths``: each an episode folder, or a folder of them
+    (what `control --out` writes), discarded ones left out, oldest first."""
+    from contract.episode import EpisodeError, read_meta
+
+    found: list[Path] = []
+    for path in paths:
+        if not path.is_dir():
+            raise UsageError(f"{path} is not a directory")
+        found += [path] if (path / "episode.json").is_file() else sorted(
+            p for p in path.iterdir() if (p / "episode.json").is_file())
+    try:
+        metas = {p: read_meta(p) for p in found}
+    except EpisodeError as exc:
+        raise UsageError(f"cannot read an episode: {exc}") from None
+    kept = [p for p in found if not metas[p].labels.discarded]
+    if not kept:
+        raise UsageError(f"no episodes to export under {', '.join(map(str, paths))}")
+    return sorted(kept, key=lambda p: (metas[p].created_at, metas[p].episode_id))
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     from sqlalchemy import select
 
@@ -81,6 +102,15 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from server.models import Episode
 
     _check_format(args)
+    if args.folders:  # recorded by a control process, no server involved
+        dirs = _episode_folders([Path(p) for p in args.folders])
+        try:
+            export_lerobot(dirs, Path(args.dir), names=_joint_names(), robot_type=args.robot_type,
+                           task_text=args.task_text)
+        except (OSError, EpisodeError, LeRobotError) as exc:
+            raise UsageError(str(exc)) from None
+        print(f"exported {len(dirs)} episodes to {args.dir}")
+        return 0
     settings = _settings()
     factory = _factory(settings)
     _session_task(factory, args.session)
@@ -140,7 +170,11 @@ def _cmd_import(args: argparse.Namespace) -> int:
 
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     export = sub.add_parser("export", help="write a session's episodes as a dataset")
-    export.add_argument("--session", required=True, help="teaching session id")
+    source = export.add_mutually_exclusive_group(required=True)
+    source.add_argument("--session", help="teaching session id (the server's episodes)")
+    source.add_argument("--from", dest="folders", action="append", metavar="DIR",
+                        help="episode folders, or folders of them as `control --out` "
+                             "writes, with no server (repeatable)")
     export.add_argument("--format", required=True, help="lerobot: a LeRobot v3.0 dataset")
     export.add_argument("--robot-type", default="robocopilot", help="info.json robot_type")
     export.add_argument("--task-text", help="language instruction for every episode "

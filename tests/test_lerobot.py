@@ -412,3 +412,44 @@ def test_cli_export_and_import_through_the_server_store(
     with pytest.raises(UsageError, match="unknown format 'hdf5'"):
         _run(["import", "--format", "hdf5", str(out), "--session", "dst"])
     engine.dispose()
+
+
+def test_cli_export_from_a_control_process_out_folder_needs_no_server(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Episodes a control process recorded with `--out`, no server session: exported from
+    their folder (it failed with "unknown session local"), discarded ones left out."""
+    from contract.episode import read_meta
+    from control.process import ControlProcessConfig, build_control_process
+
+    monkeypatch.setenv("ROBOCOPILOT_DATA_DIR", str(tmp_path / "no-server-here"))
+    out = tmp_path / "outbox"
+    process = build_control_process(ControlProcessConfig(
+        task="pick", policy="scripted", operator="none", rate=250.0, episodes=3, seed=5,
+        out=out))
+    try:
+        process.run(lambda _e: None)
+    finally:
+        process.close()
+    recorded = sorted(p for p in out.iterdir() if (p / "episode.json").is_file())
+    assert len(recorded) == 3
+    meta = json.loads((recorded[1] / "episode.json").read_text())  # the operator threw it
+    meta["labels"]["discarded"] = True                              # away at the robot
+    (recorded[1] / "episode.json").write_text(json.dumps(meta))
+    kept = [read_meta(p) for p in (recorded[0], recorded[2])]
+    exported = tmp_path / "dataset"
+    assert _run(["export", "--from", str(out), "--format", "lerobot", str(exported)]) == 0
+    info = _info(exported)
+    assert info["total_episodes"] == 2
+    assert info["total_frames"] == sum(m.num_steps for m in kept)
+    assert not (tmp_path / "no-server-here").exists()  # no database was made or asked
+    # One episode folder on its own works too; nothing to export is said plainly.
+    single = tmp_path / "single"
+    assert _run(["export", "--from", str(recorded[0]), "--format", "lerobot",
+                 str(single)]) == 0
+    assert _info(single)["total_episodes"] == 1
+    with pytest.raises(UsageError, match="no episodes to export"):
+        _run(["export", "--from", str(recorded[1]), "--format", "lerobot",
+              str(tmp_path / "none")])
+    with pytest.raises(UsageError, match="is not a directory"):
+        _run(["export", "--from", str(tmp_path / "missing"), "--format", "lerobot",
+              str(tmp_path / "x")])
