@@ -95,7 +95,7 @@ WHY = {
     400: "the body is not well-formed JSON",
     401: "no bearer token, or an unknown or revoked one",
     403: "the token's role may not do this",
-    404: "a resource the path (or the body) names does not exist",
+    404: "the resource the path names does not exist",
     413: "the body is larger than this route's limit",
     415: "the body's Content-Type is not the one this route takes",
     422: "the request does not match its schema, or breaks a rule the schema cannot say",
