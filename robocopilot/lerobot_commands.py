@@ -101,14 +101,17 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from server.artifacts import ArtifactStore
     from server.models import Episode
 
-    _check_format(args)
-    if args.folders:  # recorded by a control process, no server involved
-        dirs = _episode_folders([Path(p) for p in args.folders])
+    def export(dirs: list[Path]) -> None:
         try:
             export_lerobot(dirs, Path(args.dir), names=_joint_names(), robot_type=args.robot_type,
                            task_text=args.task_text)
         except (OSError, EpisodeError, LeRobotError) as exc:
             raise UsageError(str(exc)) from None
+
+    _check_format(args)
+    if args.folders:  # recorded by a control process, no server involved
+        dirs = _episode_folders([Path(p) for p in args.folders])
+        export(dirs)
         print(f"exported {len(dirs)} episodes to {args.dir}")
         return 0
     settings = _settings()
@@ -125,10 +128,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
         try:
             dirs = [unpack(store.path(row.artifact_sha256).read_bytes(), Path(tmp) / row.id,
                            settings.max_upload_bytes) for row in rows]
-            export_lerobot(dirs, Path(args.dir), names=_joint_names(), robot_type=args.robot_type,
-                           task_text=args.task_text)
-        except (OSError, EpisodeError, LeRobotError) as exc:
+        except (OSError, EpisodeError) as exc:
             raise UsageError(str(exc)) from None
+        export(dirs)
     print(f"exported {len(rows)} episodes of session {args.session} to {args.dir}")
     return 0
 

@@ -48,8 +48,7 @@ def advance(db: Session, round_id: str) -> list[Event]:
     rnd = db.get(Round, round_id, with_for_update=True)
     if rnd is None:
         return []
-    kept = db.scalar(select(func.count()).select_from(Episode).where(
-        Episode.round_id == rnd.id, Episode.discarded.is_not(True))) or 0
+    kept = _kept(db, rnd.id)
     step = next_step(RoundState(rnd.kind, RoundStatus(rnd.status), rnd.target_episodes,
                                 kept, rnd.robot_id))
     if step is Step.START_EPISODE:
@@ -68,24 +67,35 @@ def advance(db: Session, round_id: str) -> list[Event]:
 
 def close(db: Session, rnd: Round) -> list[Event]:
     """Closes ``rnd`` (if open) and enqueues the training that follows it (once)."""
-    events: list[Event] = []
-    if rnd.status != RoundStatus.CLOSED:
+    closing = rnd.status != RoundStatus.CLOSED
+    if closing:
         rnd.status, rnd.ended_at = RoundStatus.CLOSED, utcnow()
-        events.append(("round", rnd))
+    job = _training(db, rnd)
+    # The round's event after its job's: it names the job (a round closed earlier by hand,
+    # closed again with a plan set since, changes by its job alone).
+    return [*([("job", job)] if job else []), *([("round", rnd)] if closing or job else [])]
+
+
+def _training(db: Session, rnd: Round) -> TrainingJob | None:
+    """The training job that follows the closed ``rnd``, enqueued unless it has one, its
+    session has no plan, or it holds no episode to learn from."""
     teaching = db.get(TeachingSession, rnd.session_id)
-    if teaching is None or teaching.training is None or rnd.training_job_id is not None:
-        return events
-    has_episodes = db.scalar(select(func.count()).select_from(Episode).where(
-        Episode.round_id == rnd.id, Episode.discarded.is_not(True))) or 0
-    if not has_episodes:
-        return events  # nothing new to learn from
+    if (teaching is None or teaching.training is None or rnd.training_job_id is not None
+            or not _kept(db, rnd.id)):
+        return None
     spec = training_after(rnd.kind, rnd.policy_id, TrainingPlan(**teaching.training),
                           job_name(teaching.name, rnd.index))
     if spec is None:
-        return events
+        return None
     job = TrainingJob(kind=spec.kind, session_id=teaching.id, base_policy_id=spec.base_policy_id,
                       params=spec.params, created_by=f"round {rnd.index}")
     db.add(job)
     db.flush()  # the job's id, for the round
     rnd.training_job_id = job.id
-    return [*events, ("job", job)]
+    return job
+
+
+def _kept(db: Session, round_id: str) -> int:
+    """The round's episodes stored and not discarded."""
+    return db.scalar(select(func.count()).select_from(Episode).where(
+        Episode.round_id == round_id, Episode.discarded.is_not(True))) or 0

@@ -54,16 +54,16 @@ class ViewGate:
         self.login = login
         self.operators: dict[int, str] = {}  # connection id -> operator logged in
 
-    def connect(self, client_id: int, path: str | None) -> str:
-        """Logs the connection in if its path carries a valid token; what to tell it."""
+    def connect(self, client_id: int, path: str | None) -> str | None:
+        """Logs the connection in if its path carries a valid token; what to tell a
+        connection that may not act, and why (None: it may)."""
         if self.login is None:
-            return "anyone at this machine may act"
+            return None
         try:
-            operator = self.login.check(path)
+            self.operators[client_id] = self.login.check(path)
         except ViewTokenError as e:
             return f"watching only ({e}); the E-stop works for anyone"
-        self.operators[client_id] = operator
-        return f"logged in as {operator}"
+        return None
 
     def disconnect(self, client_id: int) -> None:
         self.operators.pop(client_id, None)

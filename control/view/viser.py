@@ -89,8 +89,11 @@ class RobotView:
         self._mouse: MouseOperator | None = None
 
     def _connected(self, client: Any) -> None:
-        said = self.gate.connect(client.client_id, self._websocket_path(client.client_id))
-        client.add_notification("3D view", said, auto_close_seconds=8.0)
+        # Only a watcher is told (the console says who is logged in): a notice over the
+        # scene on every login covered the view an operator opened it for.
+        refused = self.gate.connect(client.client_id, self._websocket_path(client.client_id))
+        if refused is not None:
+            client.add_notification("3D view", refused, auto_close_seconds=8.0, color="yellow")
 
     def _websocket_path(self, client_id: int) -> str | None:
         """The path the browser's websocket asked for, where the console puts the login.

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from datetime import timedelta
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, status
 from sqlalchemy import select
 
 from contract import view_token
@@ -18,6 +18,7 @@ from server.api.deps import (
     SessionDep,
     SettingsDep,
     WriteSessionDep,
+    conflict,
     not_found,
     unknown_reference,
 )
@@ -63,9 +64,8 @@ def view_login(robot_id: str, session: SessionDep, who: OperatorRole,
                settings: SettingsDep) -> ViewTokenOut:
     row = _robot(session, robot_id)
     if row.view_key is None:
-        raise HTTPException(status.HTTP_409_CONFLICT,
-                            f"robot {row.name} has no view key yet: restart its control "
-                            "process, which registers it again")
+        raise conflict(f"robot {row.name} has no view key yet: restart its control process, "
+                       "which registers it again")
     expires = utcnow() + timedelta(seconds=settings.view_token_seconds)
     token = view_token.issue(row.view_key, view_token.ViewGrant(
         row.id, who.name, expires.timestamp()))
