@@ -66,6 +66,10 @@ class UnpackError(EpisodeError):
     """An archive refused by `unpack`; nothing was written."""
 
 
+class MemberMissing(UnpackError):
+    """The archive is whole but has no such file (an episode without that camera)."""
+
+
 class Source(IntEnum):
     """Who produced the action of a step (the `source` column)."""
 
@@ -722,6 +726,31 @@ def _unpack_stream(source: IO[bytes], dest_dir: Path, max_bytes: int) -> Path:
         raise
     fsync_path(dest_dir.parent)
     return dest_dir
+
+
+def read_member(source: str | os.PathLike[str], name: str, max_bytes: int) -> bytes:
+    """One file of a `pack` archive (``videos/left_wrist.mp4``, say), found by reading the
+    tar as a stream, with the checks `unpack_file` makes of every member it passes."""
+    if not _is_layout_path(name):
+        raise UnpackError(f"{name!r} is not part of the episode layout")
+    try:
+        with open(source, "rb") as f, tarfile.open(fileobj=f, mode="r|") as tar:
+            names: set[str] = set()
+            for member in tar:
+                if len(names) == MAX_ARCHIVE_MEMBERS:
+                    break
+                _check_member(member, names)
+                if member.name != name:
+                    continue
+                if member.size > max_bytes:
+                    raise UnpackError(f"{name!r} holds {member.size} bytes, more than the "
+                                      f"limit of {max_bytes}")
+                data = tar.extractfile(member)
+                assert data is not None  # regular files only, checked before
+                return data.read(member.size)
+    except (tarfile.TarError, EOFError) as e:
+        raise UnpackError(f"not an uncompressed tar archive: {e}") from e
+    raise MemberMissing(f"the archive holds no {name!r}")
 
 
 def _write_member(tar: tarfile.TarFile, member: tarfile.TarInfo, tmp: Path, budget: int

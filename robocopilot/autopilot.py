@@ -1,17 +1,19 @@
 """`robocopilot autopilot`: the simulated operator teaches a whole session through the server,
-doing what a person at the console does, in the same order (paper, Algorithm 1):
+pressing what a person presses at the console, in the same order (paper, Algorithm 1), on
+the server's own machinery (server.rounds): a session with a training plan, and rounds
+that run their episodes and train by themselves.
 
-warm-up round: K demonstrations → close → train from scratch (a queue job for the workers)
-→ load the policy on the robot → DAgger round with it: M episodes in which the simulated
-operator takes over where the policy goes wrong → close → ask the stopping rule → not yet:
-fine-tune on everything so far, load, next round; stop (or the round limit): train once more
-from scratch on all the data (Batched DAgger, the policy to deploy) and finish.
+warm-up round of K demonstrations (runs and closes by itself) → its training from scratch
+(enqueued by the server, from the plan's preset) → DAgger round of M episodes with that
+policy, in which the simulated operator takes over where the policy goes wrong → closes
+and fine-tunes (Continual) or trains from scratch (Batched) by itself → ask the stopping
+rule → not yet: the next round with the new policy; stop (or the round limit): train once
+more from scratch on all the data (Batched DAgger, the policy to deploy) and finish.
 
 Everything it knows it reads back from the server, so a restarted autopilot picks up its
-session where it was: an open round is filled up to its episode count, a round's training
-job is found by name instead of enqueued twice. The episodes themselves come from the
-control process (`robocopilot control --server … --operator simulated`), which runs each
-start command, records, and uploads.
+session where it was: an open round is waited for, a round's training is the job the round
+names. The episodes themselves come from the control process (`robocopilot control
+--server … --operator simulated`), which runs each start command, records, and uploads.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,8 +48,8 @@ class AutopilotConfig:
     max_rounds: int = 5  # DAgger rounds at most; the stopping rule usually ends sooner
     session_name: str = "autopilot"
     robot: str = "sim-1"
-    train: dict[str, Any] = field(default_factory=lambda: {"config": "small"})  # job params
-    finetune_steps: int | None = None  # default: the worker's config's steps
+    preset: str = "small"  # the server's training preset (GET /training/presets)
+    method: str = "continual"  # after a DAgger round: fine-tune, or "batched" from scratch
     final_from_scratch: bool = True  # Batched DAgger at the end
     episode_timeout: float = 300.0  # s without the episode showing up: start it again
     poll: float = 0.5
@@ -96,6 +98,10 @@ class Autopilot:
 
     # -- the session --------------------------------------------------------------------------
     def session(self) -> dict[str, Any]:
+        presets = {p["name"]: p for p in self._get("/training/presets")}
+        if self.c.preset not in presets:
+            raise UsageError(f"the server has no training preset {self.c.preset!r}: it has "
+                             f"{sorted(presets)}")
         for s in self._get("/sessions"):
             if s["name"] == self.c.session_name and s["task"] == self.c.task:
                 return s
@@ -103,7 +109,9 @@ class Autopilot:
         rule = {"min_episodes_per_round": min(5, self.c.episodes_per_round)}
         return self._post("/sessions", {"name": self.c.session_name, "task": self.c.task,
                                         "settings": {"autopilot": asdict(self.c)},
-                                        "stopping_rule": rule})
+                                        "stopping_rule": rule,
+                                        "training": {"preset": self.c.preset,
+                                                     "method": self.c.method}})
 
     def robot(self, timeout: float = 120.0) -> dict[str, Any]:
         deadline = time.monotonic() + timeout
@@ -117,42 +125,41 @@ class Autopilot:
     def _episodes(self, round_id: str) -> int:
         return len(self._get("/episodes", round_id=round_id))
 
-    def fill(self, robot: dict[str, Any], session: dict[str, Any], round_: dict[str, Any],
-             target: int) -> None:
-        """Start episodes one after another until the round holds ``target``."""
-        have = self._episodes(round_["id"])
-        while have < target:
-            self._post(f"/robots/{robot['id']}/commands", {"kind": "start_episode", "payload": {
-                "session_id": session["id"], "round_id": round_["id"],
-                "policy_id": round_["policy_id"]}})
-            deadline = time.monotonic() + self.c.episode_timeout
-            while (now := self._episodes(round_["id"])) == have:
-                if time.monotonic() > deadline:
-                    self.say(f"round {round_['index']}: no episode after "
-                             f"{self.c.episode_timeout:.0f} s; starting it again")
-                    break
-                time.sleep(self.c.poll)
-            if now > have:
-                self.say(f"round {round_['index']} ({round_['kind']}): episode {now}/{target}")
-            have = now
+    def _round(self, round_: dict[str, Any]) -> dict[str, Any]:
+        """``round_`` as the server has it now."""
+        return next(r for r in self._get(f"/sessions/{round_['session_id']}/rounds")
+                    if r["id"] == round_["id"])
 
-    def train(self, session: dict[str, Any], name: str, base_policy_id: str | None,
-              steps: int | None) -> str:
-        """The policy of the job called ``name`` (enqueued unless it already is)."""
-        job = next((j for j in self._get("/jobs") if j["session_id"] == session["id"]
-                    and j["params"].get("name") == name and j["status"] != "cancelled"), None)
-        if job is None or job["status"] == "failed":
-            params = {**self.c.train, "name": name}
-            if steps is not None:
-                params["steps"] = steps
-            job = self._post("/jobs", {"kind": "finetune" if base_policy_id else "from_scratch",
-                                       "session_id": session["id"],
-                                       "base_policy_id": base_policy_id, "params": params})
-            self.say(f"training {name}: job {job['id'][:8]} queued")
+    def wait_round(self, robot: dict[str, Any], round_: dict[str, Any]) -> dict[str, Any]:
+        """The round, once it has run its episodes and closed (the server runs it)."""
+        have, since = self._episodes(round_["id"]), time.monotonic()
+        while round_["status"] == "open":
+            time.sleep(self.c.poll)
+            round_ = self._round(round_)
+            now = self._episodes(round_["id"])
+            if now > have:
+                self.say(f"round {round_['index']} ({round_['kind']}): episode {now}/"
+                         f"{round_['target_episodes']}")
+                have, since = now, time.monotonic()
+            elif time.monotonic() - since > self.c.episode_timeout and round_["status"] == "open":
+                # A start the control process lost (it restarted, say): the round waits on an
+                # episode that will never come, so its start is sent again.
+                self.say(f"round {round_['index']}: no episode after "
+                         f"{self.c.episode_timeout:.0f} s; starting it again")
+                self._post(f"/robots/{robot['id']}/commands", {"kind": "start_episode",
+                           "payload": {"session_id": round_["session_id"],
+                                       "round_id": round_["id"],
+                                       "policy_id": round_["policy_id"]}})
+                since = time.monotonic()
+        return round_
+
+    def wait_job(self, job_id: str, name: str) -> str:
+        """The policy the training job trains, once it has; its progress every few
+        seconds on the way (it used to be every 25 %: a terminal sat on "queued, 0%" for 7
+        minutes of training)."""
+        job = self._get(f"/jobs/{job_id}")
         shown, shown_at = "", -math.inf
         while job["status"] not in ("succeeded", "failed", "cancelled"):
-            # A live line every few seconds, as the worker's curve comes in (it used to be
-            # every 25 %: a terminal sat on "queued, 0%" for 7 minutes of training).
             line = f"training {name}: {job['status']}, {job['progress']:.0%}"
             if (p := pace(job.get("curve") or [])) is not None:
                 line += f" · {p.describe()}"
@@ -167,51 +174,75 @@ class Autopilot:
         self.say(f"training {name}: done, policy {policy_id[:8]}")
         return policy_id
 
+    def final_policy(self, session: dict[str, Any], last: dict[str, Any]) -> str | None:
+        """The policy to deploy: Batched DAgger's, from scratch on everything (the last
+        round's own training, on the same episodes, is cancelled: it would only keep the
+        worker busy), or Continual DAgger's, the last round's fine-tune."""
+        job_id = last["training_job_id"]
+        if not self.c.final_from_scratch:
+            return None if job_id is None else self.wait_job(
+                job_id, f"{session['name']}-round-{last['index']}")
+        if job_id is not None and self._get(f"/jobs/{job_id}")["status"] in ("queued",
+                                                                             "running"):
+            self._post(f"/jobs/{job_id}/cancel")
+        return self.final_training(session)
+
+    def final_training(self, session: dict[str, Any]) -> str:
+        """Batched DAgger's policy: from scratch on all the session's episodes, from the
+        plan's preset (enqueued once: found by its name after a restart)."""
+        name = f"{session['name']}-batched"
+        job = next((j for j in self._get("/jobs") if j["session_id"] == session["id"]
+                    and j["params"].get("name") == name
+                    and j["status"] not in ("cancelled", "failed")), None)
+        if job is None:
+            preset = next(p for p in self._get("/training/presets")
+                          if p["name"] == self.c.preset)
+            job = self._post("/jobs", {"kind": "from_scratch", "session_id": session["id"],
+                                       "params": {**preset["params"], "name": name}})
+            self.say(f"training {name}: job {job['id'][:8]} queued")
+        return self.wait_job(job["id"], name)
+
     def run(self) -> AutopilotResult:
         c = self.c
         session = self.session()
         robot = self.robot()
-        self.say(f"session {session['name']!r} ({session['id'][:8]}) on robot {robot['name']}")
-        trained: dict[int, str] = {}  # round index -> policy trained after it
+        self.say(f"session {session['name']!r} ({session['id'][:8]}) on robot {robot['name']}"
+                 f", training preset {c.preset!r}")
         reason = ""
         while True:
             rounds = self._get(f"/sessions/{session['id']}/rounds")
             if not rounds:
-                rounds = [self._post(f"/sessions/{session['id']}/rounds", {"kind": "warmup"})]
-            current = rounds[-1]
-            target = c.warmup if current["kind"] == "warmup" else c.episodes_per_round
-            if current["status"] == "open":
-                self.fill(robot, session, current, target)
-                self._post(f"/rounds/{current['id']}/close")
+                rounds = [self._post(f"/sessions/{session['id']}/rounds", {
+                    "kind": "warmup", "episodes": c.warmup, "robot_id": robot["id"]})]
+            current = self.wait_round(robot, rounds[-1])
             dagger_rounds = sum(r["kind"] == "dagger" for r in rounds)
-            stats = self._get(f"/sessions/{session['id']}/statistics")
-            rec = stats["recommendation"]
-            finished = current["kind"] == "dagger" and (rec["stop"]
-                                                         or dagger_rounds >= c.max_rounds)
-            if finished:
+            rec = self._get(f"/sessions/{session['id']}/statistics")["recommendation"]
+            if current["kind"] == "dagger" and (rec["stop"] or dagger_rounds >= c.max_rounds):
                 reason = rec["reason"] if rec["stop"] else f"{c.max_rounds} DAgger rounds done"
                 self.say(f"stopping: {reason}")
                 break
             self.say(f"statistics: {rec['reason']}")
-            name = f"{session['name']}-round-{current['index']}"
-            policy_id = self.train(session, name, current["policy_id"],
-                                   c.finetune_steps if current["policy_id"] else None)
-            trained[current["index"]] = policy_id
-            self._post(f"/robots/{robot['id']}/commands",
-                       {"kind": "load_policy", "payload": {"policy_id": policy_id}})
-            self._post(f"/sessions/{session['id']}/rounds",
-                       {"kind": "dagger", "policy_id": policy_id})
-        final = None
-        if c.final_from_scratch:
-            final = self.train(session, f"{session['name']}-batched", None, None)
-        # Policies trained after each round, as recorded by the jobs (also after a restart).
-        for job in self._get("/jobs"):
-            name = str(job["params"].get("name", ""))
-            prefix = f"{session['name']}-round-"
-            if (job["session_id"] == session["id"] and name.startswith(prefix)
-                    and job["status"] == "succeeded"):
-                trained[int(name.removeprefix(prefix))] = str(job["result"]["policy_id"])
-        return AutopilotResult(session["id"], self.rows(session, trained), final, reason)
+            if current["training_job_id"] is None:
+                raise RuntimeError(f"round {current['index']} closed without its training "
+                                   "(its episodes were all discarded?)")
+            policy_id = self.wait_job(current["training_job_id"],
+                                      f"{session['name']}-round-{current['index']}")
+            self._post(f"/sessions/{session['id']}/rounds", {
+                "kind": "dagger", "policy_id": policy_id, "episodes": c.episodes_per_round,
+                "robot_id": robot["id"]})
+        final = self.final_policy(session, current)
+        return AutopilotResult(session["id"], self.rows(session, self._trained(session)),
+                               final, reason)
+
+    def _trained(self, session: dict[str, Any]) -> dict[int, str]:
+        """Round index -> the policy its training trained, as the rounds record it."""
+        trained = {}
+        for r in self._get(f"/sessions/{session['id']}/rounds"):
+            if r["training_job_id"] is not None:
+                job = self._get(f"/jobs/{r['training_job_id']}")
+                if job["status"] == "succeeded":
+                    trained[r["index"]] = str(job["result"]["policy_id"])
+        return trained
 
     def rows(self, session: dict[str, Any], trained: dict[int, str]) -> list[RoundRow]:
         stats = self._get(f"/sessions/{session['id']}/statistics")
@@ -267,9 +298,11 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--max-rounds", type=positive_int, default=5)
     p.add_argument("--session-name", default="autopilot")
     p.add_argument("--robot", default="sim-1", help="the control process's robot name")
-    p.add_argument("--train-params", type=json.loads, default={"config": "small"},
-                   help='training job params as JSON, e.g. \'{"config": "small", "steps": 3000}\'')
-    p.add_argument("--finetune-steps", type=positive_int)
+    p.add_argument("--preset", default="small",
+                   help="the server's training preset after each round (GET /training/presets;"
+                        " a lab adds its own with ROBOCOPILOT_TRAINING_PRESETS)")
+    p.add_argument("--method", choices=("continual", "batched"), default="continual",
+                   help="after a DAgger round: fine-tune its policy, or train from scratch")
     p.add_argument("--no-batched", action="store_true",
                    help="skip the final from-scratch training on all the data")
     p.add_argument("--out", type=Path, help="write the results JSON here")
@@ -283,13 +316,10 @@ def _cmd_autopilot(args: argparse.Namespace) -> int:
 
     if not args.token:
         raise UsageError("an operator token is needed: --token or ROBOCOPILOT_OPERATOR_TOKEN")
-    if not isinstance(args.train_params, dict):
-        raise UsageError("--train-params must be a JSON object")
     config = AutopilotConfig(task=args.task, warmup=args.warmup,
                              episodes_per_round=args.episodes_per_round,
                              max_rounds=args.max_rounds, session_name=args.session_name,
-                             robot=args.robot, train=args.train_params,
-                             finetune_steps=args.finetune_steps,
+                             robot=args.robot, preset=args.preset, method=args.method,
                              final_from_scratch=not args.no_batched)
     err = Console(stderr=True)
     with ApiClient(args.server, args.token) as client:

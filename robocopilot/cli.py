@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -181,6 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="serve clear HTTP off loopback (behind a TLS-terminating proxy)")
     up.add_argument("--viser-port", type=port, default=8080, help="3D view port")
     up.add_argument("--task", default="pick", help="pick, transport or kitchen")
+    up.add_argument("--cameras", type=image_size, metavar="HxW", default=(96, 128),
+                    help="the wrist cameras' size in the recordings (replayed on the episode "
+                         "page; default 96x128)")
+    up.add_argument("--no-cameras", action="store_true",
+                    help="record no camera video (the console still shows them live)")
     up.add_argument("--operator", choices=("simulated", "server"), default="simulated",
                     help="who holds the simulated leader when the console starts an episode")
     up.add_argument("--data-dir", help="database, artifacts and recordings "
@@ -197,9 +201,13 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--episodes-per-round", type=positive_int, default=10, help="autopilot: M")
     up.add_argument("--max-rounds", type=positive_int, default=5, help="autopilot")
     up.add_argument("--session-name", default="autopilot", help="autopilot")
-    up.add_argument("--train-params", type=json.loads, default={"config": "small"},
-                    help="autopilot: training job params (JSON)")
-    up.add_argument("--finetune-steps", type=positive_int, help="autopilot")
+    up.add_argument("--training-presets", metavar="TOML",
+                    help="the lab's training presets, beside the built-in ones "
+                         "(default: ROBOCOPILOT_TRAINING_PRESETS)")
+    up.add_argument("--preset", default="small",
+                    help="autopilot: the training preset after each round")
+    up.add_argument("--method", choices=("continual", "batched"), default="continual",
+                    help="autopilot: after a DAgger round, fine-tune or train from scratch")
     up.add_argument("--no-batched", action="store_true",
                     help="autopilot: skip the final from-scratch training on all the data")
     up.set_defaults(func=_cmd_up)

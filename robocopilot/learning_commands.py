@@ -5,10 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from robocopilot.args import UsageError, non_negative_int, positive_int, seed
+
+if TYPE_CHECKING:
+    from control.tasks.evaluation import EpisodeResult
 
 
 def add_commands(sub: Any) -> None:
@@ -40,6 +45,9 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--workers", type=positive_int, default=2, help="parallel processes")
     p.add_argument("--ddim-steps", type=positive_int, help="default: the checkpoint's")
+    p.add_argument("--episode-seconds", type=float,
+                   help="end each episode after this much simulated time (default: the "
+                        "task's own limit)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_cmd_evaluate)
 
@@ -134,12 +142,16 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     if args.task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
+    if args.episode_seconds is not None and not args.episode_seconds > 0:
+        raise UsageError(f"--episode-seconds must be positive, got {args.episode_seconds}")
     try:
         load_checkpoint(args.checkpoint)
     except CheckpointError as e:
         raise UsageError(str(e)) from None
-    summary = evaluate(args.checkpoint, args.task, args.episodes, args.seed, args.split,
-                       args.workers, args.ddim_steps)
+    with _episode_bar(f"evaluating on {args.task}", args.episodes) as on_episode:
+        summary = evaluate(args.checkpoint, args.task, args.episodes, args.seed, args.split,
+                           args.workers, args.ddim_steps, on_episode=on_episode,
+                           episode_seconds=args.episode_seconds)
     if args.json:
         print(json.dumps(summary.to_dict()))
         return 0
@@ -150,6 +162,27 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     for name, rate in summary.subtask_rates.items():
         print(f"  {name}: {rate:.0%}")
     return 0
+
+
+@contextmanager
+def _episode_bar(what: str, total: int) -> Iterator[Callable[[EpisodeResult], None]]:
+    """A live bar on stderr (stdout carries --json) over episodes as they end: done of
+    total, the success so far, the time left."""
+    from rich import progress
+    from rich.console import Console
+
+    bar = progress.Progress(progress.TextColumn("{task.description}"), progress.BarColumn(),
+                            progress.MofNCompleteColumn(), progress.TextColumn("{task.fields[ok]}"),
+                            progress.TimeRemainingColumn(), console=Console(stderr=True))
+    task = bar.add_task(what, total=total, ok="")
+    ended: list[bool] = []
+
+    def on_episode(result: EpisodeResult) -> None:
+        ended.append(result.success)
+        bar.update(task, advance=1, ok=f"success {sum(ended)}/{len(ended)}")
+
+    with bar:
+        yield on_episode
 
 
 def _cmd_teach(args: argparse.Namespace) -> int:

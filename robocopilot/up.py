@@ -235,7 +235,8 @@ def run(args: argparse.Namespace) -> int:
     from server.settings import Settings
 
     overrides = {"port": args.port, "host": args.host, "data_dir": args.data_dir,
-                 "tls_certfile": args.tls_cert, "tls_keyfile": args.tls_key}
+                 "tls_certfile": args.tls_cert, "tls_keyfile": args.tls_key,
+                 "training_presets": args.training_presets}
     try:
         settings = Settings.model_validate({k: v for k, v in overrides.items()
                                             if v is not None})
@@ -263,6 +264,8 @@ def run(args: argparse.Namespace) -> int:
     url = f"{'https' if settings.tls else 'http'}://{reach}:{settings.port}"
     env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(data_dir),
            "ROBOCOPILOT_PORT": str(settings.port), "PYTHONUNBUFFERED": "1"}
+    if settings.training_presets is not None:
+        env["ROBOCOPILOT_TRAINING_PRESETS"] = str(Path(settings.training_presets).resolve())
     server_argv = ["--host", settings.host, "--port", str(settings.port), "--no-access-log"]
     cafile = None
     if settings.tls:
@@ -283,6 +286,7 @@ def run(args: argparse.Namespace) -> int:
     sup.add(Child("control", [
         *me, "control", "--task", args.task, "--server", url, "--operator", args.operator,
         "--robot-name", "sim-1", "--out", str(data_dir / "outbox"),
+        *([] if args.no_cameras else ["--cameras", "{}x{}".format(*args.cameras)]),
         "--viser", str(args.viser_port)], {**env, "ROBOCOPILOT_CONTROL_TOKEN": tokens["control"]}))
     sup.add(Child("worker", [*me, "worker", "--server", url, "--name", "local-worker",
                              "--workdir", str(data_dir / "worker")],
@@ -293,9 +297,8 @@ def run(args: argparse.Namespace) -> int:
             *me, "autopilot", "--server", url, "--task", args.task, "--warmup", str(args.warmup),
             "--episodes-per-round", str(args.episodes_per_round),
             "--max-rounds", str(args.max_rounds), "--session-name", args.session_name,
-            "--train-params", json.dumps(args.train_params), "--out", str(result_file),
-            "--quiet", *(["--no-batched"] if args.no_batched else []),
-            *(["--finetune-steps", str(args.finetune_steps)] if args.finetune_steps else [])],
+            "--preset", args.preset, "--method", args.method, "--out", str(result_file),
+            "--quiet", *(["--no-batched"] if args.no_batched else [])],
             {**env, "ROBOCOPILOT_OPERATOR_TOKEN": tokens["operator"]}, once=True))
     print(f"console:  {url}/", flush=True)
     print(f"3D view:  http://127.0.0.1:{args.viser_port}", flush=True)

@@ -37,6 +37,7 @@ from server.api.routes import (
     console,
     episodes,
     events,
+    frames,
     health,
     jobs,
     policies,
@@ -47,6 +48,7 @@ from server.api.routes import (
 from server.artifacts import ArtifactStore, StoreFull
 from server.db import make_engine, session_factory, writing
 from server.events import Broker
+from server.frames import FrameStore
 from server.jobs import JobNotFound, JobStore
 from server.migrate import alembic_config
 from server.models import Role
@@ -59,7 +61,9 @@ API_PREFIX = "/api/v1"
 # The routes that take a raw upload (streamed to disk, under max_upload_bytes); every other
 # request body is JSON, under max_json_bytes.
 UPLOADS = (("POST", re.compile(API_PREFIX + "/episodes")),
-           ("PUT", re.compile(API_PREFIX + "/artifacts/[0-9a-f]{64}")))
+           ("PUT", re.compile(API_PREFIX + "/artifacts/[0-9a-f]{64}")),
+           # Bounded by max_frame_bytes in its route.
+           ("PUT", re.compile(API_PREFIX + "/robots/[^/]+/frames/[^/]+")))
 BOOTSTRAP_TOKEN_FILE = "admin-token"
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 
@@ -136,6 +140,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.login_limiter = LoginLimiter(settings.login_max_failures,
                                                    settings.login_window_seconds)
             app.state.broker = Broker(settings.sse_queue_size, loop=asyncio.get_running_loop())
+            app.state.frames = FrameStore()
             app.state.jobs = JobStore(factory, QueuePolicy(
                 lease=timedelta(seconds=settings.lease_seconds),
                 backoff=timedelta(seconds=settings.backoff_seconds),
@@ -161,7 +166,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                                                "Content-Type"])
     api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(deps.json_body)])
     for module in (health, tokens, sessions, episodes, artifacts, policies, jobs, robots,
-                   events, console):
+                   frames, events, console):
         api.include_router(module.router)
     app.include_router(api)
     # Last, so every API route matches before the catch-all file mount.
@@ -213,6 +218,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             spec = get_openapi(title=app.title, version=app.version,
                                description=app.description, routes=app.routes)
             app.openapi_schema = document(spec)
+            # The presets are the lab's (settings), so the document names this server's.
+            plan = app.openapi_schema["components"]["schemas"]["TrainingPlan"]
+            plan["properties"]["preset"]["enum"] = sorted(settings.presets)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

@@ -21,6 +21,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy import Enum as SAEnum
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -200,6 +201,8 @@ class Round(Base):
     robot_id: Mapped[str | None] = mapped_column(ForeignKey("robots.id", ondelete="SET NULL"))
     training_job_id: Mapped[str | None] = mapped_column(
         ForeignKey("training_jobs.id", ondelete="SET NULL"))
+    # On a real robot, the next episode waits for the operator to say the scene is reset.
+    awaiting_reset: Mapped[bool] = mapped_column(default=False, server_default=false())
 
 
 class Artifact(Base):

@@ -27,7 +27,7 @@ from server.models import (
     TrainingJob,
     utcnow,
 )
-from server.rounds import RoundState, Step, TrainingPlan, job_name, next_step, training_after
+from server.rounds import RoundState, Step, job_name, next_step, read_plan, training_after
 
 Event = tuple[str, Any]  # (kind, row) for the broker, serialised by the caller
 
@@ -43,14 +43,22 @@ def check_task(robot: Robot, teaching: TeachingSession) -> None:
                             f"{teaching.task}")
 
 
-def advance(db: Session, round_id: str) -> list[Event]:
-    """Whatever follows the round's last event: start its next episode, or close it."""
+def advance(db: Session, round_id: str, *, opened: bool = False,
+            reset_confirmed: bool = False) -> list[Event]:
+    """Whatever follows the round's last event (it ``opened``, an episode was stored, the
+    operator confirmed the scene is reset): start its next episode, wait for the reset,
+    or close it."""
     rnd = db.get(Round, round_id, with_for_update=True)
     if rnd is None:
         return []
     kept = _kept(db, rnd.id)
+    robot = db.get(Robot, rnd.robot_id) if rnd.robot_id is not None else None
     step = next_step(RoundState(rnd.kind, RoundStatus(rnd.status), rnd.target_episodes,
-                                kept, rnd.robot_id))
+                                kept, rnd.robot_id, resets_itself=not _real(robot)),
+                     opened=opened, reset_confirmed=reset_confirmed)
+    waited = rnd.awaiting_reset
+    rnd.awaiting_reset = step is Step.AWAIT_RESET
+    changed = [("round", rnd)] if waited != rnd.awaiting_reset else []
     if step is Step.START_EPISODE:
         assert rnd.robot_id is not None
         command = RobotCommand(robot_id=rnd.robot_id, kind=CommandKind.START_EPISODE,
@@ -59,10 +67,16 @@ def advance(db: Session, round_id: str) -> list[Event]:
                                issued_by=f"round {rnd.index} ({kept + 1} of "
                                          f"{rnd.target_episodes})")
         db.add(command)
-        return [("command", command)]
+        return [("command", command), *changed]
     if step is Step.CLOSE:
         return close(db, rnd)
-    return []
+    return changed
+
+
+def _real(robot: Robot | None) -> bool:
+    """A real robot, whose scene a person resets (an emulated one counts: it runs the
+    hardware path, confirmation included)."""
+    return robot is not None and robot.backend == "hardware"
 
 
 def close(db: Session, rnd: Round) -> list[Event]:
@@ -70,6 +84,7 @@ def close(db: Session, rnd: Round) -> list[Event]:
     closing = rnd.status != RoundStatus.CLOSED
     if closing:
         rnd.status, rnd.ended_at = RoundStatus.CLOSED, utcnow()
+        rnd.awaiting_reset = False
     job = _training(db, rnd)
     # The round's event after its job's: it names the job (a round closed earlier by hand,
     # closed again with a plan set since, changes by its job alone).
@@ -83,7 +98,8 @@ def _training(db: Session, rnd: Round) -> TrainingJob | None:
     if (teaching is None or teaching.training is None or rnd.training_job_id is not None
             or not _kept(db, rnd.id)):
         return None
-    spec = training_after(rnd.kind, rnd.policy_id, TrainingPlan(**teaching.training),
+    plan, preset = read_plan(teaching.training)
+    spec = training_after(rnd.kind, rnd.policy_id, plan, preset,
                           job_name(teaching.name, rnd.index))
     if spec is None:
         return None

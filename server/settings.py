@@ -5,8 +5,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pydantic import Field, model_validator
+from pydantic import Field, PrivateAttr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from contract.training_presets import Preset, PresetError, load_presets
 
 
 def default_data_dir() -> Path:
@@ -36,6 +38,8 @@ class Settings(BaseSettings):
     # each client on its own. Empty: none (a client could forge its address).
     forwarded_allow_ips: list[str] = Field(default_factory=list)
     max_upload_bytes: int = Field(default=4 << 30, gt=0)
+    # A live camera frame (JPEG) from a control process; kept in memory, the latest only.
+    max_frame_bytes: int = Field(default=1 << 20, gt=0)
     # Every other request body is JSON: bounded small, before it is read or parsed.
     max_json_bytes: int = Field(default=1 << 20, gt=0)
     # Browsers from other origins are refused unless listed here.
@@ -51,6 +55,10 @@ class Settings(BaseSettings):
     # gets 429 for tokens it has not already used successfully (server/ratelimit.py).
     login_max_failures: int = Field(default=20, ge=1)
     login_window_seconds: float = Field(default=60.0, gt=0)
+    # The lab's own training presets (a TOML file, contract.training_presets), offered
+    # beside the built-in ones.
+    training_presets: Path | None = None
+    _presets: dict[str, Preset] = PrivateAttr(default_factory=dict)
     dev_mode: bool = Field(default=False, description="echo SQL and log at debug level")
     # Sync routes run on a thread pool. A request's dependencies, route and teardown each
     # take a turn on it, so the pool must stay larger than the requests admitted at once,
@@ -69,6 +77,19 @@ class Settings(BaseSettings):
             if file is not None and not Path(file).is_file():
                 raise ValueError(f"TLS file {file} does not exist")
         return self
+
+    @model_validator(mode="after")
+    def _load_presets(self) -> Settings:
+        try:
+            self._presets = load_presets(self.training_presets)
+        except PresetError as exc:
+            raise ValueError(str(exc)) from exc
+        return self
+
+    @property
+    def presets(self) -> dict[str, Preset]:
+        """The training presets a session may choose, by name."""
+        return self._presets
 
     @property
     def tls(self) -> bool:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -37,3 +39,34 @@ def record_episode(root: Path, session_id: str, round_id: str | None = None,
 
 def episode_archive(root: Path, session_id: str, **kwargs: object) -> bytes:
     return pack(record_episode(root, session_id, **kwargs))  # type: ignore[arg-type]
+
+
+class Requester(Protocol):
+    """httpx.Client, or the server's TestClient: what register_policy sends with."""
+
+    def put(self, url: str, **kwargs: Any) -> Any: ...
+
+    def post(self, url: str, **kwargs: Any) -> Any: ...
+
+
+def register_policy(client: Requester, worker_token: str, name: str,
+                    session_id: str | None = None) -> dict[str, Any]:
+    """A policy as a worker registers one (its checkpoint uploaded first): rounds that a
+    policy drives need one. ``client``'s base URL is the server's."""
+    blob = f"{name}'s checkpoint".encode()
+    sha = hashlib.sha256(blob).hexdigest()
+    put = client.put(f"/api/v1/artifacts/{sha}", content=blob, headers=auth(worker_token))
+    assert put.status_code in (200, 201), put.text
+    created = client.post("/api/v1/policies", headers=auth(worker_token), json={
+        "name": name, "checkpoint_sha256": sha, "session_id": session_id})
+    assert created.status_code in (200, 201), created.text
+    return dict(created.json())
+
+
+def register_robot(client: Requester, control_token: str, name: str, backend: str = "sim",
+                   task: str = "pick") -> dict[str, Any]:
+    """A robot as its control process registers it."""
+    made = client.post("/api/v1/robots", headers=auth(control_token), json={
+        "name": name, "backend": backend, "task": task})
+    assert made.status_code == 200, made.text
+    return dict(made.json())

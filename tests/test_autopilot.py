@@ -27,9 +27,18 @@ PER_ROUND = 4
 # in 0.38 s. On a 2-core VM the person's share of the two DAgger rounds' steps was 86 % then
 # 47 % with these settings, 96 % then 41 % with 800 + 400 steps; with 600 + 300 steps, or
 # with 800 + 400 steps of a (32, 64, 128) U-Net, it stayed at 96 %.
-TRAIN = {"config": "small", "steps": 1000, "lr": 0.003, "val_fraction": 0.0,
-         "policy": {"down_dims": [64, 128]}}
-FINETUNE_STEPS = 500
+# The lab's preset, in its presets file: the rounds train with it by themselves.
+PRESETS = """
+[autopilot-test]
+description = "1000 steps of a two-level U-Net, fine-tunes of 500"
+finetune_steps = 500
+[autopilot-test.params]
+config = "small"
+steps = 1000
+lr = 0.003
+val_fraction = 0.0
+policy = { down_dims = [64, 128] }
+"""
 
 
 def _sha256(path: Path) -> str:
@@ -42,13 +51,16 @@ def _sha256(path: Path) -> str:
 
 def test_autopilot_teaches_a_session_and_the_store_holds_it_all(tmp_path: Path) -> None:
     data = tmp_path / "data"
+    (tmp_path / "presets.toml").write_text(PRESETS)
     proc = subprocess.run(
         [sys.executable, "-m", "robocopilot.cli", "up", "--data-dir", str(data),
          "--port", str(free_port()), "--viser-port", str(free_port()), "--task", "pick",
          "--autopilot", "--exit-when-done", "--json", "--warmup", str(WARMUP),
          "--episodes-per-round", str(PER_ROUND), "--max-rounds", "2",
-         "--train-params", json.dumps(TRAIN), "--finetune-steps", str(FINETUNE_STEPS),
-         "--no-batched"],
+         "--training-presets", str(tmp_path / "presets.toml"), "--preset", "autopilot-test",
+         # No camera video: the policy learns from joints here, and rendering and encoding
+         # two cameras each step on two loaded cores slowed every episode.
+         "--no-cameras", "--no-batched"],
         # One torch thread per process: beside the other tests on two cores, the worker's
         # default of one per core oversubscribes them and trains several times slower.
         env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True,
@@ -82,6 +94,9 @@ def test_autopilot_teaches_a_session_and_the_store_holds_it_all(tmp_path: Path) 
         assert _sha256(blob) == episode.artifact_sha256
         unpacked = unpack_file(blob, tmp_path / "unpacked" / episode.id, 1 << 32)
         assert verify(unpacked) and unpacked.name == episode.id
-    assert {p.id for p in policies} == {warm["trained_policy_id"], first["trained_policy_id"]}
+    # Continual DAgger's policy to deploy: the last round's fine-tune, on everything.
+    assert result["final_policy_id"] == second["trained_policy_id"] is not None
+    assert {p.id for p in policies} == {warm["trained_policy_id"], first["trained_policy_id"],
+                                        second["trained_policy_id"]}
     for policy in policies:
         assert _sha256(store.path(policy.checkpoint_sha256)) == policy.checkpoint_sha256

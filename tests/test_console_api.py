@@ -24,20 +24,23 @@ HUMAN = range(10, 16)  # the human drives these steps
 
 
 def record_episode(root: Path, session_id: str, round_id: str | None, steps: int = STEPS,
-                   success: bool | None = None) -> bytes:
+                   success: bool | None = None,
+                   cameras: dict[str, tuple[int, int]] | None = None) -> bytes:
     """A packed episode from the real recorder; the human's action is 1 away from the
-    proposal, and the policy had no proposal at step 0."""
+    proposal, and the policy had no proposal at step 0. Each camera's frame i is grey i*5."""
     recorder = EpisodeRecorder(root, SCHEMA, task="pick", session_id=session_id,
-                               operator="sim", fps=10, cameras={}, round_id=round_id, seed=1,
-                               realtime=False)
+                               operator="sim", fps=10, cameras=cameras or {},
+                               round_id=round_id, seed=1, realtime=False)
     recorder.start()
     for i in range(steps):
         human = i in HUMAN
         proposal = np.full(2, np.nan if i == 0 else i, np.float32)
         action = proposal + (np.array([1, 0], np.float32) if human else 0)
+        frames = {name: np.full((h, w, 3), 5 * i, np.uint8)
+                  for name, (h, w) in (cameras or {}).items()}
         recorder.append({"t": i / 10, "source": Source.HUMAN if human else Source.POLICY,
                          "mode": Mode.POLICY, "follower_position": np.full(2, i, np.float32),
-                         "action": np.nan_to_num(action), "proposal": proposal})
+                         "action": np.nan_to_num(action), "proposal": proposal}, frames)
     return pack(recorder.finish(Labels(success=success, subtasks={"grasp": None,
                                                                   "place": None})))
 
@@ -75,6 +78,36 @@ def episode_id(client: TestClient, tokens: dict[Role, str],
                            headers=auth(tokens[Role.CONTROL]))
     assert response.status_code == 201, response.text
     return str(response.json()["id"])
+
+
+def test_an_episodes_videos_are_replayed_from_its_archive(
+        client: TestClient, tokens: dict[Role, str], tmp_path: Path) -> None:
+    import av
+
+    op, viewer = auth(tokens[Role.OPERATOR]), auth(tokens[Role.VIEWER])
+    sid = client.post("/api/v1/sessions", json={"name": "cams", "task": "pick"}, headers=op
+                      ).json()["id"]
+    cameras = {"left_wrist": (32, 48), "right_wrist": (16, 16)}
+    stored = client.post("/api/v1/episodes", headers=auth(tokens[Role.CONTROL]),
+                         content=record_episode(tmp_path, sid, None, cameras=cameras)).json()
+    base = f"/api/v1/console/episodes/{stored['id']}"
+    assert client.get(f"{base}/trace", headers=viewer).json()["cameras"] == sorted(cameras)
+    video = client.get(f"{base}/videos/left_wrist", headers=viewer)
+    assert video.status_code == 200 and video.headers["content-type"] == "video/mp4"
+    (tmp_path / "left.mp4").write_bytes(video.content)
+    with av.open(str(tmp_path / "left.mp4")) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(frames) == STEPS and frames[0].shape == (32, 48, 3)
+    assert abs(int(frames[20].mean()) - 100) < 8  # frame i of step i
+    missing = client.get(f"{base}/videos/nose", headers=viewer)
+    assert missing.status_code == 404 and "video of camera nose" in missing.text
+    assert client.get(f"{base}/videos/..%2Fmeta", headers=viewer).status_code in (404, 422)
+    assert client.get(f"{base}/videos/left_wrist").status_code == 401
+    # A stored archive that cannot be read says so, and is not "missing".
+    store = client.app.state.store  # type: ignore[attr-defined]
+    store.path(stored["artifact_sha256"]).write_bytes(b"garbage")
+    broken = client.get(f"{base}/videos/left_wrist", headers=viewer)
+    assert broken.status_code == 422 and "cannot be read" in broken.text
 
 
 def test_trace_gives_every_source_run_and_the_disagreement(

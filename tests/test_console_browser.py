@@ -14,6 +14,7 @@ import httpx
 import pytest
 from playwright.sync_api import Page, expect
 from services import ServerThread
+from srvtest import register_policy
 from test_console_api import record_episode
 
 from server import manage
@@ -48,7 +49,10 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
         c = Console(server.url, tokens, "", "", [])
         c.session_id = c.api("POST", "/sessions", json={"name": "seeded picking", "task": "pick"}
                              )["id"]
-        round_id = c.api("POST", f"/sessions/{c.session_id}/rounds", json={"kind": "dagger"})["id"]
+        with httpx.Client(base_url=server.url) as http:
+            policy = register_policy(http, tokens[Role.WORKER], "seeded-policy", c.session_id)
+        round_id = c.api("POST", f"/sessions/{c.session_id}/rounds",
+                         json={"kind": "dagger", "policy_id": policy["id"]})["id"]
         root = tmp_path_factory.mktemp("episodes")
         for _ in range(EPISODES):
             c.episode_ids.append(c.api("POST", "/episodes", Role.CONTROL,
@@ -276,13 +280,121 @@ def test_a_round_that_runs_itself_is_started_from_the_console(page: Page, consol
     page.click("#create-session button[type=submit]")
     expect(page.locator("h1")).to_have_text("self-running")
     [made] = [s for s in console.api("GET", "/sessions") if s["name"] == "self-running"]
-    assert made["training"] == {"preset": "quick", "method": "batched", "auto": True}
+    assert {k: made["training"][k] for k in ("preset", "method", "auto")} == {
+        "preset": "quick", "method": "batched", "auto": True}
+    assert made["training"]["settings"]["params"] == {"config": "small", "steps": 800}
     page.fill("#round-episodes", "3")
     page.click("#start-warmup")
-    expect(page.locator("#rounds .round.open")).to_contain_text("runs 3 episodes")
+    expect(page.locator("#rounds .round.open")).to_contain_text("0 of 3 episodes")
     [rnd] = console.api("GET", f"/sessions/{made['id']}/rounds")
     assert (rnd["target_episodes"], rnd["robot_id"]) == (3, console.robot_id)
     starts = [c for c in console.api("GET", f"/robots/{console.robot_id}/commands")
               if c["payload"].get("round_id") == rnd["id"]]
     assert [c["kind"] for c in starts] == ["start_episode"]  # one at a time
     page.screenshot(path=str(tmp_path / "self-running-round.png"), full_page=True)
+
+
+def test_the_robot_panel_shows_each_camera_live(page: Page, console: Console) -> None:
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    def frame(value: int) -> bytes:
+        out = io.BytesIO()
+        Image.fromarray(np.full((60, 80, 3), value, np.uint8)).save(out, format="JPEG")
+        return out.getvalue()
+
+    def send(camera: str, value: int) -> None:
+        response = httpx.put(f"{console.url}/api/v1/robots/{console.robot_id}/frames/{camera}",
+                             content=frame(value), timeout=10, headers={
+                                 "Authorization": f"Bearer {console.tokens[Role.CONTROL]}",
+                                 "Content-Type": "image/jpeg"})
+        assert response.status_code == 204, response.text
+
+    login(page, console, Role.VIEWER)  # watching is enough to see them
+    page.goto(f"{console.url}/#/sessions/{console.session_id}")
+    expect(page.locator("#robot-panel")).to_be_visible()
+    send("left_wrist", 30)
+    send("right_wrist", 220)
+    left, right = page.locator("#camera-left_wrist"), page.locator("#camera-right_wrist")
+    expect(left).to_be_visible()
+    expect(right).to_be_visible()
+    shade = ("(img) => { const c = document.createElement('canvas'); c.width = img.naturalWidth;"
+             " c.height = img.naturalHeight; const g = c.getContext('2d'); g.drawImage(img, 0, 0);"
+             " return g.getImageData(5, 5, 1, 1).data[0]; }")
+    page.wait_for_function("() => document.querySelector('#camera-right_wrist').naturalWidth > 0")
+    assert abs(right.evaluate(shade) - 220) < 10
+    # A new frame replaces the old one in place.
+    send("left_wrist", 150)
+    page.wait_for_function(f"() => {{ const i = document.querySelector('#camera-left_wrist');"
+                           f" return i.naturalWidth > 0 && ({shade})(i) > 120; }}")
+    expect(page.locator("#robot-cameras img")).to_have_count(2)
+
+
+def test_an_episode_replays_its_cameras_in_step_with_who_drove(page: Page, console: Console,
+                                                               tmp_path: Path) -> None:
+    """Frame i of the recorded video is step i (grey 5·i): the scrubber moves the video,
+    the cursor on the timeline and the readout of who drove together."""
+    from test_console_api import HUMAN
+
+    archive = record_episode(tmp_path, console.session_id, None,
+                             cameras={"left_wrist": (32, 48), "right_wrist": (32, 48)})
+    episode = console.api("POST", "/episodes", Role.CONTROL, content=archive)
+    login(page, console, Role.VIEWER)
+    page.goto(f"{console.url}/#/episodes/{episode['id']}")
+    expect(page.locator("#replay video")).to_have_count(2)
+    page.wait_for_function("() => [...document.querySelectorAll('#replay video')]"
+                           ".every((v) => v.readyState >= 2)")
+    grey = ("(v) => { const c = document.createElement('canvas'); c.width = v.videoWidth;"
+            " c.height = v.videoHeight; const g = c.getContext('2d'); g.drawImage(v, 0, 0);"
+            " return g.getImageData(10, 10, 1, 1).data[0]; }")
+
+    def scrub(step: int) -> None:
+        page.locator("#replay-step").fill(str(step))
+        page.wait_for_function("() => [...document.querySelectorAll('#replay video')]"
+                               ".every((v) => !v.seeking && v.readyState >= 2)")
+
+    human = next(iter(HUMAN)) + 1
+    scrub(human)
+    expect(page.locator("#replay-readout")).to_have_text(
+        f"step {human} · {human / 10:.1f} s · human drove")
+    assert abs(page.locator("#video-left_wrist").evaluate(grey) - 5 * human) <= 6
+    scrub(30)
+    expect(page.locator("#replay-readout")).to_have_text("step 30 · 3.0 s · policy drove")
+    for camera in ("left_wrist", "right_wrist"):
+        assert abs(page.locator(f"#video-{camera}").evaluate(grey) - 150) <= 6
+    cursor = page.locator("#control-timeline line.cursor")
+    expect(cursor).to_have_attribute("visibility", "visible")
+    runs = page.locator("#control-timeline rect.run")
+    # The cursor stands inside the run of steps 16-39 (the policy's, after the take-over).
+    x = float(cursor.get_attribute("x1") or "nan")
+    last = runs.last
+    left = float(last.get_attribute("x") or "nan")
+    assert left < x < left + float(last.get_attribute("width") or "nan")
+
+
+def test_on_a_real_robot_the_operator_confirms_each_reset_from_the_console(
+        page: Page, console: Console, tmp_path: Path) -> None:
+    real = console.api("POST", "/robots", Role.CONTROL,
+                       json={"name": "real-1", "backend": "hardware", "task": "pick"})
+    session = console.api("POST", "/sessions", json={"name": "hardware round", "task": "pick"})
+    rnd = console.api("POST", f"/sessions/{session['id']}/rounds",
+                      json={"kind": "warmup", "episodes": 2, "robot_id": real["id"]})
+    login(page, console, Role.OPERATOR)
+    page.goto(f"{console.url}/#/sessions/{session['id']}")
+    expect(page.locator("#rounds .round.open")).to_have_count(1)
+    expect(page.locator("#reset-request")).to_be_hidden()  # its first episode runs
+    console.api("POST", "/episodes", Role.CONTROL,
+                content=record_episode(tmp_path, session["id"], rnd["id"]))
+    banner = page.locator("#reset-request")
+    expect(banner).to_contain_text("Reset the scene for episode 2 of 2")  # live, over SSE
+
+    def starts() -> int:
+        return sum(1 for c in console.api("GET", f"/robots/{real['id']}/commands")
+                   if c["kind"] == "start_episode" and c["payload"]["round_id"] == rnd["id"])
+
+    assert starts() == 1
+    page.click("#next-episode")
+    expect(banner).to_be_hidden()
+    assert starts() == 2

@@ -1,13 +1,15 @@
 """The console as the lab uses it, end to end in headless Chromium: a real uvicorn server,
 a real control process on the simulation (with its Viser view) and a real training worker.
-Log in, create a session, run a warm-up round with the simulated operator and see its
-episode appear live, label it with the keyboard, see the statistics update, enqueue a
-training job and watch it finish, deploy the policy, run a DAgger episode with it and see
-the policy's proposed action move in the embedded 3D view."""
+The teaching loop with console buttons only (paper, Algorithm 1): log in, create a session
+that trains after each round, run a warm-up round of 3 demonstrations that runs its
+episodes one after another and trains by itself, see them appear live and label one with
+the keyboard, find the trained policy chosen for the next round, run a DAgger round with it
+and see its proposed action move in the embedded 3D view, and its fine-tune follow.
+Screenshots of each step are kept with the test's files; no console error is allowed
+(tests/conftest.py's page)."""
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import subprocess
@@ -32,17 +34,31 @@ pytestmark = pytest.mark.slow
 
 TASK = "transport"
 
-# A tiny network, so that the worker's job takes seconds on a CPU.
-JOB_PARAMS = {"steps": 30, "batch_size": 8, "lr": 3e-3, "warmup_steps": 2, "val_every": 10,
-              "checkpoint_every": 10, "val_fraction": 0.5,
-              "policy": {"down_dims": [16, 32], "kernel_size": 3, "n_groups": 4,
-                         "step_embed_dim": 16, "lowdim_feature_dim": 16}}
+# The lab's presets file gives the session a tiny network's training, so that each round's
+# job takes seconds on a CPU.
+PRESETS = """
+[e2e]
+description = "thirty steps of a tiny network: seconds on a CPU"
+finetune_steps = 20
+[e2e.params]
+steps = 30
+batch_size = 8
+lr = 3e-3
+warmup_steps = 2
+val_every = 10
+checkpoint_every = 10
+val_fraction = 0.5
+policy = { down_dims = [16, 32], kernel_size = 3, n_groups = 4, step_embed_dim = 16, \
+lowdim_feature_dim = 16 }
+"""
+WARMUP = 3
 
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     root = tmp_path_factory.mktemp("e2e")
-    settings = Settings(data_dir=root / "server")
+    (root / "presets.toml").write_text(PRESETS)
+    settings = Settings(data_dir=root / "server", training_presets=root / "presets.toml")
     manage.db_upgrade(settings)
     tokens = {role: manage.create_token(settings, role, f"t-{role.value}",
                                         operator=f"{role.value}-person")
@@ -61,6 +77,9 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
              # on the leader) rather than step in at its first disagreement.
              "--operator-epsilon", "10", "--operator-patience", "8",
              "--robot-name", "sim-e2e", "--out", str(root / "outbox"),
+             # Recorded wrist cameras (small: the loop renders them each step), for the
+             # episode page's replay.
+             "--cameras", "48x64",
              "--viser", str(viser_port)],
             env={**env, "ROBOCOPILOT_CONTROL_TOKEN": tokens[Role.CONTROL]},
             stdout=logs[0], stderr=subprocess.STDOUT)
@@ -127,21 +146,42 @@ def _job_progress(api: httpx.Client) -> object:
     return [(j["status"], j["progress"], j["attempts"], len(j["log_tail"])) for j in jobs]
 
 
-def _job_settled(api: httpx.Client) -> bool:
-    jobs = api.get("/jobs").json()
-    return bool(jobs) and jobs[0]["status"] not in ("queued", "running")
+def _round_progress(stack: dict[str, Any], session_id: str) -> object:
+    """What a round that runs itself changes: its robot's episode, its episodes stored, and
+    its training job's state."""
+    api = stack["api"]
+    return (_robot_progress(stack), len(api.get("/episodes", params={"session_id": session_id})
+                                        .json()), _job_progress(api))
+
+
+def _round(api: httpx.Client, session_id: str, index: int) -> dict[str, Any]:
+    return dict(api.get(f"/sessions/{session_id}/rounds").json()[index])
+
+
+def _trained(api: httpx.Client, rnd: dict[str, Any]) -> bool:
+    job_id = rnd["training_job_id"]
+    return job_id is not None and api.get(f"/jobs/{job_id}").json()["status"] not in (
+        "queued", "running")
 
 
 def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: Path) -> None:
     api, url = stack["api"], stack["url"]
+    step = iter(range(1, 100))
+
+    def shot(name: str) -> None:
+        page.screenshot(path=str(tmp_path / f"{next(step):02d}-{name}.png"), full_page=True)
+
     page.goto(url + "/")
     page.fill("#token", stack["tokens"][Role.OPERATOR])
     page.click("#login button[type=submit]")
     expect(page.locator("#live")).to_have_text("live")
 
-    # A session, and a warm-up round in which the simulated operator demonstrates.
+    # A session that trains after each round, from the lab's preset.
     page.fill("#new-session-name", "e2e teaching")
     expect(page.locator("#new-session-task")).to_have_value(TASK)  # what the robot runs
+    page.select_option("#new-session-preset", "e2e")
+    page.select_option("#new-session-method", "continual")
+    shot("new-session")
     page.click("#create-session button[type=submit]")
     expect(page.locator("h1")).to_have_text("e2e teaching")
     session_id = page.evaluate("location.hash").rsplit("/", 1)[-1]
@@ -151,52 +191,64 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     expect(page.locator("#viser-login")).to_contain_text("Logged in to the 3D view as")
     assert "%2Flogin%2Frcv1." in (page.locator("#viser").get_attribute("src") or "")
     expect(page.locator("#rounds")).to_contain_text("No rounds yet")
+    # No policy yet, so no DAgger round: the warm-up comes first.
+    expect(page.locator("#round-policy")).to_have_value("")
+    expect(page.locator("#start-dagger")).to_be_disabled()
+
+    # A warm-up of 3 demonstrations: one Start, and the round runs them one after another.
+    page.fill("#round-episodes", str(WARMUP))
     page.click("#start-warmup")
-    expect(page.locator("#rounds .round.open")).to_have_count(1, timeout=20_000)
-    page.click("#start-episode")
+    expect(page.locator("#rounds .round.open .round-progress")).to_contain_text(
+        f"of {WARMUP} episodes", timeout=20_000)
     rows = page.locator("#episodes-table tbody tr[data-id]")
     # As long as the robot records, a slow machine is only slow (a seed may run beside).
-    wait_while_moving(lambda: rows.count() >= 1, lambda: _robot_progress(stack),
-                      "the warm-up episode")
-    expect(rows).to_have_count(1)  # live, over SSE
-    expect(page.locator("#statistics")).to_contain_text("1 episodes")
-    # The recording came labelled by the simulated operator's own judgement; the person
-    # overrules it from the keyboard.
+    wait_while_moving(lambda: rows.count() >= 1, lambda: _round_progress(stack, session_id),
+                      "the warm-up's first episode")
+    # What the policy will see: the wrist cameras, live in the robot panel.
+    cameras = page.locator("#robot-cameras img")
+    expect(cameras).to_have_count(2)
+    page.wait_for_function("() => [...document.querySelectorAll('#robot-cameras img')]"
+                           ".every((i) => i.complete && i.naturalWidth > 0)", timeout=60_000)
+    shot("warmup-running")
+    wait_while_moving(lambda: rows.count() >= WARMUP,
+                      lambda: _round_progress(stack, session_id), "the warm-up's episodes")
+    expect(rows).to_have_count(WARMUP)  # live, over SSE
+    expect(page.locator("#rounds .round.closed .round-progress")).to_have_text(
+        f"{WARMUP} of {WARMUP} episodes")
+    expect(page.locator("#statistics")).to_contain_text(f"{WARMUP} episodes")
+    # The recordings came labelled by the simulated operator's own judgement; the person
+    # overrules one from the keyboard.
     expect(rows.nth(0).locator(".label-cell")).to_have_text("success")
-    expect(page.locator("#statistics")).to_contain_text("success 100 %")
     page.keyboard.press("f")
     expect(rows.nth(0).locator(".label-cell")).to_have_text("failure")
-    expect(page.locator("#statistics")).to_contain_text("success 0 %")
-    [episode] = api.get("/episodes", params={"session_id": session_id}).json()
-    assert episode["success"] is False and episode["labelled_by"] == "operator-person"
-    page.click("#stop-round")
-    expect(page.locator("#rounds .round.open")).to_have_count(0, timeout=20_000)
+    demos = api.get("/episodes", params={"session_id": session_id}).json()
+    successes = sum(1 for e in demos if e["success"])
+    expect(page.locator("#statistics")).to_contain_text(
+        f"success {100 * successes / WARMUP:.0f} %")
+    labelled = api.get(f"/episodes/{rows.nth(0).get_attribute('data-id')}").json()
+    assert labelled["success"] is False and labelled["labelled_by"] == "operator-person"
 
-    # Training through the queue: enqueue, watch it run to the end, deploy the policy.
-    page.goto(f"{url}/#/training")
-    page.select_option("#job-kind", "from_scratch")
-    page.select_option("#job-session", session_id)
-    page.fill("#job-params", json.dumps(JOB_PARAMS))
-    page.click("#enqueue button[type=submit]")
-    job = page.locator("#jobs tbody tr").first
-    wait_while_moving(lambda: _job_settled(api), lambda: _job_progress(api),
-                      "the training job")
-    expect(job.locator(".badge")).to_have_text("succeeded")
-    policy_row = page.locator("#policies tbody tr").first
-    expect(policy_row).not_to_contain_text("No policies yet")
+    # The closed round trained by itself, from the preset: behaviour cloning from scratch.
+    wait_while_moving(lambda: _trained(api, _round(api, session_id, 0)),
+                      lambda: _round_progress(stack, session_id), "the warm-up's training")
+    warmup = _round(api, session_id, 0)
+    job = api.get(f"/jobs/{warmup['training_job_id']}").json()
+    assert (job["kind"], job["status"], job["params"]["steps"]) == ("from_scratch",
+                                                                     "succeeded", 30)
+    expect(page.locator("#rounds .round.closed")).to_contain_text("trained by job")
     [policy] = api.get("/policies").json()
-    policy_row.locator("button.deploy").click()
+    assert policy["job_id"] == job["id"] and policy["session_id"] == session_id
+    # ...and its policy is the next round's, without a click.
+    expect(page.locator("#round-policy")).to_have_value(policy["id"])
+    expect(page.locator("#start-dagger")).to_be_enabled()
+    shot("warmup-trained")
 
-    # A DAgger round with that policy: its proposal moves in the 3D view.
-    page.goto(f"{url}/#/sessions/{session_id}")
-    _view_loaded(page)
-    page.select_option("#round-policy", policy["id"])
+    # A DAgger round of one episode with that policy: its proposal moves in the 3D view.
+    before = _view(page)
+    assert not _path_pixels(before).any()  # no policy has proposed anything yet
+    page.fill("#round-episodes", "1")
     page.click("#start-dagger")
     expect(page.locator("#rounds .round.open.kind-dagger")).to_have_count(1, timeout=20_000)
-    before = _view(page)
-    page.screenshot(path=str(tmp_path / "before-dagger.png"), full_page=True)
-    assert not _path_pixels(before).any()  # no policy has proposed anything yet
-    page.click("#start-episode")
     # The tiny policy is poor, so the simulated operator takes over; the policy goes on
     # proposing either way, and the view draws it.
     shown = page.locator("#robot-mode")  # its text, as the DOM holds it (CSS upper-cases it)
@@ -221,11 +273,31 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
         moved = int((_path_pixels(first) ^ _path_pixels(frame)).sum())
         if moved > 20:
             break
-    page.screenshot(path=str(tmp_path / "dagger.png"), full_page=True)
+    shot("dagger-proposal")
     assert _path_pixels(first).sum() >= 50, "no proposed path was drawn"
     assert moved > 20, "the proposed path did not move"
-    wait_while_moving(lambda: rows.count() >= 2, lambda: _robot_progress(stack),
-                      "the DAgger episode")
-    expect(rows).to_have_count(2)
+    wait_while_moving(lambda: rows.count() >= WARMUP + 1,
+                      lambda: _round_progress(stack, session_id), "the DAgger episode")
+    expect(rows).to_have_count(WARMUP + 1)
     stored = api.get("/episodes", params={"session_id": session_id}).json()
     assert {e["policy_id"] for e in stored} == {None, policy["id"]}
+    # The round closed with its one episode, and Continual DAgger fine-tunes its policy.
+    expect(page.locator("#rounds .round.closed.kind-dagger")).to_have_count(1)
+    dagger = _round(api, session_id, 1)
+    finetune = api.get(f"/jobs/{dagger['training_job_id']}").json()
+    assert (finetune["kind"], finetune["base_policy_id"], finetune["params"]["steps"]) == (
+        "finetune", policy["id"], 20)
+    shot("dagger-done")
+
+    # The DAgger episode's page replays what the wrist cameras saw, in step with who drove.
+    [dagger_episode] = [e for e in stored if e["policy_id"] == policy["id"]]
+    page.goto(f"{url}/#/episodes/{dagger_episode['id']}")
+    expect(page.locator("#replay video")).to_have_count(2)
+    page.wait_for_function("() => [...document.querySelectorAll('#replay video')]"
+                           ".every((v) => v.readyState >= 2 && v.videoWidth === 64)")
+    fps = api.get(f"/console/episodes/{dagger_episode['id']}/trace").json()["fps"]
+    page.locator("#replay-step").fill("20")
+    expect(page.locator("#replay-readout")).to_contain_text(f"step 20 · {20 / fps:.1f} s ·")
+    expect(page.locator("#control-timeline line.cursor")).to_have_attribute("visibility",
+                                                                            "visible")
+    shot("replay")  # and the page fixture fails the test on any console error

@@ -24,6 +24,7 @@ from contract.episode import (
     EpisodeMeta,
     EpisodeSchema,
     Labels,
+    MemberMissing,
     MetadataError,
     Mode,
     Source,
@@ -32,6 +33,7 @@ from contract.episode import (
     intervention_segments,
     load_episode,
     pack,
+    read_member,
     read_meta,
     seal,
     unpack,
@@ -358,6 +360,23 @@ def test_pack_is_deterministic_and_unpack_round_trips(recorded: Path, tmp_path: 
     with tarfile.open(fileobj=io.BytesIO(data)) as tar:
         assert tar.getnames() == sorted(tar.getnames())
         assert {(m.mtime, m.uid, m.gid) for m in tar.getmembers()} == {(0, 0, 0)}
+
+
+def test_one_file_is_read_out_of_an_archive_as_a_stream(recorded: Path, tmp_path: Path
+                                                         ) -> None:
+    (tmp_path / "a.tar").write_bytes(pack(recorded))
+    for rel in ["episode.json", "steps.parquet", "videos/left.mp4"]:
+        assert read_member(tmp_path / "a.tar", rel, 10**8) == (recorded / rel).read_bytes()
+    with pytest.raises(MemberMissing, match=r"holds no 'videos/right_hand\.mp4'"):
+        read_member(tmp_path / "a.tar", "videos/right_hand.mp4", 10**8)
+    with pytest.raises(UnpackError, match="not part of the episode layout"):
+        read_member(tmp_path / "a.tar", "../etc/passwd", 10**8)
+    with pytest.raises(UnpackError, match="more than the limit of 10"):
+        read_member(tmp_path / "a.tar", "steps.parquet", 10)
+    (tmp_path / "bad.tar").write_bytes(b"garbage" * 100)
+    with pytest.raises(UnpackError) as refused:
+        read_member(tmp_path / "bad.tar", "steps.parquet", 10**8)
+    assert not isinstance(refused.value, MemberMissing)
 
 
 def tar_with(*members: tuple[tarfile.TarInfo, bytes | None]) -> bytes:

@@ -4,6 +4,7 @@ per-episode noise, and whole rollouts recorded both ways on the real control pro
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -183,3 +184,22 @@ def test_evaluation_side_by_side_matches_one_episode_at_a_time(checkpoint: Path)
     many = evaluate(checkpoint, "pick", 3, seed=500, split="test", workers=1,
                     episode_seconds=1.0)
     assert one == replace(many, sim_wall_factor=one.sim_wall_factor)
+
+
+def test_the_evaluate_command_shows_its_episodes_go_by(checkpoint: Path,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    from robocopilot.cli import main
+
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--task", "pick", "--episodes",
+                 "2", "--seed", "500", "--workers", "1", "--episode-seconds", "1.0",
+                 "--json"]) == 0
+    out, err = capsys.readouterr()
+    summary = json.loads(out.strip().splitlines()[-1])  # stdout: the summary alone
+    assert summary["episodes"] == 2
+    successes = round(summary["success_rate"] * 2)
+    # The bar, on stderr: episodes done of all, and the success so far.
+    assert "evaluating on pick" in err and "2/2" in err and f"success {successes}/2" in err
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--task", "pick",
+                 "--episode-seconds", "0"]) == 2
+    assert "--episode-seconds must be positive" in capsys.readouterr().err

@@ -3,15 +3,19 @@ episodes, state is reported, and recordings reach the server even when it was do
 
 from __future__ import annotations
 
+import io
 import json
 import threading
 import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
+from PIL import Image
 from services import ServerThread
 
+from control.link.frames import PREVIEW_SIZE
 from control.link.server import REJECTED_MARK, UPLOADED_MARK, LinkConfig, ServerLink
 from control.operators.inputs import Button, InputBus
 from control.robot import models
@@ -82,6 +86,15 @@ def test_console_commands_start_episodes_that_land_on_the_server(stack, tmp_path
         assert any(a.startswith("refused: start_episode ignored: it came while an episode")
                    for a in state["alerts"]), state
         assert (Path(runs[0].saved) / UPLOADED_MARK).exists()
+        # The wrist cameras went live to the console while it ran (none were recorded, so
+        # at the preview size), and the server holds only the latest of each.
+        frames = api.get(f"/robots/{link.robot_id}/frames").json()
+        assert {f["camera"] for f in frames} == {c.name for c in models.follower().cameras}
+        assert all(f["seq"] >= 1 for f in frames), frames
+        image = Image.open(io.BytesIO(api.get(
+            f"/robots/{link.robot_id}/frames/{frames[0]['camera']}").content))
+        assert (image.format, image.size) == ("JPEG", PREVIEW_SIZE[::-1])
+        assert np.asarray(image).std() > 5  # a rendered scene, not a blank
 
 
 def test_a_server_that_was_down_still_gets_every_episode_once(stack, tmp_path) -> None:

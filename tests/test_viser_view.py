@@ -3,6 +3,7 @@ reach the control process through the input bus."""
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from control.operators.inputs import Button, InputBus
@@ -63,8 +64,59 @@ def test_a_session_keeps_the_view_live_with_wrist_images() -> None:
         assert summary.steps >= 5
         assert set(view._images) == {c.name for c in models.follower().cameras}
         assert "drives" in view.status.content
+        # The task's scene: the floor, the table, the bars and the bin, and not the robot
+        # (drawn from its URDF). The bars stand where the simulation has them now.
+        nodes = view.server.scene._handle_from_node_name
+        scene = {n.split("_", 1)[1] for n in nodes if n.startswith("/scene/")}
+        assert {"floor", "table_top", "long_bar_geom", "short_bar_geom", "bin_floor"} <= scene
+        assert not scene & view.robot_links
+        moving = {g.name.split("_", 1)[1] for g in view.moving_geoms}
+        assert {"long_bar_geom", "short_bar_geom"} <= moving and "table_top" not in moving
+        data, model = session.plant.sim.data, session.plant.sim.model
+        for geom in view.moving_geoms:
+            handle = nodes[f"/scene/{geom.name}"]
+            np.testing.assert_allclose(handle.position, data.geom_xpos[geom.geom_id],
+                                       atol=1e-3)
+        bar = model.geom("long_bar_geom").id
+        [rest] = [g.position for g in view.moving_geoms if g.geom_id == bar]
+        # Where the episode's reset placed it, not where the model left it.
+        assert np.linalg.norm(data.geom_xpos[bar] - rest) > 0.01
+        # The camera looks at the task's workspace: the table.
+        table = data.geom_xpos[model.geom("table_top").id]
+        assert np.linalg.norm(np.subtract(view.server.initial_camera.look_at, table)) < 0.3
     finally:
         session.close()
+
+
+def test_the_scene_is_every_geom_of_the_task_each_drawable() -> None:
+    from control.session import ControlSession, SimRunConfig
+    from control.view.scene import SHAPES, geom_poses, mesh, task_geoms
+
+    for task in ("pick", "transport", "kitchen"):
+        session = ControlSession(SimRunConfig(task=task, episode_seconds=0.1))
+        try:
+            model = session.plant.sim.model
+            links = frozenset(models.yourdfpy_urdf(session.env.robot).link_map)
+            geoms = task_geoms(model, links)
+            robot = {model.geom(g).name for g in range(model.ngeom)
+                     if model.body(int(model.geom_bodyid[g])).name in links}
+            assert robot and not robot & {g.name.split("_", 1)[1] for g in geoms}
+            for geom in geoms:
+                assert geom.shape in SHAPES.values()
+                vertices, faces = mesh(geom)
+                assert len(faces) and faces.max() < len(vertices)
+                if geom.shape == "box":  # sized as MuJoCo sizes it: half extents
+                    np.testing.assert_allclose(np.ptp(vertices, axis=0),
+                                               2 * np.array(geom.size), rtol=1e-5)
+            data = session.plant.sim.data
+            mujoco.mj_forward(model, data)  # a fresh session has stepped nothing yet
+            poses = geom_poses(data, geoms)
+            for (position, wxyz), geom in zip(poses, geoms, strict=True):
+                assert np.all(np.isfinite(position)) and abs(np.linalg.norm(wxyz) - 1) < 1e-6
+                if not geom.moves:
+                    np.testing.assert_allclose(position, geom.position, atol=1e-9)
+        finally:
+            session.close()
 
 
 def test_dragging_a_hand_gizmo_takes_over_and_the_follower_follows() -> None:

@@ -206,6 +206,12 @@ class CanPlant:
         with self.coupling.lock:
             return {name: self.env.sim.render(name, h, w) for name, (h, w) in sizes.items()}
 
+    def preview(self, size: tuple[int, int]) -> dict[str, np.ndarray]:
+        if self.cameras is not None or self.camera_sizes() or self.coupling is None:
+            return self.frames()  # the real cameras (none: no preview)
+        with self.coupling.lock:  # the emulated robot's simulation renders them
+            return {c.name: self.env.sim.render(c.name, *size) for c in self.env.robot.cameras}
+
     @contextlib.contextmanager
     def world(self) -> Iterator[object]:
         if self.coupling is None:

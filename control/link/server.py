@@ -24,6 +24,7 @@ import httpx
 
 from contract.client import ApiClient
 from contract.episode import EpisodeError, pack
+from control.link.frames import FrameFeed
 from control.operators.inputs import Button, InputBus
 
 UPLOADED_MARK = ".uploaded"  # written into an episode dir once the server has it
@@ -66,6 +67,7 @@ class LinkConfig:
     timeout: float = 5.0  # s per request (uploads stream for longer: see `upload_timeout`)
     comms_timeout: float = 2.0  # s without an answer: the server counts as gone (outage.py)
     upload_timeout: float = 120.0
+    frame_period: float = 1 / 3  # s between live camera frames to the console
 
 
 class ServerLink:
@@ -104,6 +106,8 @@ class ServerLink:
         self._refused_uploads: list[str] = []
         self._upload_trouble: str | None = None
         self._threads: list[threading.Thread] = []
+        # The wrist cameras, live in the console (never stored by the server).
+        self.frames = FrameFeed(self._send_frame, c.frame_period)
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -123,6 +127,7 @@ class ServerLink:
                                           daemon=True)]
         for thread in self._threads:
             thread.start()
+        self.frames.start()
 
     def close(self, drain_seconds: float = 0.0) -> None:
         """Stop; with ``drain_seconds``, first give pending uploads that long to land."""
@@ -130,9 +135,16 @@ class ServerLink:
         while self._pending_uploads.unfinished_tasks and time.monotonic() < deadline:
             time.sleep(0.05)
         self._stop.set()
+        self.frames.close()
         for thread in self._threads:
             thread.join(timeout=self.config.upload_timeout)
         self._api.close()
+
+    def _send_frame(self, camera: str, jpeg: bytes) -> None:
+        if self.robot_id is None or not self.connected:
+            raise ConnectionError("not registered with the server yet")
+        self._call("PUT", f"/robots/{self.robot_id}/frames/{camera}", content=jpeg,
+                   headers={"Content-Type": "image/jpeg"})
 
     def download_policy(self, policy_id: str, dest_dir: Path) -> Path:
         """The policy's checkpoint, fetched once into ``dest_dir`` (verified by its hash).

@@ -70,6 +70,10 @@ class Plant(Protocol):
     def frames(self) -> dict[str, np.ndarray]:
         """The cameras' latest frames, one per name of ``camera_sizes``."""
 
+    def preview(self, size: tuple[int, int]) -> dict[str, np.ndarray]:
+        """The cameras as they are now, for a live view: the recorded frames, or, when
+        none are recorded, frames of about ``size`` (height, width) where they can be had."""
+
     def world(self) -> contextlib.AbstractContextManager[object]:
         """Hold while touching the simulated world from the control thread."""
 
@@ -123,6 +127,11 @@ class SimPlant:
     def frames(self) -> dict[str, np.ndarray]:
         return {name: self.env.sim.render(name, h, w)
                 for name, (h, w) in self.camera_sizes().items()}
+
+    def preview(self, size: tuple[int, int]) -> dict[str, np.ndarray]:
+        if self.camera_sizes():
+            return self.frames()
+        return {c.name: self.env.sim.render(c.name, *size) for c in self.env.robot.cameras}
 
     @contextlib.contextmanager
     def world(self) -> Iterator[object]:

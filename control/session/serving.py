@@ -25,14 +25,23 @@ if TYPE_CHECKING:
 
 def serve(session: ControlSession, link: ServerLink, stop: threading.Event,
           first_seed: int = 0) -> list[EpisodeResult]:
-    out = []
-    seed = first_seed
+    out: list[EpisodeResult] = []
     session.on_saved = link.submit_episode
     watch = CommsWatch(link.config.comms_timeout, session.config.operator == "server")
     session.on_status = lambda core, t: _report(link, core, t, watch, session.viser_url,
                                                 session.episode_id, session.loop.stats.rate())
     session.holding.on_status = _IdleReport(link, session.viser_url, session.loop.stats.rate)
     link.status = RobotStatus(viser_url=session.viser_url)  # idle until the first command
+    session.frame_feed = link.frames  # the wrist cameras, live to the console
+    try:
+        _serve_until(session, link, stop, first_seed, out)
+    finally:
+        session.frame_feed = None
+    return out
+
+
+def _serve_until(session: ControlSession, link: ServerLink, stop: threading.Event,
+                 seed: int, out: list[EpisodeResult]) -> None:
     while not stop.is_set():
         if session.holding.needed:
             # The motors need commands all the time: hold the robot while waiting.
@@ -63,7 +72,6 @@ def serve(session: ControlSession, link: ServerLink, stop: threading.Event,
                 break
             _refuse(link, "start_episode ignored: it came while an episode was running "
                           "or being set up; start again")
-    return out
 
 
 def _refuse(link: ServerLink, message: str, mode: str | None = None) -> None:

@@ -18,11 +18,13 @@ from pathlib import Path
 
 from control.core.controller import ControlCore
 from control.core.loop import FixedRateLoop, LoopMetrics
+from control.link.frames import FrameFeed
 from control.link.server import ServerLink, StartRequest
 from control.operators.inputs import InputBus
 from control.operators.mouse import MouseOperator
 from control.operators.simulated import SimulatedOperator
 from control.policy.runner import Policy, PolicyRunner
+from control.session import viewing
 from control.session.config import PolicyLoadError, RobotInSafe, SimRunConfig, SinkFactory
 from control.session.episode import EpisodeParts, EpisodeRun
 from control.session.hold import RobotHold
@@ -78,6 +80,8 @@ class ControlSession:
         self.policy_id: str | None = None  # the server's id of the deployed policy, if any
         self._pending_policy: tuple[Policy, str | None] | None = None
         self._lock = threading.Lock()
+        # The wrist cameras, live to the console through the server link (while serving).
+        self.frame_feed: FrameFeed | None = None
         if policy is not None:
             self._deploy(policy)
 
@@ -136,6 +140,7 @@ class ControlSession:
         """A Viser view of this session, kept up to date at the policy rate; its buttons
         press this session's handle, for those ``login`` lets act."""
         self.view = RobotView(self.bus, self.env.robot, host, port, login)
+        viewing.add_scene(self.view, self.plant)
         if self.config.operator != "simulated" and self.plant.sim is not None:
             # A person at the console: the view's gizmos teleoperate the simulated leader.
             self.mouse = MouseOperator(self.env.robot, self.bus, self.plant.sim)
@@ -145,15 +150,9 @@ class ControlSession:
         return self.view
 
     def _show(self, core: ControlCore, obs: Observation) -> None:
-        if self.view is not None:
-            assert core.last_leader is not None
-            chunk = self.runner.current_chunk() if self.runner is not None else None
-            alerts = " · ".join(f"{a.kind}: {a.message}" for a in core.alerts[-3:])
-            images = self.plant.frames() or None  # the wrist cameras, as they are recorded
-            self.view.update(obs.joint_position, obs.base_pose, core.last_leader.position,
-                             list(chunk.actions) if chunk is not None else None,
-                             f"**{core.mode.name}** · {core.modes.source.name.lower()} drives"
-                             + (f"  \n{alerts}" if alerts else ""), images)
+        chunk = self.runner.current_chunk() if self.runner is not None else None
+        self.frame_feed = viewing.show(self.view, self.frame_feed, self.plant, core, obs,
+                                       list(chunk.actions) if chunk is not None else None)
         if self.on_status is not None:
             self.on_status(core, obs.time)
 

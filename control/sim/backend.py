@@ -7,6 +7,7 @@ MuJoCo's; `RealtimePacer` ties it to the wall clock only when a person is in the
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -236,5 +237,9 @@ class SimBackend:
 
     def close(self) -> None:
         for renderer in self._renderers.values():
-            renderer.close()
+            # Its GL context may be current on the thread that rendered (EGL binds a context
+            # to one thread), which has ended: then it cannot be made current here to be
+            # freed, and goes with the process. Closing must not fail for it.
+            with contextlib.suppress(Exception):
+                renderer.close()
         self._renderers.clear()

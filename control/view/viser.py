@@ -12,6 +12,7 @@ Updated from the control process at the policy rate (never from the joint loop).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -23,6 +24,7 @@ from control.robot.description import ARM_SIDES, RobotDescription
 from control.robot.dynamics import RobotModel
 from control.tasks.base import ActionLayout
 from control.view.login import ViewGate, ViewLogin
+from control.view.scene import SceneGeom, mesh, workspace
 
 if TYPE_CHECKING:
     from control.operators.mouse import MouseOperator
@@ -62,6 +64,7 @@ class RobotView:
         self.server.initial_camera.position = (2.8, 0.9, 1.7)
         self.server.initial_camera.look_at = (0.4, 0.9, 0.8)
         urdf = models.yourdfpy_urdf(self.robot)
+        self.robot_links = frozenset(urdf.link_map)  # drawn from the URDF, not the scene
         self.follower = ViserUrdf(self.server, urdf, root_node_name="/follower")
         self.leader_ghost = ViserUrdf(self.server, models.yourdfpy_urdf(self.robot),
                                       root_node_name="/leader_ghost",
@@ -87,6 +90,45 @@ class RobotView:
         self.bus = bus
         self.gizmos: dict[str, Any] = {}
         self._mouse: MouseOperator | None = None
+        self._moving: list[tuple[SceneGeom, Any]] = []  # the scene's geoms that move
+        self._static: list[SceneGeom] = []
+        self._aimed = False
+        self._posed: dict[str, tuple[np.ndarray, tuple[float, ...]]] = {}  # as last sent
+        # Light from above and the front: the default, from the camera alone, washes the
+        # robot's greys out to white.
+        self.server.scene.add_light_directional("/lights/key", intensity=1.6,
+                                                position=(2.0, -1.0, 3.0))
+        self.server.scene.add_light_hemisphere("/lights/fill", intensity=0.6)
+
+    def add_scene(self, geoms: list[SceneGeom]) -> None:
+        """The task's floor, furniture and objects (control.view.scene.task_geoms), and the
+        camera on its workspace; the moving ones follow each ``update``'s ``scene``."""
+        for geom in geoms:
+            vertices, faces = mesh(geom)
+            r, g, b, a = geom.rgba
+            handle = self.server.scene.add_mesh_simple(
+                f"/scene/{geom.name}", vertices, faces,
+                color=(int(255 * r), int(255 * g), int(255 * b)),
+                opacity=None if a >= 1 else a, flat_shading=geom.shape == "box",
+                position=geom.position, wxyz=geom.wxyz)
+            if geom.moves:
+                self._moving.append((geom, handle))
+        self._static = [g for g in geoms if not g.moves]
+        # The furniture's place, or, with none, where the objects are once placed.
+        self._aimed = self._aim(self._static)
+
+    def _aim(self, geoms: Sequence[SceneGeom]) -> bool:
+        """The camera a browser opens with, on ``geoms``: from the front left and above,
+        far enough to hold them and the robot. False when there is nothing to aim at."""
+        seen = workspace(geoms)
+        if seen is None:
+            return False
+        centre, radius = seen
+        distance = max(2.2, 2.6 * radius)
+        self.server.initial_camera.look_at = tuple(centre)
+        self.server.initial_camera.position = tuple(
+            centre + distance * np.array([0.75, 0.45, 0.5]))
+        return True
 
     def _connected(self, client: Any) -> None:
         # Only a watcher is told (the console says who is logged in): a notice over the
@@ -156,6 +198,11 @@ class RobotView:
         return cb
 
     @property
+    def moving_geoms(self) -> list[SceneGeom]:
+        """The scene's geoms whose poses ``update`` takes, in its order."""
+        return [geom for geom, _ in self._moving]
+
+    @property
     def port(self) -> int:
         return int(self.server.get_port())
 
@@ -167,10 +214,24 @@ class RobotView:
 
     def update(self, follower: np.ndarray, base_pose: np.ndarray, leader_arm: np.ndarray | None,
                proposal_chunk: Sequence[np.ndarray] | None, status: str,
-               images: dict[str, np.ndarray] | None = None) -> None:
+               images: dict[str, np.ndarray] | None = None,
+               scene: Sequence[tuple[np.ndarray, tuple[float, float, float, float]]] | None = None
+               ) -> None:
         """``follower``: joint positions (action layout); ``leader_arm``: leader joints
-        (both arms); ``proposal_chunk``: the policy's upcoming actions (action layout)."""
+        (both arms); ``proposal_chunk``: the policy's upcoming actions (action layout);
+        ``scene``: where the scene's moving geoms are (``moving_geoms``' order)."""
         self.follower.update_cfg(self._cfg(follower, base_pose))
+        for (geom, handle), (position, wxyz) in zip(self._moving, scene or (), strict=False):
+            last = self._posed.get(geom.name)
+            # Only what moved goes over the websocket (objects rest most of an episode).
+            if last is None or np.abs(last[0] - position).max() > 5e-4 or np.abs(
+                    np.subtract(last[1], wxyz)).max() > 1e-3:
+                handle.position, handle.wxyz = position, wxyz
+                self._posed[geom.name] = (position, wxyz)
+        if scene and not self._aimed:
+            # Objects stand where a reset put them only once an episode runs.
+            self._aimed = self._aim([replace(g, position=tuple(p)) for (g, _), (p, _) in
+                                     zip(self._moving, scene, strict=False)])
         if leader_arm is not None:
             ghost = follower.copy()
             arm = [self.layout.index(n) for s in ARM_SIDES for n in self.robot.arm_joint_names(s)]

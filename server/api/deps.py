@@ -15,6 +15,7 @@ from server import auth
 from server.artifacts import ArtifactStore
 from server.db import writing
 from server.events import Broker
+from server.frames import FrameStore
 from server.jobs import JobStore
 from server.models import Role
 from server.ratelimit import LoginLimiter, retry_after_header
@@ -53,6 +54,11 @@ def get_broker(request: Request) -> Broker:
     return broker
 
 
+def get_frames(request: Request) -> FrameStore:
+    frames: FrameStore = request.app.state.frames
+    return frames
+
+
 def get_jobs(request: Request) -> JobStore:
     jobs: JobStore = request.app.state.jobs
     return jobs
@@ -66,6 +72,7 @@ WriteSessionDep = Annotated[Session, Depends(get_writing_session)]
 StoreDep = Annotated[ArtifactStore, Depends(get_store)]
 BrokerDep = Annotated[Broker, Depends(get_broker)]
 JobsDep = Annotated[JobStore, Depends(get_jobs)]
+FramesDep = Annotated[FrameStore, Depends(get_frames)]
 
 bearer = HTTPBearer(auto_error=False, description="an API token: robocopilot token create")
 

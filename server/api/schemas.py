@@ -111,12 +111,13 @@ class RoundCreate(Body):
         {"kind": "dagger", "policy_id": "0b6f8f2e-6d0c-4f7e-9a55-3f7c2b8d9e10"}],
         # The rules of _driven below, for clients (and the fuzz run) to read.
         "allOf": [{"if": _RUNS_ITSELF, "then": _needs("robot_id")},
-                  {"if": {"allOf": [_RUNS_ITSELF, {"properties": {
-                      "kind": {"const": RoundKind.DAGGER.value}}, "required": ["kind"]}]},
+                  {"if": {"properties": {"kind": {"const": RoundKind.DAGGER.value}},
+                          "required": ["kind"]},
                    "then": _needs("policy_id")}]})
     kind: RoundKind
     policy_id: str | None = Field(default=None, max_length=36,
-                                  description="the policy that drives this round")
+                                  description="the policy that drives this round (a DAgger "
+                                              "round needs one)")
     episodes: Annotated[int, Ge(1), Le(10_000), INTEGER] | None = Field(
         default=None, description="run this many episodes one after another, then close; "
                                   "none: run by hand")
@@ -125,13 +126,13 @@ class RoundCreate(Body):
 
     @model_validator(mode="after")
     def _driven(self) -> RoundCreate:
-        if self.episodes is None:
-            return self  # run by hand
-        if self.robot_id is None:
-            raise ValueError("a round that runs its episodes needs the robot (robot_id)")
+        # A DAgger round without a policy is a round of demonstrations that its statistics
+        # would judge as a policy's (100 % intervened): refused, run by hand or not.
         if self.kind is RoundKind.DAGGER and self.policy_id is None:
             raise ValueError("a DAgger round needs the policy that drives it (policy_id): "
                              "train one on the warm-up first")
+        if self.episodes is not None and self.robot_id is None:
+            raise ValueError("a round that runs its episodes needs the robot (robot_id)")
         return self
 
 
@@ -147,6 +148,7 @@ class RoundOut(Out):
     target_episodes: int | None
     robot_id: str | None
     training_job_id: str | None
+    awaiting_reset: bool  # the operator is to confirm the scene is reset (POST .../next)
 
 
 class EpisodeOut(Out):
@@ -271,6 +273,13 @@ class JobCreate(Body):
         if self.kind is not JobKind.FROM_SCRATCH and self.base_policy_id is None:
             raise ValueError(f"a {self.kind.value} job needs base_policy_id")
         return self
+
+
+class FrameOut(BaseModel):
+    camera: str
+    seq: int
+    at: datetime
+    size: int
 
 
 class PresetOut(BaseModel):

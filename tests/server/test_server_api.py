@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
-from srvtest import auth, episode_archive
+from srvtest import auth, episode_archive, register_policy
 
 from server.api.guards import has_nul
 from server.api.schemas import RobotRegister
@@ -41,6 +41,7 @@ MATRIX: dict[tuple[str, str], frozenset[Role] | set[Role] | None] = {
     ("GET", "/api/v1/sessions/{session_id}/rounds"): ANY,
     ("GET", "/api/v1/sessions/{session_id}/statistics"): ANY,
     ("POST", "/api/v1/rounds/{round_id}/close"): OP,
+    ("POST", "/api/v1/rounds/{round_id}/next"): OP,
     ("POST", "/api/v1/episodes"): OP | CTL,
     ("GET", "/api/v1/episodes"): ANY,
     ("GET", "/api/v1/episodes/{episode_id}"): ANY,
@@ -70,6 +71,9 @@ MATRIX: dict[tuple[str, str], frozenset[Role] | set[Role] | None] = {
     ("POST", "/api/v1/robots/{robot_id}/commands/next"): CTL,
     ("GET", "/api/v1/robots/{robot_id}/commands"): ANY,
     ("POST", "/api/v1/robots/{robot_id}/view-token"): OP,
+    ("PUT", "/api/v1/robots/{robot_id}/frames/{camera}"): CTL,
+    ("GET", "/api/v1/robots/{robot_id}/frames"): ANY,
+    ("GET", "/api/v1/robots/{robot_id}/frames/{camera}"): ANY,
     ("GET", "/api/v1/events"): ANY,
 }
 
@@ -82,7 +86,7 @@ def test_matrix_covers_every_route(client: TestClient) -> None:
 
 def call(client: TestClient, method: str, path: str, headers: dict[str, str]) -> int:
     url = path.format(token_id=X, session_id=X, round_id=X, episode_id=X, sha256=SHA,
-                      policy_id=X, job_id=X, robot_id=X)
+                      policy_id=X, job_id=X, robot_id=X, camera="left_wrist")
     if path.endswith("/events"):
         url += "?token=" + headers.pop("Authorization", "Bearer ").split(" ", 1)[1]
         with client.stream(method, url, headers=headers) as response:
@@ -177,8 +181,9 @@ def counts(client: TestClient, token: str, session_id: str) -> tuple[int, int]:
 def test_teaching_flow(client: TestClient, tokens: dict[Role, str], session_id: str,
                        tmp_path: Path) -> None:
     op, ctl = auth(tokens[Role.OPERATOR]), auth(tokens[Role.CONTROL])
-    rnd = client.post(f"/api/v1/sessions/{session_id}/rounds", json={"kind": "dagger"},
-                      headers=op).json()
+    policy = register_policy(client, tokens[Role.WORKER], "flow-policy")
+    rnd = client.post(f"/api/v1/sessions/{session_id}/rounds", headers=op,
+                      json={"kind": "dagger", "policy_id": policy["id"]}).json()
     assert rnd["index"] == 0
     data = episode_archive(tmp_path, session_id, round_id=rnd["id"],
                            cameras={"wrist": (16, 16)})

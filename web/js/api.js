@@ -34,6 +34,17 @@ export async function api(path, { method = "GET", body, token = auth.token } = {
   return data;
 }
 
+// A binary resource (a camera frame) as a Blob: an <img src> cannot carry the token.
+export async function apiBlob(path, { token = auth.token } = {}) {
+  const headers = token ? { Authorization: `Bearer ${token}` } : {};
+  const response = await fetch(BASE + path, { headers, cache: "no-store" });
+  if (!response.ok) {
+    const data = await response.json().catch(() => null);
+    throw new ApiError(response.status, data?.detail ?? response.statusText);
+  }
+  return response.blob();
+}
+
 // One EventSource for the whole console; views subscribe per event kind and unsubscribe
 // when they are left, so a long-open tab never piles up handlers.
 const listeners = new Map();
@@ -46,7 +57,7 @@ export function connectEvents(onState) {
   source.onerror = () => onState(source.readyState === EventSource.CLOSED ? "offline"
                                                                           : "reconnecting");
   for (const kind of ["robot", "job", "episode", "round", "session", "statistics",
-                      "command", "lagged"]) {
+                      "command", "frame", "lagged"]) {
     source.addEventListener(kind, (e) => {
       const data = JSON.parse(e.data);
       for (const fn of listeners.get(kind) ?? []) fn(data);

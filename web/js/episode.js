@@ -1,6 +1,6 @@
 // One episode: its labels, who drove when, the policy/human disagreement and joint traces.
 
-import { api, auth } from "./api.js";
+import { api, apiBlob, auth } from "./api.js";
 import { fmtTime, h, pct, shortId, showError } from "./dom.js";
 import { SOURCE_COLOURS, SOURCE_NAMES, legend, lineChart, sourceTimeline } from "./plot.js";
 
@@ -51,6 +51,8 @@ export async function episodePage(view, { params: [episodeId] }) {
       plots.push(lineChart(`${field}${range}`, series, WIDE));
     }
   }
+  const timeline = sourceTimeline(trace.sources, trace.num_steps, trace.fps,
+                                  { width: 1200, height: 70 });
   view.append(
     h("div", { class: "page-head" },
       h("h1", {}, `Episode ${shortId(episode.id)}`),
@@ -70,8 +72,65 @@ export async function episodePage(view, { params: [episodeId] }) {
           : "complete")),
       labels, message,
       auth.canAct ? null : h("p", { class: "muted" }, "Viewer: labelling needs an operator.")),
-    h("section", { class: "card", id: "control-timeline" },
-      sourceTimeline(trace.sources, trace.num_steps, trace.fps, { width: 1200, height: 70 }),
+    trace.cameras.length ? replayCard(episode.id, trace, timeline) : null,
+    h("section", { class: "card", id: "control-timeline" }, timeline,
       legend([0, 1, 2].map((k) => [SOURCE_NAMES[k], SOURCE_COLOURS[k]]))),
     h("section", { class: "card plots-wide" }, ...plots));
+}
+
+// Who drove at ``step``: the run-length encoded sources of the trace.
+function sourceAt(runs, step) {
+  const run = runs.find((r) => r.start <= step && step < r.end);
+  return run ? SOURCE_NAMES[run.source] : "—";
+}
+
+// The recorded cameras, played together, with a scrubber over the episode's steps that
+// moves the cursor on the timeline of who drove (frame i of each video is step i).
+function replayCard(episodeId, trace, timeline) {
+  const last = Math.max(trace.num_steps - 1, 0);
+  const videos = trace.cameras.map((camera) => h("video", {
+    id: `video-${camera}`, muted: true, playsinline: true, preload: "auto", title: camera }));
+  const scrubber = h("input", { id: "replay-step", type: "range", min: 0, max: last, value: 0,
+                                step: 1, class: "scrubber" });
+  const readout = h("span", { id: "replay-readout", class: "muted" });
+  const play = h("button", { id: "replay-play", class: "quiet" }, "Play");
+  const message = h("div");
+  const show = (step) => {
+    scrubber.value = step;
+    readout.textContent = `step ${step} · ${(step / trace.fps).toFixed(1)} s · `
+      + `${sourceAt(trace.sources, step)} drove`;
+    timeline.setCursor(step);
+  };
+  const seek = (step) => {
+    for (const v of videos) v.currentTime = (step + 0.5) / trace.fps;  // inside frame ``step``
+    show(step);
+  };
+  scrubber.addEventListener("input", () => {
+    for (const v of videos) v.pause();
+    seek(Number(scrubber.value));
+  });
+  // The first camera leads; the others follow it.
+  videos[0].addEventListener("timeupdate", () => {
+    const step = Math.min(last, Math.floor(videos[0].currentTime * trace.fps));
+    for (const v of videos.slice(1)) {
+      const lead = videos[0].currentTime;
+      if (Math.abs(v.currentTime - lead) > 0.2) v.currentTime = lead;
+    }
+    show(step);
+  });
+  videos[0].addEventListener("play", () => { play.textContent = "Pause"; });
+  videos[0].addEventListener("pause", () => { play.textContent = "Play"; });
+  play.addEventListener("click", () => {
+    if (videos[0].paused) for (const v of videos) v.play().catch(() => {});
+    else for (const v of videos) v.pause();
+  });
+  Promise.all(trace.cameras.map((camera, i) =>
+    apiBlob(`/console/episodes/${episodeId}/videos/${camera}`).then((blob) => {
+      videos[i].src = URL.createObjectURL(blob);
+    }))).then(() => seek(0), (err) => showError(message, err));
+  return h("section", { class: "card", id: "replay" },
+    h("h2", {}, "Replay"),
+    h("div", { class: "videos" }, ...videos.map((v, i) => h("figure", {}, v,
+      h("figcaption", {}, trace.cameras[i].replace(/_/g, " "))))),
+    h("div", { class: "row compact" }, play, scrubber, readout), message);
 }

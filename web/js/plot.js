@@ -135,6 +135,16 @@ export function sourceTimeline(runs, numSteps, fps, { width = 720, height = 64 }
     svg.append(s("text", { x: x(v * fps), y: height - 6, class: "tick", "text-anchor": "middle" },
                  `${v} s`));
   }
+  // The replay's step, as a line across the runs (hidden until a replay moves it).
+  const cursor = s("line", { x1: x(0), x2: x(0), y1: PAD.top - 4, y2: height - 18,
+                             class: "cursor", visibility: "hidden" });
+  svg.append(cursor);
+  svg.setCursor = (step) => {
+    const at = x(step + 0.5);
+    cursor.setAttribute("x1", at);
+    cursor.setAttribute("x2", at);
+    cursor.setAttribute("visibility", "visible");
+  };
   return svg;
 }
 

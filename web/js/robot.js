@@ -1,6 +1,6 @@
 // The live robot panel: status from heartbeats over SSE, and the operator's commands.
 
-import { api, auth, on } from "./api.js";
+import { api, apiBlob, auth, on } from "./api.js";
 import { fmtTime, h, shortId, showError } from "./dom.js";
 
 const ROBOT_KEY = "robocopilot.robot";
@@ -59,6 +59,7 @@ export async function robotPanel(onLeave, { onRobot } = {}) {
   // The copilot's help request stands apart from the other alerts: it asks for a person.
   const helpBanner = h("div", { class: "help-banner", id: "help-request", hidden: true });
   const message = h("div");
+  const cameras = cameraStrip();
 
   const button = (kind, label, cls) => h("button", {
     class: `op ${cls}`, id: `cmd-${kind}`, disabled: !robot,
@@ -125,6 +126,7 @@ export async function robotPanel(onLeave, { onRobot } = {}) {
     onchange: async (e) => {
       robot = robots.find((r) => r.id === e.target.value);
       rememberRobot(robot.id);
+      cameras.clear();
       await loadDeployed();
       draw();
       onRobot?.(robot);
@@ -133,7 +135,7 @@ export async function robotPanel(onLeave, { onRobot } = {}) {
     : null;
 
   card.append(h("div", { class: "card-head" }, h("h2", {}, "Robot"), picker), helpBanner,
-    status, alerts,
+    status, cameras.element, alerts,
     h("div", { class: "buttons" },
       button("take_over", "Take over", ""), button("release", "Release to policy", ""),
       button("estop", "E-STOP", "danger")),
@@ -157,12 +159,50 @@ export async function robotPanel(onLeave, { onRobot } = {}) {
       draw();
     }
   }));
+  onLeave(on("frame", (f) => { if (robot && f.robot_id === robot.id) cameras.show(f); }));
+  onLeave(() => cameras.clear());
   // Re-judge "silent" even when no event arrives.
   const timer = setInterval(draw, 2000);
   onLeave(() => clearInterval(timer));
   await loadDeployed();
   draw();
   return { card, robot: () => robot };
+}
+
+// The wrist cameras, live: each "frame" event says a camera has a new frame at the server,
+// which is fetched unless one is still on its way (then the next event fetches the newest).
+function cameraStrip() {
+  const element = h("div", { class: "cameras", id: "robot-cameras" });
+  const shown = new Map();  // camera -> { img, url, busy }
+  const show = async ({ robot_id: robotId, camera, seq }) => {
+    let slot = shown.get(camera);
+    if (!slot) {
+      const img = h("img", { id: `camera-${camera}`, alt: `${camera} camera`, title: camera });
+      slot = { img, url: null, busy: false, seq: 0 };
+      shown.set(camera, slot);
+      element.append(h("figure", {}, img, h("figcaption", {}, camera.replace(/_/g, " "))));
+    }
+    if (slot.busy || seq <= slot.seq) return;
+    slot.busy = true;
+    try {
+      const blob = await apiBlob(`/robots/${robotId}/frames/${camera}`);
+      const url = URL.createObjectURL(blob);
+      if (slot.url) URL.revokeObjectURL(slot.url);
+      slot.url = url;
+      slot.seq = seq;
+      slot.img.src = url;
+    } catch {
+      // The frame was replaced or the robot went away: the next event tries again.
+    } finally {
+      slot.busy = false;
+    }
+  };
+  const clear = () => {
+    for (const slot of shown.values()) if (slot.url) URL.revokeObjectURL(slot.url);
+    shown.clear();
+    element.replaceChildren();
+  };
+  return { element, show, clear };
 }
 
 // The Viser 3D view in an iframe. The URL comes from the robot's state when the control

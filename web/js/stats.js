@@ -6,6 +6,7 @@ import { rateChart } from "./plot.js";
 
 const KIND = { warmup: "warm-up", dagger: "DAgger", evaluation: "eval" };
 
+// Returns the statistics it drew (the session page counts each round's episodes by them).
 export async function drawStatistics(card, sessionId) {
   const stats = await api(`/sessions/${sessionId}/statistics`);
   const rec = stats.recommendation;
@@ -29,4 +30,5 @@ export async function drawStatistics(card, sessionId) {
       + `human steps ${pct(total.human_step_fraction, 1)}; success ${pct(total.success.value)}`
       + ` of ${total.success.n} labelled. Bars: 95 % intervals. The stopping rule judges `
       + "DAgger rounds only."));
+  return stats;
 }

@@ -11,10 +11,18 @@ from pathlib import Path
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
+from fastapi import Path as PathParam
 from pydantic import BaseModel
 
-from contract.episode import EpisodeError, load_episode, unpack
+from contract.episode import (
+    VIDEO_DIR,
+    EpisodeError,
+    MemberMissing,
+    load_episode,
+    read_member,
+    unpack,
+)
 from server.api.deps import Reader, SessionDep, SettingsDep, StoreDep, not_found, unprocessable
 from server.artifacts import ArtifactStore
 from server.models import Episode
@@ -40,6 +48,7 @@ class EpisodeTrace(BaseModel):
     sources: list[SourceRun]  # every step, run-length encoded: nothing is decimated away
     disagreement: list[float | None] | None  # |action - proposal|; None without both fields
     traces: dict[str, list[list[float | None]]]  # field -> [sample][joint]
+    cameras: list[str]  # each has a video: /console/episodes/{id}/videos/{camera}
 
 
 def _runs(source: np.ndarray) -> list[SourceRun]:
@@ -80,7 +89,7 @@ def trace(episode_dir: Path, episode_id: str, max_points: int) -> EpisodeTrace:
         episode_id=episode_id, num_steps=n, fps=meta.fps, steps=index.tolist(),
         t=steps["t"][index].astype(float).tolist(), sources=_runs(steps["source"]),
         disagreement=_disagreement(steps, index) if {ACTION, PROPOSAL} <= fields else None,
-        traces=traces)
+        traces=traces, cameras=sorted(meta.cameras))
 
 
 def _trace_from_archive(store: ArtifactStore, sha256: str, episode_id: str, limit: int,
@@ -105,3 +114,27 @@ def episode_trace(episode_id: str, session: SessionDep, store: StoreDep,
         raise not_found("episode", episode_id)
     return _trace_from_archive(store, row.artifact_sha256, episode_id,
                                settings.max_upload_bytes, max_points)
+
+
+# A video is a few MB at the recorded sizes; past this, it is a download, not a replay.
+MAX_VIDEO_BYTES = 256 << 20
+
+
+@router.get("/episodes/{episode_id}/videos/{camera}", response_class=Response)
+def episode_video(episode_id: str,
+                  camera: Annotated[str, PathParam(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")],
+                  session: SessionDep, store: StoreDep, _: Reader) -> Response:
+    """A camera's recorded video (MP4), read out of the stored archive, for the episode
+    page's replay. The archive is addressed by its content, so the answer never changes."""
+    row = session.get(Episode, episode_id)
+    if row is None or not store.exists(row.artifact_sha256):
+        raise not_found("episode", episode_id)
+    try:
+        data = read_member(store.path(row.artifact_sha256), f"{VIDEO_DIR}/{camera}.mp4",
+                           MAX_VIDEO_BYTES)
+    except MemberMissing as e:
+        raise not_found(f"video of camera {camera} in episode", episode_id) from e
+    except EpisodeError as e:
+        raise unprocessable(f"stored episode {episode_id} cannot be read: {e}") from e
+    return Response(data, media_type="video/mp4",
+                    headers={"Cache-Control": "private, max-age=86400, immutable"})

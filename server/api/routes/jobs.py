@@ -7,7 +7,6 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response, status
 from sqlalchemy import select
 
-from contract.training_presets import PRESETS
 from server.api.deps import (
     NAMES_RESOURCES,
     BrokerDep,
@@ -16,6 +15,7 @@ from server.api.deps import (
     Principal,
     Reader,
     SessionDep,
+    SettingsDep,
     WorkerRole,
     WriteSessionDep,
     not_found,
@@ -63,9 +63,8 @@ def enqueue(body: JobCreate, session: WriteSessionDep, who: OperatorRole, broker
 
 @router.get("/training/presets", summary="the named training settings a session's plan "
                                          "and a job may use")
-def list_presets(_: Reader) -> list[PresetOut]:
-    return [PresetOut(name=p.name, description=p.description, params=p.params,
-                      finetune_steps=p.finetune_steps) for p in PRESETS.values()]
+def list_presets(_: Reader, settings: SettingsDep) -> list[PresetOut]:
+    return [PresetOut(**p.to_dict()) for p in settings.presets.values()]
 
 
 @router.get("/jobs")

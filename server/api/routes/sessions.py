@@ -14,9 +14,12 @@ from server.api.deps import (
     OperatorRole,
     Reader,
     SessionDep,
+    SettingsDep,
     WriteSessionDep,
+    conflict,
     not_found,
     unknown_reference,
+    unprocessable,
 )
 from server.api.schemas import (
     CommandOut,
@@ -34,6 +37,7 @@ from server.api.schemas import (
     StatsOut,
 )
 from server.models import Episode, Policy, Robot, Round, TeachingSession
+from server.rounds import TrainingPlan, plan_record
 
 router = APIRouter(tags=["sessions"])
 
@@ -45,12 +49,22 @@ def _session(session: SessionDep, session_id: str) -> TeachingSession:
     return row
 
 
+def _plan(plan: TrainingPlan, settings: SettingsDep) -> dict[str, object]:
+    """The plan as stored, with its preset's settings (or 422 for a preset the server does
+    not offer)."""
+    preset = settings.presets.get(plan.preset)
+    if preset is None:
+        raise unprocessable(f"unknown training preset {plan.preset!r}: choose one of "
+                            f"{sorted(settings.presets)} (GET /training/presets)")
+    return plan_record(plan, preset)
+
+
 @router.post("/sessions", status_code=status.HTTP_201_CREATED)
 def create_session(body: SessionCreate, session: WriteSessionDep, who: OperatorRole,
-                   broker: BrokerDep) -> SessionOut:
+                   broker: BrokerDep, settings: SettingsDep) -> SessionOut:
     row = TeachingSession(name=body.name, task=body.task, settings=body.settings,
                           stopping_rule=body.stopping_rule.model_dump(),
-                          training=body.training.model_dump() if body.training else None,
+                          training=_plan(body.training, settings) if body.training else None,
                           created_by=who.name)
     session.add(row)
     session.commit()
@@ -72,7 +86,7 @@ def get_session(session_id: str, session: SessionDep, _: Reader) -> SessionOut:
 
 @router.patch("/sessions/{session_id}")
 def update_session(session_id: str, body: SessionUpdate, session: WriteSessionDep,
-                   _: OperatorRole) -> SessionOut:
+                   _: OperatorRole, settings: SettingsDep) -> SessionOut:
     row = _session(session, session_id)
     if body.name is not None:
         row.name = body.name
@@ -81,7 +95,7 @@ def update_session(session_id: str, body: SessionUpdate, session: WriteSessionDe
     if body.stopping_rule is not None:
         row.stopping_rule = body.stopping_rule.model_dump()
     if body.training is not None:
-        row.training = body.training.model_dump()
+        row.training = _plan(body.training, settings)
     session.commit()
     return SessionOut.model_validate(row)
 
@@ -106,7 +120,7 @@ def create_round(session_id: str, body: RoundCreate, session: WriteSessionDep,
                 robot_id=body.robot_id)
     session.add(row)
     session.flush()
-    events = round_driver.advance(session, row.id)
+    events = round_driver.advance(session, row.id, opened=True)
     session.commit()
     out = RoundOut.model_validate(row)
     broker.publish("round", out.model_dump(mode="json"))
@@ -137,6 +151,29 @@ def close_round(round_id: str, session: WriteSessionDep, _: OperatorRole,
     if row is None:
         raise not_found("round", round_id)
     events = round_driver.close(session, row)
+    session.commit()
+    publish(broker, events)
+    return RoundOut.model_validate(row)
+
+
+@router.post("/rounds/{round_id}/next", responses={
+    409: {"description": "the round is not waiting for the scene to be reset"}},
+    summary="the operator has reset the scene: the round's next episode starts")
+def next_episode(round_id: str, session: WriteSessionDep, _: OperatorRole,
+                 broker: BrokerDep) -> RoundOut:
+    """On a real robot, a round that runs itself waits after each episode until the
+    operator says the scene is reset; this says so, and its next episode starts."""
+    row = session.get(Round, round_id, with_for_update=True)
+    if row is None:
+        raise not_found("round", round_id)
+    if not row.awaiting_reset:
+        why = ("it is closed" if row.status == "closed" else
+               "it is run by hand: start its episodes from the robot panel"
+               if row.target_episodes is None else
+               "its robot resets its own scene" if row.robot_id is None else
+               "an episode is running or on its way")
+        raise conflict(f"round {row.index} is not waiting for a reset: {why}")
+    events = round_driver.advance(session, row.id, reset_confirmed=True)
     session.commit()
     publish(broker, events)
     return RoundOut.model_validate(row)
