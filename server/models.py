@@ -203,6 +203,8 @@ class Round(Base):
         ForeignKey("training_jobs.id", ondelete="SET NULL"))
     # On a real robot, the next episode waits for the operator to say the scene is reset.
     awaiting_reset: Mapped[bool] = mapped_column(default=False, server_default=false())
+    # Who started it: the operator of the episodes it starts by itself.
+    created_by: Mapped[str | None] = mapped_column(String(128))
 
 
 class Artifact(Base):

@@ -44,10 +44,11 @@ def check_task(robot: Robot, teaching: TeachingSession) -> None:
 
 
 def advance(db: Session, round_id: str, *, opened: bool = False,
-            reset_confirmed: bool = False) -> list[Event]:
+            reset_confirmed: bool = False, by: str | None = None) -> list[Event]:
     """Whatever follows the round's last event (it ``opened``, an episode was stored, the
     operator confirmed the scene is reset): start its next episode, wait for the reset,
-    or close it."""
+    or close it. A start is issued by ``by`` (the person who just acted), else by whoever
+    started the round: the control process records its episode under that operator."""
     rnd = db.get(Round, round_id, with_for_update=True)
     if rnd is None:
         return []
@@ -64,8 +65,7 @@ def advance(db: Session, round_id: str, *, opened: bool = False,
         command = RobotCommand(robot_id=rnd.robot_id, kind=CommandKind.START_EPISODE,
                                payload={"session_id": rnd.session_id, "round_id": rnd.id,
                                         "policy_id": rnd.policy_id},
-                               issued_by=f"round {rnd.index} ({kept + 1} of "
-                                         f"{rnd.target_episodes})")
+                               issued_by=by or rnd.created_by or f"round {rnd.index}")
         db.add(command)
         return [("command", command), *changed]
     if step is Step.CLOSE:

@@ -98,3 +98,26 @@ def test_a_send_that_fails_drops_its_frame_and_the_next_goes() -> None:
     finally:
         feed.close()
     assert feed._thread is not None and not feed._thread.is_alive()
+
+
+def test_the_simulation_renders_a_step_once_for_everyone_who_asks() -> None:
+    """The recorder, the 3D view and the live feed ask at the same step: one render. A new
+    step, or a reset to time 0 with the scene moved, renders again."""
+    from control.session import ControlSession, SimRunConfig
+
+    session = ControlSession(SimRunConfig(task="pick", image_size=(24, 32),
+                                          episode_seconds=0.2))
+    try:
+        plant = session.plant
+        first = plant.frames()
+        assert plant.frames() is first and plant.preview((8, 8)) is first  # recorded size
+        session.run()
+        after = plant.frames()
+        assert after is not first
+        session.env.reset(seed=7)
+        at_start = plant.frames()
+        assert at_start is not after
+        session.env.reset(seed=8)  # time 0 again, the objects elsewhere
+        assert plant.frames() is not at_start
+    finally:
+        session.close()

@@ -281,6 +281,8 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     expect(rows).to_have_count(WARMUP + 1)
     stored = api.get("/episodes", params={"session_id": session_id}).json()
     assert {e["policy_id"] for e in stored} == {None, policy["id"]}
+    # Every episode, started by the round itself, is under the person who started it.
+    assert {e["operator"] for e in stored} == {"operator-person"}
     # The round closed with its one episode, and Continual DAgger fine-tunes its policy.
     expect(page.locator("#rounds .round.closed.kind-dagger")).to_have_count(1)
     dagger = _round(api, session_id, 1)

@@ -81,9 +81,13 @@ def test_a_session_keeps_the_view_live_with_wrist_images() -> None:
         [rest] = [g.position for g in view.moving_geoms if g.geom_id == bar]
         # Where the episode's reset placed it, not where the model left it.
         assert np.linalg.norm(data.geom_xpos[bar] - rest) > 0.01
-        # The camera looks at the task's workspace: the table.
+        # The camera looks at the task's workspace, the table, and the robot beside it.
         table = data.geom_xpos[model.geom("table_top").id]
-        assert np.linalg.norm(np.subtract(view.server.initial_camera.look_at, table)) < 0.3
+        base = session.env.observe().base_pose
+        torso = np.array([base[0], base[1], 0.8])
+        look_at = np.asarray(view.server.initial_camera.look_at)
+        apart = np.linalg.norm(table - torso)
+        assert np.linalg.norm(look_at - table) < apart and np.linalg.norm(look_at - torso) < apart
     finally:
         session.close()
 

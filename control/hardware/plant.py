@@ -207,10 +207,10 @@ class CanPlant:
             return {name: self.env.sim.render(name, h, w) for name, (h, w) in sizes.items()}
 
     def preview(self, size: tuple[int, int]) -> dict[str, np.ndarray]:
-        if self.cameras is not None or self.camera_sizes() or self.coupling is None:
-            return self.frames()  # the real cameras (none: no preview)
-        with self.coupling.lock:  # the emulated robot's simulation renders them
-            return {c.name: self.env.sim.render(c.name, *size) for c in self.env.robot.cameras}
+        # The real cameras' newest frames, captured on their own threads. Nothing is
+        # rendered here for an emulated robot: a render takes tens of milliseconds on a
+        # CPU, in the joint loop, past the motors' 25 ms watchdog.
+        return self.cameras.frames_at(time.monotonic()) if self.cameras is not None else {}
 
     @contextlib.contextmanager
     def world(self) -> Iterator[object]:

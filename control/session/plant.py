@@ -96,6 +96,9 @@ class SimPlant:
         self.follower, self.leader, self.base = env.sim.follower, env.sim.leader, env.sim.base
         self.realtime = realtime
         self.image_size = image_size
+        # The frames of the last simulated instant rendered: the recorder, the 3D view and
+        # the console's live cameras all ask at the same policy step, for one render.
+        self._rendered: tuple[tuple[float, bytes], dict[str, np.ndarray]] | None = None
 
     def start(self) -> None:
         pass
@@ -125,8 +128,12 @@ class SimPlant:
         return {c.name: size for c in self.env.robot.cameras} if size is not None else {}
 
     def frames(self) -> dict[str, np.ndarray]:
-        return {name: self.env.sim.render(name, h, w)
-                for name, (h, w) in self.camera_sizes().items()}
+        # Time and state: a reset starts every episode at time 0, with the scene moved.
+        now = (self.env.sim.time, self.env.sim.data.qpos.tobytes())
+        if self._rendered is None or self._rendered[0] != now:
+            self._rendered = (now, {name: self.env.sim.render(name, h, w)
+                                    for name, (h, w) in self.camera_sizes().items()})
+        return self._rendered[1]
 
     def preview(self, size: tuple[int, int]) -> dict[str, np.ndarray]:
         if self.camera_sizes():

@@ -88,9 +88,11 @@ def mesh(geom: SceneGeom) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(made.vertices, np.float32), np.asarray(made.faces, np.uint32)
 
 
-def workspace(geoms: Sequence[SceneGeom]) -> tuple[np.ndarray, float] | None:
-    """Centre and radius of the task's things (planes aside): what the camera looks at."""
-    points = np.array([g.position for g in geoms if g.shape != "plane"])
+def workspace(geoms: Sequence[SceneGeom], *also: Sequence[float]
+              ) -> tuple[np.ndarray, float] | None:
+    """Centre and radius of the task's things (planes aside) and the points ``also`` (the
+    robot): what the camera looks at."""
+    points = np.array([*(g.position for g in geoms if g.shape != "plane"), *also])
     if not len(points):
         return None
     low, high = points.min(axis=0), points.max(axis=0)

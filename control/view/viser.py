@@ -33,6 +33,7 @@ BUTTONS = (("Start", Button.START), ("Take over", Button.TAKE_OVER),
            ("Release", Button.RELEASE), ("Save", Button.SAVE), ("Discard", Button.DISCARD),
            ("Reset", Button.RESET), ("E-STOP", Button.ESTOP))
 _PATH_COLORS = {"left": (40, 120, 255), "right": (255, 120, 40)}
+TORSO_HEIGHT = 0.8  # m: where the camera takes the robot to be, over its base
 
 
 class PortTaken(OSError):
@@ -114,13 +115,13 @@ class RobotView:
             if geom.moves:
                 self._moving.append((geom, handle))
         self._static = [g for g in geoms if not g.moves]
-        # The furniture's place, or, with none, where the objects are once placed.
-        self._aimed = self._aim(self._static)
+        self._aimed = False  # at the first update, with the robot where it stands
 
-    def _aim(self, geoms: Sequence[SceneGeom]) -> bool:
-        """The camera a browser opens with, on ``geoms``: from the front left and above,
-        far enough to hold them and the robot. False when there is nothing to aim at."""
-        seen = workspace(geoms)
+    def _aim(self, geoms: Sequence[SceneGeom], robot_at: Sequence[float]) -> bool:
+        """The camera a browser opens with, on ``geoms`` and the robot (its torso
+        ``robot_at``): from the front left and above, far enough to hold them all. False
+        when there is nothing to aim at."""
+        seen = workspace(geoms, robot_at)
         if seen is None:
             return False
         centre, radius = seen
@@ -228,10 +229,13 @@ class RobotView:
                     np.subtract(last[1], wxyz)).max() > 1e-3:
                 handle.position, handle.wxyz = position, wxyz
                 self._posed[geom.name] = (position, wxyz)
-        if scene and not self._aimed:
-            # Objects stand where a reset put them only once an episode runs.
-            self._aimed = self._aim([replace(g, position=tuple(p)) for (g, _), (p, _) in
-                                     zip(self._moving, scene, strict=False)])
+        if not self._aimed and (self._static or scene):
+            # The furniture, or with none the objects, where a reset put them (only once an
+            # episode runs), and the robot: parked objects (pick's spare bar) left aside.
+            things = self._static or [replace(g, position=tuple(p)) for (g, _), (p, _) in
+                                      zip(self._moving, scene or (), strict=False)]
+            self._aimed = self._aim(things, (float(base_pose[0]), float(base_pose[1]),
+                                             TORSO_HEIGHT))
         if leader_arm is not None:
             ghost = follower.copy()
             arm = [self.layout.index(n) for s in ARM_SIDES for n in self.robot.arm_joint_names(s)]

@@ -149,6 +149,7 @@ class RoundOut(Out):
     robot_id: str | None
     training_job_id: str | None
     awaiting_reset: bool  # the operator is to confirm the scene is reset (POST .../next)
+    created_by: str | None
 
 
 class EpisodeOut(Out):

@@ -89,3 +89,13 @@ def test_frames_of_what_does_not_exist_are_404_and_cameras_are_bounded(
     too_many = put(client, ctl, other["id"], "cam16", jpeg(1))
     assert too_many.status_code == 409 and "16 cameras" in too_many.text
     assert put(client, ctl, other["id"], "cam3", jpeg(9)).status_code == 204  # known: fine
+
+
+def test_a_frame_streamed_past_the_limit_is_refused(
+        client: TestClient, tokens: dict[Role, str], robot: dict[str, Any]) -> None:
+    """No Content-Length to refuse it by: counted as it arrives."""
+    ctl = tokens[Role.CONTROL]
+    chunks = iter([b"\xff\xd8\xff" + b"\0" * (600 << 10), b"\0" * (600 << 10) + b"\xff\xd9"])
+    refused = client.put(f"/api/v1/robots/{robot['id']}/frames/left_wrist", content=chunks,
+                         headers={**auth(ctl), "Content-Type": "image/jpeg"})
+    assert refused.status_code == 413 and "a frame is at most 1048576 bytes" in refused.text

@@ -148,10 +148,13 @@ def test_a_warmup_round_runs_its_episodes_and_trains_from_its_preset(
     rnd = client.post(f"/api/v1/sessions/{session['id']}/rounds", headers=op, json={
         "kind": "warmup", "episodes": 3, "robot_id": robot["id"]}).json()
     assert (rnd["target_episodes"], rnd["robot_id"]) == (3, robot["id"])
+    assert rnd["created_by"] == "operator-person"
     # One episode at a time: the next is started when the one before is stored.
     for n in range(1, 4):
         starts = _starts(client, op, robot, rnd["id"])
         assert len(starts) == n, starts
+        # Each under the person who started the round: the episode's operator.
+        assert {s["issued_by"] for s in starts} == {"operator-person"}
         assert starts[0]["payload"] == {"session_id": session["id"], "round_id": rnd["id"],
                                         "policy_id": None}
         data = episode_archive(tmp_path / str(n), session["id"], round_id=rnd["id"])
@@ -293,6 +296,8 @@ def test_on_a_real_robot_each_next_episode_waits_for_the_operators_reset(
     confirmed = client.post(nxt, headers=op)
     assert confirmed.status_code == 200 and confirmed.json()["awaiting_reset"] is False
     assert len(_starts(client, op, real, rnd["id"])) == 2
+    assert {s["issued_by"] for s in _starts(client, op, real, rnd["id"])} == {
+        "operator-person"}
     assert client.post(nxt, headers=op).status_code == 409  # a double click starts one
     data = episode_archive(tmp_path / "2", session["id"], round_id=rnd["id"])
     assert client.post("/api/v1/episodes", content=data, headers={

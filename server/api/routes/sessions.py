@@ -103,7 +103,7 @@ def update_session(session_id: str, body: SessionUpdate, session: WriteSessionDe
 @router.post("/sessions/{session_id}/rounds", status_code=status.HTTP_201_CREATED,
              responses=NAMES_RESOURCES)
 def create_round(session_id: str, body: RoundCreate, session: WriteSessionDep,
-                 _: OperatorRole, broker: BrokerDep) -> RoundOut:
+                 who: OperatorRole, broker: BrokerDep) -> RoundOut:
     """A round; given ``episodes`` and ``robot_id``, it runs them one after another and
     closes (server.rounds), its first episode started now."""
     teaching = _session(session, session_id)
@@ -117,7 +117,7 @@ def create_round(session_id: str, body: RoundCreate, session: WriteSessionDep,
     last = session.scalar(select(func.max(Round.index)).where(Round.session_id == session_id))
     row = Round(session_id=session_id, index=0 if last is None else last + 1, kind=body.kind,
                 policy_id=body.policy_id, target_episodes=body.episodes,
-                robot_id=body.robot_id)
+                robot_id=body.robot_id, created_by=who.name)
     session.add(row)
     session.flush()
     events = round_driver.advance(session, row.id, opened=True)
@@ -159,7 +159,7 @@ def close_round(round_id: str, session: WriteSessionDep, _: OperatorRole,
 @router.post("/rounds/{round_id}/next", responses={
     409: {"description": "the round is not waiting for the scene to be reset"}},
     summary="the operator has reset the scene: the round's next episode starts")
-def next_episode(round_id: str, session: WriteSessionDep, _: OperatorRole,
+def next_episode(round_id: str, session: WriteSessionDep, who: OperatorRole,
                  broker: BrokerDep) -> RoundOut:
     """On a real robot, a round that runs itself waits after each episode until the
     operator says the scene is reset; this says so, and its next episode starts."""
@@ -173,7 +173,7 @@ def next_episode(round_id: str, session: WriteSessionDep, _: OperatorRole,
                "its robot resets its own scene" if row.robot_id is None else
                "an episode is running or on its way")
         raise conflict(f"round {row.index} is not waiting for a reset: {why}")
-    events = round_driver.advance(session, row.id, reset_confirmed=True)
+    events = round_driver.advance(session, row.id, reset_confirmed=True, by=who.name)
     session.commit()
     publish(broker, events)
     return RoundOut.model_validate(row)
