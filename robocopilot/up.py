@@ -283,10 +283,17 @@ def run(args: argparse.Namespace) -> int:
     if not _wait_healthy(url, 60, cafile):
         sup.stop()
         raise UsageError(f"the server did not come up on {url}")
+    cameras = None if args.no_cameras else "{}x{}".format(*args.cameras)
+    if cameras is not None:
+        from control.sim.backend import offscreen_rendering_problem
+
+        if (problem := offscreen_rendering_problem()) is not None:
+            print(f"the wrist cameras are not recorded: {problem}", file=sys.stderr)
+            cameras = None
     sup.add(Child("control", [
         *me, "control", "--task", args.task, "--server", url, "--operator", args.operator,
         "--robot-name", "sim-1", "--out", str(data_dir / "outbox"),
-        *([] if args.no_cameras else ["--cameras", "{}x{}".format(*args.cameras)]),
+        *(["--cameras", cameras] if cameras else []),
         "--viser", str(args.viser_port)], {**env, "ROBOCOPILOT_CONTROL_TOKEN": tokens["control"]}))
     sup.add(Child("worker", [*me, "worker", "--server", url, "--name", "local-worker",
                              "--workdir", str(data_dir / "worker")],

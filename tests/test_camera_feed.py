@@ -121,3 +121,35 @@ def test_the_simulation_renders_a_step_once_for_everyone_who_asks() -> None:
         assert plant.frames() is not at_start
     finally:
         session.close()
+
+
+def test_a_machine_that_cannot_render_says_why_and_the_feed_stops(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """No offscreen GL (no libEGL, say): PyOpenGL raises errors of its own, which read as
+    "cannot render offscreen", so `up` records no cameras and the live feed stops, rather
+    than the control process dying on them."""
+    import mujoco
+
+    from control.session import ControlSession, SimRunConfig, viewing
+    from control.sim import backend
+
+    class NullFunctionError(Exception):  # what PyOpenGL raises without the library
+        pass
+
+    def no_gl(*args: object, **kwargs: object) -> None:
+        raise NullFunctionError("OSMesaCreateContextExt: the library was not found")
+
+    monkeypatch.setattr(mujoco, "Renderer", no_gl)
+    problem = backend.offscreen_rendering_problem()
+    assert problem is not None and "cannot render offscreen" in problem
+    assert "library was not found" in problem
+    session = ControlSession(SimRunConfig(task="pick", episode_seconds=0.1))
+    try:
+        with pytest.raises(backend.RendererUnavailableError, match="cannot render offscreen"):
+            session.plant.preview((8, 8))
+        feed = FrameFeed(lambda camera, jpeg: None)
+        obs = session.env.observe()
+        core = session._core(None)
+        assert viewing.show(None, feed, session.plant, core, obs, None) is None
+    finally:
+        session.close()

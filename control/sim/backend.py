@@ -26,6 +26,17 @@ class RendererUnavailableError(RuntimeError):
     """Offscreen rendering cannot start (no EGL/OSMesa library, or MUJOCO_GL set wrong)."""
 
 
+def offscreen_rendering_problem() -> str | None:
+    """Why this machine cannot render offscreen (cameras), or None when it can."""
+    model = mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>")
+    try:
+        renderer = mujoco.Renderer(model, 8, 8)
+    except Exception as exc:  # PyOpenGL's NullFunctionError is none of mujoco's errors
+        return f"cannot render offscreen with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {exc}"
+    renderer.close()
+    return None
+
+
 class SimJointDevice:
     """A group of MIT-style actuators of one MuJoCo model (see `world._add_mit_actuators`)."""
 
@@ -227,7 +238,7 @@ class SimBackend:
         if renderer is None:
             try:
                 renderer = mujoco.Renderer(self.model, height, width)
-            except (mujoco.FatalError, RuntimeError, ImportError) as exc:
+            except Exception as exc:  # no GL library: PyOpenGL raises its own errors
                 raise RendererUnavailableError(
                     f"cannot render offscreen with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: "
                     f"{exc}") from exc
