@@ -210,7 +210,7 @@ class CanPlant:
         # The real cameras' newest frames, captured on their own threads. Nothing is
         # rendered here for an emulated robot: a render takes tens of milliseconds on a
         # CPU, in the joint loop, past the motors' 25 ms watchdog.
-        return self.cameras.frames_at(time.monotonic()) if self.cameras is not None else {}
+        return self.frames() if self.cameras is not None else {}
 
     @contextlib.contextmanager
     def world(self) -> Iterator[object]:

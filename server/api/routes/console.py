@@ -25,6 +25,7 @@ from contract.episode import (
 )
 from server.api.deps import Reader, SessionDep, SettingsDep, StoreDep, not_found, unprocessable
 from server.artifacts import ArtifactStore
+from server.frames import CAMERA
 from server.models import Episode
 
 # The console's own read model, shaped for its plots; not part of the public API contract.
@@ -122,7 +123,7 @@ MAX_VIDEO_BYTES = 256 << 20
 
 @router.get("/episodes/{episode_id}/videos/{camera}", response_class=Response)
 def episode_video(episode_id: str,
-                  camera: Annotated[str, PathParam(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")],
+                  camera: Annotated[str, PathParam(pattern=CAMERA.pattern)],
                   session: SessionDep, store: StoreDep, _: Reader) -> Response:
     """A camera's recorded video (MP4), read out of the stored archive, for the episode
     page's replay. The archive is addressed by its content, so the answer never changes."""
