@@ -41,6 +41,13 @@ def pace(curve: Sequence[Mapping[str, Any]]) -> Pace | None:
                 (last["total"] - last["step"]) / rate, float(last["loss"]))
 
 
+def text_bar(fraction: float, width: int = 20) -> str:
+    """A progress bar in plain text, for lines that go through a pipe (`up` prefixes its
+    children's output, where a live terminal bar cannot draw): ``[#######.............]``."""
+    done = round(min(max(fraction, 0.0), 1.0) * width)
+    return "[" + "#" * done + "." * (width - done) + "]"
+
+
 def duration(seconds: float) -> str:
     if seconds < 90:
         return f"{round(seconds)} s"

@@ -49,6 +49,17 @@ class Preset:
                    d.get("finetune_steps"))
 
 
+def round_job_name(session_name: str, index: int) -> str:
+    """The name of the training job that follows a session's round (server.round_driver
+    enqueues it; the autopilot finds it by that name after a restart)."""
+    return f"{session_name}-round-{index}"
+
+
+def batched_job_name(session_name: str) -> str:
+    """The name of the final from-scratch training on all a session's episodes."""
+    return f"{session_name}-batched"
+
+
 PRESETS = {p.name: p for p in (
     Preset("quick", "a first look: 800 steps of the small policy (a few minutes on a CPU); "
            "enough to see the loop go round, not to teach a task",

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import tempfile
 import threading
 import uuid
 from collections.abc import Callable
@@ -21,6 +22,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
+from contract.episode import load_episode, unpack_file
 from control.core.controller import ControllerConfig
 from control.core.safety import SafetyConfig
 from control.core.timing import Timing
@@ -36,6 +38,7 @@ from control.session.plant import Plant
 from control.tasks import TASKS, make_task
 from control.tasks.evaluation import EpisodeResult
 from control.view.login import ViewLogin, nobody
+from control.view.replay import EpisodeReplay
 
 BUILTIN_POLICIES = ("scripted", "scripted-degraded")
 CheckpointLoader = Callable[[Path, int], Policy]  # (file, doubt samples) -> policy
@@ -345,6 +348,28 @@ def _link(c: ControlProcessConfig, session: ControlSession, bus: InputBus, out: 
         session.request_policy(fetch_policy(policy_id), policy_id)
         print(f"policy {policy_id} deployed from the next episode on", file=sys.stderr)
 
+    def replay_episode(episode_id: str) -> None:
+        session.replay(fetch_replay(link, session, episode_id, out / ".replays"))
+        print(f"episode {episode_id} replays in the 3D view", file=sys.stderr)
+
     session.policy_loader = fetch_policy
     link.on_load_policy = load_policy
+    link.on_replay_episode = replay_episode
     return link
+
+
+# An episode archive is a few MB at the recorded camera sizes; past this it is no replay.
+MAX_REPLAY_BYTES = 1 << 30
+
+
+def fetch_replay(link: ServerLink, session: ControlSession, episode_id: str, scratch: Path
+                 ) -> EpisodeReplay:
+    """A stored episode, downloaded and read into a replay for this session's robot; what
+    was downloaded is gone once it is read."""
+    scratch.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=scratch) as tmp:
+        archive = link.download_episode(episode_id, Path(tmp) / "episode.tar")
+        episode = load_episode(unpack_file(archive, Path(tmp) / "episode", MAX_REPLAY_BYTES))
+        leader = session.env.sim.leader_robot
+        assert leader is not None
+        return EpisodeReplay.from_episode(episode_id, episode, session.env.robot, leader)

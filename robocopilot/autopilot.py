@@ -32,7 +32,8 @@ from typing import Any
 import httpx
 
 from contract.client import ApiClient
-from contract.progress import pace
+from contract.progress import pace, text_bar
+from contract.training_presets import Preset, batched_job_name, round_job_name
 from robocopilot.args import UsageError
 
 PROGRESS_EVERY_S = 5.0  # a training job's live line, at most this often
@@ -154,13 +155,14 @@ class Autopilot:
         return round_
 
     def wait_job(self, job_id: str, name: str) -> str:
-        """The policy the training job trains, once it has; its progress every few
+        """The policy the training job trains, once it has; its progress as a bar every few
         seconds on the way (it used to be every 25 %: a terminal sat on "queued, 0%" for 7
         minutes of training)."""
         job = self._get(f"/jobs/{job_id}")
         shown, shown_at = "", -math.inf
         while job["status"] not in ("succeeded", "failed", "cancelled"):
-            line = f"training {name}: {job['status']}, {job['progress']:.0%}"
+            line = (f"training {name}: {text_bar(job['progress'])} {job['progress']:.0%} "
+                    f"{job['status']}")
             if (p := pace(job.get("curve") or [])) is not None:
                 line += f" · {p.describe()}"
             if line != shown and time.monotonic() - shown_at >= PROGRESS_EVERY_S:
@@ -181,24 +183,24 @@ class Autopilot:
         job_id = last["training_job_id"]
         if not self.c.final_from_scratch:
             return None if job_id is None else self.wait_job(
-                job_id, f"{session['name']}-round-{last['index']}")
+                job_id, round_job_name(session["name"], last["index"]))
         if job_id is not None and self._get(f"/jobs/{job_id}")["status"] in ("queued",
                                                                              "running"):
             self._post(f"/jobs/{job_id}/cancel")
         return self.final_training(session)
 
     def final_training(self, session: dict[str, Any]) -> str:
-        """Batched DAgger's policy: from scratch on all the session's episodes, from the
-        plan's preset (enqueued once: found by its name after a restart)."""
-        name = f"{session['name']}-batched"
+        """Batched DAgger's policy: from scratch on all the session's episodes, with the
+        settings the session stored when it was planned (the lab may have edited the
+        preset since; enqueued once: found by its name after a restart)."""
+        name = batched_job_name(session["name"])
         job = next((j for j in self._get("/jobs") if j["session_id"] == session["id"]
                     and j["params"].get("name") == name
                     and j["status"] not in ("cancelled", "failed")), None)
         if job is None:
-            preset = next(p for p in self._get("/training/presets")
-                          if p["name"] == self.c.preset)
+            preset = Preset.from_dict(session["training"]["settings"])
             job = self._post("/jobs", {"kind": "from_scratch", "session_id": session["id"],
-                                       "params": {**preset["params"], "name": name}})
+                                       "params": preset.job_params(name=name, finetune=False)})
             self.say(f"training {name}: job {job['id'][:8]} queued")
         return self.wait_job(job["id"], name)
 
@@ -226,7 +228,7 @@ class Autopilot:
                 raise RuntimeError(f"round {current['index']} closed without its training "
                                    "(its episodes were all discarded?)")
             policy_id = self.wait_job(current["training_job_id"],
-                                      f"{session['name']}-round-{current['index']}")
+                                      round_job_name(session["name"], current["index"]))
             self._post(f"/sessions/{session['id']}/rounds", {
                 "kind": "dagger", "policy_id": policy_id, "episodes": c.episodes_per_round,
                 "robot_id": robot["id"]})

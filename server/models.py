@@ -102,6 +102,7 @@ class CommandKind(StrEnum):
     RELEASE = "release"
     LOAD_POLICY = "load_policy"
     ESTOP = "estop"
+    REPLAY_EPISODE = "replay_episode"  # in the 3D view, while idle (payload: episode_id)
 
 
 class CommandStatus(StrEnum):

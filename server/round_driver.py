@@ -16,6 +16,7 @@ from fastapi import HTTPException, status
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from contract.training_presets import round_job_name
 from server.models import (
     CommandKind,
     Episode,
@@ -27,7 +28,7 @@ from server.models import (
     TrainingJob,
     utcnow,
 )
-from server.rounds import RoundState, Step, job_name, next_step, read_plan, training_after
+from server.rounds import RoundState, Step, next_step, read_plan, training_after
 
 Event = tuple[str, Any]  # (kind, row) for the broker, serialised by the caller
 
@@ -100,7 +101,7 @@ def _training(db: Session, rnd: Round) -> TrainingJob | None:
         return None
     plan, preset = read_plan(teaching.training)
     spec = training_after(rnd.kind, rnd.policy_id, plan, preset,
-                          job_name(teaching.name, rnd.index))
+                          round_job_name(teaching.name, rnd.index))
     if spec is None:
         return None
     job = TrainingJob(kind=spec.kind, session_id=teaching.id, base_policy_id=spec.base_policy_id,

@@ -98,7 +98,3 @@ def training_after(kind: RoundKind, policy_id: str | None, plan: TrainingPlan,
         return JobSpec(JobKind.FINETUNE, policy_id, preset.job_params(name=name, finetune=True))
     return JobSpec(JobKind.FROM_SCRATCH, None, preset.job_params(name=name, finetune=False))
 
-
-def job_name(session_name: str, index: int) -> str:
-    """A round's training job's name (the autopilot finds its jobs by it)."""
-    return f"{session_name}-round-{index}"

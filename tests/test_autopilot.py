@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -80,6 +81,11 @@ def test_autopilot_teaches_a_session_and_the_store_holds_it_all(tmp_path: Path) 
     assert second["human_fraction"] < first["human_fraction"], rows
     assert "2 DAgger rounds" in result["stop_reason"]
     assert "autopilot session" in proc.stderr  # the table, on stderr beside the JSON
+    # Each training job showed its progress as a bar on the way (in `up`'s output, under
+    # the autopilot's name), and when it was done.
+    assert re.search(r"\[autopilot\] training autopilot-round-0: \[[#.]{20}\] \d+% "
+                     r"(queued|running)", proc.stdout), proc.stdout[-4000:]
+    assert "training autopilot-round-0: done" in proc.stdout
 
     # The store: every episode's archive and every checkpoint, by content hash.
     engine = create_engine(f"sqlite:///{data / 'robocopilot.db'}")

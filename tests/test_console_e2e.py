@@ -303,3 +303,19 @@ def test_a_lab_day_in_the_console(page: Page, stack: dict[str, Any], tmp_path: P
     expect(page.locator("#control-timeline line.cursor")).to_have_attribute("visibility",
                                                                             "visible")
     shot("replay")  # and the page fixture fails the test on any console error
+
+    # And in the robot's 3D view: the follower, the leader and the proposal as recorded,
+    # under the view's own scrubber, until Back to live.
+    _view_loaded(page)
+    page.locator("#replay-3d-button").click()
+    expect(page.locator("#replay-3d-message")).to_contain_text("Sent to")
+    # The page brings the view into sight: a view out of sight is not drawn (the browser
+    # pauses an offscreen frame's animation frames, in which the view applies its updates).
+    expect(page.locator("#viser")).to_be_in_viewport()
+    view = page.frame_locator("#viser")
+    steps = dagger_episode["num_steps"]
+    expect(view.get_by_text(f"step 1 of {steps}")).to_be_visible(timeout=120_000)
+    expect(view.get_by_text(dagger_episode["id"])).to_be_visible()
+    shot("replay-3d")
+    view.get_by_role("button", name="Back to live").click()
+    expect(view.get_by_text(f"step 1 of {steps}")).to_have_count(0)

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from contract.progress import duration, pace
+from contract.progress import duration, pace, text_bar
 
 
 def point(step: int, elapsed: float, total: int = 1000, loss: float = 0.5) -> dict[str, object]:
@@ -35,3 +35,18 @@ def test_durations_read_as_a_person_would_say_them(seconds: float) -> None:
     text = duration(seconds)
     assert text.endswith((" s", " min", " h"))
     assert float(text.split()[0]) >= 0
+
+
+@given(st.floats(-1, 2, allow_nan=False), st.integers(1, 60))
+def test_a_text_bar_fills_with_the_fraction_done_and_keeps_its_width(fraction: float,
+                                                                     width: int) -> None:
+    bar = text_bar(fraction, width)
+    assert len(bar) == width + 2 and bar[0] == "[" and bar[-1] == "]"
+    filled = bar.count("#")
+    assert abs(filled - min(max(fraction, 0), 1) * width) <= 0.5
+    assert bar[1:1 + filled] == "#" * filled  # filled from the left
+
+
+def test_a_text_bar_is_empty_at_the_start_and_full_at_the_end() -> None:
+    assert text_bar(0.0, 4) == "[....]" and text_bar(1.0, 4) == "[####]"
+    assert text_bar(0.5, 4) == "[##..]"

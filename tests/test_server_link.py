@@ -398,3 +398,71 @@ def test_an_upload_refused_for_a_while_is_retried_and_one_refused_for_good_is_ke
     else:
         assert any(a.startswith("upload: 1 episode(s) waiting") for a in said), said
         assert not any(a.startswith("upload:") for a in told[-1]), told[-1]  # all landed
+
+
+def test_the_console_replays_a_stored_episode_in_the_robots_3d_view(stack, tmp_path) -> None:
+    """A replay command names a stored episode: the control process fetches it and plays
+    it in its view. One recorded elsewhere (no robot joints) is refused with words the
+    console shows; the link stays up, and nothing downloaded is left behind."""
+    from srvtest import episode_archive
+
+    from control.process import ControlProcessConfig, build_control_process
+
+    op = {"Authorization": f"Bearer {stack['tokens'][Role.OPERATOR]}"}
+    ctl = {"Authorization": f"Bearer {stack['tokens'][Role.CONTROL]}"}
+    with ServerThread(stack["settings"], stack["port"]):
+        api = httpx.Client(base_url=stack["url"] + "/api/v1", headers=op, timeout=10)
+        session_id = api.post("/sessions", json={"name": "replays", "task": "pick"}).json()["id"]
+        process = build_control_process(ControlProcessConfig(
+            task="pick", policy="scripted", operator="none", server=stack["url"],
+            token=stack["tokens"][Role.CONTROL], robot_name="sim-replay", viser=0,
+            out=tmp_path / "outbox"), episode_seconds=1.0)
+        stop = threading.Event()
+        runs: list = []
+        worker = threading.Thread(target=lambda: process.run(runs.append, stop))
+        process.start()
+        worker.start()
+        try:
+            link, view = process.link, process.session.view
+            assert link is not None and view is not None
+            _wait(lambda: link.robot_id is not None, "the robot to register")
+            commands = f"/robots/{link.robot_id}/commands"
+
+            def stored() -> list[dict]:
+                return api.get("/episodes", params={"session_id": session_id}).json()
+
+            def alerts() -> list[str]:
+                return api.get(f"/robots/{link.robot_id}").json()["state"].get("alerts", [])
+
+            api.post(commands, json={"kind": "start_episode",
+                                     "payload": {"session_id": session_id}})
+            _wait(lambda: len(stored()) == 1, "the episode to be stored")
+            [recorded] = stored()
+            tiny = httpx.post(f"{stack['url']}/api/v1/episodes", headers=ctl, timeout=10,
+                              content=episode_archive(tmp_path / "tiny", session_id))
+            assert tiny.status_code == 201, tiny.text
+            api.post(commands, json={"kind": "replay_episode",
+                                     "payload": {"episode_id": tiny.json()["id"]}})
+            _wait(lambda: any(a.startswith("refused: replay_episode") and
+                              "not recorded by a control process" in a for a in alerts()),
+                  "the refusal of an episode with no robot joints")
+            assert view.replaying is None
+            api.post(commands, json={"kind": "replay_episode",
+                                     "payload": {"episode_id": recorded["id"]}})
+            _wait(lambda: view.replaying is not None, "the replay")
+            assert view.replaying.episode_id == recorded["id"]
+            assert view.replaying.num_steps == recorded["num_steps"]
+            assert "REPLAY" in view.status.content
+            assert link.connected
+            assert not list((tmp_path / "outbox" / ".replays").iterdir())  # read, then gone
+        finally:
+            stop.set()
+            worker.join(timeout=60)
+            process.close()
+
+
+def _wait(predicate, what: str, seconds: float = 120) -> None:
+    deadline = time.monotonic() + seconds
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)

@@ -3,8 +3,11 @@ reach the control process through the input bus."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import mujoco
 import numpy as np
+import pytest
 
 from control.operators.inputs import Button, InputBus
 from control.robot import models
@@ -246,3 +249,99 @@ def test_the_login_path_is_read_from_viser_connections() -> None:
             assert view._websocket_path(client_id) == "/login/some-token"
     finally:
         view.close()
+
+
+def test_a_stored_episode_replays_in_the_view_under_a_scrubber_and_live_comes_back(
+        tmp_path) -> None:
+    """A recorded episode (the expert as the policy, a simulated operator beside it) plays
+    in the view: at each step the scrubber goes to, the follower stands where it was
+    recorded, the proposal's ghost shows what was proposed, and the status says who drove.
+    Play runs it to its end; the next episode's first update brings the live robot back."""
+    from contract.episode import load_episode
+    from control.policy.scripted import ExpertPolicy
+    from control.session import ControlSession, SimRunConfig
+    from control.session.config import ReplayRefused
+    from control.tasks import make_task
+    from control.view.replay import EpisodeReplay, ReplayError
+
+    robot = models.follower()
+    session = ControlSession(SimRunConfig(task="pick", episode_seconds=1.0),
+                             ExpertPolicy(make_task("pick"), robot))
+    session.record_to(tmp_path, operator="simulated")
+    view = session.attach_view(port=0)
+    try:
+        [first] = session.run()
+        episode = load_episode(first.saved)
+        replay = EpisodeReplay.from_episode("ep-1", episode, robot, models.leader())
+        assert replay.num_steps == episode.meta.num_steps >= 10
+        view.replay(replay)
+        nodes = view.server.scene._handle_from_node_name
+        bars = [nodes[f"/scene/{g.name}"] for g in view.moving_geoms]
+        assert bars and not any(b.visible for b in bars)  # where the sim has them now
+        panel = view._replay.slider  # the panel's scrubber
+        kin = RobotModel(robot)
+        steps = episode.steps
+        for step in (0, replay.num_steps // 2, replay.num_steps - 1):
+            panel.value = step
+            q = np.concatenate([steps["follower_position"][step], steps["base_pose"][step]])
+            np.testing.assert_allclose(_tcp(view), kin.frame_pose(q, "left_tcp").translation,
+                                       atol=1e-5)
+            assert f"step {step + 1} of {replay.num_steps}" in view.status.content
+            drove = {1: "the policy", 2: "the human"}.get(int(steps["source"][step]), "nobody")
+            assert f"{drove} drove" in view.status.content
+            assert view.proposal_ghost.show_visual == bool(
+                np.isfinite(steps["proposal"][step]).all())
+        panel.value = 0
+        view._replay.toggle()  # Play, as the panel's button does
+        _wait_for(lambda: f"step {replay.num_steps} of" in view.status.content,
+                  "the replay to play to its end")
+        assert not view._replay.clock.playing and view._replay.play.label == "Play"
+        # A robot of another build cannot replay it.
+        with pytest.raises(ReplayError, match="another robot"):
+            EpisodeReplay.from_episode("ep-1", episode, models.leader(), models.leader())
+        # The next episode: the live robot, the Replay panel gone, the objects back; a
+        # replay asked for while it runs is refused.
+        refusals: list[str] = []
+
+        def replay_now(core, t: float) -> None:
+            if not refusals:
+                with pytest.raises(ReplayRefused, match="an episode is running") as refused:
+                    session.replay(replay)
+                refusals.append(str(refused.value))
+
+        session.on_status = replay_now
+        session.config = replace(session.config, seed=1)
+        session.run()
+        assert refusals
+        assert view.replaying is None and all(b.visible for b in bars)
+        assert "REPLAY" not in view.status.content
+        sim = session.env.sim
+        now = np.concatenate([sim.follower.read().position, sim.base.read().pose])
+        np.testing.assert_allclose(_tcp(view), kin.frame_pose(now, "left_tcp").translation,
+                                   atol=0.02)
+    finally:
+        session.close()
+
+
+def _tcp(view: RobotView) -> np.ndarray:
+    urdf = view.follower._urdf
+    return urdf.get_transform("left_tcp", urdf.base_link)[:3, 3]
+
+
+def test_a_replayed_step_shows_the_proposals_ahead_up_to_the_first_gap() -> None:
+    """The hands' paths at step k are the proposals of steps k.. (the chunk the policy was
+    executing), cut at the first step with nothing proposed, none where k has none."""
+    from control.view.replay import PATH_STEPS, EpisodeReplay
+
+    n, joints, size = 30, 3, 6
+    proposal = np.tile(np.arange(n, dtype=np.float64)[:, None], (1, size))
+    proposal[12:15] = np.nan  # a take-over: nothing proposed
+    source = np.where(np.isnan(proposal[:, 0]), 2, 1)
+    replay = EpisodeReplay("e", 10, np.zeros((n, joints)), np.zeros((n, 3)),
+                           np.zeros((n, 2)), proposal, source)
+    assert [a[0] for a in replay.frame(0).chunk] == list(range(PATH_STEPS))
+    assert [a[0] for a in replay.frame(9).chunk] == [9, 10, 11]
+    assert replay.frame(12).chunk is None and replay.frame(12).drove == "the human"
+    assert len(replay.frame(n - 2).chunk) == 2
+    assert np.array_equal(replay.frame(99).follower, replay.follower[n - 1])
+    assert "step 30 of 30" in replay.describe(99) and "step 1 of 30" in replay.describe(-5)

@@ -11,12 +11,12 @@ and a control process restarted later still uploads what its outbox holds.
 from __future__ import annotations
 
 import hashlib
-import os
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +24,8 @@ import httpx
 
 from contract.client import ApiClient
 from contract.episode import EpisodeError, pack
+from control.link import downloads
+from control.link.downloads import RejectedError
 from control.link.frames import FrameFeed
 from control.operators.inputs import Button, InputBus
 
@@ -92,6 +94,8 @@ class ServerLink:
         self.status = RobotStatus()
         self.starts: queue.SimpleQueue[StartRequest] = queue.SimpleQueue()
         self.on_load_policy: Callable[[str], None] | None = None
+        # A stored episode to play in the 3D view (its id), fetched like a policy.
+        self.on_replay_episode: Callable[[str], None] | None = None
         self.connected = False
         self._last_answer = time.monotonic()  # of the state link (heartbeat, commands)
         self.last_error = ""
@@ -100,7 +104,8 @@ class ServerLink:
         # A Queue, not a SimpleQueue: its count of unfinished tasks covers the upload in
         # flight too, which is what close() waits for.
         self._pending_uploads: queue.Queue[Path] = queue.Queue()
-        self._policy_loads: queue.SimpleQueue[str] = queue.SimpleQueue()
+        # Commands that download first (load_policy, replay_episode): (kind, id).
+        self._fetches: queue.SimpleQueue[tuple[str, str]] = queue.SimpleQueue()
         # What the console is told of the uploads, beside the robot's own alerts: episodes
         # refused for good (kept in the outbox), and uploads failing for now.
         self._refused_uploads: list[str] = []
@@ -118,12 +123,13 @@ class ServerLink:
         self._last_answer = time.monotonic()
         # Uploads have a thread of their own: streaming a long episode must never hold up
         # the heartbeat or a take-over / e-stop pressed in the console.
-        # So has loading a policy: a checkpoint download takes seconds, without heartbeats or
-        # command polls meanwhile (the comms watch would stop a console-driven robot).
+        # So has loading a policy or an episode to replay: a checkpoint download takes
+        # seconds, without heartbeats or command polls meanwhile (the comms watch would stop
+        # a console-driven robot).
         self._threads = [threading.Thread(target=self._run, name="server-link", daemon=True),
                          threading.Thread(target=self._upload_run, name="server-uploads",
                                           daemon=True),
-                         threading.Thread(target=self._policy_run, name="server-policies",
+                         threading.Thread(target=self._fetch_run, name="server-fetches",
                                           daemon=True)]
         for thread in self._threads:
             thread.start()
@@ -156,30 +162,12 @@ class ServerLink:
         policy = self._call("GET", f"/policies/{policy_id}").json()
         sha = policy["checkpoint_sha256"]
         with self._download_lock:
-            return self._download(sha, dest_dir / f"{sha}.ckpt")
+            return downloads.checkpoint(self._api, sha, dest_dir / f"{sha}.ckpt",
+                                        self.config.upload_timeout)
 
-    def _download(self, sha: str, target: Path) -> Path:
-        if target.exists() and _sha256_file(target) == sha:
-            return target
-        target.parent.mkdir(parents=True, exist_ok=True)
-        # Named for this process: another control process may share the directory.
-        partial = target.with_name(f".{target.name}.{os.getpid()}.part")
-        digest = hashlib.sha256()
-        try:
-            with self._api.stream("GET", f"/artifacts/{sha}",
-                                  timeout=self.config.upload_timeout) as response, \
-                    partial.open("wb") as f:
-                for chunk in response.iter_bytes():
-                    digest.update(chunk)
-                    f.write(chunk)
-        except httpx.HTTPStatusError as e:
-            raise RejectedError(f"checkpoint {sha}: {e.response.status_code}",
-                                e.response.status_code) from e
-        if digest.hexdigest() != sha:
-            partial.unlink()
-            raise RejectedError(f"checkpoint {sha} arrived with another hash")
-        partial.replace(target)
-        return target
+    def download_episode(self, episode_id: str, target: Path) -> Path:
+        """A stored episode's archive (contract.episode.pack), streamed to ``target``."""
+        return downloads.episode(self._api, episode_id, target, self.config.upload_timeout)
 
     def unreachable_for(self) -> float:
         """Seconds since the server last answered the state link (heartbeat and command
@@ -245,18 +233,31 @@ class ServerLink:
             finally:
                 self._pending_uploads.task_done()
 
-    def _policy_run(self) -> None:
-        """Load-policy commands, one at a time in the order they came."""
+    def _fetch_run(self) -> None:
+        """Load-policy and replay commands, one at a time in the order they came."""
         while not self._stop.is_set():
             try:
-                policy_id = self._policy_loads.get(timeout=self.config.poll_period)
+                kind, ident = self._fetches.get(timeout=self.config.poll_period)
             except queue.Empty:
                 continue
-            if self.on_load_policy is not None:
-                try:
-                    self.on_load_policy(policy_id)
-                except Exception as exc:  # a bad checkpoint must not stop the link
-                    self.last_error = f"load_policy failed: {exc!r}"
+            handler = {"load_policy": self.on_load_policy,
+                       "replay_episode": self.on_replay_episode}[kind]
+            if handler is None:
+                self.refuse(f"{kind} refused: this control process does not take it")
+                continue
+            try:
+                handler(ident)
+            except Exception as exc:  # a bad checkpoint or episode must not stop the link
+                self.refuse(f"{kind} {ident} failed: {exc}")
+
+    def refuse(self, message: str, mode: str | None = None) -> None:
+        """A console command not carried out: an alert in the robot's state, which the
+        console shows (a start that did nothing, said nowhere, gets clicked again)."""
+        self.last_error = message
+        print(message, file=sys.stderr)
+        status = self.status
+        self.status = replace(status, mode=mode or status.mode,
+                              alerts=(*status.alerts, f"refused: {message}")[-20:])
 
     def _call(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
         try:
@@ -298,7 +299,9 @@ class ServerLink:
                                              payload.get("round_id"), payload.get("policy_id"),
                                              command.get("issued_by", "")))
             elif kind == "load_policy":
-                self._policy_loads.put(str(payload.get("policy_id", "")))
+                self._fetches.put((kind, str(payload.get("policy_id", ""))))
+            elif kind == "replay_episode":
+                self._fetches.put((kind, str(payload.get("episode_id", ""))))
             elif kind in _BUTTONS:
                 self.bus.press(_BUTTONS[kind], "server", command.get("issued_by", ""))
 
@@ -331,21 +334,5 @@ class ServerLink:
         self.uploaded.append(path.name)
 
 
-def _sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 class ServerError(RuntimeError):
     """The server answered 5xx: retried."""
-
-
-class RejectedError(RuntimeError):
-    """The server answered 4xx: not retried as it is."""
-
-    def __init__(self, message: str, status: int | None = None) -> None:
-        super().__init__(message)
-        self.status = status

@@ -25,6 +25,10 @@ class PolicyLoadError(Exception):
     """The policy a start command names could not be fetched or loaded."""
 
 
+class ReplayRefused(RuntimeError):
+    """A replay the session cannot show now (no 3D view, or an episode running)."""
+
+
 class RobotInSafe(Exception):
     """An episode was asked for while the robot is stopped (SAFE): before it, or while it
     was being set up (an e-stop during a policy download); it needs a reset first."""

@@ -6,10 +6,8 @@ episodes, whenever it changes)."""
 from __future__ import annotations
 
 import queue
-import sys
 import threading
 from collections.abc import Callable
-from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from control.core.controller import ControlCore
@@ -56,13 +54,13 @@ def _serve_until(session: ControlSession, link: ServerLink, stop: threading.Even
             # Between episodes the robot idles: say so, not the last episode's mode.
             link.status = RobotStatus(alerts=link.status.alerts, viser_url=session.viser_url)
             if session.view is not None:
-                session.view.status.content = "**IDLE** · waiting for the next episode"
+                session.view.say("**IDLE** · waiting for the next episode")
                 session.view.show_proposal(False)
         except RobotInSafe as exc:
-            _refuse(link, f"start_episode refused: {exc}", mode="safe")
+            link.refuse(f"start_episode refused: {exc}", mode="safe")
         except PolicyLoadError as exc:
             # Not run at all rather than run with another policy than the one it names.
-            _refuse(link, f"start_episode refused: {exc}")
+            link.refuse(f"start_episode refused: {exc}")
         # Starts that came meanwhile (a double click, Start pressed again during the
         # episode) are not run after it: the robot would set off with nobody expecting.
         while True:
@@ -70,19 +68,8 @@ def _serve_until(session: ControlSession, link: ServerLink, stop: threading.Even
                 link.starts.get_nowait()
             except queue.Empty:
                 break
-            _refuse(link, "start_episode ignored: it came while an episode was running "
-                          "or being set up; start again")
-
-
-def _refuse(link: ServerLink, message: str, mode: str | None = None) -> None:
-    """A console command the robot did not carry out: said in the robot's state, which the
-    console shows as an alert (a start that did nothing, said nowhere, leaves the person
-    clicking it again), and on stderr."""
-    link.last_error = message
-    print(message, file=sys.stderr)
-    status = link.status
-    link.status = replace(status, mode=mode or status.mode,
-                          alerts=(*status.alerts, f"refused: {message}")[-20:])
+            link.refuse("start_episode ignored: it came while an episode was running or "
+                        "being set up; start again")
 
 
 class _IdleReport:

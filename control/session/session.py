@@ -25,7 +25,13 @@ from control.operators.mouse import MouseOperator
 from control.operators.simulated import SimulatedOperator
 from control.policy.runner import Policy, PolicyRunner
 from control.session import viewing
-from control.session.config import PolicyLoadError, RobotInSafe, SimRunConfig, SinkFactory
+from control.session.config import (
+    PolicyLoadError,
+    ReplayRefused,
+    RobotInSafe,
+    SimRunConfig,
+    SinkFactory,
+)
 from control.session.episode import EpisodeParts, EpisodeRun
 from control.session.hold import RobotHold
 from control.session.plant import Plant, SimPlant
@@ -35,6 +41,7 @@ from control.tasks.base import Observation
 from control.tasks.env import EnvConfig, TaskEnv
 from control.tasks.evaluation import EpisodeResult
 from control.view.login import ViewLogin
+from control.view.replay import EpisodeReplay
 from control.view.viser import RobotView
 
 
@@ -82,6 +89,7 @@ class ControlSession:
         self._lock = threading.Lock()
         # The wrist cameras, live to the console through the server link (while serving).
         self.frame_feed: FrameFeed | None = None
+        self._in_episode = False  # from a start's setup to its recording's end
         if policy is not None:
             self._deploy(policy)
 
@@ -149,6 +157,15 @@ class ControlSession:
         self.viser_url = f"http://{shown}:{self.view.port}"
         return self.view
 
+    def replay(self, replay: EpisodeReplay) -> None:
+        """Play a stored episode in the 3D view while the robot idles; ReplayRefused when
+        there is no view, or an episode runs (the next episode's start ends the replay)."""
+        if self.view is None:
+            raise ReplayRefused("this control process has no 3D view (start it with --viser)")
+        if self._in_episode:
+            raise ReplayRefused("an episode is running: replay it once the robot idles")
+        self.view.replay(replay)
+
     def _show(self, core: ControlCore, obs: Observation) -> None:
         chunk = self.runner.current_chunk() if self.runner is not None else None
         self.frame_feed = viewing.show(self.view, self.frame_feed, self.plant, core, obs,
@@ -196,6 +213,13 @@ class ControlSession:
     def episode(self, seed: int, request: StartRequest | None = None) -> EpisodeResult:
         """One episode; ``RobotInSafe`` when the robot is stopped before it or while it is
         set up (the holds meanwhile take the handle's and the console's e-stop)."""
+        self._in_episode = True
+        try:
+            return self._episode(seed, request)
+        finally:
+            self._in_episode = False
+
+    def _episode(self, seed: int, request: StartRequest | None) -> EpisodeResult:
         hold, cfg, env, plant = self.holding, self.config, self.env, self.plant
         hold.check_not_safe()
         hold.during(lambda: self._prepare_policy(request))

@@ -11,12 +11,11 @@ Updated from the control process at the policy rate (never from the joint loop).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Sequence
-from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pinocchio as pin
 
 from control.operators.inputs import Button, InputBus
 from control.robot import models
@@ -24,10 +23,14 @@ from control.robot.description import ARM_SIDES, RobotDescription
 from control.robot.dynamics import RobotModel
 from control.tasks.base import ActionLayout
 from control.view.login import ViewGate, ViewLogin
-from control.view.scene import SceneGeom, mesh, workspace
+from control.view.replay import EpisodeReplay
+from control.view.replay_panel import ReplayPanel
+from control.view.scene import SceneGeom
+from control.view.scene_nodes import SceneNodes
 
 if TYPE_CHECKING:
     from control.operators.mouse import MouseOperator
+    from control.view.gizmos import HandGizmos
 
 BUTTONS = (("Start", Button.START), ("Take over", Button.TAKE_OVER),
            ("Release", Button.RELEASE), ("Save", Button.SAVE), ("Discard", Button.DISCARD),
@@ -78,7 +81,8 @@ class RobotView:
         self.gate = ViewGate(login)
         self.server.on_client_connect(self._connected)
         self.server.on_client_disconnect(lambda client: self.gate.disconnect(client.client_id))
-        self.status = self.server.gui.add_markdown("**mode** —")
+        self._live_status = "**mode** —"
+        self.status = self.server.gui.add_markdown(self._live_status)
         self.buttons: dict[Button, Any] = {}
         for label, button in BUTTONS:
             handle = self.server.gui.add_button(label)
@@ -89,47 +93,24 @@ class RobotView:
         self._proposal_shown = True
         self.show_proposal(False)  # nothing proposed yet
         self.bus = bus
-        self.gizmos: dict[str, Any] = {}
-        self._mouse: MouseOperator | None = None
-        self._moving: list[tuple[SceneGeom, Any]] = []  # the scene's geoms that move
-        self._static: list[SceneGeom] = []
-        self._aimed = False
-        self._posed: dict[str, tuple[np.ndarray, tuple[float, ...]]] = {}  # as last sent
+        self.hands: HandGizmos | None = None  # with a person at the view
+        self.scene = SceneNodes(self.server)  # the task's floor, furniture and objects
         # Light from above and the front: the default, from the camera alone, washes the
         # robot's greys out to white.
         self.server.scene.add_light_directional("/lights/key", intensity=1.6,
                                                 position=(2.0, -1.0, 3.0))
         self.server.scene.add_light_hemisphere("/lights/fill", intensity=0.6)
+        # The live robot as last drawn, to go back to after a replay; the replay's thread
+        # and the control thread draw under one lock.
+        self._drawing = threading.RLock()
+        self._live: tuple[np.ndarray, np.ndarray, np.ndarray | None,
+                          list[np.ndarray] | None] | None = None
+        self._replay: ReplayPanel | None = None
 
     def add_scene(self, geoms: list[SceneGeom]) -> None:
         """The task's floor, furniture and objects (control.view.scene.task_geoms), and the
         camera on its workspace; the moving ones follow each ``update``'s ``scene``."""
-        for geom in geoms:
-            vertices, faces = mesh(geom)
-            r, g, b, a = geom.rgba
-            handle = self.server.scene.add_mesh_simple(
-                f"/scene/{geom.name}", vertices, faces,
-                color=(int(255 * r), int(255 * g), int(255 * b)),
-                opacity=None if a >= 1 else a, flat_shading=geom.shape == "box",
-                position=geom.position, wxyz=geom.wxyz)
-            if geom.moves:
-                self._moving.append((geom, handle))
-        self._static = [g for g in geoms if not g.moves]
-        self._aimed = False  # at the first update, with the robot where it stands
-
-    def _aim(self, geoms: Sequence[SceneGeom], robot_at: Sequence[float]) -> bool:
-        """The camera a browser opens with, on ``geoms`` and the robot (its torso
-        ``robot_at``): from the front left and above, far enough to hold them all. False
-        when there is nothing to aim at."""
-        seen = workspace(geoms, robot_at)
-        if seen is None:
-            return False
-        centre, radius = seen
-        distance = max(2.2, 2.6 * radius)
-        self.server.initial_camera.look_at = tuple(centre)
-        self.server.initial_camera.position = tuple(
-            centre + distance * np.array([0.75, 0.45, 0.5]))
-        return True
+        self.scene.add(geoms)
 
     def _connected(self, client: Any) -> None:
         # Only a watcher is told (the console says who is logged in): a notice over the
@@ -165,43 +146,21 @@ class RobotView:
         return cb
 
     def add_gizmos(self, operator: MouseOperator) -> None:
-        """A transform gizmo per hand and a trigger slider per gripper, for ``operator``.
-        The gizmos sit on the hands until dragged; Release lets go of them."""
-        self._mouse = operator
-        for side in ARM_SIDES:
-            handle = self.server.scene.add_transform_controls(
-                f"/hands/{side}", scale=0.15, disable_sliders=True)
-            handle.on_update(self._drag_cb(operator, side, handle))
-            self.gizmos[side] = handle
-            slider = self.server.gui.add_slider(f"{side} gripper (closed →)", 0.0, 1.0, 0.05,
-                                                0.0)
-            slider.on_update(self._trigger_cb(operator, side, slider))
-        def let_go(event: object) -> None:
-            if self._allowed(event):
-                operator.let_go(press=False)
+        """A transform gizmo per hand and a trigger slider per gripper, for ``operator``
+        (control.view.gizmos)."""
+        from control.view.gizmos import HandGizmos
 
-        self.buttons[Button.RELEASE].on_click(let_go)
+        self.hands = HandGizmos(self, operator)
 
-    def _drag_cb(self, operator: MouseOperator, side: str, handle: Any
-                 ) -> Callable[[object], None]:
-        def cb(event: object) -> None:
-            if self._allowed(event):
-                operator.drag(side, np.asarray(handle.position), np.asarray(handle.wxyz))
-
-        return cb
-
-    def _trigger_cb(self, operator: MouseOperator, side: str, slider: Any
-                    ) -> Callable[[object], None]:
-        def cb(event: object) -> None:
-            if self._allowed(event):
-                operator.set_trigger(side, float(slider.value))
-
-        return cb
+    @property
+    def gizmos(self) -> dict[str, Any]:
+        """The hands' gizmos, by arm side (none without a person at the view)."""
+        return self.hands.handles if self.hands is not None else {}
 
     @property
     def moving_geoms(self) -> list[SceneGeom]:
         """The scene's geoms whose poses ``update`` takes, in its order."""
-        return [geom for geom, _ in self._moving]
+        return self.scene.moving_geoms
 
     @property
     def port(self) -> int:
@@ -220,22 +179,36 @@ class RobotView:
                ) -> None:
         """``follower``: joint positions (action layout); ``leader_arm``: leader joints
         (both arms); ``proposal_chunk``: the policy's upcoming actions (action layout);
-        ``scene``: where the scene's moving geoms are (``moving_geoms``' order)."""
+        ``scene``: where the scene's moving geoms are (``moving_geoms``' order). A replay
+        ends here: the robot is live again."""
+        if self._replay is not None:
+            self.end_replay()
+        with self._drawing:
+            self._live = (follower, base_pose, leader_arm,
+                          list(proposal_chunk) if proposal_chunk is not None else None)
+            self._draw(follower, base_pose, leader_arm, proposal_chunk)
+            self.scene.pose(scene, (float(base_pose[0]), float(base_pose[1]), TORSO_HEIGHT))
+            if self.hands is not None:
+                self.hands.follow(np.concatenate([follower, base_pose]))
+            self.say(status)
+            for name, image in (images or {}).items():
+                handle = self._images.get(name)
+                if handle is None:
+                    self._images[name] = self.server.gui.add_image(image, label=name)
+                else:
+                    handle.image = image  # type: ignore[attr-defined]
+
+    def say(self, status: str) -> None:
+        """The live robot's status line (kept under a replay, and shown again after it)."""
+        with self._drawing:
+            self._live_status = status
+            if self._replay is None:
+                self.status.content = status
+
+    def _draw(self, follower: np.ndarray, base_pose: np.ndarray, leader_arm: np.ndarray | None,
+              proposal_chunk: Sequence[np.ndarray] | None) -> None:
+        """The three robots: the follower, the leader's ghost, the proposal's ghost."""
         self.follower.update_cfg(self._cfg(follower, base_pose))
-        for (geom, handle), (position, wxyz) in zip(self._moving, scene or (), strict=False):
-            last = self._posed.get(geom.name)
-            # Only what moved goes over the websocket (objects rest most of an episode).
-            if last is None or np.abs(last[0] - position).max() > 5e-4 or np.abs(
-                    np.subtract(last[1], wxyz)).max() > 1e-3:
-                handle.position, handle.wxyz = position, wxyz
-                self._posed[geom.name] = (position, wxyz)
-        if not self._aimed and (self._static or scene):
-            # The furniture, or with none the objects, where a reset put them (only once an
-            # episode runs), and the robot: parked objects (pick's spare bar) left aside.
-            things = self._static or [replace(g, position=tuple(p)) for (g, _), (p, _) in
-                                      zip(self._moving, scene or (), strict=False)]
-            self._aimed = self._aim(things, (float(base_pose[0]), float(base_pose[1]),
-                                             TORSO_HEIGHT))
         if leader_arm is not None:
             ghost = follower.copy()
             arm = [self.layout.index(n) for s in ARM_SIDES for n in self.robot.arm_joint_names(s)]
@@ -250,19 +223,33 @@ class RobotView:
             self.proposal_ghost.update_cfg(self._cfg(end, base_pose))
             self._paths(proposal_chunk, base_pose)
         self.show_proposal(proposed)
-        if self._mouse is not None and not self._mouse.holding:
-            q = np.concatenate([follower, base_pose])
-            for side, handle in self.gizmos.items():  # on the hands until grabbed
-                pose = self._kin.frame_pose(q, self.robot.tcp_frame(side))
-                handle.position = pose.translation
-                handle.wxyz = pin.Quaternion(pose.rotation).coeffs()[[3, 0, 1, 2]]
-        self.status.content = status
-        for name, image in (images or {}).items():
-            handle = self._images.get(name)
-            if handle is None:
-                self._images[name] = self.server.gui.add_image(image, label=name)
-            else:
-                handle.image = image  # type: ignore[attr-defined]
+
+    # -- replaying a stored episode -------------------------------------------------------
+    @property
+    def replaying(self) -> EpisodeReplay | None:
+        return self._replay.replay if self._replay is not None else None
+
+    def replay(self, replay: EpisodeReplay) -> None:
+        """Play ``replay`` in place of the live robot, in a Replay panel (control.view.
+        replay_panel); the scene's moving objects are hidden meanwhile (they are where the
+        simulation has them now, not where the episode had them)."""
+        self.end_replay()
+        with self._drawing:
+            self._replay = ReplayPanel(self, replay)
+            self.scene.show_moving(False)
+            self._replay.show(0)
+
+    def end_replay(self) -> None:
+        """Back to the live robot, as it was last drawn."""
+        with self._drawing:
+            panel, self._replay = self._replay, None
+            if panel is None:
+                return
+            panel.close()
+            self.scene.show_moving(True)
+            if self._live is not None:
+                self._draw(*self._live)
+            self.status.content = self._live_status
 
     def _paths(self, chunk: Sequence[np.ndarray], base_pose: np.ndarray) -> None:
         joints = len(self.layout.joint_names)

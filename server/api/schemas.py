@@ -412,9 +412,22 @@ class ViewTokenOut(BaseModel):
 class CommandCreate(Body):
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"kind": "load_policy", "payload": {"policy_id":
-                                            "0b6f8f2e-6d0c-4f7e-9a55-3f7c2b8d9e10"}}]})
+                                            "0b6f8f2e-6d0c-4f7e-9a55-3f7c2b8d9e10"}}],
+        # A replay names its episode (the rule of _replay_names_its_episode below).
+        "if": {"properties": {"kind": {"const": CommandKind.REPLAY_EPISODE.value}},
+               "required": ["kind"]},
+        "then": {"required": ["payload"],
+                 "properties": {"payload": _needs("episode_id")}}})
     kind: CommandKind
     payload: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _replay_names_its_episode(self) -> CommandCreate:
+        if self.kind is CommandKind.REPLAY_EPISODE and not isinstance(
+                self.payload.get("episode_id"), str):
+            raise ValueError('a replay_episode command names the episode: '
+                             '{"episode_id": "<id>"}')
+        return self
 
 
 class CommandOut(Out):

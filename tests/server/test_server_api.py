@@ -302,6 +302,36 @@ def test_an_episode_for_a_session_of_another_task_is_refused(
         RobotRegister(name="x", backend="sim", task="Pick Task")
 
 
+def test_a_replay_names_a_stored_episode_of_the_robots_task(
+        client: TestClient, tokens: dict[Role, str], session_id: str, tmp_path: Path) -> None:
+    ctl, op = auth(tokens[Role.CONTROL]), auth(tokens[Role.OPERATOR])
+    episode = upload(client, tokens[Role.CONTROL], episode_archive(tmp_path, session_id))
+    assert episode.status_code == 201, episode.text
+    episode_id = episode.json()["id"]
+    robots = {task: client.post("/api/v1/robots", headers=ctl, json={
+        "name": f"{task}-replayer", "backend": "sim", "task": task}).json()
+        for task in ("pick", "kitchen")}
+    commands = f"/api/v1/robots/{robots['pick']['id']}/commands"
+    for payload, code, words in (({}, 422, "names the episode"),
+                                 ({"episode_id": 7}, 422, "names the episode"),
+                                 ({"episode_id": "no-such-episode"}, 409, "does not exist")):
+        refused = client.post(commands, headers=op, json={"kind": "replay_episode",
+                                                          "payload": payload})
+        assert refused.status_code == code and words in refused.json()["detail"], refused.text
+    other = client.post(f"/api/v1/robots/{robots['kitchen']['id']}/commands", headers=op,
+                        json={"kind": "replay_episode", "payload": {"episode_id": episode_id}})
+    assert other.status_code == 409 and "'pick'" in other.json()["detail"]
+    assert client.post(commands, headers=ctl, json={
+        "kind": "replay_episode", "payload": {"episode_id": episode_id}}).status_code == 403
+    assert client.post(commands, headers=op, json={
+        "kind": "replay_episode", "payload": {"episode_id": episode_id}}).status_code == 201
+    taken = client.post(f"{commands}/next", headers=ctl).json()
+    assert [(c["kind"], c["payload"]) for c in taken] == [
+        ("replay_episode", {"episode_id": episode_id})]
+    assert client.post(f"/api/v1/robots/{robots['kitchen']['id']}/commands/next",
+                       headers=ctl).json() == []
+
+
 def tar_with(name: str, data: bytes) -> bytes:
     buffer = io.BytesIO()
     with tarfile.open(fileobj=buffer, mode="w") as tar:

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
@@ -113,5 +114,48 @@ def test_stored_demonstrations_stop_counting_as_interventions(database_url: str)
             s.query(Artifact).delete()
             s.query(TeachingSession).delete()
             s.commit()
+    finally:
+        engine.dispose()
+
+
+def test_a_replay_command_is_a_kind_the_database_takes_and_others_still_are_not(
+        database_url: str) -> None:
+    """Migration 0010 widens the command kinds' check; the index and the status check stay,
+    and going back drops the commands the old check could not hold."""
+    import pytest
+    from sqlalchemy import text
+    from sqlalchemy.exc import IntegrityError
+
+    def insert(conn: Any, command_id: str, kind: str, status: str = "pending") -> None:
+        conn.execute(text(
+            "INSERT INTO robot_commands (id, robot_id, kind, payload, status, issued_by, "
+            "created_at) VALUES (:id, 'r1', :kind, '{}', :status, 'op', CURRENT_TIMESTAMP)"),
+            {"id": command_id, "kind": kind, "status": status})
+
+    migrate.downgrade(database_url, "base")
+    migrate.upgrade(database_url)
+    engine = create_engine(database_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(text("INSERT INTO robots (id, name, backend, registered_at, state) "
+                              "VALUES ('r1', 'sim-1', 'sim', CURRENT_TIMESTAMP, '{}')"))
+            insert(conn, "c1", "replay_episode")
+            insert(conn, "c2", "estop")
+        for kind, status in (("replay_everything", "pending"), ("estop", "lost")):
+            with pytest.raises(IntegrityError), engine.begin() as conn:
+                insert(conn, "bad", kind, status)
+        assert any(i["name"] == "ix_robot_commands_robot_id"
+                   for i in inspect(engine).get_indexes("robot_commands"))
+        engine.dispose()
+        migrate.downgrade(database_url, "0009")
+        with engine.begin() as conn:
+            kinds = conn.execute(text("SELECT kind FROM robot_commands")).scalars().all()
+            assert kinds == ["estop"]
+        with pytest.raises(IntegrityError), engine.begin() as conn:
+            insert(conn, "c3", "replay_episode")
+        migrate.upgrade(database_url)
+        with engine.begin() as conn:
+            conn.execute(text("DELETE FROM robot_commands"))
+            conn.execute(text("DELETE FROM robots"))
     finally:
         engine.dispose()

@@ -1,15 +1,16 @@
 // One episode: its labels, who drove when, the policy/human disagreement and joint traces.
 
-import { api, apiBlob, auth } from "./api.js";
+import { api, apiBlob, auth, on } from "./api.js";
 import { fmtTime, h, pct, shortId, showError } from "./dom.js";
 import { SOURCE_COLOURS, SOURCE_NAMES, legend, lineChart, sourceTimeline } from "./plot.js";
+import { chooseRobot, sendCommand, viserSlot } from "./robot.js";
 
 // Wide plots: the episode page spans the window, and a narrow viewBox would blow the text up.
 const WIDE = { width: 1200, height: 220, xLabel: "s" };
 // Joints per plot: beyond this the lines are too many to tell apart.
 const JOINTS_PER_PLOT = 8;
 
-export async function episodePage(view, { params: [episodeId] }) {
+export async function episodePage(view, { params: [episodeId], onLeave }) {
   const [episode, trace] = await Promise.all([
     api(`/episodes/${episodeId}`), api(`/console/episodes/${episodeId}/trace`)]);
   const message = h("div");
@@ -75,7 +76,50 @@ export async function episodePage(view, { params: [episodeId] }) {
     trace.cameras.length ? replayCard(episode.id, trace, timeline) : null,
     h("section", { class: "card", id: "control-timeline" }, timeline,
       legend([0, 1, 2].map((k) => [SOURCE_NAMES[k], SOURCE_COLOURS[k]]))),
+    ...await replay3d(episode, onLeave),
     h("section", { class: "card plots-wide" }, ...plots));
+}
+
+// The episode played in a robot's 3D view (the follower, the leader's ghost and the
+// proposal's, with the view's own scrubber), on a robot that runs the episode's task: the
+// one chosen in the robot panel if it does. The robot says there if it cannot replay it.
+async function replay3d(episode, onLeave) {
+  const { robots, robot: chosen } = await chooseRobot();
+  const fits = robots.filter((r) => !r.task || r.task === episode.task);
+  let robot = fits.find((r) => r.id === chosen?.id) ?? fits[0] ?? null;
+  const message = h("p", { class: "muted", id: "replay-3d-message" });
+  const card = h("section", { class: "card", id: "replay-3d" }, h("h2", {}, "3D replay"));
+  if (!robot) {
+    message.textContent = `No robot runs ${episode.task}: a replay needs one with its 3D view.`;
+    card.append(message);
+    return [card];
+  }
+  let before = null;  // the robot's alerts when the replay was sent: newer ones are news
+  const button = h("button", { class: "op", id: "replay-3d-button", disabled: !auth.canAct,
+                               onclick: async () => {
+    try {
+      await sendCommand(robot, "replay_episode", { episode_id: episode.id });
+      before = new Set(robot.state?.alerts ?? []);
+      message.textContent = `Sent to ${robot.name}: the 3D view below plays the episode; `
+        + "its Replay panel scrubs, and Back to live (or the next episode) ends it.";
+      // Into sight: the browser does not draw a view out of sight, the replay included.
+      slot.scrollIntoView({ block: "center" });
+    } catch (err) {
+      showError(message, err);
+    }
+  } }, "Replay in the 3D view");
+  onLeave(on("robot", (r) => {
+    if (r.id !== robot.id) return;
+    robot = r;
+    const alerts = r.state?.alerts ?? [];
+    const refused = before === null ? null : alerts.findLast(
+      (a) => !before.has(a) && a.startsWith(`refused: replay_episode ${episode.id}`));
+    if (refused) message.textContent = `${r.name} could not replay it: ${refused.slice(9)}`;
+  }));
+  const slot = viserSlot(() => robot, onLeave);
+  card.append(h("div", { class: "row compact" }, button,
+                h("span", { class: "muted" }, `on ${robot.name}`)), message);
+  return [card, slot];
 }
 
 // Who drove at ``step``: the run-length encoded sources of the trace.

@@ -31,7 +31,15 @@ from server.api.schemas import (
     RobotState,
     ViewTokenOut,
 )
-from server.models import CommandKind, CommandStatus, Robot, RobotCommand, TeachingSession, utcnow
+from server.models import (
+    CommandKind,
+    CommandStatus,
+    Episode,
+    Robot,
+    RobotCommand,
+    TeachingSession,
+    utcnow,
+)
 
 router = APIRouter(tags=["robots"])
 
@@ -95,13 +103,15 @@ def heartbeat(robot_id: str, body: RobotState, session: WriteSessionDep, _: Cont
 
 
 @router.post("/robots/{robot_id}/commands", status_code=status.HTTP_201_CREATED,
-             responses={409: {"description": "the session named does not exist, or is for "
-                                             "another task than the robot runs"}})
+             responses={409: {"description": "the session or episode named does not exist, "
+                                             "or is for another task than the robot runs"}})
 def issue_command(robot_id: str, body: CommandCreate, session: WriteSessionDep,
                   who: OperatorRole, broker: BrokerDep) -> CommandOut:
     robot = _robot(session, robot_id)
     if body.kind is CommandKind.START_EPISODE:
         _check_task(session, robot, body.payload.get("session_id"))
+    elif body.kind is CommandKind.REPLAY_EPISODE:
+        _check_replay(session, robot, body.payload.get("episode_id"))
     row = RobotCommand(robot_id=robot_id, kind=body.kind, payload=body.payload,
                        issued_by=who.name)
     session.add(row)
@@ -118,6 +128,20 @@ def _check_task(session: SessionDep, robot: Robot, session_id: object) -> None:
     if teaching is None:
         raise unknown_reference("session", session_id)
     round_driver.check_task(robot, teaching)
+
+
+def _check_replay(session: SessionDep, robot: Robot, episode_id: object) -> None:
+    """A replay names a stored episode (CommandCreate checks it names one) of the task the
+    robot runs (another task's robot may be another build, whose joints the recording does
+    not fit)."""
+    assert isinstance(episode_id, str)
+    episode = session.get(Episode, episode_id)
+    if episode is None:
+        raise unknown_reference("episode", episode_id)
+    if robot.task is not None and episode.task != robot.task:
+        raise conflict(f"episode {episode_id} is of task {episode.task!r}, but robot "
+                       f"{robot.name} runs {robot.task!r}: replay it on a robot that runs "
+                       f"{episode.task!r}")
 
 
 @router.post("/robots/{robot_id}/commands/next",
