@@ -29,7 +29,7 @@ from control.core.timing import Timing
 from control.link.server import ServerLink
 from control.operators.inputs import InputBus
 from control.operators.simulated import OperatorConfig
-from control.policy.runner import Policy
+from control.policy.runner import Policy, observation_of
 from control.policy.scripted import Degradation, ExpertPolicy
 from control.robot import models
 from control.session import ControlSession, SimRunConfig
@@ -254,6 +254,18 @@ class ControlProcess:
             self.link.close(drain_seconds=drain_seconds)
 
 
+def check_observation(config: ControlProcessConfig, policy: Policy) -> None:
+    """On the robot's buses, only a policy of what the robot has: a "state" policy reads
+    object poses that only the simulation knows (the emulated robot stands for the real one
+    here, whatever simulation is behind it)."""
+    if config.backend == "can" and observation_of(policy) == "state":
+        name = config.policy or "this policy"
+        raise BuildError(f"{name} observes the simulator's state (object poses), which the "
+                         "real robot does not measure: on --backend can, run a policy "
+                         "trained with --obs cameras (the wrist cameras and the robot's own "
+                         "joints)")
+
+
 def build_control_process(config: ControlProcessConfig, *, policy: Policy | None = None,
                           operator: OperatorConfig | None = None,
                           load_checkpoint: CheckpointLoader | None = None,
@@ -266,6 +278,8 @@ def build_control_process(config: ControlProcessConfig, *, policy: Policy | None
     op = operator if operator is not None else operator_config(c)
     if policy is None:
         policy = named_policy(c, load_checkpoint)
+    if policy is not None:
+        check_observation(c, policy)
     if policy is None and c.operator == "none":
         raise BuildError("episodes without a policy need an operator")
     plant = can_plant(c) if c.backend == "can" else None
@@ -342,7 +356,9 @@ def _link(c: ControlProcessConfig, session: ControlSession, bus: InputBus, out: 
         path = link.download_policy(policy_id, policies_dir)
         if load_checkpoint is None:
             raise BuildError("this process cannot load checkpoints")
-        return load_checkpoint(path, c.doubt_samples)
+        policy = load_checkpoint(path, c.doubt_samples)
+        check_observation(replace(c, policy=f"policy {policy_id}"), policy)
+        return policy
 
     def load_policy(policy_id: str) -> None:
         session.request_policy(fetch_policy(policy_id), policy_id)

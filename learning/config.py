@@ -7,9 +7,24 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+# What a policy observes (`PolicyConfig.obs`), stored in its checkpoint:
+#   state    the simulator's privileged state: the robot's joints and base pose and the
+#            task's object poses. Simulation only: the real robot measures no object poses.
+#   cameras  the wrist cameras and the robot's own joints and base pose: what the real robot
+#            has.
+OBSERVATIONS = ("state", "cameras")
+WRIST_CAMERAS = ("left_wrist", "right_wrist")  # control.robot.models' camera names
+# The wrist frames a camera policy sees: what `robocopilot up` records and the hardware path
+# delivers (its cameras' configured size), cropped at random in training (Chi et al.) and at
+# the centre when acting.
+CAMERA_IMAGE_SIZE = (96, 128)
+CAMERA_CROP = (84, 112)
+IMAGE_ENCODERS = ("resnet18", "small")
+
 
 @dataclass(frozen=True)
 class PolicyConfig:
+    obs: str = "state"  # one of OBSERVATIONS
     obs_horizon: int = 2  # observations the policy conditions on (DESIGN §8)
     pred_horizon: int = 16  # actions predicted per chunk
     action_horizon: int = 8  # actions executed before replanning (the runner's replan_every)
@@ -20,11 +35,37 @@ class PolicyConfig:
     lowdim_feature_dim: int = 64  # per-step width of the low-dim encoder's output
     image_size: tuple[int, int] | None = None  # (h, w) the wrist frames are resized to
     cameras: tuple[str, ...] = ()  # cameras used (empty: low-dim only)
-    image_channels: tuple[int, ...] = (16, 32, 64, 128)  # ResNet-18 stage widths
+    # Random crop of this (h, w) in training, the centre crop when acting; None: the whole
+    # frame.
+    image_crop: tuple[int, int] | None = None
+    # "resnet18": the paper's (ResNet-18 layout at `image_channels`' widths), for GPUs;
+    # "small": a four-layer CNN at those widths, what trains on a CPU.
+    image_encoder: str = "resnet18"
+    image_channels: tuple[int, ...] = (16, 32, 64, 128)  # the encoder's stage widths
     image_keypoints: int = 32  # spatial-softmax keypoints per camera
     image_feature_dim: int = 64  # per-camera feature width
     num_train_timesteps: int = 100  # DDPM steps
     num_inference_steps: int = 10  # DDIM steps at inference (configurable at load time)
+
+    def __post_init__(self) -> None:
+        if self.obs not in OBSERVATIONS:
+            raise ValueError(f"obs must be one of {', '.join(OBSERVATIONS)}, got {self.obs!r}")
+        if self.image_encoder not in IMAGE_ENCODERS:
+            raise ValueError(f"image_encoder must be one of {', '.join(IMAGE_ENCODERS)}, "
+                             f"got {self.image_encoder!r}")
+        if self.obs == "cameras" and not (self.cameras and self.image_size):
+            raise ValueError("a cameras policy needs its cameras and image_size")
+        if self.cameras and self.image_size is None:
+            raise ValueError("cameras given without an image_size")
+        crop, size = self.image_crop, self.image_size
+        if crop is not None and (size is None or not all(
+                0 < c <= s for c, s in zip(crop, size, strict=True))):
+            raise ValueError(f"image_crop {crop} must fit in image_size {size}")
+
+    @property
+    def image_input(self) -> tuple[int, int] | None:
+        """(h, w) of the frames the image encoder takes: the crop, else the frame."""
+        return self.image_crop or self.image_size
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
@@ -32,8 +73,9 @@ class PolicyConfig:
         if unknown := set(data) - known:
             raise ValueError(f"unknown policy config keys {sorted(unknown)}")
         tuples = {"down_dims", "image_channels", "cameras"}
+        sizes = {"image_size", "image_crop"}
         values: dict[str, Any] = {
-            k: tuple(v) if k in tuples or (k == "image_size" and v is not None) else v
+            k: tuple(v) if k in tuples or (k in sizes and v is not None) else v
             for k, v in data.items()}
         return cls(**values)
 
@@ -94,11 +136,26 @@ class StepRule:
         return min(self.most, max(self.least, math.ceil(self.epochs * windows / batch_size)))
 
 
+def observing(config: TrainConfig, obs: str) -> TrainConfig:
+    """``config`` for a policy that observes ``obs`` (OBSERVATIONS): for ``cameras``, the
+    wrist cameras at the size the robot delivers, cropped at random in training; the
+    network is the config's own."""
+    if obs not in OBSERVATIONS:
+        raise ValueError(f"obs must be one of {', '.join(OBSERVATIONS)}, got {obs!r}")
+    if obs == "state":
+        return replace(config, policy=replace(config.policy, obs="state"))
+    return replace(config, policy=replace(
+        config.policy, obs="cameras", cameras=config.policy.cameras or WRIST_CAMERAS,
+        image_size=config.policy.image_size or CAMERA_IMAGE_SIZE,
+        image_crop=config.policy.image_crop or CAMERA_CROP))
+
+
 def small_config(**overrides: Any) -> TrainConfig:
     """Trains in minutes on a 2-core CPU. A higher learning rate than the paper-size run's:
     on 10 pick demonstrations, 1500 steps at 1e-4 left the noise-prediction loss at 0.34,
     at 1e-3 it reached 0.02 (and the paper-size run has 50 000 steps to get there)."""
-    return replace(TrainConfig(lr=1e-3), **overrides)
+    return replace(TrainConfig(lr=1e-3, policy=PolicyConfig(image_encoder="small")),
+                   **overrides)
 
 
 def paper_config(**overrides: Any) -> TrainConfig:

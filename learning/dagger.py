@@ -246,9 +246,11 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
 
     def demos(folder: str, seeds: range) -> Collected:
         say(f"{folder}: {len(seeds)} demonstrations by the operator")
+        # A camera policy's demonstrations are recorded with its wrist frames.
         return collect(RolloutSpec(c.task, None, "train", "simulated", out / folder,
                                    c.operator, episode_seconds=c.episode_seconds,
-                                   round_id=folder), seeds, c.workers, say)
+                                   image_size=c.train.policy.image_size, round_id=folder),
+                       seeds, c.workers, say)
 
     def scratch(data: list[Collected]) -> TrainConfig:
         return replace(c.train, steps=c.scratch_steps(c.labelled(data)))
@@ -267,7 +269,8 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
         name = f"round-{r:02d}"
         say(f"{name}: {size} rollouts of {policy.name} with the operator watching")
         new = collect(RolloutSpec(c.task, policy, "train", "simulated", out / name, c.operator,
-                                  episode_seconds=c.episode_seconds, round_id=name,
+                                  episode_seconds=c.episode_seconds,
+                                  image_size=c.train.policy.image_size, round_id=name,
                                   doubt_samples=c.doubt_samples),
                       c.seeds(f"round{r}", size), c.workers, say)
         data.append(new)

@@ -4,8 +4,10 @@ A sample at step t of an episode: the observations of steps t-To+1 .. t and the 
 steps t .. t+Tp-1 (obs horizon To, prediction horizon Tp), padded at the episode's ends by
 repeating its first observation and last action, as diffusion policy does; so action 0 of a
 predicted chunk is the action for the newest observation, which is what `control.policy.runner`
-expects of a chunk. The low-dim observation is follower_position, base_pose and every
-object_* column the episode has (the same vector as `Observation.low_dim`).
+expects of a chunk. The low-dim observation is follower_position and base_pose, and for a
+policy of the simulator's state (`PolicyConfig.obs`) every object_* column the episode has
+(the same vector as `Observation.low_dim`); a camera policy sees the robot's own state and
+its wrist frames, what the real robot has.
 """
 
 from __future__ import annotations
@@ -44,13 +46,17 @@ class Layout:
         return sum(size for _, size in self.obs_keys)
 
     @classmethod
-    def of(cls, meta: EpisodeMeta) -> Layout:
+    def of(cls, meta: EpisodeMeta, obs: str = "state") -> Layout:
+        """The layout of ``meta``'s episode for a policy observing ``obs`` (learning.config
+        OBSERVATIONS): the object columns only for the simulator's state."""
         columns = {c.name: c.size for c in meta.schema.fields}
         missing = [k for k in (*ROBOT_KEYS, ACTION_KEY) if k not in columns]
         if missing:
             raise DatasetError(f"episode {meta.episode_id} lacks columns {missing}")
         keys = [(k, columns[k]) for k in ROBOT_KEYS]
-        keys += [(c.name, c.size) for c in meta.schema.fields if c.name.startswith(OBJECT_PREFIX)]
+        if obs == "state":
+            keys += [(c.name, c.size) for c in meta.schema.fields
+                     if c.name.startswith(OBJECT_PREFIX)]
         return cls(tuple(keys), columns[ACTION_KEY], meta.fps)
 
     def to_dict(self) -> dict[str, Any]:
@@ -99,9 +105,10 @@ def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def load_episodes(paths: Iterable[Path], cameras: Sequence[str] = (),
-                  image_size: tuple[int, int] | None = None
+                  image_size: tuple[int, int] | None = None, obs: str = "state"
                   ) -> tuple[list[EpisodeArrays], Layout]:
-    """Every non-discarded episode under ``paths``, on one common layout, in a fixed order:
+    """Every non-discarded episode under ``paths``, on one common layout (``obs``: what the
+    policy observes, `Layout.of`), in a fixed order:
     by reset seed, then id. Not by id alone: ids are random, so the same episodes collected
     again (simulated rollouts are deterministic) trained in another order, and a seeded
     training came out different."""
@@ -115,22 +122,24 @@ def load_episodes(paths: Iterable[Path], cameras: Sequence[str] = (),
         meta = episode.meta
         if meta.labels.discarded or meta.num_steps == 0:
             continue
-        this = Layout.of(meta)
+        this = Layout.of(meta, obs)
         if layout is None:
             layout = this
         elif this != layout:
             raise DatasetError(f"episode {meta.episode_id} has layout {this}, others {layout}")
         steps = episode.steps
-        obs = np.concatenate([steps[k].reshape(len(steps[k]), -1) for k, _ in layout.obs_keys],
-                             axis=1).astype(np.float32)
+        low_dim = np.concatenate([steps[k].reshape(len(steps[k]), -1)
+                                  for k, _ in layout.obs_keys], axis=1).astype(np.float32)
         images = {}
         for cam in cameras:
             if cam not in meta.cameras:
-                raise DatasetError(f"episode {meta.episode_id} has no camera {cam!r}")
+                raise DatasetError(f"episode {meta.episode_id} has no camera {cam!r}: a "
+                                   "camera policy trains on episodes recorded with their "
+                                   "wrist cameras")
             if image_size is None:
                 raise DatasetError("cameras given without an image size")
             images[cam] = resize_frames(np.stack(list(episode.video(cam))), image_size)
-        arrays = EpisodeArrays(meta.episode_id, obs, steps[ACTION_KEY].astype(np.float32),
+        arrays = EpisodeArrays(meta.episode_id, low_dim, steps[ACTION_KEY].astype(np.float32),
                                steps["source"] == Source.HUMAN, images)
         keyed.append(((meta.seed is None, meta.seed or 0, meta.episode_id), arrays))
     if layout is None:

@@ -22,7 +22,8 @@ class DiffusionPolicyModel(nn.Module):
         self.config, self.obs_dim, self.action_dim = config, obs_dim, action_dim
         self.encoder = ObservationEncoder(obs_dim, config.lowdim_feature_dim, config.cameras,
                                           config.image_channels, config.image_keypoints,
-                                          config.image_feature_dim, config.obs_horizon)
+                                          config.image_feature_dim, config.obs_horizon,
+                                          config.image_encoder, config.image_crop)
         self.unet = ConditionalUnet1D(action_dim, self.encoder.out_dim, config.down_dims,
                                       config.kernel_size, config.n_groups, config.step_embed_dim)
         self.noise_scheduler = DDPMScheduler(config.num_train_timesteps)
@@ -45,11 +46,19 @@ class DiffusionPolicyModel(nn.Module):
     def sample(self, obs: torch.Tensor, images: dict[str, torch.Tensor],
                generator: torch.Generator | Sequence[torch.Generator],
                num_inference_steps: int | None = None,
-               scheduler: DDPMScheduler | None = None) -> torch.Tensor:
+               scheduler: DDPMScheduler | None = None,
+               prefix: torch.Tensor | None = None,
+               prefix_weight: torch.Tensor | None = None) -> torch.Tensor:
         """Normalised action chunks (B, pred_horizon, action_dim) by reverse diffusion (DDIM
         unless another scheduler is given). ``generator`` may be one per equal share of the
         rows (requests of several episodes in one batch): each share's noise then comes from
-        its own generator exactly as if it had been sampled alone."""
+        its own generator exactly as if it had been sampled alone.
+
+        ``prefix`` (B, pred_horizon, action_dim) with ``prefix_weight`` (pred_horizon,) in
+        [0, 1]: inpainting (real-time chunking's committed actions). At every step the
+        predicted clean chunk is pulled to the prefix by its weight before the step is
+        taken, so the network denoises a chunk that agrees with it: where the weight is 1
+        the chunk comes out equal to the prefix, where it falls off the chunk joins it."""
         scheduler = scheduler or self.sampler
         generators = [generator] if isinstance(generator, torch.Generator) else list(generator)
         if not generators or len(obs) % len(generators):
@@ -60,12 +69,23 @@ class DiffusionPolicyModel(nn.Module):
             return torch.cat([torch.randn(share, generator=g, device=obs.device)
                               for g in generators])
 
+        guide = None
+        if prefix is not None:
+            if prefix_weight is None or prefix.shape != (len(obs), *share[1:]) or \
+                    prefix_weight.shape != (share[1],):
+                raise ValueError(f"a prefix of shape {(len(obs), *share[1:])} needs a weight "
+                                 f"per step ({share[1]},)")
+            w = prefix_weight.to(prefix.dtype).view(1, -1, 1)
+
+            def guide(x0: torch.Tensor) -> torch.Tensor:
+                return w * prefix + (1 - w) * x0
+
         cond = self.encoder(obs, images)
         x = randn()
         for t in scheduler.timesteps(num_inference_steps or self.config.num_inference_steps):
             steps = torch.full((len(obs),), t, device=obs.device, dtype=torch.long)
             eps = self.unet(x, steps, cond)
-            x = scheduler.step(eps, t, x, randn())
+            x = scheduler.step(eps, t, x, randn(), guide)
         return x
 
 

@@ -1,6 +1,8 @@
 """Observation encoders written in torch (no downloaded weights): an MLP over the low-dim
-state, and per camera a ResNet-18-style CNN with GroupNorm (BatchNorm misbehaves with the
-small batches and EMA of diffusion policy) and spatial-softmax keypoints."""
+state, and per camera a CNN with GroupNorm (BatchNorm misbehaves with the small batches and
+EMA of diffusion policy) and spatial-softmax keypoints: the paper's ResNet-18 layout, or a
+small four-layer net that trains on a CPU. Frames are cropped as Chi et al. do: at random
+in training, at the centre when acting."""
 
 from __future__ import annotations
 
@@ -72,18 +74,66 @@ class ResNetImageEncoder(nn.Module):
         return self.out(self.pool(self.backbone(images.contiguous() * 2.0 - 1.0)))
 
 
+class SmallImageEncoder(nn.Module):
+    """Four 3x3 convolutions (the first three of stride 2) at ``channels``' widths: a few
+    per cent of the ResNet's multiply-adds at the same input, for CPUs."""
+
+    def __init__(self, channels: tuple[int, ...], keypoints: int, out_dim: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        prev = 3
+        for k, ch in enumerate(channels):
+            layers += [nn.Conv2d(prev, ch, 3, 2 if k < len(channels) - 1 else 1, 1,
+                                 bias=False), _group_norm(ch), nn.ReLU()]
+            prev = ch
+        self.backbone = nn.Sequential(*layers)
+        self.pool = SpatialSoftmax(prev, keypoints)
+        self.out = nn.Sequential(nn.Linear(2 * keypoints, out_dim), nn.ReLU())
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """images (B, 3, H, W) in [0, 1] -> (B, out_dim)."""
+        return self.out(self.pool(self.backbone(images.contiguous() * 2.0 - 1.0)))
+
+
+IMAGE_ENCODERS = {"resnet18": ResNetImageEncoder, "small": SmallImageEncoder}
+
+
+def crop(frames: torch.Tensor, size: tuple[int, int], at_random: bool,
+         generator: torch.Generator | None = None) -> torch.Tensor:
+    """(N, 3, H, W) frames cut to ``size``: each at its own random place (training), or all
+    at the centre (acting)."""
+    n, _, h, w = frames.shape
+    ch, cw = size
+    if (ch, cw) == (h, w):
+        return frames
+    if not at_random:
+        top, left = (h - ch) // 2, (w - cw) // 2
+        return frames[:, :, top:top + ch, left:left + cw]
+    tops = torch.randint(0, h - ch + 1, (n,), generator=generator, device=frames.device)
+    lefts = torch.randint(0, w - cw + 1, (n,), generator=generator, device=frames.device)
+    rows = tops[:, None] + torch.arange(ch, device=frames.device)  # (N, ch)
+    cols = lefts[:, None] + torch.arange(cw, device=frames.device)  # (N, cw)
+    index = torch.arange(n, device=frames.device)[:, None, None]
+    # (N, ch, cw, 3) by advanced indexing, back to channels first.
+    return frames.permute(0, 2, 3, 1)[index, rows[:, :, None], cols[:, None, :]].permute(
+        0, 3, 1, 2)
+
+
 class ObservationEncoder(nn.Module):
     """Per observation step: low-dim MLP features and each camera's features, concatenated;
     the steps of the horizon flattened into the U-Net's global condition."""
 
     def __init__(self, obs_dim: int, lowdim_dim: int, cameras: tuple[str, ...],
                  image_channels: tuple[int, ...], keypoints: int, image_dim: int,
-                 obs_horizon: int) -> None:
+                 obs_horizon: int, image_encoder: str = "resnet18",
+                 image_crop: tuple[int, int] | None = None) -> None:
         super().__init__()
         self.cameras = cameras
+        self.image_crop = image_crop
         self.lowdim = nn.Sequential(nn.Linear(obs_dim, lowdim_dim), nn.Mish(),
                                     nn.Linear(lowdim_dim, lowdim_dim))
-        self.images = nn.ModuleDict({cam: ResNetImageEncoder(image_channels, keypoints, image_dim)
+        encoder = IMAGE_ENCODERS[image_encoder]
+        self.images = nn.ModuleDict({cam: encoder(image_channels, keypoints, image_dim)
                                      for cam in cameras})
         self.out_dim = obs_horizon * (lowdim_dim + len(cameras) * image_dim)
 
@@ -92,6 +142,8 @@ class ObservationEncoder(nn.Module):
         b, steps = obs.shape[:2]
         parts = [self.lowdim(obs)]
         for cam in self.cameras:
-            frames = images[cam]
-            parts.append(self.images[cam](frames.flatten(0, 1)).reshape(b, steps, -1))
+            frames = images[cam].flatten(0, 1)
+            if self.image_crop is not None:
+                frames = crop(frames, self.image_crop, at_random=self.training)
+            parts.append(self.images[cam](frames).reshape(b, steps, -1))
         return torch.cat(parts, dim=-1).reshape(b, -1)

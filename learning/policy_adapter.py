@@ -40,6 +40,12 @@ class DiffusionPolicy:
     def obs_horizon(self) -> int:
         return self.config.obs_horizon
 
+    @property
+    def observation(self) -> str:
+        """What it observes (learning.config.OBSERVATIONS): a "state" policy reads the
+        simulator's object poses, which only a simulation has."""
+        return self.config.obs
+
     def reseed(self, seed: int) -> None:
         """Restart the sampler's noise (an episode's chunks then depend on its seed alone)."""
         self.generator.manual_seed(seed)
@@ -73,6 +79,36 @@ class DiffusionPolicy:
     def infer(self, history: Sequence[Observation]) -> np.ndarray:
         chunk, self.last_doubt = self.infer_many([(history, self.generator)])[0]
         return chunk
+
+    def infer_with_prefix(self, history: Sequence[Observation], prefix: np.ndarray,
+                          weights: np.ndarray) -> np.ndarray:
+        """A chunk that agrees with ``prefix``, the actions (k, action size) already
+        committed from this chunk's first instant on, each as much as its weight in [0, 1]
+        says (real-time chunking; control.policy.chunking): the network inpaints them."""
+        horizon = self.config.pred_horizon
+        k = min(len(prefix), horizon)
+        if k == 0 or len(weights) < k:
+            raise ValueError(f"a prefix of {len(prefix)} actions needs as many weights, "
+                             f"got {len(weights)}")
+        normalizer = self.checkpoint.normalizer
+        target = np.empty((horizon, prefix.shape[1]))
+        target[:k] = normalizer.action.normalize(np.asarray(prefix[:k], np.float64))
+        target[k:] = target[k - 1]  # weighs nothing: any value
+        weight = np.zeros(horizon)
+        weight[:k] = np.clip(weights[:k], 0.0, 1.0)
+        obs, frames = self._inputs(history)
+        images = {cam: frames[cam].to(self.device) for cam in self.config.cameras}
+        with torch.inference_mode():
+            sample = self.model.sample(
+                torch.from_numpy(obs)[None].to(self.device), images, self.generator,
+                self.num_inference_steps,
+                prefix=torch.from_numpy(target).float()[None].to(self.device),
+                prefix_weight=torch.from_numpy(weight).float().to(self.device))
+        chunk = normalizer.action.denormalize(sample[0].double().cpu().numpy())
+        joints = len(self._lower)
+        chunk[:, :joints] = np.clip(chunk[:, :joints], self._lower, self._upper)
+        self.last_doubt = None
+        return np.asarray(chunk)
 
     def infer_many(self, requests: Sequence[tuple[Sequence[Observation], torch.Generator]]
                    ) -> list[tuple[np.ndarray, float | None]]:

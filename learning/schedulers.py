@@ -9,8 +9,12 @@ draw.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
+
+# Edits a step's predicted clean sample before the step is taken from it.
+Guide = Callable[[torch.Tensor], torch.Tensor]
 
 
 def squaredcos_cap_v2(num_steps: int, max_beta: float = 0.999) -> torch.Tensor:
@@ -46,11 +50,15 @@ class DDPMScheduler:
         return list(range(self.num_train_timesteps - 1, -1, -1))
 
     def step(self, eps: torch.Tensor, t: int, sample: torch.Tensor,
-             noise: torch.Tensor | None = None) -> torch.Tensor:
+             noise: torch.Tensor | None = None, guide: Guide | None = None) -> torch.Tensor:
+        """One reverse step; ``guide`` edits the predicted clean sample first (inpainting:
+        `DiffusionPolicyModel.sample`'s prefix)."""
         ac_t = float(self.alphas_cumprod[t])
         ac_prev = float(self.alphas_cumprod[t - 1]) if t > 0 else 1.0
         beta_t = float(self.betas[t])
         x0 = self.predict_x0(eps, t, sample)
+        if guide is not None:
+            x0 = guide(x0)
         mean = (math.sqrt(ac_prev) * beta_t / (1 - ac_t)) * x0 + (
             math.sqrt(1 - beta_t) * (1 - ac_prev) / (1 - ac_t)) * sample
         if noise is None or t == 0:
@@ -77,11 +85,13 @@ class DDIMScheduler(DDPMScheduler):
         return [i * self._stride for i in range(steps)][::-1]
 
     def step(self, eps: torch.Tensor, t: int, sample: torch.Tensor,
-             noise: torch.Tensor | None = None) -> torch.Tensor:
+             noise: torch.Tensor | None = None, guide: Guide | None = None) -> torch.Tensor:
         prev = t - self._stride
         ac_t = float(self.alphas_cumprod[t])
         ac_prev = float(self.alphas_cumprod[prev]) if prev >= 0 else 1.0
         x0 = self.predict_x0(eps, t, sample)
+        if guide is not None:
+            x0 = guide(x0)
         # Epsilon consistent with the (clipped) x0: with eta = 1 and every step this is the
         # DDPM posterior exactly.
         eps = (sample - math.sqrt(ac_t) * x0) / math.sqrt(1 - ac_t)

@@ -148,7 +148,8 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
     if group is not None and config.batch_size % group.world:
         raise ValueError(f"batch size {config.batch_size} does not split over {group.world} "
                          "ranks")
-    episodes, layout = load_episodes(episode_dirs, policy.cameras, policy.image_size)
+    episodes, layout = load_episodes(episode_dirs, policy.cameras, policy.image_size,
+                                     policy.obs)
     if base is not None and layout != base.layout:
         raise DatasetError(f"episodes have layout {layout}, the checkpoint {base.layout}")
     robot = RobotLayout.follower()

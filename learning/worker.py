@@ -40,7 +40,7 @@ import httpx
 from contract.client import ApiClient
 from contract.episode import EpisodeError, UnpackError, unpack
 from learning.checkpoint import CheckpointError
-from learning.config import CONFIGS, PolicyConfig, TrainConfig
+from learning.config import CONFIGS, PolicyConfig, TrainConfig, observing
 from learning.dataset import DatasetError
 
 log = logging.getLogger("robocopilot.worker")
@@ -48,7 +48,9 @@ TRAINING_KINDS = ("from_scratch", "finetune")
 # Job params a worker reads; anything else is refused, so a typo does not silently train
 # with defaults.
 TRAIN_PARAMS = frozenset(f.name for f in fields(TrainConfig)) - {"policy", "device"}
-JOB_PARAMS = TRAIN_PARAMS | {"config", "seed", "episode_ids", "policy", "name"}
+# "obs": what the policy observes (learning.config.OBSERVATIONS; a fine-tune keeps its
+# base policy's).
+JOB_PARAMS = TRAIN_PARAMS | {"config", "seed", "episode_ids", "policy", "name", "obs"}
 MAX_EPISODE_BYTES = 64 << 30
 
 
@@ -86,6 +88,7 @@ def train_config(params: dict[str, Any]) -> tuple[TrainConfig, int]:
         if "policy" in params:
             policy = PolicyConfig.from_dict({**config.policy.to_dict(), **params["policy"]})
             config = replace(config, policy=policy)
+        config = observing(config, str(params.get("obs", config.policy.obs)))
         seed = int(params.get("seed", 0))
     except (TypeError, ValueError) as e:
         raise JobError(f"bad job params: {e}") from e

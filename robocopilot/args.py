@@ -62,3 +62,14 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return value
+
+
+OBS_HELP = ("what the policy observes: state (the simulator's object poses; simulation "
+            "only) or cameras (the wrist cameras and the robot's own joints: what the real "
+            "robot has)")
+
+
+def add_obs(parser: argparse.ArgumentParser, default: str | None = "state") -> None:
+    """The one switch of what a trained policy observes (learning.config.OBSERVATIONS)."""
+    parser.add_argument("--obs", choices=("state", "cameras"), default=default,
+                        help=OBS_HELP)

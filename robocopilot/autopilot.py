@@ -198,9 +198,11 @@ class Autopilot:
                     and j["params"].get("name") == name
                     and j["status"] not in ("cancelled", "failed")), None)
         if job is None:
-            preset = Preset.from_dict(session["training"]["settings"])
+            plan = session["training"]
+            preset = Preset.from_dict(plan["settings"])
             job = self._post("/jobs", {"kind": "from_scratch", "session_id": session["id"],
-                                       "params": preset.job_params(name=name, finetune=False)})
+                                       "params": {**preset.job_params(name=name, finetune=False),
+                                                  "obs": plan.get("obs", "state")}})
             self.say(f"training {name}: job {job['id'][:8]} queued")
         return self.wait_job(job["id"], name)
 

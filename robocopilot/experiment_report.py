@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 from rich.console import Console
 from rich.table import Table
 
-from robocopilot.args import UsageError, positive_int
+from robocopilot.args import UsageError, add_obs, positive_int
 
 if TYPE_CHECKING:
     from learning.experiment import ExperimentResult
@@ -47,6 +47,7 @@ def add_commands(sub: Any) -> None:
                    help="the seeds' episodes and checkpoints, where a stopped seed resumes "
                         "(default: --out); a finished seed's can be deleted")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
+    add_obs(p)
     p.set_defaults(func=_cmd_paper)
 
 
@@ -63,7 +64,7 @@ def _budgets(text: str) -> tuple[int, ...]:
 
 def _cmd_paper(args: argparse.Namespace) -> int:
     from control.tasks import TASKS
-    from learning.config import CONFIGS
+    from learning.config import CONFIGS, observing
     from learning.dagger import TeachResult
     from learning.experiment import (
         ExperimentConfig,
@@ -80,7 +81,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
         overrides["steps"] = args.steps
     c = ExperimentConfig(task=args.task, seeds=args.seeds, budgets=args.budgets,
                          eval_episodes=args.eval_episodes,
-                         train=CONFIGS[args.config](**overrides),
+                         train=observing(CONFIGS[args.config](**overrides), args.obs),
                          finetune_steps=args.finetune_steps, workers=args.workers)
     out: Path = args.out or Path("runs") / f"experiment-{args.task}"
     err = Console(stderr=True)

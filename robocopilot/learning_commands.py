@@ -10,7 +10,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from robocopilot.args import UsageError, non_negative_int, positive_int, seed
+from robocopilot.args import UsageError, add_obs, non_negative_int, positive_int, seed
 
 if TYPE_CHECKING:
     from control.tasks.evaluation import EpisodeResult
@@ -35,6 +35,7 @@ def add_commands(sub: Any) -> None:
                         "--batch-size, --device)")
     p.add_argument("--progress-lines", action="store_true",
                    help="one JSON line per step on stdout instead of a progress bar")
+    add_obs(p)
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate", help="run a checkpoint in simulation")
@@ -49,6 +50,7 @@ def add_commands(sub: Any) -> None:
                    help="end each episode after this much simulated time (default: the "
                         "task's own limit)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_obs(p, default=None)  # the checkpoint says; given, it must agree
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("teach", help="teach a task with the simulated operator in the loop "
@@ -75,6 +77,7 @@ def add_commands(sub: Any) -> None:
                    help="record the policy's doubt in the rounds (spread of this many sampled "
                         "chunks) and calibrate the copilot's help threshold from the take-overs")
     p.add_argument("--device", default="auto", help="training device: auto, cpu or cuda[:N]")
+    add_obs(p)
     p.add_argument("--out", type=Path, default=Path("runs/teach"),
                    help="where episodes, checkpoints and results go (a stopped run resumes)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -104,7 +107,7 @@ def add_commands(sub: Any) -> None:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from learning.checkpoint import CheckpointError
-    from learning.config import CONFIGS, TrainConfig
+    from learning.config import CONFIGS, TrainConfig, observing
     from learning.dataset import DatasetError
     from learning.distributed import world_size
     from learning.train import Progress, train
@@ -117,6 +120,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             config = TrainConfig.from_dict(json.loads(args.config_file.read_text()))
         except (OSError, ValueError, TypeError, KeyError) as e:
             raise UsageError(f"--config-file {args.config_file}: {e}") from None
+    config = observing(config, args.obs)
     main = os.environ.get("RANK", "0") == "0"  # under torchrun, rank 0 speaks for the run
 
     def line(p: Progress) -> None:
@@ -145,9 +149,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.episode_seconds is not None and not args.episode_seconds > 0:
         raise UsageError(f"--episode-seconds must be positive, got {args.episode_seconds}")
     try:
-        load_checkpoint(args.checkpoint)
+        observes = load_checkpoint(args.checkpoint).policy_config.obs
     except CheckpointError as e:
         raise UsageError(str(e)) from None
+    if args.obs is not None and args.obs != observes:
+        raise UsageError(f"{args.checkpoint} observes {observes}, not {args.obs}: it was "
+                         f"trained with --obs {observes}")
     with _episode_bar(f"evaluating on {args.task}", args.episodes) as on_episode:
         summary = evaluate(args.checkpoint, args.task, args.episodes, args.seed, args.split,
                            args.workers, args.ddim_steps, on_episode=on_episode,

@@ -79,7 +79,7 @@ def plot(result: TeachResult, path: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from learning.config import CONFIGS
+    from learning.config import CONFIGS, observing
     from learning.dagger import TeachConfig, teach
 
     overrides: dict[str, object] = {"device": args.device,
@@ -89,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     c = TeachConfig(task=args.task, warmup=args.warmup, rounds=args.rounds,
                     episodes_per_round=args.episodes_per_round,
                     eval_episodes=args.eval_episodes, eval_split=args.eval_split, seed=args.seed,
-                    train=CONFIGS[args.config](**overrides), finetune_steps=args.finetune_steps,
+                    train=observing(CONFIGS[args.config](**overrides), args.obs),
+                    finetune_steps=args.finetune_steps,
                     finetune_lr=args.finetune_lr,
                     baselines=args.baselines, workers=args.workers,
                     doubt_samples=args.doubt_samples)

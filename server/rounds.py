@@ -34,6 +34,10 @@ class TrainingPlan(BaseModel):
                                          "(continual) or train from scratch (batched)")
     preset: str = Field(default=DEFAULT, max_length=64,
                         description="the training settings, by name (GET /training/presets)")
+    obs: Literal["state", "cameras"] = Field(
+        default="state", description="what the trained policies observe: the simulator's "
+                                     "state (object poses; simulation only), or the wrist "
+                                     "cameras and the robot's joints (what a real robot has)")
     auto: Annotated[bool, Strict()] = Field(default=True,
                                             description="train when a round closes")
 
@@ -96,5 +100,6 @@ def training_after(kind: RoundKind, policy_id: str | None, plan: TrainingPlan,
         return None
     if kind is RoundKind.DAGGER and plan.method == "continual" and policy_id is not None:
         return JobSpec(JobKind.FINETUNE, policy_id, preset.job_params(name=name, finetune=True))
-    return JobSpec(JobKind.FROM_SCRATCH, None, preset.job_params(name=name, finetune=False))
+    return JobSpec(JobKind.FROM_SCRATCH, None,
+                   {**preset.job_params(name=name, finetune=False), "obs": plan.obs})
 

@@ -277,11 +277,15 @@ def test_a_round_that_runs_itself_is_started_from_the_console(page: Page, consol
     page.fill("#new-session-name", "self-running")
     page.select_option("#new-session-preset", "quick")
     page.select_option("#new-session-method", "batched")
+    # A simulated robot: the policies may observe the simulator's state, or be taught on
+    # the wrist cameras as a real robot's must.
+    expect(page.locator("#new-session-obs")).to_have_value("state")
+    page.select_option("#new-session-obs", "cameras")
     page.click("#create-session button[type=submit]")
     expect(page.locator("h1")).to_have_text("self-running")
     [made] = [s for s in console.api("GET", "/sessions") if s["name"] == "self-running"]
-    assert {k: made["training"][k] for k in ("preset", "method", "auto")} == {
-        "preset": "quick", "method": "batched", "auto": True}
+    assert {k: made["training"][k] for k in ("preset", "method", "auto", "obs")} == {
+        "preset": "quick", "method": "batched", "auto": True, "obs": "cameras"}
     assert made["training"]["settings"]["params"] == {"config": "small", "steps": 800}
     page.fill("#round-episodes", "3")
     page.click("#start-warmup")

@@ -238,6 +238,11 @@ def test_control_command_on_the_emulated_robot_records_and_logs_every_frame(tmp_
     (["--backend", "can", "--config", "no/such.toml", "--emulate"], "no/such.toml"),
     (["--backend", "can", "--config", str(EXAMPLE), "--emulate", "--log-can",
       "no/such/dir/bus.log"], "no such directory"),
+    # The real robot measures no object poses: a policy of the simulator's state cannot
+    # run on its buses, even on the emulated robot (which stands for it).
+    (["--backend", "can", "--config", str(EXAMPLE), "--emulate", "--policy", "scripted",
+      "--operator", "none"], "observes the simulator's state (object poses), which the "
+                             "real robot does not measure"),
 ])
 def test_can_backend_usage_errors(extra, message, capsys):
     from robocopilot.cli import main

@@ -141,8 +141,8 @@ def test_take_over_and_release_are_bumpless(switch_at: float) -> None:
     rig.press(Button.RELEASE)
     rig.run(0.2)
     assert rig.core.mode is Mode.POLICY
-    assert rig.runner is not None and rig.runner._chunk is not None
-    assert rig.runner._chunk.t0 >= released - 1e-9
+    assert rig.runner is not None and rig.runner.current_chunk() is not None
+    assert rig.runner.current_chunk().t0 >= released - 1e-9
     acts = np.array(rig.actions)[:, arm]
     k = len(acts) - 100
     steps = np.abs(np.diff(acts[k - 50:k + 10], axis=0)).max(axis=1)

@@ -203,3 +203,7 @@ def test_the_evaluate_command_shows_its_episodes_go_by(checkpoint: Path,
     assert main(["evaluate", "--checkpoint", str(checkpoint), "--task", "pick",
                  "--episode-seconds", "0"]) == 2
     assert "--episode-seconds must be positive" in capsys.readouterr().err
+    # What the policy observes is the checkpoint's: a switch that says otherwise is refused.
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--task", "pick",
+                 "--obs", "cameras"]) == 2
+    assert "observes state, not cameras" in capsys.readouterr().err

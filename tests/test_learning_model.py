@@ -174,3 +174,65 @@ def test_a_checkpoint_normaliser_from_before_the_flat_rule_loads_as_it_was() -> 
     assert (old.min_range, old.flat) == (1e-4, "squash")
     with pytest.raises(ValueError, match="flat-dimension rule"):
         MinMax.from_dict({"low": [0.0], "high": [1.0], "flat": "stretch"})
+
+
+@settings(deadline=None, max_examples=60)  # no wall-clock limit: the first call warms torch
+@given(st.integers(1, 4), st.integers(8, 20), st.integers(8, 20), st.data())
+def test_a_crop_is_a_window_of_each_frame_random_in_training_central_when_acting(
+        n: int, h: int, w: int, data: st.DataObject) -> None:
+    from learning.encoders import crop
+
+    ch, cw = data.draw(st.integers(1, h)), data.draw(st.integers(1, w))
+    frames = torch.arange(n * 3 * h * w, dtype=torch.float32).reshape(n, 3, h, w)
+    for at_random in (True, False):
+        out = crop(frames, (ch, cw), at_random, torch.Generator().manual_seed(0))
+        assert out.shape == (n, 3, ch, cw)
+        for i in range(n):
+            # Each output is the frame's window at the place its top-left value comes from.
+            top, left = divmod(int(out[i, 0, 0, 0].item()) - i * 3 * h * w, w)
+            torch.testing.assert_close(out[i], frames[i, :, top:top + ch, left:left + cw])
+            if not at_random:
+                assert (top, left) == ((h - ch) // 2, (w - cw) // 2)
+
+
+def test_the_small_image_encoder_costs_a_fraction_of_the_resnet() -> None:
+    from learning.encoders import ResNetImageEncoder, SmallImageEncoder
+
+    images = torch.rand(2, 3, 84, 112)
+    small, resnet = (cls((16, 32, 64, 128), 32, 64) for cls in (SmallImageEncoder,
+                                                               ResNetImageEncoder))
+    assert small(images).shape == resnet(images).shape == (2, 64)
+    params = [sum(p.numel() for p in m.parameters()) for m in (small, resnet)]
+    assert params[0] < params[1] / 5, params
+
+
+def test_a_chunk_inpainted_on_a_committed_prefix_starts_with_it_and_joins_it() -> None:
+    """Real-time chunking's inpainting: where the prefix weighs 1 the sampled chunk is the
+    prefix; weight 0 everywhere samples what no prefix would; in between, the chunk leaves
+    the prefix from where it was committed, not from wherever its own noise started."""
+    torch.manual_seed(0)
+    policy = PolicyConfig(down_dims=(16, 32), n_groups=4, step_embed_dim=16,
+                          lowdim_feature_dim=16, num_inference_steps=5)
+    model = DiffusionPolicyModel(policy, 6, 3).eval()
+    obs = torch.rand(2, policy.obs_horizon, 6)
+    horizon = policy.pred_horizon
+    prefix = torch.linspace(-0.5, 0.5, horizon)[None, :, None].expand(2, horizon, 3).clone()
+
+    def sample(weight: torch.Tensor | None) -> torch.Tensor:
+        return model.sample(obs, {}, torch.Generator().manual_seed(3),
+                            prefix=None if weight is None else prefix, prefix_weight=weight)
+
+    free = sample(None)
+    torch.testing.assert_close(sample(torch.zeros(horizon)), free)
+    committed = 5
+    weight = torch.zeros(horizon)
+    weight[:committed] = 1.0
+    weight[committed:committed + 4] = torch.linspace(0.8, 0.2, 4)
+    guided = sample(weight)
+    torch.testing.assert_close(guided[:, :committed], prefix[:, :committed])
+    # The first free action is near the last committed one (the switch is smooth), closer
+    # than the unguided chunk's.
+    gap = (guided[:, committed] - prefix[:, committed - 1]).abs().max()
+    assert gap < (free[:, committed] - prefix[:, committed - 1]).abs().max()
+    with pytest.raises(ValueError, match="needs a weight per step"):
+        model.sample(obs, {}, torch.Generator(), prefix=prefix, prefix_weight=weight[:3])

@@ -275,3 +275,72 @@ def test_data_parallel_training_under_torchrun_matches_one_process(demos: Path,
     assert len(la) == len(lb) == 30
     assert lb[-10:].mean() < lb[:5].mean()
     assert abs(lb[-10:].mean() - la[-10:].mean()) < 0.35 * la[-10:].mean()
+
+
+def test_a_camera_policy_sees_the_wrist_frames_and_the_robot_never_the_objects(
+        tmp_path: Path) -> None:
+    """`--obs cameras`: the layout drops the object poses, the frames are cropped at random
+    in training and at the centre when acting, and the checkpoint says what it observes.
+    Episodes recorded without cameras are refused with words."""
+    from learning.config import observing
+
+    record_demos(tmp_path / "with", 2, seconds=0.5, cameras=(48, 64))
+    record_demos(tmp_path / "without", 1, seconds=0.5)
+    config = observing(tiny(steps=2, val_fraction=0.0), "cameras")
+    policy = replace(config.policy, image_size=(48, 64), image_crop=(40, 56),
+                     image_channels=(4, 8, 8), image_keypoints=4, image_feature_dim=8)
+    assert (policy.obs, policy.cameras) == ("cameras", ("left_wrist", "right_wrist"))
+    config = replace(config, policy=policy)
+    episodes, layout = load_episodes([tmp_path / "with"], policy.cameras, policy.image_size,
+                                     policy.obs)
+    assert [n for n, _ in layout.obs_keys] == ["follower_position", "base_pose"]
+    assert episodes[0].images["left_wrist"].shape[1:] == (3, 48, 64)  # cropped in the net
+    result = train([tmp_path / "with"], config, tmp_path / "cam.pt")
+    checkpoint = load_checkpoint(result.checkpoint)
+    assert checkpoint.policy_config.obs == "cameras"
+    assert checkpoint.policy_config.image_crop == (40, 56)
+    env = TaskEnv(make_task("pick"), EnvConfig(image_size=(48, 64)))
+    loaded = load_policy(result.checkpoint, num_inference_steps=2)
+    assert loaded.observation == "cameras"
+    first = env.reset(0)
+    objects_gone = replace(first, objects={})  # a camera policy needs none of them
+    chunk = loaded.infer([objects_gone])
+    env.sim.close()
+    assert chunk.shape == (16, 20) and np.isfinite(chunk).all()
+    with pytest.raises(DatasetError, match="recorded with their wrist cameras"):
+        train([tmp_path / "without"], config, tmp_path / "none.pt")
+    state = load_episodes([tmp_path / "with"])[1]
+    assert len(state.obs_keys) > len(layout.obs_keys)  # the state layout has the objects
+
+
+def test_a_policy_config_refuses_what_it_cannot_observe() -> None:
+    from learning.config import PolicyConfig, observing, paper_config, small_config
+
+    # A CPU's encoder for the small network, the paper's ResNet-18 for the paper's.
+    assert small_config().policy.image_encoder == "small"
+    assert paper_config().policy.image_encoder == "resnet18"
+    with pytest.raises(ValueError, match="obs must be one of"):
+        PolicyConfig(obs="pixels")
+    with pytest.raises(ValueError, match="needs its cameras"):
+        PolicyConfig(obs="cameras")
+    with pytest.raises(ValueError, match="must fit"):
+        PolicyConfig(cameras=("left_wrist",), image_size=(32, 32), image_crop=(40, 20))
+    with pytest.raises(ValueError, match="image_encoder"):
+        PolicyConfig(image_encoder="vit")
+    with pytest.raises(ValueError, match="obs must be one of"):
+        observing(tiny(), "lidar")
+    # What an older checkpoint stored reads as it was: the state, the ResNet layout.
+    old = {k: v for k, v in TINY_POLICY.to_dict().items()
+           if k not in ("obs", "image_crop", "image_encoder")}
+    again = PolicyConfig.from_dict(old)
+    assert (again.obs, again.image_encoder, again.image_crop) == ("state", "resnet18", None)
+
+
+def test_the_train_command_trains_what_obs_says_and_says_what_is_missing(
+        demos: Path, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    from robocopilot.cli import main
+
+    assert main(["train", "--episodes", str(demos), "--steps", "1", "--batch-size", "4",
+                 "--obs", "cameras", "--out", str(tmp_path / "c.pt")]) == 2
+    assert "recorded with their wrist cameras" in capsys.readouterr().err
+    assert not (tmp_path / "c.pt").exists()

@@ -278,3 +278,16 @@ def test_cancelling_a_data_parallel_job_ends_every_rank(server: dict[str, Any],
     # No rank outlives the job: nothing runs from this job's scratch directory any more.
     left = subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True, text=True)
     assert left.stdout.strip() == "", left.stdout
+
+
+def test_a_jobs_obs_param_chooses_what_its_policy_observes() -> None:
+    from learning.config import CAMERA_IMAGE_SIZE, WRIST_CAMERAS
+    from learning.worker import JobError, train_config
+
+    config, _ = train_config({"config": "small", "obs": "cameras"})
+    policy = config.policy
+    assert (policy.obs, policy.cameras, policy.image_size) == (
+        "cameras", WRIST_CAMERAS, CAMERA_IMAGE_SIZE)
+    assert train_config({"config": "small"})[0].policy.obs == "state"
+    with pytest.raises(JobError, match="obs must be one of"):
+        train_config({"obs": "pixels"})

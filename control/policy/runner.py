@@ -11,6 +11,7 @@ the loop holds position and the operator is alerted.
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from collections.abc import Sequence
@@ -19,7 +20,11 @@ from typing import Protocol
 
 import numpy as np
 
+from control.policy.chunking import ActionChunk, ChunkSchedule, Prefix
 from control.tasks.base import Observation
+
+__all__ = ["ActionChunk", "Policy", "PolicyRunner", "ProposalStatus", "RunnerConfig",
+           "observation_of"]
 
 
 class Policy(Protocol):
@@ -36,28 +41,11 @@ class Policy(Protocol):
         ...
 
 
-@dataclass(frozen=True)
-class ActionChunk:
-    t0: float  # time of the newest observation it was computed from
-    dt: float
-    actions: np.ndarray
-    # The policy's own doubt about this chunk (e.g. the spread of several samples, rad);
-    # None when the policy does not say.
-    doubt: float | None = None
-
-    def at(self, t: float) -> np.ndarray:
-        """Linear interpolation between the chunk's actions (clamped at its start)."""
-        x = max(0.0, (t - self.t0) / self.dt)
-        k = min(int(x), len(self.actions) - 1)
-        if k + 1 >= len(self.actions):
-            return self.actions[-1].copy()
-        frac = x - k
-        return (1 - frac) * self.actions[k] + frac * self.actions[k + 1]
-
-    @property
-    def end(self) -> float:
-        """Past this the chunk has nothing to say: its last action holds for one period."""
-        return self.t0 + len(self.actions) * self.dt
+def observation_of(policy: Policy) -> str:
+    """What ``policy`` observes: "cameras" (the wrist cameras and the robot's own state,
+    what the real robot has), or "state", which reads the simulator's object poses. A
+    policy that does not say is taken to read the state (the tasks' experts do)."""
+    return str(getattr(policy, "observation", "state"))
 
 
 class ProposalStatus:
@@ -75,6 +63,11 @@ class RunnerConfig:
     lockstep: bool = True  # simulate inference latency in sim time instead of a thread
     simulated_latency: float = 0.03  # s, lockstep only: when a requested chunk lands
     limit_margin: float = 0.02  # rad tolerated beyond a joint limit before a chunk is refused
+    # From one chunk to the next (control.policy.chunking): "async" switches when the new
+    # one lands, "sync" stands still while it is computed, "rtc" inpaints the committed
+    # actions and blends over `blend_steps` actions.
+    mode: str = "async"
+    blend_steps: int = 4
 
 
 class PolicyRunner:
@@ -87,8 +80,11 @@ class PolicyRunner:
         self._upper = joint_upper
         self._history: collections.deque[Observation] = collections.deque(
             maxlen=max(1, policy.obs_horizon))
-        self._chunk: ActionChunk | None = None
-        self._pending: tuple[float, ActionChunk | None, str] | None = None  # lockstep
+        self.schedule = ChunkSchedule(self.config.mode, self.config.blend_steps,
+                                      joints=len(joint_lower))
+        # A chunk computed, and when it lands (lockstep: at its simulated latency; threaded:
+        # at once), with the generation it was asked in.
+        self._pending: tuple[float, ActionChunk | None, str, int] | None = None
         self._requested_at: float | None = None
         self._busy = False  # a chunk is being computed (or waits for its simulated latency)
         self._generation = 0  # bumped by reset(): results of older requests are dropped
@@ -105,7 +101,7 @@ class PolicyRunner:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._request: tuple[int, list[Observation]] | None = None
+        self._request: tuple[int, list[Observation], Prefix | None] | None = None
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -126,7 +122,7 @@ class PolicyRunner:
         the next chunk must come from the current state)."""
         with self._lock:
             self._history.clear()
-            self._chunk = None
+            self.schedule.reset()
             self._pending = None
             self._request = None
             self._requested_at = None
@@ -141,7 +137,7 @@ class PolicyRunner:
         with self._lock:
             self._history.append(obs)
             dt = self.policy.action_dt
-            chunk = self._chunk
+            chunk = self.schedule.chunk
             due = (self._requested_at is None
                    or obs.time - self._requested_at >= self.replan_every * dt - 1e-9
                    # the chunk would run out before a new one can land: ask now
@@ -152,42 +148,54 @@ class PolicyRunner:
             self._busy = True
             history = list(self._history)
             generation = self._generation
+            latency = (self.config.simulated_latency if self.config.lockstep
+                       else self._latency)
+            prefix = self.schedule.prefix(obs.time, latency, len(chunk.actions)
+                                          if chunk is not None else 0)
+            self.schedule.requested(obs.time)
         if self.config.lockstep:
-            chunk, error = self._infer(history)
-            self._pending = (obs.time + self.config.simulated_latency, chunk, error)
+            chunk, error = self._infer(history, prefix)
+            self._pending = (obs.time + self.config.simulated_latency, chunk, error,
+                             generation)
         else:
             with self._lock:
-                self._request = (generation, history)
+                self._request = (generation, history, prefix)
             self._wake.set()
 
     def proposal(self, now: float) -> np.ndarray | None:
         """The policy's action for ``now``, or None (with `status` saying why)."""
-        if self._pending is not None and now >= self._pending[0] - 1e-12:
-            _, chunk, error = self._pending
-            self._pending = None
-            self._accept(chunk, error, self._generation)
         with self._lock:
-            chunk = self._chunk
-            if chunk is None:
+            pending = self._pending
+            if pending is not None and now >= pending[0] - 1e-12:
+                self._pending = None
+                self._accept(pending[1], pending[2], pending[3], now)
+            schedule = self.schedule
+            if schedule.chunk is None:
                 if self.status == ProposalStatus.OK:
                     self.status = ProposalStatus.NONE
                 return None
-            if now > chunk.end + 1e-9:
-                self.status = ProposalStatus.LATE
-                return None
-            self.status = ProposalStatus.OK
-            return chunk.at(now)
+            action, _standing = schedule.action(now)
+            late = action is None or schedule.ran_out(now)
+            self.status = ProposalStatus.LATE if late else ProposalStatus.OK
+            return action
 
     def current_chunk(self) -> ActionChunk | None:
         """The chunk the loop is executing (for display: the proposal's future)."""
         with self._lock:
-            return self._chunk
+            return self.schedule.chunk
 
     # -- inference ----------------------------------------------------------------------------
-    def _infer(self, history: list[Observation]) -> tuple[ActionChunk | None, str]:
+    def _infer(self, history: list[Observation], prefix: Prefix | None = None
+               ) -> tuple[ActionChunk | None, str]:
         t0 = history[-1].time
+        inpaint = getattr(self.policy, "infer_with_prefix", None)
         try:
-            actions = np.asarray(self.policy.infer(history), dtype=float)
+            if prefix is not None and inpaint is not None:
+                # Real-time chunking: the chunk agrees with what will have run by its landing.
+                actions = np.asarray(inpaint(history, prefix.actions, prefix.weights),
+                                     dtype=float)
+            else:
+                actions = np.asarray(self.policy.infer(history), dtype=float)
             # Read on the thread that ran infer, before anything else can ask again.
             doubt = getattr(self.policy, "last_doubt", None)
         except Exception as exc:  # a crashing policy must not take the loop with it
@@ -203,19 +211,24 @@ class PolicyRunner:
         return ActionChunk(t0, self.policy.action_dt, actions,
                            None if doubt is None else float(doubt)), ""
 
-    def _accept(self, chunk: ActionChunk | None, error: str, generation: int) -> None:
-        with self._lock:
-            if generation != self._generation:
-                return  # asked before a reset: describes a state that is gone
-            self._busy = False
-            if chunk is None:
-                self._chunk = None
-                self.status = ProposalStatus.INVALID
-                self.last_error = error
-                self.chunks_refused += 1
-            else:
-                self._chunk = chunk
-                self.chunks_received += 1
+    def _accept(self, chunk: ActionChunk | None, error: str, generation: int, now: float
+                ) -> None:
+        """A computed chunk lands at ``now`` (under the lock)."""
+        if generation != self._generation:
+            return  # asked before a reset: describes a state that is gone
+        self._busy = False
+        if chunk is None:
+            self.schedule.drop()
+            self.status = ProposalStatus.INVALID
+            self.last_error = error
+            self.chunks_refused += 1
+        else:
+            self.schedule.accept(chunk, now)
+            self.chunks_received += 1
+            if self.config.mode == "sync":
+                # Its actions run from now (the robot waited): the next is due after
+                # `replan_every` of them, not counted from when this one was asked for.
+                self._requested_at = now
 
     def _worker(self) -> None:
         while not self._stop.is_set():
@@ -225,7 +238,9 @@ class PolicyRunner:
                 request, self._request = self._request, None
             if request is None:
                 continue
+            generation, history, prefix = request
             started = time.perf_counter()
-            chunk, error = self._infer(request[1])
+            chunk, error = self._infer(history, prefix)
             self._latency = 0.8 * self._latency + 0.2 * (time.perf_counter() - started)
-            self._accept(chunk, error, request[0])
+            with self._lock:  # the loop takes it at its next action
+                self._pending = (-math.inf, chunk, error, generation)

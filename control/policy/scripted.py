@@ -27,6 +27,7 @@ class Degradation:
 
 class ExpertPolicy:
     obs_horizon = 1
+    observation = "state"  # the task's expert reads the simulator's object poses
 
     def __init__(self, task: Task, robot: RobotDescription, action_dt: float = 0.05,
                  degradation: Degradation | None = None, seed: int = 0) -> None:

@@ -52,9 +52,9 @@ class ReplayPanel:
             self.clock.moved_to(step)
             frame = self.replay.frame(step)
             view._draw(frame.follower, frame.base_pose, frame.leader, frame.chunk)
-            view.status.content = self.replay.describe(step)
             if step >= self.replay.num_steps - 1 and not self.clock.playing:
-                self.play.label = "Play"  # played to the end
+                self.play.label = "Play"  # played to the end (said before the step is)
+            view.status.content = self.replay.describe(step)
 
     def close(self) -> None:
         self.clock.close()

@@ -11,6 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 from hypothesis import given
 from hypothesis import strategies as st
+from pydantic import ValidationError
 from srvtest import auth, episode_archive, register_robot
 
 from contract.training_presets import PRESETS, PresetError, load_presets, parse_presets
@@ -48,7 +49,8 @@ def test_what_training_follows_each_kind_of_round() -> None:
     quick, small = PRESETS["quick"], PRESETS["small"]
     warmup = training_after(RoundKind.WARMUP, None, continual, quick, "s-round-0")
     assert warmup is not None and warmup.kind is JobKind.FROM_SCRATCH
-    assert warmup.params == {"config": "small", "steps": 800, "name": "s-round-0"}
+    assert warmup.params == {"config": "small", "steps": 800, "name": "s-round-0",
+                             "obs": "state"}
     finetune = training_after(RoundKind.DAGGER, "p1", continual, quick, "s-round-1")
     assert finetune is not None and (finetune.kind, finetune.base_policy_id) == (
         JobKind.FINETUNE, "p1")
@@ -56,7 +58,16 @@ def test_what_training_follows_each_kind_of_round() -> None:
     scratch = training_after(RoundKind.DAGGER, "p1", batched, small, "s-round-1")
     assert scratch is not None and (scratch.kind, scratch.base_policy_id) == (
         JobKind.FROM_SCRATCH, None)
-    assert scratch.params == {"config": "small", "name": "s-round-1"}
+    assert scratch.params == {"config": "small", "name": "s-round-1", "obs": "state"}
+    # A session of camera policies trains them from scratch on the wrist cameras; its
+    # fine-tunes keep what their policy observes.
+    cameras = TrainingPlan(method="continual", preset="quick", obs="cameras")
+    first = training_after(RoundKind.WARMUP, None, cameras, quick, "c-round-0")
+    assert first is not None and first.params["obs"] == "cameras"
+    later = training_after(RoundKind.DAGGER, "p1", cameras, quick, "c-round-1")
+    assert later is not None and "obs" not in later.params
+    with pytest.raises(ValidationError):
+        TrainingPlan(obs="pixels")  # type: ignore[arg-type]
     assert training_after(RoundKind.EVALUATION, "p1", continual, quick, "x") is None
     assert training_after(RoundKind.WARMUP, None, TrainingPlan(auto=False), quick, "x") is None
 
@@ -144,7 +155,7 @@ def test_a_warmup_round_runs_its_episodes_and_trains_from_its_preset(
     op, ctl = auth(tokens[Role.OPERATOR]), tokens[Role.CONTROL]
     session = _session(client, op, "warm-up of 3", {"method": "continual", "preset": "quick"})
     assert session["training"] == {"method": "continual", "preset": "quick", "auto": True,
-                                   "settings": PRESETS["quick"].to_dict()}
+                                   "obs": "state", "settings": PRESETS["quick"].to_dict()}
     rnd = client.post(f"/api/v1/sessions/{session['id']}/rounds", headers=op, json={
         "kind": "warmup", "episodes": 3, "robot_id": robot["id"]}).json()
     assert (rnd["target_episodes"], rnd["robot_id"]) == (3, robot["id"])
@@ -171,7 +182,8 @@ def test_a_warmup_round_runs_its_episodes_and_trains_from_its_preset(
     job = client.get(f"/api/v1/jobs/{after['training_job_id']}", headers=op).json()
     assert (job["kind"], job["session_id"], job["base_policy_id"]) == (
         "from_scratch", session["id"], None)
-    assert job["params"] == {"config": "small", "steps": 800, "name": "warm-up of 3-round-0"}
+    assert job["params"] == {"config": "small", "steps": 800, "name": "warm-up of 3-round-0",
+                             "obs": "state"}
     # Closing it again (the console's button, late) enqueues nothing more.
     client.post(f"/api/v1/rounds/{rnd['id']}/close", headers=op)
     jobs = [j for j in client.get("/api/v1/jobs", headers=op).json()
@@ -272,7 +284,7 @@ def test_a_session_trains_with_its_labs_preset_as_it_was_when_planned(
         closed = client.post(f"/api/v1/rounds/{rnd['id']}/close", headers=op).json()
         job = client.get(f"/api/v1/jobs/{closed['training_job_id']}", headers=op).json()
         assert job["params"] == {"steps": 30, "policy": {"down_dims": [16, 32]},
-                                 "name": "tiny-round-0"}
+                                 "name": "tiny-round-0", "obs": "state"}
 
 
 def test_on_a_real_robot_each_next_episode_waits_for_the_operators_reset(

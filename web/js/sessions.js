@@ -26,15 +26,28 @@ export async function sessionsPage(view, { onLeave }) {
   const method = h("select", { id: "new-session-method" },
     h("option", { value: "continual" }, "Continual DAgger (fine-tune)"),
     h("option", { value: "batched" }, "Batched DAgger (from scratch)"));
+  // What the policies observe: a real robot has its wrist cameras, not the simulator's
+  // object poses (its control process refuses a policy of those).
+  const obs = h("select", { id: "new-session-obs" },
+    h("option", { value: "state" }, "the simulator's state (simulation only)"),
+    h("option", { value: "cameras" }, "the wrist cameras (what a real robot has)"));
   const create = h("button", { type: "submit", class: "primary" }, "Create session");
   const noRobot = h("p", { class: "muted", id: "no-robot-task" },
     "No robot has registered yet: start the control process (robocopilot up does) and its "
     + "task appears here.");
+  let robots = [];
+  const pickObs = () => {
+    const real = robots.some((r) => r.task === task.value && r.backend === "hardware");
+    obs.value = real ? "cameras" : "state";
+  };
+  task.addEventListener("change", pickObs);
   const drawTasks = async () => {
-    const tasks = [...new Set((await api("/robots")).map((r) => r.task).filter(Boolean))].sort();
+    robots = await api("/robots");
+    const tasks = [...new Set(robots.map((r) => r.task).filter(Boolean))].sort();
     const chosen = task.value;
     task.replaceChildren(...tasks.map((t) => h("option", { value: t }, t)));
     if (tasks.includes(chosen)) task.value = chosen;
+    if (task.value !== chosen) pickObs();
     create.disabled = !tasks.length;
     noRobot.hidden = tasks.length > 0;
   };
@@ -44,13 +57,16 @@ export async function sessionsPage(view, { onLeave }) {
       h("label", {}, "Name", name), h("label", {}, "Task", task), create),
     h("div", { class: "row" },
       h("label", {}, "Training after each round", preset),
-      h("label", {}, "After a DAgger round", method)),
+      h("label", {}, "After a DAgger round", method),
+      h("label", {}, "The policies observe", obs)),
     noRobot);
   form.addEventListener("submit", async (e) => {
     e.preventDefault();
     try {
       const body = { name: name.value, task: task.value };
-      if (preset.value) body.training = { preset: preset.value, method: method.value };
+      if (preset.value) {
+        body.training = { preset: preset.value, method: method.value, obs: obs.value };
+      }
       const created = await api("/sessions", { method: "POST", body });
       location.hash = `#/sessions/${created.id}`;
     } catch (err) {
