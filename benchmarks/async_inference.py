@@ -98,6 +98,11 @@ def main() -> None:
                 row = run_mode(args.checkpoint, args.task, seeds, mode, latency, args.replan,
                                lambda: bar.advance(total))
                 rows.append({"delay_factor": factor, **row})
+                # A line per row too: the bar only draws on a terminal.
+                bar.console.print(f"{mode} at {factor:g}×: success {row['success_rate']:.0%}, "
+                                  f"largest jump {row['max_jump_rad']:.4f} rad, stood "
+                                  f"{row['waited_s_per_episode']:.2f} s per episode",
+                                  highlight=False)
     table = Table(title=f"asynchronous inference · {args.task} · {args.episodes} test seeds · "
                         f"action horizon {args.replan} × {dt * 1000:.0f} ms")
     for col in ("delay", "mode", "success", "largest jump at a switch", "late switches",

@@ -29,7 +29,7 @@ from control.core.timing import Timing
 from control.link.server import ServerLink
 from control.operators.inputs import InputBus
 from control.operators.simulated import OperatorConfig
-from control.policy.runner import Policy, observation_of
+from control.policy.runner import Policy, RunnerConfig, observation_of
 from control.policy.scripted import Degradation, ExpertPolicy
 from control.robot import models
 from control.session import ControlSession, SimRunConfig
@@ -74,6 +74,10 @@ class ControlProcessConfig:
     the operator teleoperates (warm-up demos)"""
     doubt_samples: int = 1
     """chunks sampled per observation; their spread is the policy's doubt"""
+    chunking: Literal["async", "sync", "rtc"] = "async"
+    """from one action chunk to the next while inference runs: async switches when the
+    new one lands, sync stands still for it, rtc (real-time chunking) inpaints the
+    committed actions and blends at the switch (benchmarks/async_inference.py)"""
     help_threshold: float | None = None
     """ask the operator for help above this doubt (robocopilot calibrate-help)"""
     answer_help: bool = False
@@ -289,14 +293,20 @@ def build_control_process(config: ControlProcessConfig, *, policy: Policy | None
         # (10 ms at 500 Hz) stop the arm, well before the firmware's 25 ms watchdog lets go.
         # The emulated robot shares this interpreter with the host: allow it more.
         safety = SafetyConfig(watchdog_periods=10.0 if plant.sim is not None else 5.0)
+    realtime = c.realtime or c.operator in ("keyboard", "server")
+    # In real time the policy computes on a thread of its own while the robot executes
+    # (the loop never waits for a chunk); in simulated time, at a simulated latency, so a
+    # run is deterministic.
+    runner = RunnerConfig(mode=c.chunking,
+                          lockstep=not (realtime or (plant is not None and plant.realtime)))
     run = SimRunConfig(task=c.task, episodes=c.episodes, seed=c.seed, split=c.split,
                        operator=c.operator,
-                       realtime=c.realtime or c.operator in ("keyboard", "server"),
+                       realtime=realtime,
                        controller=ControllerConfig(timing=Timing.at(c.rate),
                                                    help_threshold=c.help_threshold,
                                                    safety=safety),
                        image_size=c.cameras, operator_config=op,
-                       episode_seconds=episode_seconds)
+                       runner=runner, episode_seconds=episode_seconds)
     bus = InputBus()
     try:
         session = ControlSession(run, policy, None, bus, plant)

@@ -188,13 +188,18 @@ def test_training_queue_is_live_and_cancellable(page: Page, console: Console,
                                                 tmp_path: Path) -> None:
     login(page, console, Role.OPERATOR)
     page.goto(f"{console.url}/#/training")
+    # A named preset fills the parameters, a fine-tune's with its shorter step count.
+    page.select_option("#job-kind", "finetune")
+    page.select_option("#job-preset", "quick")
+    expect(page.locator("#job-params")).to_have_value('{"config":"small","steps":300}')
     page.select_option("#job-kind", "from_scratch")
-    page.fill("#job-params", '{"epochs": 2}')
+    expect(page.locator("#job-params")).to_have_value('{"config":"small","steps":800}')
     page.click("#enqueue button[type=submit]")
     jobs = page.locator("#jobs tbody tr")
     expect(jobs).to_have_count(1)
     queued = console.api("GET", "/jobs")[0]
-    assert (queued["kind"], queued["params"]) == ("from_scratch", {"epochs": 2})
+    assert (queued["kind"], queued["params"]) == ("from_scratch",
+                                                  {"config": "small", "steps": 800})
 
     running = console.api("POST", "/jobs", json={"kind": "from_scratch"})
     claimed = console.api("POST", "/jobs/claim", Role.WORKER, json={"worker": "w1"})

@@ -28,6 +28,7 @@ DOCUMENTED = [
     (["--operator", "server"], "operator", "server"),
     (["--policy", "scripted-degraded"], "policy", "scripted-degraded"),
     (["--doubt-samples", "4"], "doubt_samples", 4),
+    (["--chunking", "rtc"], "chunking", "rtc"),
     (["--help-threshold", "0.2"], "help_threshold", 0.2),
     (["--answer-help"], "answer_help", True),
     (["--operator-epsilon", "0.5"], "operator_epsilon", 0.5),
@@ -154,3 +155,19 @@ def test_who_may_act_in_the_3d_view_follows_where_it_is_served(tmp_path: Path) -
     assert login is not None
     with pytest.raises(ViewTokenError, match="not registered"):
         login.check("/login/rcv1.anything.at-all")  # the link has not registered yet
+
+
+def test_in_real_time_the_policy_infers_beside_the_loop_and_chunking_is_chosen() -> None:
+    """On the wall clock the loop never waits for a chunk: the policy runs on its thread
+    (before, it computed inside the loop's cycle, and the robot waited for it). Simulated
+    time keeps its deterministic lockstep. --chunking reaches the runner."""
+    for realtime, chunking in ((True, "rtc"), (False, "async")):
+        process = build_control_process(ControlProcessConfig(
+            task="pick", policy="scripted", operator="none", realtime=realtime,
+            chunking=chunking))  # type: ignore[arg-type]
+        try:
+            runner = process.session.runner
+            assert runner is not None
+            assert (runner.config.lockstep, runner.config.mode) == (not realtime, chunking)
+        finally:
+            process.close()

@@ -35,7 +35,8 @@ export function paceText(job) {
 }
 
 export async function trainingPage(view, { onLeave }) {
-  const [sessions, initialPolicies] = await Promise.all([api("/sessions"), api("/policies")]);
+  const [sessions, initialPolicies, presets] = await Promise.all([
+    api("/sessions"), api("/policies"), api("/training/presets")]);
   let policies = initialPolicies;
   let jobs = await api("/jobs");
   let openJob = null;
@@ -124,10 +125,25 @@ export async function trainingPage(view, { onLeave }) {
     ...policyOptions());
   const params = h("input", { id: "job-params", value: "{}", size: 24,
                               title: "training parameters as JSON, e.g. {\"epochs\": 50}" });
+  // The lab's named settings fill the parameters (a fine-tune's shorter step count
+  // included): nobody needs to know their JSON; it stays editable for what they lack.
+  const preset = h("select", { id: "job-preset" },
+    h("option", { value: "" }, "— (parameters as typed)"),
+    ...presets.map((p) => h("option", { value: p.name, title: p.description }, p.name)));
+  const fill = () => {
+    const chosen = presets.find((p) => p.name === preset.value);
+    if (!chosen) return;
+    const filled = { ...chosen.params };
+    if (kind.value === "finetune" && chosen.finetune_steps) filled.steps = chosen.finetune_steps;
+    params.value = JSON.stringify(filled);
+  };
+  preset.addEventListener("change", fill);
+  kind.addEventListener("change", fill);
   const form = h("form", { class: "card op", id: "enqueue" },
     h("h2", {}, "Enqueue a job"),
     h("div", { class: "row" }, h("label", {}, "Kind", kind), h("label", {}, "Session", session),
-      h("label", {}, "Base policy", base), h("label", {}, "Parameters", params),
+      h("label", {}, "Base policy", base), h("label", {}, "Preset", preset),
+      h("label", {}, "Parameters", params),
       h("button", { type: "submit", class: "primary" }, "Enqueue")));
   form.addEventListener("submit", (e) => {
     e.preventDefault();
