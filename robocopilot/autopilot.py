@@ -51,6 +51,7 @@ class AutopilotConfig:
     robot: str = "sim-1"
     preset: str = "small"  # the server's training preset (GET /training/presets)
     method: str = "continual"  # after a DAgger round: fine-tune, or "batched" from scratch
+    obs: str = "state"  # what the policies observe (learning.config.OBSERVATIONS)
     final_from_scratch: bool = True  # Batched DAgger at the end
     episode_timeout: float = 300.0  # s without the episode showing up: start it again
     poll: float = 0.5
@@ -112,7 +113,8 @@ class Autopilot:
                                         "settings": {"autopilot": asdict(self.c)},
                                         "stopping_rule": rule,
                                         "training": {"preset": self.c.preset,
-                                                     "method": self.c.method}})
+                                                     "method": self.c.method,
+                                                     "obs": self.c.obs}})
 
     def robot(self, timeout: float = 120.0) -> dict[str, Any]:
         deadline = time.monotonic() + timeout
@@ -289,7 +291,7 @@ def table(result: AutopilotResult) -> Any:
 
 
 def add_commands(sub: Any) -> None:
-    from robocopilot.args import positive_int
+    from robocopilot.args import add_obs, positive_int
 
     p = sub.add_parser("autopilot", help="the simulated operator teaches a whole session "
                                          "through the server (as the console would)")
@@ -309,6 +311,7 @@ def add_commands(sub: Any) -> None:
                    help="after a DAgger round: fine-tune its policy, or train from scratch")
     p.add_argument("--no-batched", action="store_true",
                    help="skip the final from-scratch training on all the data")
+    add_obs(p)
     p.add_argument("--out", type=Path, help="write the results JSON here")
     p.add_argument("--quiet", action="store_true", help="no table at the end")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -324,6 +327,7 @@ def _cmd_autopilot(args: argparse.Namespace) -> int:
                              episodes_per_round=args.episodes_per_round,
                              max_rounds=args.max_rounds, session_name=args.session_name,
                              robot=args.robot, preset=args.preset, method=args.method,
+                             obs=args.obs,
                              final_from_scratch=not args.no_batched)
     err = Console(stderr=True)
     with ApiClient(args.server, args.token) as client:

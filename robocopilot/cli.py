@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from server.settings import Settings
 
 
-from robocopilot.args import UsageError, image_size, port, positive_int, seed
+from robocopilot.args import UsageError, add_obs, image_size, port, positive_int, seed
 
 
 def _cmd_urdf(args: argparse.Namespace) -> int:
@@ -210,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="autopilot: after a DAgger round, fine-tune or train from scratch")
     up.add_argument("--no-batched", action="store_true",
                     help="autopilot: skip the final from-scratch training on all the data")
+    add_obs(up)  # autopilot: what its policies observe
     up.set_defaults(func=_cmd_up)
     for module in COMMAND_MODULES:
         importlib.import_module(module).add_commands(sub)

@@ -247,6 +247,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(problem)
     if args.tls_ca is not None and not settings.tls:
         raise UsageError("--tls-ca is for --tls-cert and --tls-key")
+    if args.autopilot and args.obs == "cameras" and args.no_cameras:
+        raise UsageError("--obs cameras teaches on the wrist cameras' recordings: drop "
+                         "--no-cameras")
     data_dir = Path(settings.data_dir)
     # Before anything starts: a port in use (a second `up`, say) would otherwise pass the
     # health check on the other stack's server, and the 3D view would move to another port.
@@ -290,6 +293,10 @@ def run(args: argparse.Namespace) -> int:
         if (problem := offscreen_rendering_problem()) is not None:
             print(f"the wrist cameras are not recorded: {problem}", file=sys.stderr)
             cameras = None
+    if args.autopilot and args.obs == "cameras" and cameras is None:
+        sup.stop()
+        raise UsageError("--obs cameras teaches on the wrist cameras' recordings, and this "
+                         "machine cannot render them offscreen")
     sup.add(Child("control", [
         *me, "control", "--task", args.task, "--server", url, "--operator", args.operator,
         "--robot-name", "sim-1", "--out", str(data_dir / "outbox"),
@@ -304,7 +311,8 @@ def run(args: argparse.Namespace) -> int:
             *me, "autopilot", "--server", url, "--task", args.task, "--warmup", str(args.warmup),
             "--episodes-per-round", str(args.episodes_per_round),
             "--max-rounds", str(args.max_rounds), "--session-name", args.session_name,
-            "--preset", args.preset, "--method", args.method, "--out", str(result_file),
+            "--preset", args.preset, "--method", args.method, "--obs", args.obs,
+            "--out", str(result_file),
             "--quiet", *(["--no-batched"] if args.no_batched else [])],
             {**env, "ROBOCOPILOT_OPERATOR_TOKEN": tokens["operator"]}, once=True))
     print(f"console:  {url}/", flush=True)

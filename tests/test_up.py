@@ -198,6 +198,18 @@ def test_a_3d_view_whose_port_is_taken_refuses_to_move(tmp_path: Path) -> None:
             raise AssertionError("the view moved to another port")
 
 
+def test_an_autopilot_of_camera_policies_without_cameras_is_refused_and_starts_nothing(
+        tmp_path: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "robocopilot.cli", "up", "--autopilot", "--obs", "cameras",
+         "--no-cameras", "--data-dir", str(tmp_path / "data"), "--port", str(free_port()),
+         "--viser-port", str(free_port()), "--exit-after", "30"],
+        capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "--obs cameras" in out.stderr and "--no-cameras" in out.stderr, out.stderr
+    assert not (tmp_path / "data").exists()
+
+
 def test_up_off_loopback_in_clear_text_is_refused_and_starts_nothing(tmp_path: Path) -> None:
     out = subprocess.run(
         [sys.executable, "-m", "robocopilot.cli", "up", "--host", "0.0.0.0", "--data-dir",
