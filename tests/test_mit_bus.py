@@ -82,6 +82,18 @@ def rig(interface: str, specs: list[MotorSpec] | None = None,
         yield bus, emu
 
 
+def answers_counted(emu: MotorEmulator, motors: int = 8):
+    """From now on, ``replied(n)`` waits until the emulator has answered ``n`` exchanges of
+    all ``motors``: a pipelined read closes the exchange before with the replies already in,
+    and an emulator thread descheduled on a busy machine outlasts any guessed sleep."""
+    answered = emu.replies_sent
+
+    def replied(exchanges: int) -> bool:
+        return eventually(lambda: emu.replies_sent >= answered + motors * exchanges, 10.0)
+
+    return replied
+
+
 def cycle(bus: MitMotorBus, command: MotorCommand):
     bus.write(command)
     return bus.read()
@@ -429,18 +441,20 @@ def test_a_pipelined_bus_sends_at_the_next_read_and_reads_the_exchange_before(in
         bus.write(MotorCommand.pd(np.full(8, 0.3), kp=np.full(8, 2.0), kd=np.full(8, 0.1)))
         time.sleep(0.05)
         assert all(c is not None and c.kp == 0.0 for c, _ in emu.commands().values())
+        replied = answers_counted(emu)
+
         flushed = time.monotonic()
         bus.read()
         assert eventually(lambda: all(c is not None and c.kp > 1.9
                                       for c, _ in emu.commands().values()))
-        time.sleep(0.01)
+        assert replied(1)
         read = time.monotonic()
         state = bus.read()  # nothing kept: this read only closes the exchange sent above
         assert flushed <= state.stamp < read
         assert np.all(np.isfinite(state.position))
-        for _ in range(20):
+        for sent in range(1, 21):
             bus.write(MotorCommand.damping(8, 0.5))
-            time.sleep(0.01)
+            assert replied(sent)
             bus.read()
         assert (bus.stats.cycles, bus.stats.missing, bus.stats.late) == (21, 0, 0)
 
@@ -451,9 +465,10 @@ def test_exchange_waits_for_the_replies_to_the_last_write(interface: str, pipeli
     bus's ``read`` gives the exchange before it: what a reset's first pose needs."""
     with rig(interface, pipelined=pipelined, emulator_bitrate=1e6) as (bus, emu):
         bus.enable()
-        for _ in range(3):
+        replied = answers_counted(emu)
+        for sent in range(3):
             bus.write(MotorCommand.damping(8, 0.5))
-            time.sleep(0.01)
+            assert replied(sent)  # the exchange a pipelined read closes is all in
             bus.read()
         before = time.monotonic()
         bus.write(MotorCommand.pd(np.full(8, 0.3), kp=np.full(8, 2.0), kd=np.full(8, 0.1)))

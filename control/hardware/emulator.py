@@ -150,6 +150,7 @@ class MotorEmulator:
         self._outbox: list[tuple[float, int, bytes]] = []  # (due, sequence, data) heap
         self._sequence = 0
         self.unsent = 0  # replies no host took (unixcan: none there, or its queue full)
+        self.replies_sent = 0  # replies put on the bus: what a test waits on, not on time
         self._bus_free_at = 0.0
         self._now = time.monotonic()
         self._cpu_at_stop = 0.0
@@ -264,6 +265,7 @@ class MotorEmulator:
         for data in due:
             try:
                 self._link.send(self.master_id, data)
+                self.replies_sent += 1
             except can.CanOperationError:
                 # No host to take it (gone, or its queue full): a real motor's frame that no
                 # node acknowledges is lost the same way, and the motor carries on.
