@@ -50,21 +50,14 @@ class SpatialSoftmax(nn.Module):
         return (attention @ coords).reshape(b, -1)  # (B, 2K)
 
 
-class ResNetImageEncoder(nn.Module):
-    """ResNet-18 layout (stem, four stages of two basic blocks) at configurable widths."""
+class KeypointImageEncoder(nn.Module):
+    """A convolutional backbone (the subclass's), spatial-softmax keypoints, a linear head."""
 
-    def __init__(self, channels: tuple[int, ...], keypoints: int, out_dim: int) -> None:
+    def __init__(self, backbone: nn.Sequential, backbone_channels: int, keypoints: int,
+                 out_dim: int) -> None:
         super().__init__()
-        c0 = channels[0]
-        layers: list[nn.Module] = [nn.Conv2d(3, c0, 7, 2, 3, bias=False), _group_norm(c0),
-                                   nn.ReLU(), nn.MaxPool2d(3, 2, 1)]
-        prev = c0
-        for k, ch in enumerate(channels):
-            stride = 1 if k == 0 else 2
-            layers += [BasicBlock(prev, ch, stride), BasicBlock(ch, ch, 1)]
-            prev = ch
-        self.backbone = nn.Sequential(*layers)
-        self.pool = SpatialSoftmax(prev, keypoints)
+        self.backbone = backbone
+        self.pool = SpatialSoftmax(backbone_channels, keypoints)
         self.out = nn.Sequential(nn.Linear(2 * keypoints, out_dim), nn.ReLU())
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
@@ -74,25 +67,35 @@ class ResNetImageEncoder(nn.Module):
         return self.out(self.pool(self.backbone(images.contiguous() * 2.0 - 1.0)))
 
 
-class SmallImageEncoder(nn.Module):
-    """Four 3x3 convolutions (the first three of stride 2) at ``channels``' widths: a few
-    per cent of the ResNet's multiply-adds at the same input, for CPUs."""
+class ResNetImageEncoder(KeypointImageEncoder):
+    """ResNet-18 layout (stem, four stages of two basic blocks) at configurable widths."""
 
     def __init__(self, channels: tuple[int, ...], keypoints: int, out_dim: int) -> None:
-        super().__init__()
+        c0 = channels[0]
+        layers: list[nn.Module] = [nn.Conv2d(3, c0, 7, 2, 3, bias=False), _group_norm(c0),
+                                   nn.ReLU(), nn.MaxPool2d(3, 2, 1)]
+        prev = c0
+        for k, ch in enumerate(channels):
+            stride = 1 if k == 0 else 2
+            layers += [BasicBlock(prev, ch, stride), BasicBlock(ch, ch, 1)]
+            prev = ch
+        super().__init__(nn.Sequential(*layers), prev, keypoints, out_dim)
+
+
+class SmallImageEncoder(KeypointImageEncoder):
+    """Four 3x3 convolutions (the first three of stride 2) at ``channels``' widths, for
+    CPUs. Counted with torch's FlopCounterMode on one 84x112 frame, 32 keypoints: 18.6 M
+    multiply-adds and 0.11 M parameters at (16, 32, 64, 128), where the ResNet layout takes
+    27.8 M and 0.71 M at the same widths and 379 M and 11.2 M at the paper's (64 ... 512)."""
+
+    def __init__(self, channels: tuple[int, ...], keypoints: int, out_dim: int) -> None:
         layers: list[nn.Module] = []
         prev = 3
         for k, ch in enumerate(channels):
             layers += [nn.Conv2d(prev, ch, 3, 2 if k < len(channels) - 1 else 1, 1,
                                  bias=False), _group_norm(ch), nn.ReLU()]
             prev = ch
-        self.backbone = nn.Sequential(*layers)
-        self.pool = SpatialSoftmax(prev, keypoints)
-        self.out = nn.Sequential(nn.Linear(2 * keypoints, out_dim), nn.ReLU())
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """images (B, 3, H, W) in [0, 1] -> (B, out_dim)."""
-        return self.out(self.pool(self.backbone(images.contiguous() * 2.0 - 1.0)))
+        super().__init__(nn.Sequential(*layers), prev, keypoints, out_dim)
 
 
 IMAGE_ENCODERS = {"resnet18": ResNetImageEncoder, "small": SmallImageEncoder}

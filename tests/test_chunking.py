@@ -4,6 +4,8 @@ way a policy's do, computed from a state that is as old as the inference took.""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -127,12 +129,14 @@ def test_other_modes_have_no_prefix_and_bad_settings_are_refused() -> None:
         ChunkSchedule("rtc", blend_steps=-1)
 
 
-def test_the_runner_executes_each_mode_through_the_control_loop() -> None:
+def test_the_runner_executes_each_mode_through_the_control_loop(tmp_path: Path) -> None:
     """The modes as the control process runs them: the task's expert as the policy (its
     action held over a chunk of 32), a chunk landing 0.2 s after it was asked for
     (simulated time), four actions executed per chunk. Synchronous execution stands for
     every chunk; the others never stand, and real-time chunking's blend jumps no more than
-    the naive switch."""
+    the naive switch. The recorded episode holds each switch and each standing step."""
+    from contract.episode import load_episode
+    from control.policy.chunking import ChunkSwitch
     from control.policy.runner import RunnerConfig
     from control.policy.scripted import ExpertPolicy
     from control.robot import models
@@ -149,14 +153,92 @@ def test_the_runner_executes_each_mode_through_the_control_loop() -> None:
         session = ControlSession(SimRunConfig(task="pick", operator="none", seed=3,
                                               episode_seconds=3.0, runner=runner),
                                  LongChunks(make_task("pick"), models.follower()))
+        session.record_to(tmp_path / mode, operator="none")
         try:
             session.run()
             assert session.runner is not None
             seen[mode] = session.runner.schedule
         finally:
             session.close()
+        [episode] = [load_episode(p.parent) for p in (tmp_path / mode).rglob("episode.json")]
+        switch = episode.steps["chunk_switch"].reshape(-1)
+        standing = episode.steps["chunk_standing"].reshape(-1)
+        schedule = seen[mode]
+        # Every switch the schedule counted is on a recorded step (the policy rate is the
+        # action rate), and none was late: the next chunk was asked for in time.
+        assert (switch == ChunkSwitch.ON_TIME).sum() == len(schedule.switches)
+        assert not (switch == ChunkSwitch.LATE).any()
+        stood = standing.sum() / episode.meta.fps
+        if mode == "sync":
+            assert stood >= 0.15 * len(schedule.switches)
+        else:
+            assert not standing.any()
     assert all(len(s.switches) >= 5 for s in seen.values())
     assert seen["sync"].waited >= 0.15 * len(seen["sync"].switches)
     assert seen["async"].waited == 0.0 and seen["rtc"].waited == 0.0
     assert max(s.jump for s in seen["rtc"].switches) <= max(
         s.jump for s in seen["async"].switches) + 1e-9
+
+
+def test_a_trained_policy_inpaints_the_prefix_the_runner_commits(tmp_path: Path) -> None:
+    """Real-time chunking end to end with a trained diffusion policy: the runner hands each
+    request the actions that run before the new chunk lands, and the chunk the network
+    samples begins with exactly those; naive asynchronous execution asks without a prefix."""
+    from test_learning_helpers import record_demos, tiny
+
+    from control.policy.runner import RunnerConfig
+    from control.session import ControlSession, SimRunConfig
+    from learning.policy_adapter import load_policy
+    from learning.train import train
+
+    record_demos(tmp_path / "demos", 2, seconds=2.0)
+    checkpoint = train([tmp_path / "demos"], tiny(steps=12), tmp_path / "policy.pt").checkpoint
+
+    class Watched:
+        """The loaded policy, each inpainting request and its answer noted."""
+
+        def __init__(self) -> None:
+            self.policy = load_policy(checkpoint, num_inference_steps=4)
+            self.plain = 0
+            self.inpainted: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+        def __getattr__(self, name: str):  # type: ignore[no-untyped-def]
+            return getattr(self.policy, name)
+
+        def infer(self, history):  # type: ignore[no-untyped-def]
+            self.plain += 1
+            return self.policy.infer(history)
+
+        def infer_with_prefix(self, history, prefix, weights):  # type: ignore[no-untyped-def]
+            chunk = self.policy.infer_with_prefix(history, prefix, weights)
+            self.inpainted.append((prefix, weights, chunk))
+            return chunk
+
+    seen = {}
+    for mode in ("async", "rtc"):
+        watched = Watched()
+        runner = RunnerConfig(replan_every=4, simulated_latency=0.2, mode=mode)
+        session = ControlSession(SimRunConfig(task="pick", operator="none", seed=5,
+                                              episode_seconds=2.0, runner=runner), watched)
+        try:
+            session.run()
+        finally:
+            session.close()
+        seen[mode] = watched
+    assert seen["async"].plain >= 4 and seen["async"].inpainted == []
+    rtc = seen["rtc"]
+    assert rtc.plain == 1 and len(rtc.inpainted) >= 3  # only the first chunk has no prefix
+    lower, upper = rtc.policy._lower, rtc.policy._upper
+    departed = []
+    for prefix, weights, chunk in rtc.inpainted:
+        committed = int((weights == 1.0).sum())
+        # The landing at 0.2 s is 4 actions at 20 Hz: at least those are committed.
+        assert committed >= 5 and (weights[:committed] == 1.0).all()
+        joints = len(lower)
+        expected = prefix[:committed].copy()
+        expected[:, :joints] = np.clip(expected[:, :joints], lower, upper)
+        np.testing.assert_allclose(chunk[:committed], expected, atol=1e-4)
+        # Past the commitment the network samples its own actions, not a copy of the old.
+        departed.append(float(np.abs(chunk[committed:len(prefix)]
+                                     - prefix[committed:]).max(initial=0.0)))
+    assert max(departed) > 0.05

@@ -9,13 +9,14 @@ leader as read, what the follower was commanded, what the policy proposed, who d
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from control.core.devices import BaseState, JointState
 from control.core.modes import Mode, Source
 from control.core.policy_watch import PolicyWatch
+from control.policy.chunking import ChunkStep
 from control.policy.runner import PolicyRunner
 from control.tasks.base import Observation
 
@@ -35,6 +36,8 @@ class StepRecord:
     source: Source
     mode: Mode
     doubt: float = float("nan")  # the policy's doubt about the chunk it ran (NaN: none)
+    # A chunk switch since the step before, or the robot standing.
+    chunk: ChunkStep = field(default_factory=ChunkStep)
 
 
 class PolicyRate:
@@ -61,9 +64,11 @@ class PolicyRate:
         f, lead, b = readings
         obs = Observation(now, f.position.copy(), f.velocity.copy(), b.pose.copy(),
                           b.velocity.copy(), self._objects())
+        step = ChunkStep()
         if runner is not None:
             runner.observe(obs)
             proposal = runner.proposal(now)
+            step = runner.take_step()
         chunk = runner.current_chunk() if runner is not None else None
         doubt = chunk.doubt if chunk is not None and chunk.doubt is not None else float("nan")
         message = self._watch.help(now, mode is Mode.POLICY, doubt)
@@ -75,4 +80,4 @@ class PolicyRate:
                               else np.full(self._size, np.nan))
         if self.on_step is not None:
             self.on_step(StepRecord(now, obs, f, lead, action.copy(),
-                                    self.last_proposal.copy(), source, mode, doubt))
+                                    self.last_proposal.copy(), source, mode, doubt, step))

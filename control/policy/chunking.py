@@ -20,10 +20,28 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import IntEnum
 
 import numpy as np
 
 MODES = ("sync", "async", "rtc")
+
+
+class ChunkSwitch(IntEnum):
+    """What a recorded step's action did with the chunks (the `chunk_switch` column)."""
+
+    NONE = 0  # went on with the chunk it ran before
+    ON_TIME = 1  # the first action of a new chunk, landed while the old one lasted
+    LATE = 2  # the first of a new chunk that landed after the old one had run out
+
+
+@dataclass(frozen=True)
+class ChunkStep:
+    """One action given out: whether a new chunk took over at it, and whether the robot
+    stood (held the last action, or position) instead of following a chunk."""
+
+    switch: ChunkSwitch = ChunkSwitch.NONE
+    standing: bool = False
 
 
 @dataclass(frozen=True)

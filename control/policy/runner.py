@@ -20,7 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
-from control.policy.chunking import ActionChunk, ChunkSchedule, Prefix
+from control.policy.chunking import ActionChunk, ChunkSchedule, ChunkStep, ChunkSwitch, Prefix
 from control.tasks.base import Observation
 
 __all__ = ["ActionChunk", "Policy", "PolicyRunner", "ProposalStatus", "RunnerConfig",
@@ -92,6 +92,9 @@ class PolicyRunner:
         self.status = ProposalStatus.NONE
         self.chunks_received = 0
         self.chunks_refused = 0
+        # What the proposals since the last `take_step` did with the chunks: the loop asks
+        # at its joint rate, a step is recorded at the policy rate.
+        self._step = ChunkStep()
         # Expected time from request to chunk: simulated, or measured on the worker thread.
         self._latency = self.config.simulated_latency
         self.replan_every = (self.config.replan_every
@@ -128,6 +131,7 @@ class PolicyRunner:
             self._requested_at = None
             self._busy = False
             self._generation += 1
+            self._step = ChunkStep()
             self.status = ProposalStatus.NONE
             self.last_error = ""
 
@@ -174,10 +178,22 @@ class PolicyRunner:
                 if self.status == ProposalStatus.OK:
                     self.status = ProposalStatus.NONE
                 return None
-            action, _standing = schedule.action(now)
+            switches = len(schedule.switches)
+            action, standing = schedule.action(now)
+            switch = self._step.switch
+            if len(schedule.switches) > switches:
+                switch = max(switch, ChunkSwitch.LATE if schedule.switches[-1].late
+                             else ChunkSwitch.ON_TIME)
+            self._step = ChunkStep(switch, standing or self._step.standing)
             late = action is None or schedule.ran_out(now)
             self.status = ProposalStatus.LATE if late else ProposalStatus.OK
             return action
+
+    def take_step(self) -> ChunkStep:
+        """Whether a chunk took over, and whether the robot stood, since the last call."""
+        with self._lock:
+            step, self._step = self._step, ChunkStep()
+            return step
 
     def current_chunk(self) -> ActionChunk | None:
         """The chunk the loop is executing (for display: the proposal's future)."""

@@ -43,6 +43,9 @@ def step_schema(robot: RobotDescription, leader: RobotDescription,
         "action": ("float32", (layout.size,)),
         "proposal": ("float32", (layout.size,)),
         "policy_doubt": ("float32", (1,)),  # NaN: the policy gave none
+        # control.policy.chunking.ChunkSwitch: a new chunk took over here (late or not)
+        "chunk_switch": ("uint8", (1,)),
+        "chunk_standing": ("bool", (1,)),  # the robot held still instead of a chunk's action
     }
     for name, value in objects.items():
         fields[f"object_{name}"] = ("float32", (int(np.asarray(value).size),))
@@ -59,6 +62,8 @@ def step_row(record: StepRecord) -> dict[str, Any]:
         "leader_torque": lead.torque, "base_pose": obs.base_pose,
         "base_velocity": obs.base_velocity, "action": record.action,
         "proposal": record.proposal, "policy_doubt": np.array([record.doubt]),
+        "chunk_switch": np.array([int(record.chunk.switch)], np.uint8),
+        "chunk_standing": np.array([record.chunk.standing]),
     }
     for name, value in obs.objects.items():
         row[f"object_{name}"] = np.asarray(value).ravel()

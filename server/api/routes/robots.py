@@ -111,7 +111,7 @@ def issue_command(robot_id: str, body: CommandCreate, session: WriteSessionDep,
     if body.kind is CommandKind.START_EPISODE:
         _check_task(session, robot, body.payload.get("session_id"))
     elif body.kind is CommandKind.REPLAY_EPISODE:
-        _check_replay(session, robot, body.payload.get("episode_id"))
+        _check_replay(session, robot, str(body.payload["episode_id"]))
     row = RobotCommand(robot_id=robot_id, kind=body.kind, payload=body.payload,
                        issued_by=who.name)
     session.add(row)
@@ -130,11 +130,10 @@ def _check_task(session: SessionDep, robot: Robot, session_id: object) -> None:
     round_driver.check_task(robot, teaching)
 
 
-def _check_replay(session: SessionDep, robot: Robot, episode_id: object) -> None:
+def _check_replay(session: SessionDep, robot: Robot, episode_id: str) -> None:
     """A replay names a stored episode (CommandCreate checks it names one) of the task the
     robot runs (another task's robot may be another build, whose joints the recording does
     not fit)."""
-    assert isinstance(episode_id, str)
     episode = session.get(Episode, episode_id)
     if episode is None:
         raise unknown_reference("episode", episode_id)
