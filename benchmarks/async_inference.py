@@ -37,7 +37,7 @@ from rich.table import Table
 import control  # noqa: F401  (offscreen GL backend before MuJoCo loads)
 from control.policy.chunking import MODES
 from control.policy.runner import RunnerConfig
-from control.session import ControlSession, SimRunConfig
+from control.process import ControlProcessConfig, build_control_process
 from learning.policy_adapter import load_policy
 
 
@@ -46,8 +46,9 @@ def run_mode(checkpoint: Path, task: str, seeds: range, mode: str, latency: floa
     policy = load_policy(checkpoint)
     runner = RunnerConfig(replan_every=replan, lockstep=True, simulated_latency=latency,
                           mode=mode)
-    session = ControlSession(SimRunConfig(task=task, split="test", operator="none",
-                                          runner=runner), policy)
+    session = build_control_process(
+        ControlProcessConfig(task=task, split="test", operator="none", chunking=mode),
+        policy=policy, runner=runner).session
     successes, jumps, waited, switches, late = 0, [0.0], [], 0, 0
     try:
         for seed in seeds:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import sys
 import tempfile
 import threading
@@ -113,6 +114,9 @@ class ControlProcessConfig:
     """serve the Viser 3D view (with handle buttons) on this port"""
     viser_host: str = "127.0.0.1"
     """address the 3D view binds to (default: loopback only)"""
+    viser_url: str | None = None
+    """the 3D view's address as the console's browsers reach it, where a TLS proxy serves it
+    (https://lab.example:8443; docs/deployment.md); default http://HOST:PORT of --viser"""
 
 
 def check(config: ControlProcessConfig) -> ControlProcessConfig:
@@ -136,6 +140,10 @@ def check(config: ControlProcessConfig) -> ControlProcessConfig:
     if c.help_threshold is not None and c.doubt_samples < 2:
         raise BuildError("--help-threshold needs --doubt-samples 2 or more (the doubt is "
                          "the spread of several sampled chunks)")
+    if c.viser_url is not None and (c.viser is None or not re.fullmatch(
+            r"https?://[^\s/?#]+(/[^\s?#]*)?", c.viser_url) or len(c.viser_url) > 200):
+        raise BuildError(f"--viser-url {c.viser_url!r}: the http(s) address the console "
+                         "opens the --viser view at (https://lab.example:8443)")
     if not 50 <= c.rate <= 2000:
         raise BuildError(f"--rate {c.rate:g} Hz is outside 50..2000 Hz")
     if c.backend == "can" and c.config is None:
@@ -218,6 +226,7 @@ def named_policy(config: ControlProcessConfig, load_checkpoint: CheckpointLoader
     if name in BUILTIN_POLICIES:
         spells = 0.05 if name == "scripted-degraded" else 0.0
         return ExpertPolicy(make_task(config.task), models.follower(),
+                            action_dt=Timing.at(config.rate).policy_period,
                             degradation=Degradation(spell_probability=spells), seed=config.seed)
     if not Path(name).is_file():
         raise BuildError(f"--policy {name!r}: no such checkpoint (built-in: "
@@ -274,10 +283,12 @@ def build_control_process(config: ControlProcessConfig, *, policy: Policy | None
                           operator: OperatorConfig | None = None,
                           load_checkpoint: CheckpointLoader | None = None,
                           episode_seconds: float | None = None, session_id: str = "local",
-                          round_id: str | None = None) -> ControlProcess:
+                          round_id: str | None = None,
+                          runner: RunnerConfig | None = None) -> ControlProcess:
     """Build what ``config`` asks for. ``policy``: already loaded, used instead of
     ``config.policy``; ``operator``: the simulated operator's whole config, instead of the
-    flags that tune it."""
+    flags that tune it; ``runner``: the policy runner's whole config (a benchmark's
+    replanning and simulated inference latency), instead of ``--chunking``."""
     c = check(config)
     op = operator if operator is not None else operator_config(c)
     if policy is None:
@@ -297,8 +308,9 @@ def build_control_process(config: ControlProcessConfig, *, policy: Policy | None
     # In real time the policy computes on a thread of its own while the robot executes
     # (the loop never waits for a chunk); in simulated time, at a simulated latency, so a
     # run is deterministic.
-    runner = RunnerConfig(mode=c.chunking,
-                          lockstep=not (realtime or (plant is not None and plant.realtime)))
+    if runner is None:
+        runner = RunnerConfig(mode=c.chunking,
+                              lockstep=not (realtime or (plant is not None and plant.realtime)))
     run = SimRunConfig(task=c.task, episodes=c.episodes, seed=c.seed, split=c.split,
                        operator=c.operator,
                        realtime=realtime,
@@ -329,7 +341,7 @@ def build_control_process(config: ControlProcessConfig, *, policy: Policy | None
 
             try:
                 session.attach_view(host=c.viser_host, port=c.viser,
-                                    login=_view_login(c, process))
+                                    login=_view_login(c, process), public_url=c.viser_url)
             except PortTaken as exc:
                 raise BuildError(str(exc)) from None
         if c.server is not None:
@@ -347,10 +359,12 @@ def _view_login(c: ControlProcessConfig, process: ControlProcess) -> ViewLogin |
     machine with no server; anyone on loopback alone (the person at the machine)."""
     if c.server is not None:
         return ViewLogin(lambda: process.link.view_credentials() if process.link else None)
-    if c.viser_host not in ("127.0.0.1", "localhost", "::1"):
-        return nobody(f"the view is served on {c.viser_host} with no server to log "
-                      "operators in: serve it on 127.0.0.1, or link the control process "
-                      "to a server")
+    if c.viser_host not in ("127.0.0.1", "localhost", "::1") or c.viser_url is not None:
+        # A proxy in front (--viser-url) reaches the loopback view from beyond this machine.
+        served = c.viser_url or c.viser_host
+        return nobody(f"the view is served at {served} with no server to log operators "
+                      "in: serve it on 127.0.0.1 alone, or link the control process to a "
+                      "server")
     return None
 
 

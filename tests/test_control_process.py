@@ -45,6 +45,7 @@ DOCUMENTED = [
     (["--robot-name", "arm-2"], "robot_name", "arm-2"),
     (["--viser", "8081"], "viser", 8081),
     (["--viser-host", "0.0.0.0"], "viser_host", "0.0.0.0"),
+    (["--viser-url", "https://lab.example:8443"], "viser_url", "https://lab.example:8443"),
     (["--json"], "json", True),
 ]
 
@@ -87,6 +88,9 @@ def test_a_bad_value_is_refused_while_parsing(capsys: pytest.CaptureFixture[str]
     ({"operator_epsilon": float("nan")}, "--operator-epsilon must be a positive number"),
     ({"cameras": (4, 4)}, "--cameras 4x4: out of range 8..2048"),
     ({"viser": 70000}, "--viser 70000: not a TCP port"),
+    ({"viser_url": "https://lab.example:8443"}, "--viser-url 'https://lab.example:8443'"),
+    ({"viser": 8080, "viser_url": "lab.example:8443"}, "the http(s) address the console"),
+    ({"viser": 8080, "viser_url": "https://lab example"}, "the http(s) address the console"),
     ({"log_can": Path("no/such/dir/bus.log"), "backend": "can", "config": Path("x.toml")},
      "no such directory"),
 ])
@@ -148,6 +152,11 @@ def test_who_may_act_in_the_3d_view_follows_where_it_is_served(tmp_path: Path) -
     assert login is not None
     with pytest.raises(ViewTokenError, match="no server to log operators in"):
         login.check("/login/rcv1.anything.at-all")
+    proxied = ControlProcessConfig(task="pick", viser=0, viser_url="https://lab.example:8443")
+    login = _view_login(proxied, ControlProcess(proxied, None))  # type: ignore[arg-type]
+    assert login is not None  # the proxy brings the world to the loopback view
+    with pytest.raises(ViewTokenError, match=r"served at https://lab\.example:8443 with no"):
+        login.check("/login/rcv1.anything.at-all")
     linked = ControlProcessConfig(task="pick", viser=0, viser_host="0.0.0.0",
                                   server="http://127.0.0.1:1", token="t")
     process = ControlProcess(linked, None)  # type: ignore[arg-type]
@@ -155,6 +164,18 @@ def test_who_may_act_in_the_3d_view_follows_where_it_is_served(tmp_path: Path) -
     assert login is not None
     with pytest.raises(ViewTokenError, match="not registered"):
         login.check("/login/rcv1.anything.at-all")  # the link has not registered yet
+
+
+def test_the_console_is_told_the_views_address_behind_a_proxy() -> None:
+    for url in (None, "https://lab.example:8443"):
+        process = build_control_process(ControlProcessConfig(
+            task="pick", policy="scripted", operator="none", viser=0, viser_url=url))
+        try:
+            view = process.session.view
+            assert view is not None
+            assert process.session.viser_url == (url or f"http://127.0.0.1:{view.port}")
+        finally:
+            process.close()
 
 
 def test_in_real_time_the_policy_infers_beside_the_loop_and_chunking_is_chosen() -> None:

@@ -144,9 +144,11 @@ class ControlSession:
         return recovered
 
     def attach_view(self, host: str = "127.0.0.1", port: int = 8080,
-                    login: ViewLogin | None = None) -> RobotView:
+                    login: ViewLogin | None = None, public_url: str | None = None
+                    ) -> RobotView:
         """A Viser view of this session, kept up to date at the policy rate; its buttons
-        press this session's handle, for those ``login`` lets act."""
+        press this session's handle, for those ``login`` lets act. ``public_url``: where
+        the console's browsers reach it (a TLS proxy in front), if not at host:port."""
         self.view = RobotView(self.bus, self.env.robot, host, port, login)
         viewing.add_scene(self.view, self.plant)
         if self.config.operator != "simulated" and self.plant.sim is not None:
@@ -154,7 +156,7 @@ class ControlSession:
             self.mouse = MouseOperator(self.env.robot, self.bus, self.plant.sim)
             self.view.add_gizmos(self.mouse)
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-        self.viser_url = f"http://{shown}:{self.view.port}"
+        self.viser_url = public_url or f"http://{shown}:{self.view.port}"
         return self.view
 
     def replay(self, replay: EpisodeReplay) -> None:
