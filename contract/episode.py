@@ -45,6 +45,12 @@ MAX_ARCHIVE_MEMBERS = 64
 # Steps an episode may declare: over an hour at 100 Hz. Checked from the parquet footer
 # before a row is decoded (a 0.5 MB parquet of 30 M rows decoded to 1.8 GiB).
 MAX_STEPS = 400_000
+# Values one array field may hold per step: a robot's joint vectors and object poses are
+# tens. Columns are fixed-size lists, so a footer's row count times the schema's widths is
+# what decoding costs exactly; both are bounded before a row is read (a 5 kB parquet of one
+# field of a million floats per step decodes to 4 GB at a thousand rows).
+MAX_FIELD_VALUES = 4096
+MAX_STEPS_BYTES = 512 << 20
 
 _NAME_RE = re.compile(r"[a-z][a-z0-9_]{0,63}")
 _CAMERA_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
@@ -140,6 +146,9 @@ class EpisodeSchema:
                 raise ValueError(f"field {c.name}: unsupported dtype {c.dtype!r}")
             if not all(isinstance(n, int) and n > 0 for n in c.shape):
                 raise ValueError(f"field {c.name}: bad shape {c.shape}")
+            if c.size > MAX_FIELD_VALUES:
+                raise ValueError(f"field {c.name}: {c.size} values per step, more than a "
+                                 f"field may hold ({MAX_FIELD_VALUES})")
 
     @classmethod
     def of(cls, **fields: tuple[str, tuple[int, ...]]) -> EpisodeSchema:
@@ -150,6 +159,11 @@ class EpisodeSchema:
     @property
     def columns(self) -> tuple[Column, ...]:
         return BASE_COLUMNS + self.fields
+
+    @property
+    def step_bytes(self) -> int:
+        """What one decoded step takes in memory."""
+        return sum(c.size * np.dtype(c.dtype).itemsize for c in self.columns)
 
     def arrow_schema(self) -> pa.Schema:
         return pa.schema([pa.field(c.name, c.arrow_type(), nullable=False)
@@ -611,9 +625,13 @@ def _validate_steps(file: Path, meta: EpisodeMeta) -> list[str]:
                 f" {expected.names} (or their types)"]
     if rows > MAX_STEPS:
         return [f"{STEPS_FILE} has {rows} rows, more than an episode may hold ({MAX_STEPS})"]
+    if rows != meta.num_steps:  # nothing decoded for a file its metadata does not describe
+        return [f"{STEPS_FILE} has {rows} rows, metadata says {meta.num_steps}"]
+    decoded = rows * meta.schema.step_bytes
+    if decoded > MAX_STEPS_BYTES:
+        return [f"{STEPS_FILE} would take {decoded / 2**20:.0f} MiB decoded, more than an "
+                f"episode may ({MAX_STEPS_BYTES >> 20} MiB)"]
     problems = []
-    if rows != meta.num_steps:
-        problems.append(f"{STEPS_FILE} has {rows} rows, metadata says {meta.num_steps}")
     try:
         table = footer.read()
     except (OSError, pa.ArrowException) as e:

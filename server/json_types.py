@@ -1,4 +1,4 @@
-"""Numbers as JSON Schema means them, for the request models.
+"""Numbers and booleans as JSON Schema means them, for the request models.
 
 JSON Schema's integer includes 5.0 (a JSON number with no fraction) and excludes true and
 "5"; its number excludes both too. Pydantic's lax mode took true as 1 and "5" as 5, and
@@ -19,6 +19,7 @@ def _not_bool_or_text(value: Any) -> Any:
     return value
 
 
+Boolean = Annotated[bool, Strict()]  # true and false only: lax mode took 1, 0 and "yes"
 Number = Annotated[float, Strict()]  # strict float still takes an int, as JSON does
 INTEGER = BeforeValidator(_not_bool_or_text)
 Integer = Annotated[int, INTEGER]

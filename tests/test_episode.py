@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from contract.episode import (
     MAX_ARCHIVE_MEMBERS,
+    MAX_FIELD_VALUES,
     MAX_STEPS,
     SCHEMA_VERSION,
     EpisodeMeta,
@@ -305,12 +306,55 @@ def test_a_recording_that_counted_its_demonstration_as_a_take_over_stays_valid(
 
 def test_validate_reports_tampered_counts(episode: Path) -> None:
     raw = json.loads((episode / "episode.json").read_text())
-    raw["num_steps"], raw["interventions"] = 24, [[0, 1]]
+    raw["interventions"] = [[0, 1]]
+    (episode / "episode.json").write_text(json.dumps(raw))
+    assert "interventions do not match the source column" in validate_episode(episode)
+    raw["num_steps"] = 24
     (episode / "episode.json").write_text(json.dumps(raw))
     problems = validate_episode(episode)
-    assert "steps.parquet has 25 rows, metadata says 24" in problems
-    assert "interventions do not match the source column" in problems
+    # Steps its metadata does not describe are not decoded at all: the row count is the
+    # one problem the steps report.
+    assert [p for p in problems if "steps.parquet" in p or "column" in p] == [
+        "steps.parquet has 25 rows, metadata says 24"]
     assert "video left has 25 frames for 24 steps" in problems
+
+
+def test_a_field_wider_than_a_step_may_hold_is_refused_from_the_metadata() -> None:
+    EpisodeSchema.of(wide=("float32", (MAX_FIELD_VALUES,)))
+    with pytest.raises(ValueError, match=f"more than a field may hold \\({MAX_FIELD_VALUES}\\)"):
+        EpisodeSchema.of(wide=("float32", (MAX_FIELD_VALUES + 1,)))
+    with pytest.raises(MetadataError, match="more than a field may hold"):
+        EpisodeSchema.from_json([{"name": "wide", "dtype": "float64",
+                                  "shape": [1000, 1000]}])
+
+
+def test_steps_too_big_decoded_are_refused_from_the_footer_before_a_row_is_read(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Within the step cap and each field within its width, a file can still decode to
+    more than an episode may take: rows times the schema's widths is known exactly from the
+    footer (columns are fixed-size), and is held against the cap before reading."""
+    import contract.episode as episode_format
+
+    wide = EpisodeSchema.of(wide=("float64", (MAX_FIELD_VALUES,)))
+    recorder = EpisodeRecorder(tmp_path, wide, task="pick", session_id="s", operator="a",
+                               fps=FPS, cameras={})
+    recorder.start()
+    for i in range(40):
+        recorder.append({"t": i / FPS, "source": Source.HUMAN, "mode": Mode.TELEOP,
+                         "wide": np.zeros(MAX_FIELD_VALUES)}, {})
+    path = recorder.finish(Labels(success=True))
+    assert validate_episode(path) == []
+    step_bytes = 8 * MAX_FIELD_VALUES + 8 + 8 + 1 + 1  # the field, step, t, source, mode
+    assert wide.step_bytes == step_bytes
+    monkeypatch.setattr(episode_format, "MAX_STEPS_BYTES", 39 * step_bytes)
+    monkeypatch.setattr(episode_format.pq.ParquetFile, "read", _never_decoded)
+    [problem] = validate_episode(path)
+    assert problem.startswith("steps.parquet would take 1 MiB decoded, more than an episode "
+                              "may")
+
+
+def _never_decoded(*_: object, **__: object) -> None:
+    raise AssertionError("the steps were decoded")
 
 
 @pytest.mark.parametrize("content", [b"", b"{", b"[]", b'{"schema_version": 1}', b"\xff\xfe"])

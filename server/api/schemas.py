@@ -9,7 +9,7 @@ from annotated_types import Ge, Le
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from server.api.guards import NUL_REFUSED, has_nul
-from server.json_types import INTEGER, Integer, Number
+from server.json_types import INTEGER, Boolean, Integer, Number
 from server.models import CommandKind, CommandStatus, JobKind, JobStatus, Role, RoundKind
 from server.rounds import TrainingPlan
 from server.stopping import StoppingRule
@@ -182,9 +182,9 @@ class LabelsUpdate(Body):
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"success": False, "subtasks": {"open_door": True, "pick_tomato": False},
          "notes": "dropped the tomato"}]})
-    success: bool | None = None
-    subtasks: dict[str, bool | None] | None = None
-    discarded: bool | None = None
+    success: Boolean | None = None
+    subtasks: dict[str, Boolean | None] | None = None
+    discarded: Boolean | None = None
     notes: str | None = Field(default=None, max_length=4000)
 
 
@@ -361,7 +361,7 @@ class Complete(LeaseBody):
 
 class Fail(LeaseBody):
     error: str = Field(min_length=1, max_length=8000)
-    retryable: bool = True
+    retryable: Boolean = True
 
 
 class RobotRegister(Body):

@@ -537,6 +537,34 @@ def test_a_boolean_is_not_a_number(client: TestClient, tokens: dict[Role, str],
     assert ok.status_code == 200, ok.text
 
 
+def test_a_number_or_text_is_not_a_boolean(client: TestClient, tokens: dict[Role, str],
+                                           session_id: str, tmp_path: Path) -> None:
+    """Lax validation took 1, 0 and "yes" for true and false: a label is what the person
+    said, and a worker's ``retryable`` decides whether a job runs again."""
+    op = auth(tokens[Role.OPERATOR])
+    ep = upload(client, tokens[Role.CONTROL], episode_archive(tmp_path, session_id)).json()
+    url = f"/api/v1/episodes/{ep['id']}/labels"
+    before = client.get(f"/api/v1/episodes/{ep['id']}", headers=op).json()
+    for body, field in (({"success": 1}, "success"), ({"discarded": "yes"}, "discarded"),
+                        ({"subtasks": {"grasp": 0}}, "grasp")):
+        response = client.patch(url, headers=op, json=body)
+        assert response.status_code == 422, (body, response.text)
+        assert field in response.text
+    assert client.get(f"/api/v1/episodes/{ep['id']}", headers=op).json() == before
+    labelled = client.patch(url, headers=op, json={"success": False,
+                                                   "subtasks": {"grasp": None}})
+    assert labelled.status_code == 200 and labelled.json()["success"] is False
+    job = client.post("/api/v1/jobs", headers=op, json={"kind": "from_scratch",
+                                                        "session_id": session_id}).json()
+    wrk = auth(tokens[Role.WORKER])
+    claimed = client.post("/api/v1/jobs/claim", headers=wrk, json={"worker": "w"}).json()
+    assert claimed["id"] == job["id"]
+    refused = client.post(f"/api/v1/jobs/{job['id']}/fail", headers=wrk, json={
+        "lease": claimed["lease"], "error": "x", "retryable": 0})
+    assert refused.status_code == 422 and "retryable" in refused.text
+    assert client.get(f"/api/v1/jobs/{job['id']}", headers=op).json()["status"] == "running"
+
+
 def test_an_upload_declared_as_another_content_type_is_415_and_stores_nothing(
         client: TestClient, tokens: dict[Role, str]) -> None:
     ctl, wrk = auth(tokens[Role.CONTROL]), auth(tokens[Role.WORKER])

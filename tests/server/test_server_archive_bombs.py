@@ -142,6 +142,26 @@ def test_thousands_of_empty_members_are_refused_at_the_cap(
     assert status == 422 and f"more than {MAX_ARCHIVE_MEMBERS} members" in detail
 
 
+def test_a_field_a_million_values_wide_is_refused_from_the_metadata(
+        roomy: TestClient, tokens: dict[Role, str], session_id: str, tmp_path: Path,
+        settings: Settings) -> None:
+    """Rows within the cap, but a declared field of 10^6 float64 per step: a thousand such
+    rows, run-length encoded into kilobytes, would decode to 8 GB."""
+    episode = _episode_dir(tmp_path, session_id)
+    meta = json.loads((episode / "episode.json").read_text())
+    meta["schema"].append({"name": "wide", "dtype": "float64", "shape": [1000, 1000]})
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w", format=tarfile.USTAR_FORMAT) as tar:
+        raw = json.dumps(meta).encode()
+        info = tarfile.TarInfo("episode.json")
+        info.size = len(raw)
+        tar.addfile(info, io.BytesIO(raw))
+        tar.add(episode / "steps.parquet", "steps.parquet")
+    status, detail = _refused(roomy, tokens[Role.CONTROL], buffer.getvalue(),
+                              settings.data_dir)
+    assert status == 422 and "more than a field may hold" in detail
+
+
 def test_the_refusals_leave_the_server_serving(roomy: TestClient, tokens: dict[Role, str],
                                                session_id: str, tmp_path: Path) -> None:
     good = pack(_episode_dir(tmp_path, session_id))
