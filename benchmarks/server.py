@@ -11,6 +11,10 @@ waiting. Measured per database, each on its own uvicorn process on loopback:
   is empty; every claim is checked against the database (no job claimed twice).
 - Statistics for a session of 10 000 episodes (seeded by bulk insert): the HTTP endpoint
   (query, summaries, stopping rule, JSON) and the pure functions of server.statistics alone.
+- Hostile bodies: the time to refuse a 50 MiB JSON body whose headers came and whose body
+  did not (no token, an unknown one, a valid one over the JSON cap), and `/health`'s latency
+  while four clients send 20 MiB unauthenticated bodies one after another, beside its
+  latency with nothing else going on.
 
 The load generator is asyncio + httpx in this process, bounded in request count and time
 per measurement; it shares the machine's cores with the server it measures.
@@ -35,6 +39,7 @@ import statistics as pystats
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from collections import Counter
@@ -410,6 +415,83 @@ def check_claims(settings: Settings, job_ids: list[str], by_worker: dict[str, li
     return {"unclaimed_or_mismatched": mismatched, "running": int(running or 0)}
 
 
+def _refusal_ms(base: str, path: str, declared: int, token: str | None) -> tuple[int, float]:
+    """A POST declaring ``declared`` bytes of JSON, headers only: the status the server
+    answers before a byte of the body is sent, and how long that took."""
+    host, port = base.removeprefix("http://").split(":")
+    head = (f"POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {declared}\r\n"
+            + (f"Authorization: Bearer {token}\r\n" if token else "") + "\r\n").encode()
+    with socket.create_connection((host, int(port)), timeout=60) as sock:
+        t0 = time.perf_counter()
+        sock.sendall(head)
+        status_line = sock.makefile("rb").readline()
+        took = time.perf_counter() - t0
+    return int(status_line.split()[1]), 1000 * took
+
+
+def _flood(base: str, declared: int, stop: threading.Event, sent: list[int]) -> None:
+    """Unauthenticated bodies of ``declared`` bytes, one connection after another, each
+    sent as fast as the server takes it until the server answers or closes."""
+    host, port = base.removeprefix("http://").split(":")
+    head = (f"POST {API}/jobs HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json"
+            f"\r\nContent-Length: {declared}\r\n\r\n").encode()
+    chunk = b" " * 65536
+    while not stop.is_set():
+        try:
+            with socket.create_connection((host, int(port)), timeout=5) as sock:
+                sock.sendall(head)
+                for _ in range(declared // len(chunk)):
+                    if stop.is_set():
+                        break
+                    sock.sendall(chunk)
+                    sent[0] += len(chunk)
+        except OSError:
+            pass  # refused or closed by the server: what it should do; go again
+
+
+def measure_hostile_bodies(base: str, tokens: dict[Role, str], sizes: Sizes
+                           ) -> dict[str, Any]:
+    """What an unauthenticated 50 MiB body costs: the refusal's time, with and without a
+    token; and health's latency while four clients flood the server with 20 MiB bodies,
+    beside health's latency with no flood (the baseline, in the same run)."""
+    refusals = []
+    for case, token in (("no token", None), ("unknown token", "rcp_not-a-token"),
+                        ("operator token", tokens[Role.OPERATOR])):
+        status, ms = _refusal_ms(base, API + "/jobs", 50 << 20, token)
+        refusals.append({"case": case, "declared_mib": 50, "status": status, "ms": ms})
+
+    def health_latencies() -> list[float]:
+        times = []
+        with httpx.Client(base_url=base, timeout=60) as client:
+            client.get(API + "/health")
+            for _ in range(max(20, sizes.requests // 20)):
+                t0 = time.perf_counter()
+                client.get(API + "/health").raise_for_status()
+                times.append(1000 * (time.perf_counter() - t0))
+        return times
+
+    quiet = health_latencies()
+    stop, sent = threading.Event(), [0]
+    flooders = [threading.Thread(target=_flood, args=(base, 20 << 20, stop, sent),
+                                 daemon=True) for _ in range(4)]
+    for t in flooders:
+        t.start()
+    try:
+        time.sleep(0.2)
+        flooded = health_latencies()
+    finally:
+        stop.set()
+        for t in flooders:
+            t.join(timeout=10)
+    return {"refusals": refusals,
+            "health": [{"while": "nothing else", "p50_ms": percentile(quiet, 50),
+                        "p99_ms": percentile(quiet, 99), "max_ms": max(quiet)},
+                       {"while": "4 clients flood 20 MiB bodies",
+                        "p50_ms": percentile(flooded, 50), "p99_ms": percentile(flooded, 99),
+                        "max_ms": max(flooded), "flood_mib_sent": sent[0] / 2**20}]}
+
+
 async def measure_statistics_endpoint(base: str, token: str, session_id: str, repeats: int
                                       ) -> list[float]:
     async with httpx.AsyncClient(base_url=base, timeout=120) as client:
@@ -432,7 +514,7 @@ def run_database(kind: str, url: str, data_dir: Path, sizes: Sizes) -> dict[str,
     manage.db_upgrade(settings)
     tokens = {role: manage.create_token(settings, role, f"bench-{role.value}",
                                         operator=f"bench-{role.value}")
-              for role in (Role.VIEWER, Role.CONTROL, Role.WORKER)}
+              for role in (Role.VIEWER, Role.CONTROL, Role.WORKER, Role.OPERATOR)}
     read_session = seed_session(settings, sizes.read_episodes, 2)
     t0 = time.perf_counter()
     big_session = seed_session(settings, sizes.stats_episodes, sizes.stats_rounds)
@@ -466,6 +548,7 @@ def run_database(kind: str, url: str, data_dir: Path, sizes: Sizes) -> dict[str,
         result["claims"] = claims
         endpoint = asyncio.run(measure_statistics_endpoint(
             base, tokens[Role.VIEWER], big_session, sizes.repeats))
+        result["hostile_bodies"] = measure_hostile_bodies(base, tokens, sizes)
     pure, loading = pure_statistics_seconds(settings, big_session, sizes.repeats)
     result["statistics"] = {
         "episodes": sizes.stats_episodes, "rounds": sizes.stats_rounds,
@@ -531,14 +614,29 @@ def print_tables(results: dict[str, Any], console: Console) -> None:
     console.print(table)
     queue = Table(title="Job queue: concurrent claims over HTTP")
     for col in ("database", "jobs", "workers", "claimed", "claims/s", "double claims",
-                "mismatched", "errors"):
+                "claimed again after expiry", "mismatched", "errors"):
         queue.add_column(col, justify="left" if col == "database" else "right")
     for kind, one in results["databases"].items():
         c = one["claims"]
         queue.add_row(kind, str(c["jobs"]), str(c["workers"]), str(c["claimed"]),
                       f"{c['claims_per_s']:.0f}", str(c["double_claims"]),
-                      str(c["unclaimed_or_mismatched"]), str(c["errors"]))
+                      str(c["reclaimed_after_expiry"]), str(c["unclaimed_or_mismatched"]),
+                      str(c["errors"]))
     console.print(queue)
+    hostile = Table(title="Hostile bodies: a 50 MiB JSON body declared, headers sent, body "
+                    "not; /health beside four clients flooding 20 MiB unauthenticated bodies "
+                    "(baseline: /health alone)")
+    for col in ("database", "case", "answer", "ms", "p50 ms", "p99 ms", "max ms"):
+        hostile.add_column(col, justify="left" if col in ("database", "case") else "right")
+    for kind, one in results["databases"].items():
+        h = one["hostile_bodies"]
+        for r in h["refusals"]:
+            hostile.add_row(kind, f"POST /jobs, {r['case']}", str(r["status"]),
+                            f"{r['ms']:.1f}", "", "", "")
+        for r in h["health"]:
+            hostile.add_row(kind, f"GET /health while {r['while']}", "200", "",
+                            f"{r['p50_ms']:.2f}", f"{r['p99_ms']:.2f}", f"{r['max_ms']:.1f}")
+    console.print(hostile)
     stats = Table(title="Statistics of one session")
     for col in ("database", "episodes", "rounds", "endpoint median ms", "endpoint min ms",
                 "load rows ms", "pure functions ms"):

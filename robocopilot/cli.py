@@ -178,7 +178,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default: the certificate itself, self-signed)")
     up.add_argument("--insecure", action="store_true",
                     help="serve clear HTTP off loopback (behind a TLS-terminating proxy)")
+    up.add_argument("--trusted-proxy", action="append", metavar="ADDRESS",
+                    help="a reverse proxy whose X-Forwarded-For the server believes, so the "
+                         "login limiter counts each client behind it on its own")
     up.add_argument("--viser-port", type=port, default=8080, help="3D view port")
+    up.add_argument("--viser-url", metavar="URL",
+                    help="the 3D view's address as browsers reach it, where a TLS proxy "
+                         "serves it (docs/deployment.md); default http://127.0.0.1:PORT")
     up.add_argument("--task", default="pick", help="pick, transport or kitchen")
     up.add_argument("--cameras", type=image_size, metavar="HxW", default=(96, 128),
                     help="the wrist cameras' size in the recordings (replayed on the episode "

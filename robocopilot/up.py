@@ -22,9 +22,12 @@ import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from robocopilot.args import UsageError
+
+if TYPE_CHECKING:
+    from server.settings import Settings
 
 TOKENS_FILE = "up-tokens.json"  # tokens of the processes `up` runs (mode 0600)
 
@@ -228,6 +231,20 @@ def _wait_healthy(url: str, timeout: float, cafile: str | None = None) -> bool:
     return False
 
 
+def server_args(settings: Settings, insecure: bool) -> list[str]:
+    """The stack's `robocopilot server` command line for ``settings``."""
+    argv = ["--host", settings.host, "--port", str(settings.port), "--no-access-log"]
+    if settings.tls:
+        assert settings.tls_certfile is not None and settings.tls_keyfile is not None
+        argv += ["--tls-cert", str(settings.tls_certfile), "--tls-key",
+                 str(settings.tls_keyfile)]
+    if insecure:
+        argv.append("--insecure")
+    for proxy in settings.forwarded_allow_ips:
+        argv += ["--trusted-proxy", proxy]
+    return argv
+
+
 def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
@@ -236,7 +253,8 @@ def run(args: argparse.Namespace) -> int:
 
     overrides = {"port": args.port, "host": args.host, "data_dir": args.data_dir,
                  "tls_certfile": args.tls_cert, "tls_keyfile": args.tls_key,
-                 "training_presets": args.training_presets}
+                 "training_presets": args.training_presets,
+                 "forwarded_allow_ips": args.trusted_proxy}
     try:
         settings = Settings.model_validate({k: v for k, v in overrides.items()
                                             if v is not None})
@@ -269,17 +287,12 @@ def run(args: argparse.Namespace) -> int:
            "ROBOCOPILOT_PORT": str(settings.port), "PYTHONUNBUFFERED": "1"}
     if settings.training_presets is not None:
         env["ROBOCOPILOT_TRAINING_PRESETS"] = str(Path(settings.training_presets).resolve())
-    server_argv = ["--host", settings.host, "--port", str(settings.port), "--no-access-log"]
+    server_argv = server_args(settings, args.insecure)
     cafile = None
     if settings.tls:
-        assert settings.tls_certfile is not None and settings.tls_keyfile is not None
-        server_argv += ["--tls-cert", str(settings.tls_certfile),
-                        "--tls-key", str(settings.tls_keyfile)]
         # The children trust the certificate (self-signed) or the CA that signed it.
         cafile = str(args.tls_ca or settings.tls_certfile)
         env["SSL_CERT_FILE"] = cafile
-    if args.insecure:
-        server_argv.append("--insecure")
     me = [sys.executable, "-m", "robocopilot.cli"]
     sup = Supervisor()
     sup.add(Child("server", [*me, "server", *server_argv], env, stops_last=True))
@@ -301,7 +314,9 @@ def run(args: argparse.Namespace) -> int:
         *me, "control", "--task", args.task, "--server", url, "--operator", args.operator,
         "--robot-name", "sim-1", "--out", str(data_dir / "outbox"),
         *(["--cameras", cameras] if cameras else []),
-        "--viser", str(args.viser_port)], {**env, "ROBOCOPILOT_CONTROL_TOKEN": tokens["control"]}))
+        "--viser", str(args.viser_port),
+        *(["--viser-url", args.viser_url] if args.viser_url else [])],
+        {**env, "ROBOCOPILOT_CONTROL_TOKEN": tokens["control"]}))
     sup.add(Child("worker", [*me, "worker", "--server", url, "--name", "local-worker",
                              "--workdir", str(data_dir / "worker")],
                   {**env, "ROBOCOPILOT_WORKER_TOKEN": tokens["worker"]}))
@@ -316,7 +331,7 @@ def run(args: argparse.Namespace) -> int:
             "--quiet", *(["--no-batched"] if args.no_batched else [])],
             {**env, "ROBOCOPILOT_OPERATOR_TOKEN": tokens["operator"]}, once=True))
     print(f"console:  {url}/", flush=True)
-    print(f"3D view:  http://127.0.0.1:{args.viser_port}", flush=True)
+    print(f"3D view:  {args.viser_url or f'http://127.0.0.1:{args.viser_port}'}", flush=True)
     if fresh_operator is not None:
         print(f"operator token (shown once): {fresh_operator}", flush=True)
     else:

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up and runs the whole test suite: installs the system services the tests start
-# themselves where missing (PostgreSQL, Chromium, docker-compose; Debian packages, as root),
-# creates/updates .venv, then lint, types and tests.
+# themselves where missing (PostgreSQL, Chromium, nginx, docker-compose; Debian packages,
+# as root), creates/updates .venv, then lint, types and tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
@@ -11,6 +11,8 @@ command -v initdb >/dev/null || ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2
   missing+=(postgresql)
 # Browser tests drive Debian's Chromium headless (no browser is downloaded by a test tool).
 command -v chromium >/dev/null || missing+=(chromium)
+# The stack is served through the documented TLS reverse proxy (docs/nginx.conf).
+command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || missing+=(nginx)
 # The compose file is validated with docker-compose (no engine needed for that).
 command -v docker-compose >/dev/null || missing+=(docker-compose)
 if [ ${#missing[@]} -gt 0 ]; then

@@ -7,7 +7,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import sys
-import time
 from pathlib import Path
 from types import ModuleType
 
@@ -30,9 +29,7 @@ def bench() -> ModuleType:
 def test_quick_run_on_sqlite_writes_the_promised_json(bench: ModuleType, tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]
                                                       ) -> None:
-    start = time.monotonic()
     bench.main(["--quick", "--db", "sqlite", "--out", str(tmp_path)])
-    elapsed = time.monotonic() - start
     assert "API latency" in capsys.readouterr().out
     results = json.loads((tmp_path / "server.json").read_text())
 
@@ -64,4 +61,13 @@ def test_quick_run_on_sqlite_writes_the_promised_json(bench: ModuleType, tmp_pat
     for key in ("endpoint_ms_median", "endpoint_ms_min", "load_rows_ms_median",
                 "pure_ms_median"):
         assert stats[key] > 0
-    assert elapsed < 60  # a smoke run; ~10 s on a 2-core VM
+
+    # The 50 MiB bodies are refused from their headers: 401 without a valid token, 413 for
+    # a valid one over the JSON cap; health answered while the flood went on.
+    hostile = one["hostile_bodies"]
+    assert [(r["case"], r["status"]) for r in hostile["refusals"]] == [
+        ("no token", 401), ("unknown token", 401), ("operator token", 413)]
+    assert [h["while"] for h in hostile["health"]] == ["nothing else",
+                                                       "4 clients flood 20 MiB bodies"]
+    assert all(0 < h["p50_ms"] <= h["p99_ms"] <= h["max_ms"] for h in hostile["health"])
+    assert hostile["health"][1]["flood_mib_sent"] > 0

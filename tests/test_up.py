@@ -220,6 +220,26 @@ def test_up_off_loopback_in_clear_text_is_refused_and_starts_nothing(tmp_path: P
     assert not (tmp_path / "data").exists()
 
 
+def test_ups_server_believes_the_proxies_up_was_told_to_trust(tmp_path: Path) -> None:
+    """``up --trusted-proxy`` reaches the server it starts, as ``server --trusted-proxy``
+    (whose effect on the limiter test_server_tls.py checks on a real process)."""
+    from robocopilot.cli import build_parser
+    from robocopilot.up import server_args
+    from server.settings import Settings
+
+    up = build_parser().parse_args(["up", "--host", "0.0.0.0", "--insecure",
+                                    "--trusted-proxy", "10.0.0.5",
+                                    "--trusted-proxy", "10.0.0.6"])
+    settings = Settings(data_dir=tmp_path, host=up.host,
+                        forwarded_allow_ips=up.trusted_proxy)
+    server = build_parser().parse_args(["server", *server_args(settings, up.insecure)])
+    assert (server.host, server.insecure, server.trusted_proxy) == (
+        "0.0.0.0", True, ["10.0.0.5", "10.0.0.6"])
+    plain = build_parser().parse_args(["server", *server_args(Settings(data_dir=tmp_path),
+                                                              False)])
+    assert plain.trusted_proxy is None and not plain.insecure
+
+
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl for a test cert")
 def test_up_serves_the_console_over_tls_and_its_processes_connect_through_it(
         tmp_path: Path) -> None:
