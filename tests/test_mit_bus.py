@@ -36,9 +36,9 @@ from control.hardware.mit import (
 ARM = ["qdd_20nm_9to1"] * 2 + ["qdd_12nm_40to1"] * 2 + ["qdd_3nm_10to1"] * 4
 NAMES = [f"j{i}" for i in range(1, 8)] + ["gripper"]
 # Generous so that a loaded machine (pytest -n, a training run beside it) never misses a
-# deadline by scheduling alone; the deadline logic is the same at the 3 ms default, and a
-# cycle whose replies are all in returns at once.
-TIMEOUT = 0.25
+# deadline by scheduling alone (CI saw 0.25 s missed); the deadline logic is the same at
+# the 3 ms default, and a cycle whose replies are all in returns at once.
+TIMEOUT = 1.0
 
 
 @pytest.fixture(params=["virtual", "unixcan"])
