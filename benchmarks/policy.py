@@ -9,12 +9,18 @@ windows of the same layout, times the batch size = samples/s. Each measurement r
 fresh process, so its peak resident memory (CPU) or peak allocated memory (GPU) is its own;
 "added" is the peak less the process's size before the model was built.
 
+With ``--images`` each config is measured again as a camera policy (``--obs cameras``):
+the two wrist cameras at the size the robot delivers (96×128, cropped to 84×112 as in
+training) and proprioception, once per image encoder in ``--encoders`` (the small CNN the
+simulated tasks train with on a CPU, and the ResNet-18 layout).
+
 The LeRobot baseline: where LeRobot's environment exists (benchmarks/setup-lerobot.sh),
 the same run goes on with benchmarks/policy_lerobot.py in it, which measures ours and
 LeRobot's DiffusionPolicy at the same architecture side by side in that one torch build.
 
 Usage: python benchmarks/policy.py [--device auto|cpu|cuda] [--configs small,paper]
-                                   [--images] [--lerobot PYTHON | --no-lerobot]
+                                   [--images [--encoders small,resnet18]]
+                                   [--lerobot PYTHON | --no-lerobot]
                                    [--out benchmarks/results]
 """
 
@@ -38,9 +44,9 @@ from rich.console import Console
 from rich.table import Table
 
 OBS_DIM = 35  # pick: 17 joints + base pose (3) + bar pose (7) + task type (4) + length + bin (3)
+CAMERA_OBS_DIM = 20  # a camera policy's low-dim input: 17 joints + base pose (3)
+RESNET18_WIDTHS = (64, 128, 256, 512)
 ACTION_DIM = 20
-CAMERAS = ("wrist_left", "wrist_right")
-IMAGE_SIZE = (96, 96)
 SAMPLERS = (("DDPM", 100), ("DDIM", 100), ("DDIM", 10), ("DDIM", 5), ("DDIM", 1))
 
 
@@ -48,24 +54,45 @@ def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
-def _model(config_name: str, images: bool, device: str) -> Any:
+def policy_config(config_name: str, encoder: str | None, like_lerobot: bool = False) -> Any:
+    """The config's policy, as a camera policy with ``encoder`` unless that is None.
+    ``like_lerobot``: the image encoder as LeRobot's (torchvision's ResNet-18 widths, a
+    feature of two values per keypoint), for policy_lerobot.py's side by side."""
+    from learning.config import CONFIGS, observing
+
+    config = CONFIGS[config_name]()
+    if encoder is None:
+        return config.policy
+    policy = replace(observing(config, "cameras").policy, image_encoder=encoder)
+    if like_lerobot:
+        policy = replace(policy, image_channels=RESNET18_WIDTHS,
+                         image_feature_dim=2 * policy.image_keypoints)
+    return policy
+
+
+def obs_dim(policy: Any) -> int:
+    return CAMERA_OBS_DIM if policy.obs == "cameras" else OBS_DIM
+
+
+def label(config_name: str, encoder: str | None) -> str:
+    return config_name if encoder is None else f"{config_name} + cams ({encoder})"
+
+
+def _model(config_name: str, encoder: str | None, device: str, like_lerobot: bool) -> Any:
     import torch
 
-    from learning.config import CONFIGS
     from learning.diffusion import DiffusionPolicyModel
 
-    policy = CONFIGS[config_name]().policy
-    if images:
-        policy = replace(policy, cameras=CAMERAS, image_size=IMAGE_SIZE)
+    policy = policy_config(config_name, encoder, like_lerobot)
     torch.manual_seed(0)
-    return DiffusionPolicyModel(policy, OBS_DIM, ACTION_DIM).to(device), policy
+    return DiffusionPolicyModel(policy, obs_dim(policy), ACTION_DIM).to(device), policy
 
 
 def _inputs(policy: Any, batch: int, device: str) -> tuple[Any, dict[str, Any]]:
     import torch
 
     gen = torch.Generator().manual_seed(1)
-    obs = torch.rand(batch, policy.obs_horizon, OBS_DIM, generator=gen) * 2 - 1
+    obs = torch.rand(batch, policy.obs_horizon, obs_dim(policy), generator=gen) * 2 - 1
     images = {c: torch.rand(batch, policy.obs_horizon, 3, *policy.image_size, generator=gen)
               for c in policy.cameras}
     return obs.to(device), {c: v.to(device) for c, v in images.items()}
@@ -78,14 +105,14 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def measure_inference(config_name: str, images: bool, device: str, sampler: str, steps: int,
-                      repeats: int) -> dict[str, Any]:
+def measure_inference(config_name: str, encoder: str | None, device: str, sampler: str,
+                      steps: int, repeats: int, like_lerobot: bool = False) -> dict[str, Any]:
     import torch
 
     from learning.schedulers import DDPMScheduler
 
     before = _rss_mib()
-    model, policy = _model(config_name, images, device)
+    model, policy = _model(config_name, encoder, device, like_lerobot)
     model.eval()
     obs, imgs = _inputs(policy, 1, device)
     gen = torch.Generator(device=device).manual_seed(0)
@@ -130,14 +157,14 @@ def time_steps(step: Any, steps: int, batch: int, device: str) -> dict[str, floa
             "samples_per_s": steps * batch / seconds}
 
 
-def measure_training(config_name: str, images: bool, device: str, steps: int
-                     ) -> dict[str, Any]:
+def measure_training(config_name: str, encoder: str | None, device: str, steps: int,
+                     like_lerobot: bool = False) -> dict[str, Any]:
     import torch
 
     from learning.config import CONFIGS
 
     before = _rss_mib()
-    model, policy = _model(config_name, images, device)
+    model, policy = _model(config_name, encoder, device, like_lerobot)
     model.train()
     batch = CONFIGS[config_name]().batch_size
     obs, imgs = _inputs(policy, batch, device)
@@ -154,7 +181,8 @@ def measure_training(config_name: str, images: bool, device: str, steps: int
         loss.backward()
         optimizer.step()
 
-    return {**time_steps(step, steps, batch, device), **_memory(device, before)}
+    return {**time_steps(step, steps, batch, device), **_memory(device, before),
+            "parameters": sum(p.numel() for p in model.parameters())}
 
 
 def _memory(device: str, before: float) -> dict[str, float]:
@@ -177,20 +205,32 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--configs", default="small,paper")
     parser.add_argument("--images", action="store_true",
-                        help="also with two 96×96 wrist cameras (the image encoder)")
+                        help="also as camera policies: two wrist cameras, 96×128 cropped "
+                             "to 84×112, and proprioception")
+    parser.add_argument("--encoders", default="small,resnet18",
+                        help="the image encoders measured with --images")
     parser.add_argument("--train-steps", type=int, default=10)
     parser.add_argument("--out", default="benchmarks/results")
 
 
-def variants(args: argparse.Namespace) -> list[tuple[str, bool]]:
-    """(config name, with cameras) to measure: every config, then every config with images."""
+def variants(args: argparse.Namespace) -> list[tuple[str, str | None]]:
+    """(config name, image encoder or None) to measure: every config on the state, then
+    with --images every config as a camera policy with each encoder."""
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
-    return [(c, False) for c in configs] + ([(c, True) for c in configs] if args.images else [])
+    encoders = [e.strip() for e in args.encoders.split(",") if e.strip()]
+    from learning.config import IMAGE_ENCODERS
+
+    unknown = sorted(set(encoders) - set(IMAGE_ENCODERS))
+    if unknown:
+        raise SystemExit(f"--encoders: no encoder {', '.join(unknown)} (one of "
+                         f"{', '.join(IMAGE_ENCODERS)})")
+    return [(c, None) for c in configs] + [(c, e) for c in configs for e in encoders
+                                           if args.images]
 
 
-def repeats_for(config_name: str, images: bool, steps: int) -> int:
+def repeats_for(config_name: str, encoder: str | None, steps: int) -> int:
     """Long chains of the big network on a CPU: fewer repeats, same median."""
-    return 3 if steps >= 100 and (config_name == "paper" or images) else 10
+    return 3 if steps >= 100 and (config_name == "paper" or encoder is not None) else 10
 
 
 def main() -> None:
@@ -208,19 +248,19 @@ def main() -> None:
     device = resolve_device(args.device)
     console = Console(width=150)
     inference, training = [], []
-    for config_name, images in variants(args):
-        label = f"{config_name}{' + 2 cameras' if images else ''}"
+    for config_name, encoder in variants(args):
+        name = label(config_name, encoder)
         for sampler, steps in SAMPLERS:
-            repeats = repeats_for(config_name, images, steps)
-            console.print(f"inference · {label} · {sampler} {steps} steps …", highlight=False)
-            row = _in_fresh_process(measure_inference, config_name, images, device, sampler,
+            repeats = repeats_for(config_name, encoder, steps)
+            console.print(f"inference · {name} · {sampler} {steps} steps …", highlight=False)
+            row = _in_fresh_process(measure_inference, config_name, encoder, device, sampler,
                                     steps, repeats)
-            inference.append({"config": config_name, "images": images, "sampler": sampler,
+            inference.append({"config": config_name, "encoder": encoder, "sampler": sampler,
                               "steps": steps, **row})
-        console.print(f"training · {label} …", highlight=False)
-        row = _in_fresh_process(measure_training, config_name, images, device,
+        console.print(f"training · {name} …", highlight=False)
+        row = _in_fresh_process(measure_training, config_name, encoder, device,
                                 args.train_steps)
-        training.append({"config": config_name, "images": images, **row})
+        training.append({"config": config_name, "encoder": encoder, **row})
 
     gpu = torch.cuda.get_device_name(device) if device.startswith("cuda") else None
     title = (f"diffusion policy on {gpu or device} ({platform.machine()}, {os.cpu_count()} "
@@ -231,8 +271,8 @@ def main() -> None:
         table.add_column(col, justify="left" if col in ("config", "sampler") else "right")
     for r in inference:
         base = next(b for b in inference if b["config"] == r["config"]
-                    and b["images"] == r["images"] and b["sampler"] == "DDPM")
-        table.add_row(f"{r['config']}{' + cams' if r['images'] else ''}",
+                    and b["encoder"] == r["encoder"] and b["sampler"] == "DDPM")
+        table.add_row(label(r["config"], r["encoder"]),
                       f"{r['parameters'] / 1e6:.1f} M", r["sampler"], str(r["steps"]),
                       f"{r['median_ms']:.1f}", f"{r['p90_ms']:.1f}",
                       f"{base['median_ms'] / r['median_ms']:.1f}×",
@@ -240,10 +280,11 @@ def main() -> None:
                       f"{r['added_mib']:.0f}")
     console.print(table)
     table = Table(title=f"training · {title}")
-    for col in ("config", "batch", "steps/s", "samples/s", "peak MiB", "added MiB"):
+    for col in ("config", "params", "batch", "steps/s", "samples/s", "peak MiB", "added MiB"):
         table.add_column(col, justify="left" if col == "config" else "right")
     for r in training:
-        table.add_row(f"{r['config']}{' + cams' if r['images'] else ''}", str(r["batch_size"]),
+        table.add_row(label(r["config"], r["encoder"]), f"{r['parameters'] / 1e6:.2f} M",
+                      str(r["batch_size"]),
                       f"{r['steps_per_s']:.2f}", f"{r['samples_per_s']:.0f}",
                       f"{r['peak_mib']:.0f}", f"{r['added_mib']:.0f}")
     console.print(table)
@@ -253,7 +294,8 @@ def main() -> None:
         {"meta": {"machine": platform.machine(), "cpus": os.cpu_count(), "device": device,
                   "gpu": gpu,
                   "torch": torch.__version__, "python": platform.python_version(),
-                  "obs_dim": OBS_DIM, "action_dim": ACTION_DIM},
+                  "obs_dim": OBS_DIM, "camera_obs_dim": CAMERA_OBS_DIM,
+                  "action_dim": ACTION_DIM},
          "inference": inference, "training": training}, indent=2) + "\n")
     if args.no_lerobot:
         return
@@ -263,8 +305,8 @@ def main() -> None:
         return
     baseline = [args.lerobot, str(Path(__file__).with_name("policy_lerobot.py")), "--device",
                 args.device, "--configs", args.configs, "--train-steps",
-                str(args.train_steps), "--out", args.out] + (["--images"] if args.images
-                                                             else [])
+                str(args.train_steps), "--encoders", args.encoders, "--out", args.out] + (
+                    ["--images"] if args.images else [])
     sys.exit(subprocess.run(baseline).returncode)
 
 
