@@ -84,7 +84,9 @@ class DiffusionPolicy:
                           weights: np.ndarray) -> np.ndarray:
         """A chunk that agrees with ``prefix``, the actions (k, action size) already
         committed from this chunk's first instant on, each as much as its weight in [0, 1]
-        says (real-time chunking; control.policy.chunking): the network inpaints them."""
+        says (real-time chunking; control.policy.chunking): the network inpaints them.
+        With several doubt samples, each inpaints the same prefix, and the doubt is their
+        spread over the actions after the committed ones (where they are free to differ)."""
         horizon = self.config.pred_horizon
         k = min(len(prefix), horizon)
         if k == 0 or len(weights) < k:
@@ -97,18 +99,24 @@ class DiffusionPolicy:
         weight = np.zeros(horizon)
         weight[:k] = np.clip(weights[:k], 0.0, 1.0)
         obs, frames = self._inputs(history)
-        images = {cam: frames[cam].to(self.device) for cam in self.config.cameras}
+        samples = self.doubt_samples
+        images = {cam: frames[cam].expand(samples, *frames[cam].shape[1:]).to(self.device)
+                  for cam in self.config.cameras}
         with torch.inference_mode():
             sample = self.model.sample(
-                torch.from_numpy(obs)[None].to(self.device), images, self.generator,
-                self.num_inference_steps,
-                prefix=torch.from_numpy(target).float()[None].to(self.device),
+                torch.from_numpy(obs)[None].expand(samples, -1, -1).to(self.device), images,
+                self.generator, self.num_inference_steps,
+                prefix=torch.from_numpy(target).float()[None].expand(samples, -1, -1).to(
+                    self.device),
                 prefix_weight=torch.from_numpy(weight).float().to(self.device))
-        chunk = normalizer.action.denormalize(sample[0].double().cpu().numpy())
+        chunks = normalizer.action.denormalize(sample.double().cpu().numpy())
         joints = len(self._lower)
-        chunk[:, :joints] = np.clip(chunk[:, :joints], self._lower, self._upper)
-        self.last_doubt = None
-        return np.asarray(chunk)
+        chunks[..., :joints] = np.clip(chunks[..., :joints], self._lower, self._upper)
+        committed = int((weight >= 1.0).sum())
+        self.last_doubt = (doubt(chunks[:, committed:], self.checkpoint.robot.arm_indices,
+                                 self.config.action_horizon)
+                           if samples > 1 and committed < horizon else None)
+        return np.asarray(chunks[0])
 
     def infer_many(self, requests: Sequence[tuple[Sequence[Observation], torch.Generator]]
                    ) -> list[tuple[np.ndarray, float | None]]:

@@ -183,7 +183,8 @@ def test_the_runner_executes_each_mode_through_the_control_loop(tmp_path: Path) 
 def test_a_trained_policy_inpaints_the_prefix_the_runner_commits(tmp_path: Path) -> None:
     """Real-time chunking end to end with a trained diffusion policy: the runner hands each
     request the actions that run before the new chunk lands, and the chunk the network
-    samples begins with exactly those; naive asynchronous execution asks without a prefix."""
+    samples begins with exactly those; naive asynchronous execution asks without a prefix.
+    The policy's doubt is still measured, over what the samples are free to choose."""
     from test_learning_helpers import record_demos, tiny
 
     from control.policy.runner import RunnerConfig
@@ -198,9 +199,10 @@ def test_a_trained_policy_inpaints_the_prefix_the_runner_commits(tmp_path: Path)
         """The loaded policy, each inpainting request and its answer noted."""
 
         def __init__(self) -> None:
-            self.policy = load_policy(checkpoint, num_inference_steps=4)
+            self.policy = load_policy(checkpoint, num_inference_steps=4, doubt_samples=3)
             self.plain = 0
             self.inpainted: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+            self.doubts: list[float | None] = []
 
         def __getattr__(self, name: str):  # type: ignore[no-untyped-def]
             return getattr(self.policy, name)
@@ -212,6 +214,7 @@ def test_a_trained_policy_inpaints_the_prefix_the_runner_commits(tmp_path: Path)
         def infer_with_prefix(self, history, prefix, weights):  # type: ignore[no-untyped-def]
             chunk = self.policy.infer_with_prefix(history, prefix, weights)
             self.inpainted.append((prefix, weights, chunk))
+            self.doubts.append(self.policy.last_doubt)
             return chunk
 
     seen = {}
@@ -242,3 +245,7 @@ def test_a_trained_policy_inpaints_the_prefix_the_runner_commits(tmp_path: Path)
         departed.append(float(np.abs(chunk[committed:len(prefix)]
                                      - prefix[committed:]).max(initial=0.0)))
     assert max(departed) > 0.05
+    # Three samples inpaint each prefix: their spread after it is the doubt the copilot's
+    # help request reads (it had none under real-time chunking).
+    assert all(d is not None and np.isfinite(d) and d >= 0 for d in rtc.doubts)
+    assert max(d for d in rtc.doubts if d is not None) > 0
