@@ -227,7 +227,10 @@ class RobotView:
     # -- replaying a stored episode -------------------------------------------------------
     @property
     def replaying(self) -> EpisodeReplay | None:
-        return self._replay.replay if self._replay is not None else None
+        # Under the drawing lock: a replay is there once its panel and first step are drawn
+        # (a reader between the two saw a replay under the live status line).
+        with self._drawing:
+            return self._replay.replay if self._replay is not None else None
 
     def replay(self, replay: EpisodeReplay) -> None:
         """Play ``replay`` in place of the live robot, in a Replay panel (control.view.
