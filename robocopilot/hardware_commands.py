@@ -21,8 +21,10 @@ def add_commands(sub: Any) -> None:
                     "error). Bad lines are reported on stderr and make the exit status 1.")
     source = decode.add_mutually_exclusive_group(required=True)
     source.add_argument("--config", help="robot config (TOML): models per channel and motor id")
-    source.add_argument("--model", help="one motor model for every motor in the log, e.g. "
-                                        "ak80-9 (see control/hardware/mit.py MODELS)")
+    source.add_argument("--model", help="one motor model for every motor in the log: a "
+                                        "name or firmware variant (ak80-9, ak80-9@v2; "
+                                        "control/hardware/mit.py MODELS), or inline ranges "
+                                        "over one, ak80-9,velocity=-25.64:25.64")
     decode.add_argument("log", nargs="?", help="candump log file (default: stdin)")
     decode.add_argument("--json", action="store_true", help="one JSON object per line")
     decode.set_defaults(func=_cmd_can_decode)
@@ -40,11 +42,11 @@ def add_commands(sub: Any) -> None:
 def _cmd_can_decode(args: argparse.Namespace) -> int:
     from control.hardware.canlog import Decoder
     from control.hardware.config import ConfigError, load_config
-    from control.hardware.mit import MitError
+    from control.hardware.mit import MitError, model_from_spec
 
     try:
         decoder = (Decoder.for_config(load_config(args.config)) if args.config
-                   else Decoder.for_model(args.model))
+                   else Decoder.for_model(model_from_spec(args.model)))
     except (ConfigError, MitError) as e:
         raise UsageError(str(e)) from None
     if args.log is None:

@@ -147,3 +147,57 @@ def test_decode_command_usage_errors(monkeypatch, capsys, tmp_path):
     with pytest.raises(UsageError, match="cannot read"):
         run_cli(["can", "decode", "--model", "ak80-9", str(tmp_path / "none.log")],
                 monkeypatch, capsys)
+
+
+AK80_9_VARIANTS = {"ak80-9@v1.1": 22.5, "ak80-9@v2": 25.64}
+
+
+@given(st.sampled_from(sorted(AK80_9_VARIANTS)), st.booleans(),
+       st.floats(-12.5, 12.5), st.floats(-1.0, 1.0), st.floats(-18.0, 18.0))
+def test_an_older_ak80_9_decodes_within_one_step_by_its_variant(
+        variant: str, inline: bool, position: float, share: float, torque: float) -> None:
+    """Replies packed with an older AK80-9 firmware's velocity range, decoded as
+    `can decode --model` does with that variant named or its ranges written inline, come
+    back within one quantisation step of each field; read with the current firmware's
+    ±50 rad/s they would be off by the ratio of the ranges."""
+    from control.hardware.mit import MotorReply, model_from_spec, model_named, pack_reply
+
+    limit = AK80_9_VARIANTS[variant]
+    model = model_named(variant)
+    assert (model.velocity.low, model.velocity.high) == (-limit, limit)
+    spec = f"ak80-9,velocity=-{limit}:{limit}" if inline else variant
+    decoder = Decoder.for_model(model_from_spec(spec))
+    velocity = share * limit
+    data = pack_reply(MotorReply(5, position, velocity, torque, extra=30), model)
+    line = format_line(can.Message(arbitration_id=0, data=data, is_extended_id=False),
+                       "can0", 1.0)
+    r = decoder.decode(parse_line(line))
+    assert r["kind"] == "reply" and r["motor"] == 5
+    assert abs(r["position"] - position) <= model.position.lsb(16)
+    assert abs(r["velocity"] - velocity) <= model.velocity.lsb(12)
+    assert abs(r["torque"] - torque) <= model.torque.lsb(12)
+    current = Decoder.for_model("ak80-9").decode(parse_line(line))
+    assert current["velocity"] == pytest.approx(r["velocity"] * 50.0 / limit,
+                                                abs=model_named("ak80-9").velocity.lsb(12))
+
+
+def test_a_model_spec_names_a_variant_or_writes_its_ranges(monkeypatch, capsys):
+    from control.hardware.mit import MitError, describe, model_from_spec
+
+    assert model_from_spec("ak80-9@v2") == model_from_spec("ak80-9@V2")
+    custom = model_from_spec("position=-12.5:12.5,velocity=-30:30,torque=-9:9")
+    assert (custom.velocity.high, custom.kp.high, custom.kd.high) == (30.0, 500.0, 5.0)
+    assert "velocity -30..30 rad/s" in describe(custom)
+    for bad, why in (("ak80-9,velocity=-50", "KEY=LOW:HIGH"),
+                     ("ak80-9,velocity=a:b", "must be numbers"),
+                     ("ak80-9,speed=-1:1", "unknown motor model keys: speed"),
+                     ("velocity=-1:1", "lacks position, torque"),
+                     ("ak80-9,velocity=1:-1", "invalid range"), ("", "empty")):
+        with pytest.raises(MitError, match=why):
+            model_from_spec(bad)
+    from robocopilot.args import UsageError
+    with pytest.raises(UsageError, match="KEY=LOW:HIGH"):
+        run_cli(["can", "decode", "--model", "ak80-9,velocity=-50"], monkeypatch, capsys)
+    code, out, _ = run_cli(["can", "decode", "--model", "ak80-9@v1.1", "--json"], monkeypatch,
+                           capsys, stdin="(2.0) can0 000#058000FFF800\n")
+    assert code == 0 and json.loads(out)["velocity"] == pytest.approx(22.5)

@@ -112,6 +112,14 @@ def test_custom_model_ranges_are_accepted():
     assert motor.model.velocity.high == 65 and motor.model.torque.high == 18
 
 
+def test_a_motor_names_its_firmware_variant():
+    motor = parse_config(edit(set_motor("left_arm", 1, model="ak80-9@v1.1"))).buses[0].motors[0]
+    assert (motor.model.name, motor.model.velocity.high) == ("ak80-9@v1.1", 22.5)
+    with pytest.raises(ConfigError, match=r"motor\[1\]\.model: unknown motor model "
+                                          r"'ak80-9@v9'"):
+        parse_config(edit(set_motor("left_arm", 1, model="ak80-9@v9")))
+
+
 def test_unreadable_files_are_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "missing.toml")
@@ -177,6 +185,13 @@ def test_calibrate_against_emulators_writes_offsets_and_directions(tmp_path):
         assert calibrated[motor_id].direction == direction
     assert "# RoboCopilot hardware configuration" in path.read_text()
     assert said[-1].startswith("wrote 8 zero offsets")
+    # The ranges each reading assumed, said before the first joint is moved (a wrong
+    # firmware variant mis-scales silently).
+    left = next(b for b in load_config(path).buses if b.name == "left_arm")
+    assumed = [line for line in said if " read as " in line]
+    assert [line.split()[1] for line in assumed] == [str(m.id) for m in left.motors]
+    assert all(f"read as {m.model.name}: position" in line
+               for m, line in zip(left.motors, assumed, strict=True))
 
 
 def test_calibrate_asks_again_when_the_joint_did_not_move(tmp_path):

@@ -18,6 +18,7 @@ import numpy as np
 from control.core.devices import MotorCommand
 from control.hardware.bus import BusFault, CalibrationError, MitMotorBus, MotorSpec
 from control.hardware.config import BusConfig, ConfigError, load_config, write_calibration
+from control.hardware.mit import describe
 
 Calibration = dict[tuple[str, int], tuple[float, int]]
 
@@ -51,6 +52,10 @@ def _calibrate_bus(bus: BusConfig, ask: Callable[[str], str], say: Callable[[str
         motors.enable()
         try:
             say(f"bus {bus.name}: {len(raw)} motors limp")
+            # The firmware never reports its ranges: a wrong variant mis-scales silently, so
+            # say which ones these readings assume.
+            for m in bus.motors:
+                say(f"  motor {m.id} ({m.joint}) read as {describe(m.model)}")
             for i, m in enumerate(bus.motors):
                 ask(f"Move {m.joint} to its zero pose, then press Enter ")
                 zero = _reading(motors, i)

@@ -108,15 +108,19 @@ def _symmetric(name: str, p: float, v: float, t: float) -> MotorModel:
 # rated joint speed (control/robot/description.py) so that the safety check's 1.5× velocity
 # fault stays representable; T 1.25× the peak torque so that readings above the rating
 # (safety faults at 1.05×) do not saturate into looking nominal.
-# CubeMars AK ranges are those of the AK-series driver manual (MIT mode, V1.x firmware) as
-# recalled, not checked against a datasheet here; V and T differ between firmware
-# releases (e.g. AK80-9 is ±65 rad/s on some), so confirm against the motor's firmware.
+# CubeMars AK ranges are those of the AK-series driver manual (MIT mode) as recalled, not
+# checked against a datasheet here; V and T differ between firmware releases, so name the
+# variant the motor runs. A variant is MODEL@FIRMWARE: the AK80-9's velocity range is
+# ±50 rad/s on current firmware, ±22.5 on V1.1 and ±25.64 on V2 (what other tools that
+# speak MIT to AK80-9s assume).
 MODELS: Mapping[str, MotorModel] = {m.name: m for m in (
     _symmetric("qdd_20nm_9to1", 12.5, 25.0, 25.0),
     _symmetric("qdd_12nm_40to1", 12.5, 12.0, 15.0),
     _symmetric("qdd_3nm_10to1", 12.5, 40.0, 3.75),
     _symmetric("ak10-9", 12.5, 50.0, 65.0),
     _symmetric("ak80-9", 12.5, 50.0, 18.0),
+    _symmetric("ak80-9@v1.1", 12.5, 22.5, 18.0),
+    _symmetric("ak80-9@v2", 12.5, 25.64, 18.0),
     _symmetric("ak70-10", 12.5, 50.0, 25.0),
     _symmetric("ak60-6", 12.5, 45.0, 15.0),
 )}
@@ -129,6 +133,39 @@ def model_named(name: str) -> MotorModel:
         return MODELS[name.lower()]
     except KeyError:
         raise MitError(f"unknown motor model {name!r}; known: {', '.join(MODELS)}") from None
+
+
+def model_from_spec(spec: str) -> MotorModel:
+    """A model named on a command line: a known name (``ak80-9@v2``), or inline ranges
+    over a known base or none, ``ak80-9,velocity=-25.64:25.64`` or
+    ``position=-12.5:12.5,velocity=-50:50,torque=-18:18`` (kp and kd default to the
+    protocol's usual 0..500 and 0..5)."""
+    parts = [p.strip() for p in spec.split(",") if p.strip()]
+    if not parts:
+        raise MitError("an empty motor model")
+    if len(parts) == 1 and "=" not in parts[0]:
+        return model_named(parts[0])
+    values: dict[str, Any] = {"name": spec}
+    if "=" not in parts[0]:
+        values["base"] = parts.pop(0)
+    for part in parts:
+        key, _, span = part.partition("=")
+        low, sep, high = span.partition(":")
+        if not sep:
+            raise MitError(f"{part!r}: a range is KEY=LOW:HIGH, e.g. velocity=-50:50")
+        try:
+            values[key.strip()] = (float(low), float(high))
+        except ValueError:
+            raise MitError(f"{part!r}: LOW and HIGH must be numbers") from None
+    return model_from_config(values)
+
+
+def describe(model: MotorModel) -> str:
+    """The ranges a model scales by, in the units of each."""
+    return (f"{model.name}: position {model.position.low:g}..{model.position.high:g} rad, "
+            f"velocity {model.velocity.low:g}..{model.velocity.high:g} rad/s, torque "
+            f"{model.torque.low:g}..{model.torque.high:g} N·m, kp {model.kp.low:g}.."
+            f"{model.kp.high:g}, kd {model.kd.low:g}..{model.kd.high:g}")
 
 
 def model_from_config(values: Mapping[str, Any]) -> MotorModel:
