@@ -180,11 +180,13 @@ class PolicyRunner:
                 return None
             switches = len(schedule.switches)
             action, standing = schedule.action(now)
-            switch = self._step.switch
-            if len(schedule.switches) > switches:
-                switch = max(switch, ChunkSwitch.LATE if schedule.switches[-1].late
-                             else ChunkSwitch.ON_TIME)
-            self._step = ChunkStep(switch, standing or self._step.standing)
+            if len(schedule.switches) > switches or (standing and not self._step.standing):
+                # Only when something happened: this runs at the joint rate.
+                switch = self._step.switch
+                if len(schedule.switches) > switches:
+                    switch = max(switch, ChunkSwitch.LATE if schedule.switches[-1].late
+                                 else ChunkSwitch.ON_TIME)
+                self._step = ChunkStep(switch, standing or self._step.standing)
             late = action is None or schedule.ran_out(now)
             self.status = ProposalStatus.LATE if late else ProposalStatus.OK
             return action
