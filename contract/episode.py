@@ -82,6 +82,15 @@ class Source(IntEnum):
     NONE = 0  # nobody drives: idle, safe stop
     POLICY = 1
     HUMAN = 2
+    # A hand-over: the follower's target moves from the source handing over to the one
+    # taking over (100 ms), so the action is a mix that nobody gave as such. The person's
+    # share of it is the step's `human_share` (HUMAN_SHARE_COLUMN).
+    BLEND = 3
+
+
+# The person's share of each step's action: 1 for HUMAN, 0 for POLICY and NONE, between for
+# a BLEND step. Recordings made before blend steps had a label of their own lack it.
+HUMAN_SHARE_COLUMN = "human_share"
 
 
 class Mode(IntEnum):
@@ -206,19 +215,23 @@ def table_to_steps(schema: EpisodeSchema, table: pa.Table) -> dict[str, np.ndarr
 
 
 def intervention_segments(source: Sequence[int] | np.ndarray) -> list[tuple[int, int]]:
-    """Take-overs, as [start, end) row ranges of HUMAN steps.
+    """Take-overs, as [start, end) row ranges.
 
-    A take-over is a maximal run of HUMAN steps that directly follows a POLICY step: a
-    person overruled the policy. A demonstration (human from the first step) overrules
-    nothing, and neither does a human run after NONE (e.g. after a safe stop).
+    A take-over starts where a person took part right after a POLICY step (the hand-over
+    blend, or a HUMAN step) and ends after its last HUMAN step, before the blend handing
+    back: a person overruled the policy. A run of blend steps alone is no take-over (taken
+    and let go within the blend). A demonstration (the person from the first step)
+    overrules nothing, and neither does a human run after NONE (e.g. after a safe stop).
     """
     src = np.asarray(source)
-    human = np.concatenate([[False], src == Source.HUMAN, [False]])
-    edges = np.flatnonzero(np.diff(human.astype(np.int8)))
+    taking_part = np.concatenate([[False], (src == Source.HUMAN) | (src == Source.BLEND),
+                                  [False]])
+    edges = np.flatnonzero(np.diff(taking_part.astype(np.int8)))
     segments = []
     for start, end in zip(edges[::2], edges[1::2], strict=True):
-        if start > 0 and src[start - 1] == Source.POLICY:
-            segments.append((int(start), int(end)))
+        human = np.flatnonzero(src[start:end] == Source.HUMAN)
+        if start > 0 and src[start - 1] == Source.POLICY and len(human):
+            segments.append((int(start), int(start + human[-1] + 1)))
     return segments
 
 
@@ -646,7 +659,29 @@ def _validate_steps(file: Path, meta: EpisodeMeta) -> list[str]:
     if meta.interventions not in (intervention_segments(source),
                                   _segments_before_demonstrations_stopped_counting(source)):
         problems.append("interventions do not match the source column")
+    if HUMAN_SHARE_COLUMN in table.column_names:
+        problems += _human_share_problems(source, table.column(HUMAN_SHARE_COLUMN))
     return problems
+
+
+def _human_share_problems(source: np.ndarray, column: pa.ChunkedArray) -> list[str]:
+    """The person's share must agree with who drove: all of a HUMAN step, none of a POLICY
+    or NONE one, a share in [0, 1] of a blend."""
+    col = column.combine_chunks()
+    flat = col.flatten() if pa.types.is_fixed_size_list(col.type) else col
+    share = flat.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(source), -1)
+    if share.shape[1] != 1:
+        return [f"{HUMAN_SHARE_COLUMN} holds {share.shape[1]} values a step, not 1"]
+    share = share[:, 0]
+    blend = source == Source.BLEND
+    if not (np.isfinite(share[blend]).all() and (share[blend] >= 0).all()
+            and (share[blend] <= 1).all()):
+        return [f"{HUMAN_SHARE_COLUMN} of a blend step is outside [0, 1]"]
+    human = source == Source.HUMAN
+    if not ((share[human] == 1).all() and (share[~blend & ~human] == 0).all()):
+        return [f"{HUMAN_SHARE_COLUMN} disagrees with the source column (1 for HUMAN, 0 for "
+                "POLICY and NONE)"]
+    return []
 
 
 def _validate_video(file: Path, camera: str, height: int, width: int, steps: int) -> list[str]:

@@ -292,6 +292,8 @@ def export_lerobot(episode_dirs: Sequence[Path], out_dir: Path, *, names: JointN
         columns: dict[str, np.ndarray] = {
             STATE: ep.steps["follower_position"].astype(np.float32),
             ACTION: ep.steps["action"].astype(np.float32),
+            # The person's own steps: a hand-over's blend (Source.BLEND) mixes their
+            # action with another's, so a learner taking `intervention` as labels skips it.
             INTERVENTION: ep.steps["source"] == Source.HUMAN,
             "timestamp": timestamp,
             "frame_index": frame_index,

@@ -83,6 +83,14 @@ class PolicyConfig:
         return asdict(self)
 
 
+# What training makes of a hand-over's blend steps (Source.BLEND), whose actions mix the
+# person's with the policy's or a hold's: "drop" leaves their actions out of every window's
+# loss (nobody gave them); "weight" counts them by the person's share of the mix; "human"
+# counts them as the person's, as recordings labelled them before they had a label of their
+# own (kept to measure the rule against).
+BLEND_RULES = ("drop", "weight", "human")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
@@ -101,7 +109,15 @@ class TrainConfig:
     # `pick` (small config, 10 + 2 × 10 trajectories) weight 1 let the rounds reinforce the
     # policy's own slow habits (success 35 → 25 → 20 %), weight 0 gave 28 → 42 → 52 %.
     policy_step_weight: float = 0.0
+    # What a hand-over's blend steps weigh (BLEND_RULES): "drop" (the default) leaves their
+    # mixed actions out of the loss.
+    blend_rule: str = "drop"
     device: str = "auto"  # auto: cuda if present, else cpu
+
+    def __post_init__(self) -> None:
+        if self.blend_rule not in BLEND_RULES:
+            raise ValueError(f"unknown blend rule {self.blend_rule!r}; choose one of "
+                             f"{', '.join(BLEND_RULES)}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -21,7 +21,15 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from contract.episode import META_FILE, EpisodeError, EpisodeMeta, Source, load_episode
+from contract.episode import (
+    HUMAN_SHARE_COLUMN,
+    META_FILE,
+    EpisodeError,
+    EpisodeMeta,
+    Source,
+    load_episode,
+)
+from learning.config import BLEND_RULES
 from learning.normalize import OBS_MIN_RANGE, MinMax, Normalizer
 
 ROBOT_KEYS = ("follower_position", "base_pose")
@@ -74,8 +82,9 @@ class EpisodeArrays:
     episode_id: str
     obs: np.ndarray  # (n, obs_dim) float32, raw
     action: np.ndarray  # (n, action_size) float32, raw
-    human: np.ndarray  # (n,) bool: the step's action came from the person
+    human: np.ndarray  # (n,) the person's share of the step's action (1: the person's)
     images: dict[str, np.ndarray]  # camera -> (n, 3, h, w) uint8
+    blend: np.ndarray | None = None  # (n,) bool: a hand-over's blend step; None: none
 
     def __len__(self) -> int:
         return len(self.action)
@@ -139,13 +148,28 @@ def load_episodes(paths: Iterable[Path], cameras: Sequence[str] = (),
             if image_size is None:
                 raise DatasetError("cameras given without an image size")
             images[cam] = resize_frames(np.stack(list(episode.video(cam))), image_size)
+        human, blend = _human_share(steps)
         arrays = EpisodeArrays(meta.episode_id, low_dim, steps[ACTION_KEY].astype(np.float32),
-                               steps["source"] == Source.HUMAN, images)
+                               human, images, blend)
         keyed.append(((meta.seed is None, meta.seed or 0, meta.episode_id), arrays))
     if layout is None:
         raise DatasetError("no episodes to train on (none found, or all discarded)")
     keyed.sort(key=lambda pair: pair[0])
     return [arrays for _, arrays in keyed], layout
+
+
+def _human_share(steps: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
+    """The person's share of each step's action, and which steps are blends (None when
+    the episode has none)."""
+    source = steps["source"]
+    blend = source == Source.BLEND
+    human = (source == Source.HUMAN).astype(np.float32)
+    if not blend.any():
+        return human, None
+    if HUMAN_SHARE_COLUMN in steps:
+        share = steps[HUMAN_SHARE_COLUMN].reshape(len(source)).astype(np.float32)
+        human[blend] = np.clip(np.nan_to_num(share[blend]), 0.0, 1.0)
+    return human, blend
 
 
 def split_episodes(episodes: Sequence[EpisodeArrays], val_fraction: float, seed: int
@@ -172,10 +196,13 @@ class Batch:
     images: dict[str, torch.Tensor]  # camera -> (B, To, 3, h, w) float in [0, 1]
     action: torch.Tensor  # (B, Tp, A) normalised
     weight: torch.Tensor  # (B,)
+    # (B, Tp): 1 where the action counts in the loss, 0 for a dropped blend step; None: all
+    action_mask: torch.Tensor | None = None
 
     def to(self, device: str) -> Batch:
         return Batch(self.obs.to(device), {k: v.to(device) for k, v in self.images.items()},
-                     self.action.to(device), self.weight.to(device))
+                     self.action.to(device), self.weight.to(device),
+                     None if self.action_mask is None else self.action_mask.to(device))
 
 
 class WindowDataset:
@@ -183,19 +210,37 @@ class WindowDataset:
 
     def __init__(self, episodes: Sequence[EpisodeArrays], normalizer: Normalizer,
                  obs_horizon: int, pred_horizon: int, intervention_weight: float = 1.0,
-                 policy_step_weight: float = 1.0) -> None:
+                 policy_step_weight: float = 1.0, blend_rule: str = "drop") -> None:
         if not episodes:
             raise DatasetError("a window dataset needs at least one episode")
         if intervention_weight < 0 or policy_step_weight < 0:
             raise DatasetError("window weights cannot be negative")
+        if blend_rule not in BLEND_RULES:
+            raise DatasetError(f"unknown blend rule {blend_rule!r}; choose one of "
+                               f"{', '.join(BLEND_RULES)}")
         self.obs_horizon, self.pred_horizon = obs_horizon, pred_horizon
         self._obs = [normalizer.obs.normalize(e.obs) for e in episodes]
         self._action = [normalizer.action.normalize(e.action) for e in episodes]
         self._images = [e.images for e in episodes]
-        self._human = [e.human for e in episodes]
         self.cameras = tuple(episodes[0].images)
         self.intervention_weight = intervention_weight
         self.policy_step_weight = policy_step_weight
+        self.blend_rule = blend_rule
+        # Per step: the person's share of the action, and whether the loss counts it.
+        self._human: list[np.ndarray] = []
+        self._counted: list[np.ndarray] = []
+        for e in episodes:
+            human = np.asarray(e.human, np.float32).copy()
+            counted = np.ones(len(e), np.float32)
+            if e.blend is not None:
+                if blend_rule == "human":
+                    human[e.blend] = 1.0
+                elif blend_rule == "drop":
+                    counted[e.blend] = 0.0
+            self._human.append(human)
+            self._counted.append(counted)
+        # Without dropped steps every action of a window counts, and the loss needs no mask.
+        self.masked = any(not c.all() for c in self._counted)
         # Windows that would weigh nothing are left out rather than sampled for nothing.
         self.index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e))
                                if self._weight(i, t) > 0], dtype=np.int64).reshape(-1, 2)
@@ -207,9 +252,12 @@ class WindowDataset:
         return len(self.index)
 
     def _weight(self, i: int, t: int) -> float:
-        """A window weighs in by the share of its actions a person gave."""
+        """A window weighs in by the share of its counted actions a person gave."""
         _, action_rows = self._rows(t, len(self._action[i]))
-        human = float(self._human[i][action_rows].mean())
+        counted = self._counted[i][action_rows]
+        if not counted.any():
+            return 0.0
+        human = float((self._human[i][action_rows] * counted).sum() / counted.sum())
         return human * self.intervention_weight + (1.0 - human) * self.policy_step_weight
 
     def _rows(self, t: int, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -218,17 +266,19 @@ class WindowDataset:
         return obs_rows, action_rows
 
     def batch(self, indices: Sequence[int] | np.ndarray) -> Batch:
-        obs, actions, weights = [], [], []
+        obs, actions, weights, masks = [], [], [], []
         images: dict[str, list[np.ndarray]] = {c: [] for c in self.cameras}
         for k in indices:
             i, t = self.index[k]
             obs_rows, action_rows = self._rows(int(t), len(self._action[i]))
             obs.append(self._obs[i][obs_rows])
             actions.append(self._action[i][action_rows])
+            masks.append(self._counted[i][action_rows])
             for cam in self.cameras:
                 images[cam].append(self._images[i][cam][obs_rows])
             weights.append(self._weight(int(i), int(t)))
         return Batch(torch.from_numpy(np.stack(obs)),
                      {c: torch.from_numpy(np.stack(v)).float() / 255.0 for c, v in images.items()},
                      torch.from_numpy(np.stack(actions)),
-                     torch.tensor(weights, dtype=torch.float32))
+                     torch.tensor(weights, dtype=torch.float32),
+                     torch.from_numpy(np.stack(masks)) if self.masked else None)

@@ -30,16 +30,25 @@ class DiffusionPolicyModel(nn.Module):
         self.sampler = DDIMScheduler(config.num_train_timesteps)
 
     def loss(self, obs: torch.Tensor, images: dict[str, torch.Tensor], actions: torch.Tensor,
-             weights: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+             weights: torch.Tensor, generator: torch.Generator,
+             action_mask: torch.Tensor | None = None) -> torch.Tensor:
         """Weighted epsilon-prediction MSE of one batch; noise and steps from ``generator``
-        so a training run is reproducible."""
+        so a training run is reproducible. ``action_mask`` (B, Tp): the chunk's actions that
+        count (a dropped blend step's do not); None: all of them. A step left out is no regression
+        target, but its noised value still enters the network beside the others, as LeRobot's
+        diffusion policy treats padded actions."""
         cond = self.encoder(obs, images)
         noise = torch.randn(actions.shape, generator=generator, device=actions.device)
         t = torch.randint(0, self.config.num_train_timesteps, (len(actions),),
                           generator=generator, device=actions.device)
         noisy = self.noise_scheduler.add_noise(actions, noise, t)
         pred = self.unet(noisy, t, cond)
-        per_sample = F.mse_loss(pred, noise, reduction="none").mean(dim=(1, 2))
+        error = F.mse_loss(pred, noise, reduction="none")
+        if action_mask is None:
+            per_sample = error.mean(dim=(1, 2))
+        else:
+            mask = action_mask.to(error.dtype)
+            per_sample = (error.mean(dim=2) * mask).sum(dim=1) / mask.sum(dim=1).clamp_min(1.0)
         return (per_sample * weights).sum() / weights.sum()
 
     @torch.no_grad()

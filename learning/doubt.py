@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from contract.episode import Source, load_episode
+from contract.episode import Source, intervention_segments, load_episode
 from learning.dataset import find_episode_dirs
 
 DOUBT_COLUMN = "policy_doubt"
@@ -73,8 +73,7 @@ def calibrate(paths: Iterable[Path], window: float = 1.0) -> Calibration:
         t = steps["t"]
         policy = (source == Source.POLICY) & np.isfinite(doubt)
         policy_steps += int(policy.sum())
-        starts = [i for i in range(1, len(source))
-                  if source[i] == Source.HUMAN and source[i - 1] == Source.POLICY]
+        starts = [start for start, _ in intervention_segments(source)]
         near = np.zeros(len(source), bool)
         for i in starts:
             span = policy & (t >= t[i] - window) & (t < t[i])

@@ -115,7 +115,8 @@ def validation_loss(model: DiffusionPolicyModel, data: WindowDataset, seed: int,
     total, count = 0.0, 0
     for start in range(0, len(indices), batch_size):
         b = data.batch(indices[start:start + batch_size]).to(device)
-        total += float(model.loss(b.obs, b.images, b.action, torch.ones_like(b.weight), gen)) * len(
+        total += float(model.loss(b.obs, b.images, b.action, torch.ones_like(b.weight), gen,
+                                  b.action_mask)) * len(
             b.weight)
         count += len(b.weight)
     return total / count
@@ -159,8 +160,10 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
     train_eps, val_eps = split_episodes(episodes, config.val_fraction, seed)
     normalizer = base.normalizer if base is not None else fit_normalizer(train_eps)
     data = WindowDataset(train_eps, normalizer, policy.obs_horizon, policy.pred_horizon,
-                         config.intervention_weight, config.policy_step_weight)
-    val_data = (WindowDataset(val_eps, normalizer, policy.obs_horizon, policy.pred_horizon)
+                         config.intervention_weight, config.policy_step_weight,
+                         config.blend_rule)
+    val_data = (WindowDataset(val_eps, normalizer, policy.obs_horizon, policy.pred_horizon,
+                              blend_rule=config.blend_rule)
                 if val_eps else None)
 
     torch.manual_seed(seed)
@@ -223,7 +226,8 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
             rng, gen = _step_generators(seed, step, device, rank)
             indices = rng.integers(0, len(data), config.batch_size)[rank::world]
             batch = data.batch(indices).to(device)
-            loss = trainable(batch.obs, batch.images, batch.action, batch.weight, gen)
+            loss = trainable(batch.obs, batch.images, batch.action, batch.weight, gen,
+                             batch.action_mask)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

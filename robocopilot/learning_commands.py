@@ -30,9 +30,10 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--batch-size", type=positive_int)
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
+    add_blend_rule(p)
     p.add_argument("--config-file", type=Path,
                    help="a whole training config as JSON (overrides --config, --steps, "
-                        "--batch-size, --device)")
+                        "--batch-size, --device, --blend-rule)")
     p.add_argument("--progress-lines", action="store_true",
                    help="one JSON line per step on stdout instead of a progress bar")
     add_obs(p)
@@ -69,6 +70,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--policy-step-weight", type=float, default=0.0,
                    help="loss weight of steps the policy drove (default 0: the person's "
                         "labels alone, as HG-DAgger)")
+    add_blend_rule(p)
     p.add_argument("--baselines", action="store_true",
                    help="also Batched DAgger and Offline BC at the same trajectory counts")
     p.add_argument("--seed", type=seed, default=0)
@@ -105,6 +107,15 @@ def add_commands(sub: Any) -> None:
     p.set_defaults(func=_cmd_worker)
 
 
+def add_blend_rule(p: argparse.ArgumentParser) -> None:
+    from learning.config import BLEND_RULES
+
+    p.add_argument("--blend-rule", choices=BLEND_RULES, default="drop",
+                   help="what a hand-over's blend steps (their actions a mix of the person's "
+                        "and the policy's) weigh in training: drop (default) leaves them out, "
+                        "weight counts them by the person's share, human as the person's")
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from learning.checkpoint import CheckpointError
     from learning.config import CONFIGS, TrainConfig, observing
@@ -114,7 +125,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size))
                  if v is not None}
-    config = CONFIGS[args.config](device=args.device, **overrides)
+    config = CONFIGS[args.config](device=args.device, blend_rule=args.blend_rule, **overrides)
     if args.config_file is not None:
         try:
             config = TrainConfig.from_dict(json.loads(args.config_file.read_text()))

@@ -83,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
     from learning.dagger import TeachConfig, teach
 
     overrides: dict[str, object] = {"device": args.device,
-                                    "policy_step_weight": args.policy_step_weight}
+                                    "policy_step_weight": args.policy_step_weight,
+                                    "blend_rule": args.blend_rule}
     if args.steps is not None:
         overrides["steps"] = args.steps
     c = TeachConfig(task=args.task, warmup=args.warmup, rounds=args.rounds,

@@ -57,15 +57,22 @@ def test_a_simulated_dagger_episode_records_who_drove_and_what_the_policy_propos
     episode = load_episode(episode_dir)
     meta, steps = episode.meta, episode.steps
     source = steps["source"]
-    assert set(np.unique(source)) <= {int(Source.POLICY), int(Source.HUMAN)}
+    assert set(np.unique(source)) <= {int(Source.POLICY), int(Source.HUMAN), int(Source.BLEND)}
     assert (source == Source.HUMAN).any() and (source == Source.POLICY).any()
     assert meta.num_steps == len(source) == summary.steps
     assert meta.num_human_steps == summary.human_steps == int((source == Source.HUMAN).sum())
-    # Interventions as segments: each a run of human steps after policy control.
+    # Interventions as segments: each opens with the hand-over's blend (100 ms: two steps at
+    # 20 Hz at most), the person's share of the mixed action growing, then the person's own.
+    share = steps["human_share"].reshape(-1)
     assert len(meta.interventions) == summary.interventions
     for start, end in meta.interventions:
-        assert np.all(source[start:end] == Source.HUMAN)
-        assert start == 0 or source[start - 1] == Source.POLICY
+        assert source[start - 1] == Source.POLICY
+        blend = np.flatnonzero(source[start:end] == Source.BLEND)
+        assert 1 <= len(blend) <= 2 and list(blend) == list(range(len(blend)))
+        assert np.all(source[start + len(blend):end] == Source.HUMAN)
+        assert np.all(np.diff(share[start:end]) >= 0) and 0 <= share[start] < 1
+        assert np.all(share[start + len(blend):end] == 1)
+    assert np.all(share[source == Source.POLICY] == 0)
     # The policy's proposal is there throughout, also while the person drives.
     proposal = steps["proposal"]
     human = source == Source.HUMAN

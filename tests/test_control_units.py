@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from control.core import bilateral
 from control.core.devices import JointState, base_command
 from control.core.loop import FixedRateLoop
-from control.core.modes import Event, Mode, ModeMachine, Source
+from control.core.modes import Event, Mode, ModeMachine, Source, step_label
 from control.core.safety import (
     GrabConfig,
     GrabDetector,
@@ -69,6 +69,35 @@ def test_inertia_compensation_and_acceleration_estimate() -> None:
     m = np.array([[2.0, 0.1], [0.1, 1.0]])
     np.testing.assert_allclose(bilateral.inertia_torque(m, est.value, 0.5),
                                0.5 * m @ est.value)
+
+
+drivers = st.sampled_from([Source.NONE, Source.POLICY, Source.HUMAN])
+
+
+@given(drivers, drivers, st.floats(0.0, 1.0))
+def test_a_step_is_a_blend_only_while_a_hand_over_mixes_two_sources(
+        driving: Source, handing_over: Source, weight: float) -> None:
+    label, share = step_label(driving, handing_over, weight)
+    mixing = weight > 0 and handing_over is not driving and driving is not Source.NONE
+    assert (label is Source.BLEND) is mixing
+    assert label is Source.BLEND or label is driving
+    assert 0.0 <= share <= 1.0
+    if not mixing:
+        assert share == float(driving is Source.HUMAN)
+    # The person's share is their part of the mix: the origin's if they handed over, the
+    # rest if they are taking over.
+    expected = (weight * (handing_over is Source.HUMAN)
+                + (1 - weight) * (driving is Source.HUMAN))
+    assert not mixing or share == pytest.approx(expected)
+
+
+def test_the_hand_over_blend_labels_examples() -> None:
+    P, H, N = Source.POLICY, Source.HUMAN, Source.NONE
+    assert step_label(H, P, 0.75) == (Source.BLEND, 0.25)  # taking over: a quarter in
+    assert step_label(P, H, 0.75) == (Source.BLEND, 0.75)  # handing back
+    assert step_label(H, P, 0.0) == (H, 1.0)  # the blend is over
+    assert step_label(P, P, 0.5) == (P, 0.0)  # resuming after its own hold
+    assert step_label(N, P, 0.5) == (N, 0.0)  # stopped: nobody drives
 
 
 def test_mode_machine_take_over_release_and_safe() -> None:

@@ -148,12 +148,20 @@ def test_video_frames_are_lazy_and_aligned_with_steps(recorded: Path) -> None:
 
 
 def reference_segments(source: list[int]) -> list[tuple[int, int]]:
-    segments, start = [], None
+    """Take-overs read one step at a time: from the first step a person takes part in (blend
+    or human) right after the policy's, to its last human step before nobody takes part."""
+    taking_part = (Source.HUMAN, Source.BLEND)
+    segments: list[tuple[int, int]] = []
+    start, last_human = None, None
     for i, s in enumerate([*source, Source.NONE]):
-        if s == Source.HUMAN and start is None and i > 0 and source[i - 1] == Source.POLICY:
-            start = i
-        elif s != Source.HUMAN and start is not None:
-            segments.append((start, i))
+        if start is None:
+            if s in taking_part and i > 0 and source[i - 1] == Source.POLICY:
+                start, last_human = i, (i if s == Source.HUMAN else None)
+        elif s == Source.HUMAN:
+            last_human = i
+        elif s != Source.BLEND:
+            if last_human is not None:
+                segments.append((start, last_human + 1))
             start = None
     return segments
 
@@ -163,16 +171,24 @@ def test_intervention_segments_match_a_step_by_step_reading(source: list[Source]
     segments = intervention_segments(np.array(source, np.uint8))
     assert segments == reference_segments([int(s) for s in source])
     for start, end in segments:
-        assert all(s == Source.HUMAN for s in source[start:end])
-        assert end == len(source) or source[end] != Source.HUMAN  # maximal
+        assert all(s in (Source.HUMAN, Source.BLEND) for s in source[start:end])
+        assert source[end - 1] == Source.HUMAN  # it ends with the person's last step
+        rest = source[end:]
+        after = next((k for k, s in enumerate(rest) if s not in (Source.HUMAN, Source.BLEND)),
+                     len(rest))
+        assert Source.HUMAN not in rest[:after]  # maximal: only the hand-back's blend follows
         assert start > 0 and source[start - 1] == Source.POLICY
 
 
 def test_intervention_segments_examples() -> None:
-    H, P, N = Source.HUMAN, Source.POLICY, Source.NONE
+    H, P, N, B = Source.HUMAN, Source.POLICY, Source.NONE, Source.BLEND
     assert intervention_segments([]) == []
     assert intervention_segments([H, H, H]) == []  # a demonstration overrules no policy
     assert intervention_segments([H, H, P, H, N, H, P, P, H]) == [(3, 4), (8, 9)]
+    # The hand-over's blend opens the take-over; the blend handing back is the policy's.
+    assert intervention_segments([P, B, B, H, H, B, B, P]) == [(1, 5)]
+    assert intervention_segments([B, B, H, H, P]) == []  # a demonstration's start blend
+    assert intervention_segments([P, B, B, P]) == []  # let go within the blend
 
 
 json_values = st.recursive(
@@ -302,6 +318,32 @@ def test_a_recording_that_counted_its_demonstration_as_a_take_over_stays_valid(
         problems = validate_episode(demo)
         assert (problems == []) is valid, problems
         assert valid or "interventions do not match the source column" in problems
+
+
+def test_the_persons_share_of_a_step_must_agree_with_who_drove(tmp_path: Path) -> None:
+    """A hand-over's blend steps carry the person's share of their mixed action; all of a
+    HUMAN step's and none of a POLICY step's is the person's, and a blend's lies between."""
+    P, B, H = Source.POLICY, Source.BLEND, Source.HUMAN
+    schema = EpisodeSchema.of(human_share=("float32", (1,)))
+
+    def recorded(name: str, shares: list[float]) -> list[str]:
+        recorder = EpisodeRecorder(tmp_path / name, schema, task="pick", session_id="s",
+                                   operator="a", fps=FPS, cameras={}, realtime=False)
+        recorder.start()
+        for i, (source, share) in enumerate(zip([P, B, B, H, H, B, P], shares, strict=True)):
+            recorder.append({"t": i / FPS, "source": source, "mode": Mode.TELEOP,
+                             "human_share": np.array([share])}, {})
+        path = recorder.finish(Labels(success=True))
+        meta = read_meta(path)
+        assert (meta.num_human_steps, meta.interventions) == (2, [(1, 5)])
+        return validate_episode(path)
+
+    assert recorded("honest", [0, 0.2, 0.9, 1, 1, 0.5, 0]) == []
+    assert recorded("blend-outside", [0, 1.5, 0.9, 1, 1, 0.5, 0]) == [
+        "human_share of a blend step is outside [0, 1]"]
+    assert recorded("human-not-whole", [0, 0.2, 0.9, 0.7, 1, 0.5, 0]) == [
+        "human_share disagrees with the source column (1 for HUMAN, 0 for POLICY and NONE)"]
+    assert recorded("policy-share", [0.1, 0.2, 0.9, 1, 1, 0.5, 0]) != []
 
 
 def test_validate_reports_tampered_counts(episode: Path) -> None:

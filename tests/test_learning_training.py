@@ -241,6 +241,76 @@ def test_policy_step_weight_zero_trains_on_the_persons_labels_alone() -> None:
         WindowDataset([all_policy], norm, 2, 4, policy_step_weight=0.0)
 
 
+def test_a_hand_overs_blend_steps_weigh_by_the_declared_rule() -> None:
+    """The policy drove 20 steps, the hand-over blended two (the person's share 0.4, 0.9),
+    then the person drove. "drop" leaves the blend's actions out of every window's loss,
+    "weight" counts them by the person's share, "human" as the person's (as before blends
+    had a label of their own)."""
+    from learning.dataset import EpisodeArrays
+    from learning.normalize import MinMax, Normalizer
+
+    n = 40
+    human = np.zeros(n, np.float32)
+    human[20:22] = [0.4, 0.9]
+    human[22:] = 1.0
+    blend = np.zeros(n, bool)
+    blend[20:22] = True
+    rng = np.random.default_rng(0)
+    ep = EpisodeArrays("e", rng.normal(size=(n, 3)).astype(np.float32),
+                       rng.normal(size=(n, 2)).astype(np.float32), human, {}, blend)
+    norm = Normalizer(MinMax.fit(ep.obs), MinMax.fit(ep.action))
+
+    def weights(rule: str) -> dict[int, float]:
+        data = WindowDataset([ep], norm, 2, 4, policy_step_weight=0.0, blend_rule=rule)
+        w = data.batch(range(len(data))).weight
+        return {int(t): float(v) for (_, t), v in zip(data.index, w, strict=True)}
+
+    drop, weight, as_human = weights("drop"), weights("weight"), weights("human")
+    # The window of steps 18-21: two policy actions and the blend's two.
+    assert 18 not in drop and weight[18] == pytest.approx(1.3 / 4) and as_human[18] == 0.5
+    # Steps 19-22: one policy action, one of the person's; the blend's do not count.
+    assert drop[19] == 0.5 and weight[19] == pytest.approx(2.3 / 4) and as_human[19] == 0.75
+    assert drop[20] == 1.0 and weight[20] == pytest.approx(3.3 / 4) and as_human[20] == 1.0
+    dropped = WindowDataset([ep], norm, 2, 4, policy_step_weight=0.0, blend_rule="drop")
+    k = [int(t) for _, t in dropped.index].index(19)
+    mask = dropped.batch([k]).action_mask
+    assert mask is not None and mask[0].tolist() == [1.0, 0.0, 0.0, 1.0]
+    # Recordings from before blends were labelled read as the "human" rule does.
+    unlabelled = EpisodeArrays("e", ep.obs, ep.action, np.where(blend, 1.0, human), {})
+    old = WindowDataset([unlabelled], norm, 2, 4, policy_step_weight=0.0)
+    assert old.batch(range(len(old))).action_mask is None
+    assert {int(t): float(v) for (_, t), v in zip(old.index, old.batch(range(len(old))).weight,
+                                                  strict=True)} == as_human
+    with pytest.raises(DatasetError, match="unknown blend rule 'mix'"):
+        WindowDataset([ep], norm, 2, 4, blend_rule="mix")
+
+
+def test_the_action_mask_splits_the_loss_by_action_step() -> None:
+    """A dropped step's action is no regression target: the loss is the mean over the
+    chunk's counted steps, so the losses over a mask and over its complement add up to the
+    whole chunk's. (Its noised value still enters the network beside the others, as
+    LeRobot's diffusion policy treats padded actions.)"""
+    from learning.diffusion import DiffusionPolicyModel
+
+    torch.manual_seed(0)
+    model = DiffusionPolicyModel(TINY_POLICY, obs_dim=3, action_dim=2)
+    tp = TINY_POLICY.pred_horizon
+    obs = torch.randn(4, TINY_POLICY.obs_horizon, 3)
+    actions = torch.randn(4, tp, 2)
+    dropped = torch.ones(4, tp)
+    dropped[:, 3:5] = 0.0
+
+    @torch.no_grad()
+    def loss(m: torch.Tensor | None) -> float:
+        gen = torch.Generator().manual_seed(1)
+        return float(model.loss(obs, {}, actions, torch.ones(4), gen, m))
+
+    whole, kept, blend = loss(None), loss(dropped), loss(1.0 - dropped)
+    assert kept * (tp - 2) + blend * 2 == pytest.approx(whole * tp, rel=1e-5)
+    assert kept != pytest.approx(whole, rel=1e-4)
+    assert loss(torch.ones(4, tp)) == pytest.approx(whole, rel=1e-6)
+
+
 def test_data_parallel_training_under_torchrun_matches_one_process(demos: Path,
                                                                    tmp_path: Path) -> None:
     """`robocopilot train` started by torchrun on two CPU processes (gloo): each rank takes

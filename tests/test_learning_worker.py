@@ -291,3 +291,13 @@ def test_a_jobs_obs_param_chooses_what_its_policy_observes() -> None:
     assert train_config({"config": "small"})[0].policy.obs == "state"
     with pytest.raises(JobError, match="obs must be one of"):
         train_config({"obs": "pixels"})
+
+
+def test_a_jobs_blend_rule_param_says_what_hand_over_blends_weigh() -> None:
+    from learning.worker import JobError, train_config
+
+    assert train_config({})[0].blend_rule == "drop"
+    assert train_config({"blend_rule": "weight"})[0].blend_rule == "weight"
+    with pytest.raises(JobError, match="unknown blend rule 'all'; choose one of drop, weight, "
+                                       "human"):
+        train_config({"blend_rule": "all"})

@@ -19,7 +19,7 @@ from control.core import bilateral, command
 from control.core.devices import BaseDevice, JointDevice, JointState, MotorCommand
 from control.core.guarded import GuardedDevices, Readings
 from control.core.leader import LeaderArm
-from control.core.modes import Event, Mode, ModeMachine, Transition
+from control.core.modes import Event, Mode, ModeMachine, Source, Transition, source_of, step_label
 from control.core.policy_rate import ObjectsFn, PolicyRate
 from control.core.policy_watch import PolicyWatch
 from control.core.safety import Fault, GrabConfig, SafetyConfig, alignment_error, limits_for
@@ -129,6 +129,7 @@ class ControlCore:
         self.target = command.FollowerTarget(self.follower_limits.lower,
                                              self.follower_limits.upper, c.handover_blend)
         self._had_proposal = False
+        self._handing_over = Source.NONE  # who drove before the last blend started
         self.last_action = np.zeros(self.layout.size)
 
     # -- public controls ------------------------------------------------------------------
@@ -180,8 +181,10 @@ class ControlCore:
             self._stopped()
         if self.policy_rate.due(now):
             try:
+                source, human_share = step_label(self.modes.source, self._handing_over,
+                                                 self.target.blend_weight)
                 self.policy_rate.tick(now, (f, lead, b), proposal, self.runner, self.mode,
-                                      self.modes.source, self.last_action)
+                                      (source, human_share), self.last_action)
             except Exception as exc:  # recorder or operator trouble never stops the motors
                 self.alert(now, "error", f"observation/recording failed: {exc!r}")
 
@@ -213,6 +216,7 @@ class ControlCore:
             if tr.before is Mode.SAFE:
                 self._faults_in_safe.clear()
             self.target.start_blend(now)
+            self._handing_over = source_of(tr.before)
             self.leader_arm.reset_contact()
             self.target.let_go()
             if tr.after is Mode.POLICY and self.runner is not None:
@@ -306,6 +310,7 @@ class ControlCore:
                 return command.hold(self.target.held(f.position), leader)
             if not had:
                 self.target.start_blend(now)  # resuming after a hold: no step
+                self._handing_over = Source.POLICY
             self.target.let_go()
             return command.policy(proposal, self.layout.joints(proposal),
                                   self.layout.base(proposal), leader)

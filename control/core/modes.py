@@ -18,7 +18,28 @@ from dataclasses import dataclass
 # The codes are part of the episode format (recorded per step), so they are defined there.
 from contract.episode import Mode, Source
 
-__all__ = ["Event", "Mode", "ModeMachine", "Source", "Transition"]
+__all__ = ["Event", "Mode", "ModeMachine", "Source", "Transition", "source_of", "step_label"]
+
+
+def source_of(mode: Mode) -> Source:
+    """Who drives in ``mode``."""
+    return {Mode.TELEOP: Source.HUMAN, Mode.POLICY: Source.POLICY}.get(mode, Source.NONE)
+
+
+def step_label(driving: Source, handing_over: Source, blend_weight: float
+               ) -> tuple[Source, float]:
+    """A recorded step's source and the person's share of its action.
+
+    ``blend_weight``: the share of the hand-over's origin (the target ``handing_over`` left)
+    in the action sent. While it is above 0 and the source changed, the action is a mix
+    that nobody gave as such: BLEND, with the person's part of the mix as its share. A
+    policy resuming after a hold of its own is not a hand-over, and nobody drives in IDLE
+    or SAFE whatever was blended."""
+    human = float(driving is Source.HUMAN)
+    if blend_weight <= 0 or handing_over is driving or driving is Source.NONE:
+        return driving, human
+    share = blend_weight * float(handing_over is Source.HUMAN) + (1.0 - blend_weight) * human
+    return Source.BLEND, min(1.0, max(0.0, share))
 
 
 class Event(enum.Enum):
@@ -53,8 +74,7 @@ class ModeMachine:
 
     @property
     def source(self) -> Source:
-        return {Mode.TELEOP: Source.HUMAN, Mode.POLICY: Source.POLICY}.get(self.mode,
-                                                                          Source.NONE)
+        return source_of(self.mode)
 
     def handle(self, event: Event) -> Transition:
         before = self.mode

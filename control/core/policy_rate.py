@@ -36,6 +36,7 @@ class StepRecord:
     source: Source
     mode: Mode
     doubt: float = float("nan")  # the policy's doubt about the chunk it ran (NaN: none)
+    human_share: float = 0.0  # the person's share of the action (modes.step_label)
     # A chunk switch since the step before, or the robot standing.
     chunk: ChunkStep = field(default_factory=ChunkStep)
 
@@ -60,7 +61,8 @@ class PolicyRate:
 
     def tick(self, now: float, readings: tuple[JointState, JointState, BaseState],
              proposal: np.ndarray | None, runner: PolicyRunner | None, mode: Mode,
-             source: Source, action: np.ndarray) -> None:
+             label: tuple[Source, float], action: np.ndarray) -> None:
+        """``label``: who drove this step and the person's share of its action."""
         f, lead, b = readings
         obs = Observation(now, f.position.copy(), f.velocity.copy(), b.pose.copy(),
                           b.velocity.copy(), self._objects())
@@ -79,5 +81,7 @@ class PolicyRate:
         self.last_proposal = (proposal.copy() if proposal is not None
                               else np.full(self._size, np.nan))
         if self.on_step is not None:
+            source, human_share = label
             self.on_step(StepRecord(now, obs, f, lead, action.copy(),
-                                    self.last_proposal.copy(), source, mode, doubt, step))
+                                    self.last_proposal.copy(), source, mode, doubt,
+                                    human_share, step))

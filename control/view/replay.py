@@ -22,7 +22,7 @@ from control.tasks.base import ActionLayout
 PATH_STEPS = 8
 COLUMNS = ("follower_position", "base_pose", "leader_position", "proposal", "source")
 _DROVE = {int(Source.NONE): "nobody", int(Source.POLICY): "the policy",
-          int(Source.HUMAN): "the human"}
+          int(Source.HUMAN): "the human", int(Source.BLEND): "both (a hand-over)"}
 
 
 class ReplayError(ValueError):

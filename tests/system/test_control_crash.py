@@ -45,6 +45,7 @@ def test_kill_minus_nine_mid_episode_keeps_all_but_the_last_second(tmp_path: Pat
     assert len(chunks) >= 1
     assert episode.meta.num_steps >= len(chunks) * fps
     assert np.all(np.diff(episode.steps["t"]) > 0)  # the steps, in order, none repeated
-    assert set(episode.steps["source"]) <= {int(Source.POLICY), int(Source.HUMAN)}
+    assert set(episode.steps["source"]) <= {int(Source.POLICY), int(Source.HUMAN),
+                                           int(Source.BLEND)}
     # Recovery is idempotent: a second pass finds nothing more to do.
     assert recover_partials(out) == []

@@ -75,7 +75,7 @@ export async function episodePage(view, { params: [episodeId], onLeave }) {
       auth.canAct ? null : h("p", { class: "muted" }, "Viewer: labelling needs an operator.")),
     trace.cameras.length ? replayCard(episode.id, trace, timeline) : null,
     h("section", { class: "card", id: "control-timeline" }, timeline,
-      legend([0, 1, 2].map((k) => [SOURCE_NAMES[k], SOURCE_COLOURS[k]]))),
+      legend([0, 1, 2, 3].map((k) => [SOURCE_NAMES[k], SOURCE_COLOURS[k]]))),
     ...await replay3d(episode, onLeave),
     h("section", { class: "card plots-wide" }, ...plots));
 }

@@ -2,8 +2,9 @@
 // timeline. Each returns an <svg> sized by viewBox, so CSS decides the width.
 
 const NS = "http://www.w3.org/2000/svg";
-export const SOURCE_COLOURS = { 0: "#9aa3ad", 1: "#2f6fd6", 2: "#e0761a" };
-export const SOURCE_NAMES = { 0: "nobody", 1: "policy", 2: "human" };
+export const SOURCE_COLOURS = { 0: "#9aa3ad", 1: "#2f6fd6", 2: "#e0761a", 3: "#c9a227" };
+// 3: a hand-over's blend, the action a mix of the two (contract.episode.Source.BLEND)
+export const SOURCE_NAMES = { 0: "nobody", 1: "policy", 2: "human", 3: "blend" };
 const PALETTE = ["#2f6fd6", "#e0761a", "#2a9d5c", "#c0392b", "#8e44ad", "#16a2b8",
                  "#b8860b", "#5d6d7e"];
 
