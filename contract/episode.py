@@ -93,6 +93,21 @@ class Source(IntEnum):
 HUMAN_SHARE_COLUMN = "human_share"
 
 
+class Segment(IntEnum):
+    """Which part of a take-over a step is (the `takeover_segment` column). A take-over
+    often starts by undoing the policy's mistake, back to a state the demonstrations cover
+    (recovery), and then carries on with the task (correction); RaC (Hu et al., 2025)
+    trains on the two differently. The operator marks the switch, or the end of the first
+    retreat marks it."""
+
+    NONE = 0  # not in a take-over: the policy, a demonstration, nobody
+    RECOVERY = 1
+    CORRECTION = 2
+
+
+SEGMENT_COLUMN = "takeover_segment"
+
+
 class Mode(IntEnum):
     """The control mode during a step (the `mode` column)."""
 
@@ -661,18 +676,47 @@ def _validate_steps(file: Path, meta: EpisodeMeta) -> list[str]:
         problems.append("interventions do not match the source column")
     if HUMAN_SHARE_COLUMN in table.column_names:
         problems += _human_share_problems(source, table.column(HUMAN_SHARE_COLUMN))
+    if SEGMENT_COLUMN in table.column_names:
+        problems += _segment_problems(source, table.column(SEGMENT_COLUMN))
     return problems
+
+
+def _scalar_column(column: pa.ChunkedArray, rows: int) -> np.ndarray | None:
+    """A per-step column of one value a step as a flat array; None when it holds more."""
+    col = column.combine_chunks()
+    flat = col.flatten() if pa.types.is_fixed_size_list(col.type) else col
+    values = flat.to_numpy(zero_copy_only=False)
+    return values if len(values) == rows else None
+
+
+def _segment_problems(source: np.ndarray, column: pa.ChunkedArray) -> list[str]:
+    """Recovery and correction only where a person takes part, and in each take-over that
+    has them (data from elsewhere may not) every step is one of them, recovery first."""
+    segment = _scalar_column(column, len(source))
+    if segment is None:
+        return [f"{SEGMENT_COLUMN} holds more than one value a step"]
+    if not np.isin(segment, [int(s) for s in Segment]).all():
+        return [f"{SEGMENT_COLUMN} has unknown codes"]
+    person = (source == Source.HUMAN) | (source == Source.BLEND)
+    if (segment[~person] != Segment.NONE).any():
+        return [f"{SEGMENT_COLUMN} marks a step nobody took over"]
+    for start, end in intervention_segments(source):
+        part = segment[start:end]
+        if (part == Segment.NONE).all():
+            continue
+        if (part == Segment.NONE).any() or (np.diff(part.astype(np.int16)) < 0).any():
+            return [f"{SEGMENT_COLUMN} of the take-over at step {start} is not recovery "
+                    "then correction"]
+    return []
 
 
 def _human_share_problems(source: np.ndarray, column: pa.ChunkedArray) -> list[str]:
     """The person's share must agree with who drove: all of a HUMAN step, none of a POLICY
     or NONE one, a share in [0, 1] of a blend."""
-    col = column.combine_chunks()
-    flat = col.flatten() if pa.types.is_fixed_size_list(col.type) else col
-    share = flat.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(source), -1)
-    if share.shape[1] != 1:
-        return [f"{HUMAN_SHARE_COLUMN} holds {share.shape[1]} values a step, not 1"]
-    share = share[:, 0]
+    values = _scalar_column(column, len(source))
+    if values is None:
+        return [f"{HUMAN_SHARE_COLUMN} holds more than one value a step"]
+    share = values.astype(np.float64)
     blend = source == Source.BLEND
     if not (np.isfinite(share[blend]).all() and (share[blend] >= 0).all()
             and (share[blend] <= 1).all()):

@@ -29,7 +29,16 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from av.video.stream import VideoStream
 
-from contract.episode import EpisodeError, EpisodeSchema, Labels, Mode, Source, load_episode
+from contract.episode import (
+    SEGMENT_COLUMN,
+    EpisodeError,
+    EpisodeSchema,
+    Labels,
+    Mode,
+    Segment,
+    Source,
+    load_episode,
+)
 from contract.recorder import EpisodeRecorder
 
 CODEBASE_VERSION = "v3.0"
@@ -41,6 +50,9 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 IMAGE_PREFIX = "observation.images."
 STATE, ACTION, INTERVENTION = "observation.state", "action", "intervention"
+# Which part of a take-over a frame is (contract.episode.Segment: 0 none or not recorded,
+# 1 recovery, 2 correction), for learners that treat the two apart (RaC).
+SEGMENT = SEGMENT_COLUMN
 # Features every LeRobot frame carries; they are bookkeeping, not robot data.
 DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
@@ -210,7 +222,8 @@ def _hf_metadata(state_size: int, action_size: int) -> bytes:
 
     features = {STATE: {"feature": value("float32"), "length": state_size, "_type": "List"},
                 ACTION: {"feature": value("float32"), "length": action_size, "_type": "List"},
-                INTERVENTION: value("bool"), "timestamp": value("float32"),
+                INTERVENTION: value("bool"), SEGMENT: value("int64"),
+                "timestamp": value("float32"),
                 **{k: value("int64") for k in DEFAULT_FEATURES[1:]}}
     return json.dumps({"info": {"features": features}}).encode()
 
@@ -270,6 +283,7 @@ def export_lerobot(episode_dirs: Sequence[Path], out_dir: Path, *, names: JointN
         ACTION: {"dtype": "float32", "shape": [action_size],
                  "names": action_names if len(action_names) == action_size else None},
         INTERVENTION: _scalar_feature("bool"),
+        SEGMENT: _scalar_feature("int64"),
     }
     video_keys = {cam: f"{IMAGE_PREFIX}{cam}" for cam in first.cameras}
     encoders = {}
@@ -295,6 +309,8 @@ def export_lerobot(episode_dirs: Sequence[Path], out_dir: Path, *, names: JointN
             # The person's own steps: a hand-over's blend (Source.BLEND) mixes their
             # action with another's, so a learner taking `intervention` as labels skips it.
             INTERVENTION: ep.steps["source"] == Source.HUMAN,
+            SEGMENT: (ep.steps[SEGMENT_COLUMN].reshape(n).astype(np.int64)
+                      if SEGMENT_COLUMN in ep.steps else np.zeros(n, np.int64)),
             "timestamp": timestamp,
             "frame_index": frame_index,
             "episode_index": np.full(n, index, np.int64),
@@ -363,7 +379,7 @@ def _data_table(columns: dict[str, np.ndarray], state_size: int, action_size: in
                                                  state_size),
         ACTION: pa.FixedSizeListArray.from_arrays(pa.array(columns[ACTION].reshape(-1)),
                                                   action_size),
-        **{k: pa.array(columns[k]) for k in (INTERVENTION, *DEFAULT_FEATURES)},
+        **{k: pa.array(columns[k]) for k in (INTERVENTION, SEGMENT, *DEFAULT_FEATURES)},
     }
     table = pa.table(arrays)
     return table.replace_schema_metadata({b"huggingface": _hf_metadata(state_size,
@@ -438,7 +454,7 @@ def _field_columns(info: dict[str, Any], data: pa.Table, names: JointNames
     mapping = {}
     for key, ft in info["features"].items():
         if ft.get("dtype") in ("video", "image", "string") or key in DEFAULT_FEATURES \
-                or key == INTERVENTION or key not in data.column_names:
+                or key in (INTERVENTION, SEGMENT) or key not in data.column_names:
             continue
         column, expected = ours.get(key, (None, None))
         # Our robot's own columns only when the joint layout is ours, name for name.
@@ -484,6 +500,14 @@ def import_lerobot(dataset_dir: Path, out_root: Path, *, session_id: str, names:
     episode_index = _column(data, "episode_index")
     intervention = (_column(data, INTERVENTION).astype(bool).reshape(len(data))
                     if INTERVENTION in data.column_names else None)
+    # A take-over's parts, on the person's steps (a blend exported as not theirs has none).
+    segment = None
+    if SEGMENT in data.column_names and intervention is not None:
+        segment = np.where(intervention, _column(data, SEGMENT).reshape(len(data)), 0)
+        if not np.isin(segment, [int(s) for s in Segment]).all():
+            raise LeRobotError(f"{SEGMENT} has codes other than {[int(s) for s in Segment]}")
+        schema = EpisodeSchema(schema.fields + EpisodeSchema.of(
+            **{SEGMENT_COLUMN: ("uint8", (1,))}).fields)
     cameras, video_keys = {}, []
     video_path = info.get("video_path") or VIDEO_PATH
     for key, ft in info["features"].items():
@@ -533,9 +557,12 @@ def import_lerobot(dataset_dir: Path, out_root: Path, *, session_id: str, names:
             try:
                 for i, row in enumerate(rows):
                     human = intervention is None or bool(intervention[row])
-                    step = {"t": i / fps, "source": Source.HUMAN if human else Source.POLICY,
-                            "mode": Mode.TELEOP if human else Mode.POLICY}
+                    step: dict[str, Any] = {
+                        "t": i / fps, "source": Source.HUMAN if human else Source.POLICY,
+                        "mode": Mode.TELEOP if human else Mode.POLICY}
                     step |= {mapping[k]: v[row] for k, v in columns.items()}
+                    if segment is not None:
+                        step[SEGMENT_COLUMN] = np.array([segment[row]], np.uint8)
                     recorder.append(step, {cam: f[i] for cam, f in frames.items()})
                 written.append(recorder.finish(Labels()))
             except BaseException:

@@ -112,12 +112,18 @@ class TrainConfig:
     # What a hand-over's blend steps weigh (BLEND_RULES): "drop" (the default) leaves their
     # mixed actions out of the loss.
     blend_rule: str = "drop"
+    # What a take-over's recovery steps weigh against its correction steps (the episode's
+    # `takeover_segment`, RaC): 1 as any step of the person's, 0 leaves their actions out
+    # of the loss (correction steps only), between weighs them down.
+    recovery_weight: float = 1.0
     device: str = "auto"  # auto: cuda if present, else cpu
 
     def __post_init__(self) -> None:
         if self.blend_rule not in BLEND_RULES:
             raise ValueError(f"unknown blend rule {self.blend_rule!r}; choose one of "
                              f"{', '.join(BLEND_RULES)}")
+        if not 0.0 <= self.recovery_weight <= 1.0:
+            raise ValueError(f"recovery_weight must be in [0, 1], got {self.recovery_weight}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

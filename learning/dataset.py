@@ -24,8 +24,10 @@ from torch.nn import functional as F
 from contract.episode import (
     HUMAN_SHARE_COLUMN,
     META_FILE,
+    SEGMENT_COLUMN,
     EpisodeError,
     EpisodeMeta,
+    Segment,
     Source,
     load_episode,
 )
@@ -85,6 +87,7 @@ class EpisodeArrays:
     human: np.ndarray  # (n,) the person's share of the step's action (1: the person's)
     images: dict[str, np.ndarray]  # camera -> (n, 3, h, w) uint8
     blend: np.ndarray | None = None  # (n,) bool: a hand-over's blend step; None: none
+    recovery: np.ndarray | None = None  # (n,) bool: a take-over's recovery; None: unknown
 
     def __len__(self) -> int:
         return len(self.action)
@@ -149,8 +152,10 @@ def load_episodes(paths: Iterable[Path], cameras: Sequence[str] = (),
                 raise DatasetError("cameras given without an image size")
             images[cam] = resize_frames(np.stack(list(episode.video(cam))), image_size)
         human, blend = _human_share(steps)
+        recovery = (steps[SEGMENT_COLUMN].reshape(-1) == Segment.RECOVERY
+                    if SEGMENT_COLUMN in steps else None)
         arrays = EpisodeArrays(meta.episode_id, low_dim, steps[ACTION_KEY].astype(np.float32),
-                               human, images, blend)
+                               human, images, blend, recovery)
         keyed.append(((meta.seed is None, meta.seed or 0, meta.episode_id), arrays))
     if layout is None:
         raise DatasetError("no episodes to train on (none found, or all discarded)")
@@ -210,7 +215,8 @@ class WindowDataset:
 
     def __init__(self, episodes: Sequence[EpisodeArrays], normalizer: Normalizer,
                  obs_horizon: int, pred_horizon: int, intervention_weight: float = 1.0,
-                 policy_step_weight: float = 1.0, blend_rule: str = "drop") -> None:
+                 policy_step_weight: float = 1.0, blend_rule: str = "drop",
+                 recovery_weight: float = 1.0) -> None:
         if not episodes:
             raise DatasetError("a window dataset needs at least one episode")
         if intervention_weight < 0 or policy_step_weight < 0:
@@ -218,6 +224,8 @@ class WindowDataset:
         if blend_rule not in BLEND_RULES:
             raise DatasetError(f"unknown blend rule {blend_rule!r}; choose one of "
                                f"{', '.join(BLEND_RULES)}")
+        if not 0.0 <= recovery_weight <= 1.0:
+            raise DatasetError(f"the recovery weight must be in [0, 1], got {recovery_weight}")
         self.obs_horizon, self.pred_horizon = obs_horizon, pred_horizon
         self._obs = [normalizer.obs.normalize(e.obs) for e in episodes]
         self._action = [normalizer.action.normalize(e.action) for e in episodes]
@@ -225,22 +233,31 @@ class WindowDataset:
         self.cameras = tuple(episodes[0].images)
         self.intervention_weight = intervention_weight
         self.policy_step_weight = policy_step_weight
-        self.blend_rule = blend_rule
-        # Per step: the person's share of the action, and whether the loss counts it.
+        self.blend_rule, self.recovery_weight = blend_rule, recovery_weight
+        # Per step: the person's share of the action, whether it is a regression target at
+        # all (0: left out of the loss), and the weight it carries as one.
         self._human: list[np.ndarray] = []
         self._counted: list[np.ndarray] = []
+        self._scale: list[np.ndarray] = []
         for e in episodes:
             human = np.asarray(e.human, np.float32).copy()
             counted = np.ones(len(e), np.float32)
+            scale = np.ones(len(e), np.float32)
             if e.blend is not None:
                 if blend_rule == "human":
                     human[e.blend] = 1.0
                 elif blend_rule == "drop":
                     counted[e.blend] = 0.0
+            if e.recovery is not None and recovery_weight < 1.0:
+                scale[e.recovery] = recovery_weight
+                if recovery_weight == 0.0:
+                    counted[e.recovery] = 0.0  # correction steps only
             self._human.append(human)
             self._counted.append(counted)
-        # Without dropped steps every action of a window counts, and the loss needs no mask.
-        self.masked = any(not c.all() for c in self._counted)
+            self._scale.append(scale)
+        # Where every action of every window counts fully, the loss needs no mask.
+        self.masked = any((c != 1.0).any() or (w != 1.0).any()
+                          for c, w in zip(self._counted, self._scale, strict=True))
         # Windows that would weigh nothing are left out rather than sampled for nothing.
         self.index = np.array([(i, t) for i, e in enumerate(episodes) for t in range(len(e))
                                if self._weight(i, t) > 0], dtype=np.int64).reshape(-1, 2)
@@ -252,13 +269,20 @@ class WindowDataset:
         return len(self.index)
 
     def _weight(self, i: int, t: int) -> float:
-        """A window weighs in by the share of its counted actions a person gave."""
+        """A window weighs in by the share of its counted actions a person gave, each as
+        much as its scale says (a recovery step's, `recovery_weight`)."""
         _, action_rows = self._rows(t, len(self._action[i]))
         counted = self._counted[i][action_rows]
         if not counted.any():
             return 0.0
-        human = float((self._human[i][action_rows] * counted).sum() / counted.sum())
-        return human * self.intervention_weight + (1.0 - human) * self.policy_step_weight
+        scale = self._scale[i][action_rows] * counted
+        human = self._human[i][action_rows]
+        if (scale == counted).all():  # as before any step was scaled: the same float steps
+            share = float((human * counted).sum() / counted.sum())
+            return share * self.intervention_weight + (1.0 - share) * self.policy_step_weight
+        return float((scale * (human * self.intervention_weight
+                               + (1.0 - human) * self.policy_step_weight)).sum()
+                     / counted.sum())
 
     def _rows(self, t: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         obs_rows = np.clip(np.arange(t - self.obs_horizon + 1, t + 1), 0, n - 1)
@@ -273,7 +297,7 @@ class WindowDataset:
             obs_rows, action_rows = self._rows(int(t), len(self._action[i]))
             obs.append(self._obs[i][obs_rows])
             actions.append(self._action[i][action_rows])
-            masks.append(self._counted[i][action_rows])
+            masks.append(self._counted[i][action_rows] * self._scale[i][action_rows])
             for cam in self.cameras:
                 images[cam].append(self._images[i][cam][obs_rows])
             weights.append(self._weight(int(i), int(t)))

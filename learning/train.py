@@ -161,7 +161,7 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
     normalizer = base.normalizer if base is not None else fit_normalizer(train_eps)
     data = WindowDataset(train_eps, normalizer, policy.obs_horizon, policy.pred_horizon,
                          config.intervention_weight, config.policy_step_weight,
-                         config.blend_rule)
+                         config.blend_rule, config.recovery_weight)
     val_data = (WindowDataset(val_eps, normalizer, policy.obs_horizon, policy.pred_horizon,
                               blend_rule=config.blend_rule)
                 if val_eps else None)

@@ -64,6 +64,13 @@ def positive_float(text: str) -> float:
     return value
 
 
+def unit_interval(text: str) -> float:
+    value = rate(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 1, got {text!r}")
+    return value
+
+
 OBS_HELP = ("what the policy observes: state (the simulator's object poses; simulation "
             "only) or cameras (the wrist cameras and the robot's own joints: what the real "
             "robot has)")

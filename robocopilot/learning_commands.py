@@ -10,7 +10,14 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from robocopilot.args import UsageError, add_obs, non_negative_int, positive_int, seed
+from robocopilot.args import (
+    UsageError,
+    add_obs,
+    non_negative_int,
+    positive_int,
+    seed,
+    unit_interval,
+)
 
 if TYPE_CHECKING:
     from control.tasks.evaluation import EpisodeResult
@@ -30,7 +37,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--batch-size", type=positive_int)
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
-    add_blend_rule(p)
+    add_label_rules(p)
     p.add_argument("--config-file", type=Path,
                    help="a whole training config as JSON (overrides --config, --steps, "
                         "--batch-size, --device, --blend-rule)")
@@ -70,7 +77,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--policy-step-weight", type=float, default=0.0,
                    help="loss weight of steps the policy drove (default 0: the person's "
                         "labels alone, as HG-DAgger)")
-    add_blend_rule(p)
+    add_label_rules(p)
     p.add_argument("--baselines", action="store_true",
                    help="also Batched DAgger and Offline BC at the same trajectory counts")
     p.add_argument("--seed", type=seed, default=0)
@@ -107,13 +114,16 @@ def add_commands(sub: Any) -> None:
     p.set_defaults(func=_cmd_worker)
 
 
-def add_blend_rule(p: argparse.ArgumentParser) -> None:
+def add_label_rules(p: argparse.ArgumentParser) -> None:
     from learning.config import BLEND_RULES
 
     p.add_argument("--blend-rule", choices=BLEND_RULES, default="drop",
                    help="what a hand-over's blend steps (their actions a mix of the person's "
                         "and the policy's) weigh in training: drop (default) leaves them out, "
                         "weight counts them by the person's share, human as the person's")
+    p.add_argument("--recovery-weight", type=unit_interval, default=1.0,
+                   help="what a take-over's recovery steps weigh against its correction "
+                        "steps: 1 (default) the same, 0 correction steps only")
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -125,7 +135,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size))
                  if v is not None}
-    config = CONFIGS[args.config](device=args.device, blend_rule=args.blend_rule, **overrides)
+    config = CONFIGS[args.config](device=args.device, blend_rule=args.blend_rule,
+                                  recovery_weight=args.recovery_weight, **overrides)
     if args.config_file is not None:
         try:
             config = TrainConfig.from_dict(json.loads(args.config_file.read_text()))

@@ -84,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
 
     overrides: dict[str, object] = {"device": args.device,
                                     "policy_step_weight": args.policy_step_weight,
-                                    "blend_rule": args.blend_rule}
+                                    "blend_rule": args.blend_rule,
+                                    "recovery_weight": args.recovery_weight}
     if args.steps is not None:
         overrides["steps"] = args.steps
     c = TeachConfig(task=args.task, warmup=args.warmup, rounds=args.rounds,

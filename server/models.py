@@ -103,6 +103,7 @@ class CommandKind(StrEnum):
     LOAD_POLICY = "load_policy"
     ESTOP = "estop"
     REPLAY_EPISODE = "replay_episode"  # in the 3D view, while idle (payload: episode_id)
+    MARK_CORRECTION = "mark_correction"  # in a take-over: recovery over, the person corrects
 
 
 class CommandStatus(StrEnum):

@@ -3,10 +3,16 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 from playwright.sync_api import Browser, Page, sync_playwright
 from services import cluster, free_port
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# Property tests check what an example computes, not how fast: on a machine busy with an
+# experiment, an example that takes 0.25 ms took 316 ms once, past hypothesis's 200 ms.
+settings.register_profile("suite", deadline=None)
+settings.load_profile("suite")
 
 # Debian's Chromium, headless (no browser is downloaded by a test tool).
 CHROMIUM = "/usr/bin/chromium"

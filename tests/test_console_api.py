@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from contract.episode import EpisodeSchema, Labels, Mode, Source, pack
+from contract.episode import EpisodeSchema, Labels, Mode, Segment, Source, pack
 from contract.recorder import EpisodeRecorder
 from server import manage
 from server.app import create_app
@@ -18,9 +18,10 @@ from server.models import Role
 from server.settings import Settings
 
 SCHEMA = EpisodeSchema.of(follower_position=("float32", (2,)), action=("float32", (2,)),
-                          proposal=("float32", (2,)))
+                          proposal=("float32", (2,)), takeover_segment=("uint8", (1,)))
 STEPS = 40
 HUMAN = range(10, 16)  # the human drives these steps
+RECOVERY = range(10, 13)  # and undoes the policy's mistake in these
 
 
 def record_episode(root: Path, session_id: str, round_id: str | None, steps: int = STEPS,
@@ -38,9 +39,12 @@ def record_episode(root: Path, session_id: str, round_id: str | None, steps: int
         action = proposal + (np.array([1, 0], np.float32) if human else 0)
         frames = {name: np.full((h, w, 3), 5 * i, np.uint8)
                   for name, (h, w) in (cameras or {}).items()}
+        segment = (Segment.RECOVERY if i in RECOVERY else Segment.CORRECTION if human
+                   else Segment.NONE)
         recorder.append({"t": i / 10, "source": Source.HUMAN if human else Source.POLICY,
                          "mode": Mode.POLICY, "follower_position": np.full(2, i, np.float32),
-                         "action": np.nan_to_num(action), "proposal": proposal}, frames)
+                         "action": np.nan_to_num(action), "proposal": proposal,
+                         "takeover_segment": np.array([segment], np.uint8)}, frames)
     return pack(recorder.finish(Labels(success=success, subtasks={"grasp": None,
                                                                   "place": None})))
 
@@ -120,6 +124,8 @@ def test_trace_gives_every_source_run_and_the_disagreement(
     assert trace["sources"] == [{"start": 0, "end": 10, "source": Source.POLICY},
                                 {"start": 10, "end": 16, "source": Source.HUMAN},
                                 {"start": 16, "end": STEPS, "source": Source.POLICY}]
+    assert trace["segments"] == [{"start": 10, "end": 13, "segment": Segment.RECOVERY},
+                                 {"start": 13, "end": 16, "segment": Segment.CORRECTION}]
     assert trace["steps"] == list(range(STEPS))
     disagreement = trace["disagreement"]
     assert disagreement[0] is None  # no proposal, nothing to compare

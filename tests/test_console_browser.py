@@ -155,8 +155,13 @@ def test_operator_teaches_through_the_session_page(page: Page, console: Console,
     expect(page.locator("#robot-alerts")).to_contain_text("Operator grabbed the leader")
     page.click("#cmd-take_over")
     expect(page.locator("#cmd-take_over")).to_be_enabled()
-    kinds = [c["kind"] for c in console.api("GET", f"/robots/{console.robot_id}/commands")]
-    assert "take_over" in kinds
+    page.click("#cmd-mark_correction")  # recovered: the person now corrects
+    expect(page.locator("#cmd-mark_correction")).to_be_enabled()
+    kinds: list[str] = []
+    deadline = time.monotonic() + 30
+    while "mark_correction" not in kinds and time.monotonic() < deadline:
+        kinds = [c["kind"] for c in console.api("GET", f"/robots/{console.robot_id}/commands")]
+    assert kinds[:2] == ["mark_correction", "take_over"], kinds  # newest first
     # Episodes start on the robot under this session (and its open round, if any).
     page.click("#start-episode")
     page.click("#save-episode")
@@ -180,6 +185,11 @@ def test_episode_page_shows_who_drove_when(page: Page, console: Console,
     timeline = page.locator("#control-timeline")
     expect(timeline.locator("rect.source-human")).to_have_count(1)
     expect(timeline.locator("rect.source-policy")).to_have_count(2)
+    # The take-over's recovery, then its correction, in a band under who drove.
+    expect(timeline.locator("rect.segment-recovery")).to_have_count(1)
+    expect(timeline.locator("rect.segment-correction")).to_have_count(1)
+    expect(timeline.locator("rect.segment-recovery title")).to_have_text(
+        "recovery: steps 10–12 (1.0–1.3 s)")
     expect(page.locator("svg[aria-label^='Disagreement'] path.trace")).to_have_count(1)
     page.screenshot(path=str(tmp_path / "episode.png"), full_page=True)
 

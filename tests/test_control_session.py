@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from contract.episode import Source, load_episode, validate_episode
+from contract.episode import Segment, Source, load_episode, validate_episode
 from control.core.bilateral import FollowerGains
 from control.core.controller import ControllerConfig
 from control.core.timing import Timing, physics_steps
@@ -73,6 +73,16 @@ def test_a_simulated_dagger_episode_records_who_drove_and_what_the_policy_propos
         assert np.all(np.diff(share[start:end]) >= 0) and 0 <= share[start] < 1
         assert np.all(share[start + len(blend):end] == 1)
     assert np.all(share[source == Source.POLICY] == 0)
+    # Each take-over recovers, then corrects from where the operator's expert is back on
+    # its demonstrations' path (it marks that with the handle's button).
+    segment = steps["takeover_segment"].reshape(-1)
+    inside = np.zeros(len(source), bool)
+    for start, end in meta.interventions:
+        inside[start:end] = True
+        part = segment[start:end]
+        assert np.all(part != Segment.NONE) and np.all(np.diff(part) >= 0)
+    assert np.all(segment[~inside & (source != Source.BLEND)] == Segment.NONE)
+    assert (segment == Segment.RECOVERY).any() and (segment == Segment.CORRECTION).any()
     # The policy's proposal is there throughout, also while the person drives.
     proposal = steps["proposal"]
     human = source == Source.HUMAN
@@ -164,6 +174,8 @@ def test_a_demonstration_through_the_leader_reaches_a_tomato_at_the_back_of_the_
 
 
 class _FixedExpert:
+    on_path = True
+
     def __init__(self, action: np.ndarray) -> None:
         self.action = action
 
@@ -309,6 +321,8 @@ def test_the_operator_drives_when_the_robot_went_over_to_it_unasked(rule: str) -
 
 class _SteppingExpert:
     """An expert whose arm targets move by ``step`` rad per call, from a base action."""
+
+    on_path = True
 
     def __init__(self, action: np.ndarray, step: float) -> None:
         self.action = action.copy()

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from contract.episode import Segment
 from control.core.controller import ControlCore, ControllerConfig
 from control.core.devices import JointState, MotorCommand
 from control.core.modes import Mode
@@ -345,3 +346,78 @@ def test_follower_commands_respect_joint_limits_and_rated_speed() -> None:
     rated = rig.core._rated_velocity
     steps = np.abs(np.diff(acts[:, :17], axis=0))
     assert np.all(steps <= rated * rig.sim.timestep + 1e-12)
+
+
+def _segments(rig: Rig) -> list[tuple[float, Segment]]:
+    records: list[tuple[float, Segment]] = []
+    rig.core.policy_rate.on_step = lambda r: records.append((r.t, r.segment))
+    return records
+
+
+def test_a_take_over_recovers_until_the_operator_marks_the_correction() -> None:
+    rig = Rig(policy=_expert_policy(), config=ControllerConfig(retreat=None))
+    records = _segments(rig)
+    rig.press(Button.START)
+    rig.run(0.5)
+    rig.press(Button.MARK_CORRECTION)  # nothing to mark while the policy drives
+    rig.run(0.1)
+    rig.press(Button.TAKE_OVER)
+    rig.run(0.002)
+    rig.hand = rig.leader_q()
+    rig.run(2.0)  # however long: without a retreat rule only the mark ends the recovery
+    marked = rig.sim.time
+    rig.press(Button.MARK_CORRECTION)
+    rig.run(0.3)
+    rig.press(Button.MARK_CORRECTION)  # once per take-over
+    rig.run(0.1)
+    rig.hand = None
+    rig.press(Button.RELEASE)
+    rig.run(0.3)
+    kinds = [(a.kind, a.message) for a in rig.core.alerts if a.kind in ("correction", "refused")]
+    assert kinds == [("refused", "mark: no take-over is recovering"),
+                     ("correction", "recovery over (marked)"),
+                     ("refused", "mark: no take-over is recovering")]
+    taken = next(t for t, s in records if s is not Segment.NONE)
+    assert all(s is Segment.RECOVERY for t, s in records if taken <= t < marked)
+    assert {s for t, s in records if marked + 0.05 < t < marked + 0.3} == {Segment.CORRECTION}
+    assert records[-1][1] is Segment.NONE  # handed back
+    rig.close()
+
+
+@pytest.mark.parametrize("retreat", [True, False])
+def test_the_end_of_the_first_retreat_ends_recovery_when_nobody_marks_it(
+        retreat: bool) -> None:
+    """Pulled back 0.4 rad at the shoulder and brought forward again: correction from when
+    the hands turn back. Held where the policy left them: correction after a second."""
+    rig = Rig(policy=_expert_policy())
+    records = _segments(rig)
+    rig.press(Button.START)
+    rig.run(0.5)
+    rig.press(Button.TAKE_OVER)
+    rig.run(0.002)
+    taken = rig.sim.time
+    q = rig.leader_q()
+    rig.hand = q
+    rig.hand_stiffness = 4.0
+    if retreat:
+        for k in range(1, 31):  # a hand's smooth pull, over 0.6 s
+            back = q.copy()
+            back[1] -= 0.4 * k / 30  # the left shoulder's lift
+            rig.hand = back
+            rig.run(0.02)
+        turned = rig.sim.time
+        for k in range(29, -1, -1):
+            forward = q.copy()
+            forward[1] -= 0.4 * k / 30
+            rig.hand = forward
+            rig.run(0.02)
+    rig.run(1.5)
+    switch = next(t for t, s in records if s is Segment.CORRECTION)
+    assert all(s is Segment.RECOVERY for t, s in records if taken < t < switch)
+    if retreat:
+        assert turned < switch < turned + 0.5
+    else:
+        assert taken + 0.95 < switch < taken + 1.15
+    assert [a.message for a in rig.core.alerts if a.kind == "correction"] == [
+        "recovery over: its retreat ended (or never began)"]
+    rig.close()

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from contract.episode import Segment
 from control.core import bilateral
 from control.core.devices import JointState, base_command
 from control.core.loop import FixedRateLoop
@@ -309,3 +310,57 @@ def test_a_non_finite_base_command_is_refused(bad: float) -> None:
     for args in ((bad, 0.0, 0.0), (0.0, bad, 0.0), (0.0, 0.0, bad)):
         with pytest.raises(ValueError, match="NaN or inf"):
             base_command(*args, 1.0)
+
+
+def _walk(segments, path: list[float], dt: float = 0.05) -> list[Segment]:
+    """The segment after each step of a take-over whose left hand moves along x by
+    ``path`` (m from where it was taken over), the right hand still."""
+    out = []
+    for k, x in enumerate(path):
+        segments.update(k * dt, np.array([[x, 0.0, 0.0], [0.0, 0.0, 0.0]]))
+        out.append(segments.current)
+    return out
+
+
+def test_recovery_ends_at_the_end_of_the_first_retreat() -> None:
+    from control.core.segments import RetreatRule, TakeOverSegments
+
+    R, C = Segment.RECOVERY, Segment.CORRECTION
+    rule = RetreatRule(least=0.03, turn=0.02, still=0.005, still_for=0.3, no_retreat_after=1.0)
+    seg = TakeOverSegments(rule)
+    assert seg.current is Segment.NONE and not seg.update(0.0, np.zeros((2, 3)))
+    seg.take_over()
+    # Back 10 cm, then forward: correcting once it has come 2 cm back from the farthest.
+    assert _walk(seg, [0.0, 0.02, 0.05, 0.08, 0.10, 0.09, 0.07, 0.05]) == [R] * 6 + [C] * 2
+    seg.end()
+    assert seg.current is Segment.NONE
+    seg.take_over()
+    # Back 6 cm and held there: correcting after 0.3 s still.
+    assert _walk(seg, [0.0, 0.03, 0.06, *[0.06] * 8]) == [R] * 8 + [C] * 3
+    seg.take_over()
+    # Never 3 cm away: no retreat, correcting after a second.
+    assert _walk(seg, [0.01 * (k % 2) for k in range(25)]) == [R] * 20 + [C] * 5
+    seg.take_over()
+    assert seg.mark() and seg.current is C and not seg.mark()  # the mark wins, once
+    only_marks = TakeOverSegments(None)
+    only_marks.take_over()
+    assert _walk(only_marks, [0.0, 0.1, 0.0, 0.0] * 10) == [R] * 40
+    with pytest.raises(ValueError, match="positive"):
+        RetreatRule(least=0.0)
+
+
+@given(st.lists(st.floats(-0.2, 0.2), max_size=80), st.integers(0, 80))
+def test_a_take_over_recovers_first_and_corrects_after(path: list[float], mark_at: int) -> None:
+    from control.core.segments import TakeOverSegments
+
+    seg = TakeOverSegments()
+    seg.take_over()
+    seen = []
+    for k, x in enumerate(path):
+        if k == mark_at:
+            seg.mark()
+        seg.update(k * 0.05, np.array([[x, 0.0, 0.0], [0.0, x, 0.0]]))
+        seen.append(seg.current)
+    assert seen == sorted(seen)  # RECOVERY (1) never after CORRECTION (2)
+    assert set(seen) <= {Segment.RECOVERY, Segment.CORRECTION}
+    assert mark_at >= len(path) or seen[mark_at] is Segment.CORRECTION

@@ -285,6 +285,43 @@ def test_a_hand_overs_blend_steps_weigh_by_the_declared_rule() -> None:
         WindowDataset([ep], norm, 2, 4, blend_rule="mix")
 
 
+def test_a_take_overs_recovery_steps_weigh_as_the_recovery_weight_says() -> None:
+    """The person recovered for 4 steps (20-23), then corrected: at weight 1 as any of their
+    steps, at 0 left out (correction steps only), between weighed down in the windows."""
+    from learning.dataset import EpisodeArrays
+    from learning.normalize import MinMax, Normalizer
+
+    n = 40
+    human = np.zeros(n, np.float32)
+    human[20:] = 1.0
+    recovery = np.zeros(n, bool)
+    recovery[20:24] = True
+    rng = np.random.default_rng(0)
+    ep = EpisodeArrays("e", rng.normal(size=(n, 3)).astype(np.float32),
+                       rng.normal(size=(n, 2)).astype(np.float32), human, {}, None, recovery)
+    norm = Normalizer(MinMax.fit(ep.obs), MinMax.fit(ep.action))
+
+    def windows(weight: float) -> tuple[dict[int, float], dict[int, list[float]]]:
+        data = WindowDataset([ep], norm, 2, 4, policy_step_weight=0.0, recovery_weight=weight)
+        b = data.batch(range(len(data)))
+        starts = [int(t) for _, t in data.index]
+        masks = b.action_mask.tolist() if b.action_mask is not None else [[1.0] * 4] * len(starts)
+        return (dict(zip(starts, b.weight.tolist(), strict=True)),
+                dict(zip(starts, masks, strict=True)))
+
+    full, _ = windows(1.0)
+    none, none_mask = windows(0.0)
+    half, half_mask = windows(0.5)
+    assert full[20] == 1.0 and full[17] == 0.25
+    # Correction only: the windows of recovery steps alone are gone.
+    assert 17 not in none and 20 not in none and none[21] == 1.0 and none_mask[21] == [0, 0, 0, 1]
+    assert 18 not in none  # policy steps and recovery: nothing to learn from
+    assert half[20] == 0.5 and half_mask[22] == [0.5, 0.5, 1.0, 1.0]
+    assert half[22] == pytest.approx(0.75) and half[24] == 1.0
+    with pytest.raises(DatasetError, match="recovery weight must be in"):
+        WindowDataset([ep], norm, 2, 4, recovery_weight=1.5)
+
+
 def test_the_action_mask_splits_the_loss_by_action_step() -> None:
     """A dropped step's action is no regression target: the loss is the mean over the
     chunk's counted steps, so the losses over a mask and over its complement add up to the

@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from contract import lerobot
-from contract.episode import EpisodeSchema, Source, load_episode, pack
+from contract.episode import EpisodeSchema, Source, load_episode, pack, validate_episode
 from contract.lerobot import LeRobotError, export_lerobot, import_lerobot
 from contract.recorder import EpisodeRecorder
 from control.robot import models
@@ -44,21 +44,28 @@ def _frame(i: int, episode: int) -> np.ndarray:
 
 
 def _record(root: Path, episode: int, length: int) -> Path:
-    schema = EpisodeSchema.of(follower_position=("float32", (N_STATE,)),
-                              action=("float32", (N_ACTION,)),
-                              proposal=("float32", (N_ACTION,)))
+    """Episode 1 is recorded as before take-overs had segments; the others' take-overs
+    recover for two steps, then correct."""
+    segments = episode != 1
+    fields = dict(follower_position=("float32", (N_STATE,)), action=("float32", (N_ACTION,)),
+                  proposal=("float32", (N_ACTION,)))
+    if segments:
+        fields["takeover_segment"] = ("uint8", (1,))
+    schema = EpisodeSchema.of(**fields)
     rng = np.random.default_rng(episode)
     recorder = EpisodeRecorder(root, schema, task="pick", session_id="s", operator="op",
                                fps=FPS, cameras={"wrist_left": SIZE}, realtime=False)
     recorder.start()
     for i in range(length):
         human = length // 3 <= i < length // 3 + 4
-        recorder.append({"t": i / FPS + 0.003, "source": 2 if human else 1,
-                         "mode": 1 if human else 2,
-                         "follower_position": rng.normal(size=N_STATE).astype(np.float32),
-                         "action": rng.normal(size=N_ACTION).astype(np.float32),
-                         "proposal": np.zeros(N_ACTION, np.float32)},
-                        {"wrist_left": _frame(i, episode)})
+        step = {"t": i / FPS + 0.003, "source": 2 if human else 1, "mode": 1 if human else 2,
+                "follower_position": rng.normal(size=N_STATE).astype(np.float32),
+                "action": rng.normal(size=N_ACTION).astype(np.float32),
+                "proposal": np.zeros(N_ACTION, np.float32)}
+        if segments:
+            step["takeover_segment"] = np.array(
+                [0 if not human else 1 if i < length // 3 + 2 else 2], np.uint8)
+        recorder.append(step, {"wrist_left": _frame(i, episode)})
     return recorder.finish()
 
 
@@ -95,7 +102,10 @@ def test_layout_and_info_match_the_reference(exported: Path) -> None:
     assert _files(exported) == _files(REFERENCE) - {"README.md"}
     ours, ref = _info(exported), _info(REFERENCE)
     assert list(ours) == list(ref)
-    assert list(ours["features"]) == list(ref["features"])
+    # LeRobot's own features, and ours beside them: which part of a take-over a frame is.
+    assert [k for k in ours["features"] if k != "takeover_segment"] == list(ref["features"])
+    assert ours["features"]["takeover_segment"] == {"dtype": "int64", "shape": [1],
+                                                    "names": None}
     for key in ("codebase_version", "chunks_size", "data_files_size_in_mb",
                 "video_files_size_in_mb", "data_path", "video_path", "total_tasks"):
         assert ours[key] == ref[key], key
@@ -130,8 +140,9 @@ def _type_shape(t: pa.DataType) -> str:
                                  "meta/tasks.parquet"])
 def test_parquet_columns_and_types_match_the_reference(exported: Path, rel: str) -> None:
     ours, ref = pq.read_schema(exported / rel), pq.read_schema(REFERENCE / rel)
-    assert ours.names == ref.names
-    assert [_type_shape(f.type) for f in ours] == [_type_shape(f.type) for f in ref]
+    lerobots = [f for f in ours if "takeover_segment" not in f.name]  # ours beside theirs
+    assert [f.name for f in lerobots] == ref.names
+    assert [_type_shape(f.type) for f in lerobots] == [_type_shape(f.type) for f in ref]
     assert (ours.metadata or {}).keys() == (ref.metadata or {}).keys()
     if rel == "meta/tasks.parquet":
         assert json.loads(ours.metadata[b"pandas"])["index_columns"] == ["__index_level_0__"]
@@ -151,6 +162,12 @@ def test_data_rows(exported: Path, episodes: list[Path]) -> None:
         np.testing.assert_array_equal(lerobot._column(rows, "action"), ep.steps["action"])
         np.testing.assert_array_equal(lerobot._column(rows, "intervention"),
                                       ep.steps["source"] == Source.HUMAN)
+        segment = lerobot._column(rows, "takeover_segment").reshape(n)
+        if "takeover_segment" in ep.steps:
+            np.testing.assert_array_equal(segment, ep.steps["takeover_segment"].reshape(n))
+            assert sorted(set(segment.tolist())) == [0, 1, 2]
+        else:
+            assert not segment.any()  # not recorded: none
         np.testing.assert_array_equal(lerobot._column(rows, "frame_index"), np.arange(n))
         np.testing.assert_array_equal(lerobot._column(rows, "index"), start + np.arange(n))
         np.testing.assert_allclose(lerobot._column(rows, "timestamp"), np.arange(n) / FPS,
@@ -295,6 +312,11 @@ def test_round_trip_keeps_states_actions_intervention_and_frames(
         np.testing.assert_array_equal(b.steps["action"], a.steps["action"])
         np.testing.assert_array_equal(b.steps["source"], a.steps["source"])
         assert b.meta.interventions == a.meta.interventions
+        assert validate_episode(back) == []
+        if "takeover_segment" in a.steps:
+            np.testing.assert_array_equal(b.steps["takeover_segment"], a.steps["takeover_segment"])
+        else:
+            assert not b.steps["takeover_segment"].any()
         for x, y in zip(a.video("wrist_left"), b.video("wrist_left"), strict=True):
             assert np.abs(x.astype(int) - y).mean() < 8
 

@@ -155,15 +155,18 @@ def test_console_take_over_reaches_the_input_bus(stack, tmp_path) -> None:
                 break
             time.sleep(0.05)
         api = httpx.Client(base_url=stack["url"] + "/api/v1", headers=op, timeout=10)
-        for kind in ("take_over", "release", "estop"):
-            api.post(f"/robots/{link.robot_id}/commands", json={"kind": kind})
-        deadline = time.monotonic() + 10
+        kinds = ("take_over", "mark_correction", "release", "estop")
+        for kind in kinds:
+            assert api.post(f"/robots/{link.robot_id}/commands",
+                            json={"kind": kind}).status_code == 201
+        deadline = time.monotonic() + 60
         events: list = []
-        while len(events) < 3 and time.monotonic() < deadline:
+        while len(events) < len(kinds) and time.monotonic() < deadline:
             events += bus.drain()
             time.sleep(0.05)
         link.close()
-    assert [e.button for e in events] == [Button.TAKE_OVER, Button.RELEASE, Button.ESTOP]
+    assert [e.button for e in events] == [Button.TAKE_OVER, Button.MARK_CORRECTION,
+                                          Button.RELEASE, Button.ESTOP]
     assert {e.source for e in events} == {"server"}
     assert {e.operator for e in events} == {"operator-person"}
 

@@ -18,11 +18,13 @@ import numpy as np
 from control.core import bilateral, command
 from control.core.devices import BaseDevice, JointDevice, JointState, MotorCommand
 from control.core.guarded import GuardedDevices, Readings
+from control.core.labels import StepLabels
 from control.core.leader import LeaderArm
-from control.core.modes import Event, Mode, ModeMachine, Source, Transition, source_of, step_label
+from control.core.modes import Event, Mode, ModeMachine, Transition
 from control.core.policy_rate import ObjectsFn, PolicyRate
 from control.core.policy_watch import PolicyWatch
 from control.core.safety import Fault, GrabConfig, SafetyConfig, alignment_error, limits_for
+from control.core.segments import RetreatRule
 from control.core.timing import Timing
 from control.operators.inputs import Button, InputBus
 from control.policy.runner import PolicyRunner
@@ -57,12 +59,16 @@ class ControllerConfig:
     # runs exceeds this (rad, `learning.doubt.calibrate`), a "help" alert goes to the
     # operator, once per spell. None: never asks.
     help_threshold: float | None = None
+    # Ends a take-over's recovery when nobody marks it (control.core.segments); None: only
+    # a mark does (an operator who always marks, as the simulated one).
+    retreat: RetreatRule | None = field(default_factory=RetreatRule)
 
 
 @dataclass(frozen=True)
 class Alert:
     t: float
-    kind: str  # "safe" | "policy_fallback" | "take_over" | "release" | "refused" | "help"
+    # "safe" | "policy_fallback" | "take_over" | "release" | "refused" | "help" | "correction"
+    kind: str
     message: str
 
 
@@ -129,7 +135,7 @@ class ControlCore:
         self.target = command.FollowerTarget(self.follower_limits.lower,
                                              self.follower_limits.upper, c.handover_blend)
         self._had_proposal = False
-        self._handing_over = Source.NONE  # who drove before the last blend started
+        self.labels = StepLabels(self.follower_model, robot, c.retreat)
         self.last_action = np.zeros(self.layout.size)
 
     # -- public controls ------------------------------------------------------------------
@@ -181,10 +187,13 @@ class ControlCore:
             self._stopped()
         if self.policy_rate.due(now):
             try:
-                source, human_share = step_label(self.modes.source, self._handing_over,
-                                                 self.target.blend_weight)
+                label, retreated = self.labels.label(now, self.modes.source,
+                                                     self.target.blend_weight, f.position)
+                if retreated:
+                    self.alert(now, "correction",
+                               "recovery over: its retreat ended (or never began)")
                 self.policy_rate.tick(now, (f, lead, b), proposal, self.runner, self.mode,
-                                      (source, human_share), self.last_action)
+                                      label, self.last_action)
             except Exception as exc:  # recorder or operator trouble never stops the motors
                 self.alert(now, "error", f"observation/recording failed: {exc!r}")
 
@@ -216,7 +225,7 @@ class ControlCore:
             if tr.before is Mode.SAFE:
                 self._faults_in_safe.clear()
             self.target.start_blend(now)
-            self._handing_over = source_of(tr.before)
+            self.labels.changed(tr)
             self.leader_arm.reset_contact()
             self.target.let_go()
             if tr.after is Mode.POLICY and self.runner is not None:
@@ -231,6 +240,8 @@ class ControlCore:
             event, kind, message = _PRESSES[button]
             if (self._transition(now, event).changed or button is Button.ESTOP) and kind:
                 self.alert(now, kind, message)
+        elif button is Button.MARK_CORRECTION:
+            self.alert(now, *self.labels.mark())
         elif button is Button.START and self.accepts_start:
             if f is None or lead is None:
                 self.alert(now, "refused", "start: the robot cannot be read")
@@ -310,7 +321,7 @@ class ControlCore:
                 return command.hold(self.target.held(f.position), leader)
             if not had:
                 self.target.start_blend(now)  # resuming after a hold: no step
-                self._handing_over = Source.POLICY
+                self.labels.resumed()
             self.target.let_go()
             return command.policy(proposal, self.layout.joints(proposal),
                                   self.layout.base(proposal), leader)

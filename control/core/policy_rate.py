@@ -13,7 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from contract.episode import Segment
 from control.core.devices import BaseState, JointState
+from control.core.labels import StepLabel
 from control.core.modes import Mode, Source
 from control.core.policy_watch import PolicyWatch
 from control.policy.chunking import ChunkStep
@@ -39,6 +41,7 @@ class StepRecord:
     human_share: float = 0.0  # the person's share of the action (modes.step_label)
     # A chunk switch since the step before, or the robot standing.
     chunk: ChunkStep = field(default_factory=ChunkStep)
+    segment: Segment = Segment.NONE  # which part of a take-over (control.core.segments)
 
 
 class PolicyRate:
@@ -61,8 +64,9 @@ class PolicyRate:
 
     def tick(self, now: float, readings: tuple[JointState, JointState, BaseState],
              proposal: np.ndarray | None, runner: PolicyRunner | None, mode: Mode,
-             label: tuple[Source, float], action: np.ndarray) -> None:
-        """``label``: who drove this step and the person's share of its action."""
+             label: StepLabel, action: np.ndarray) -> None:
+        """``label``: who drove this step, the person's share of its action, and which
+        part of a take-over it is."""
         f, lead, b = readings
         obs = Observation(now, f.position.copy(), f.velocity.copy(), b.pose.copy(),
                           b.velocity.copy(), self._objects())
@@ -81,7 +85,6 @@ class PolicyRate:
         self.last_proposal = (proposal.copy() if proposal is not None
                               else np.full(self._size, np.nan))
         if self.on_step is not None:
-            source, human_share = label
             self.on_step(StepRecord(now, obs, f, lead, action.copy(),
-                                    self.last_proposal.copy(), source, mode, doubt,
-                                    human_share, step))
+                                    self.last_proposal.copy(), label.source, mode, doubt,
+                                    label.human_share, step, label.segment))

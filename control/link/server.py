@@ -35,7 +35,7 @@ REJECTED_MARK = ".rejected"  # the server refused it for good: kept, not retried
 # limiter. Not 409: an episode id the server holds with other content stays refused.
 RETRIED_REFUSALS = frozenset({401, 403, 408, 429})
 _BUTTONS = {"take_over": Button.TAKE_OVER, "release": Button.RELEASE, "estop": Button.ESTOP,
-            "stop_episode": Button.SAVE}
+            "stop_episode": Button.SAVE, "mark_correction": Button.MARK_CORRECTION}
 
 
 @dataclass(frozen=True)

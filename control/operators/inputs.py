@@ -28,6 +28,9 @@ class Button(enum.Enum):
     ESTOP = "estop"
     START = "start"  # start an episode (teleop, or policy when one is deployed)
     STOP = "stop"
+    # In a take-over: the recovery is over, the person now carries on with the task
+    # (contract.episode.Segment)
+    MARK_CORRECTION = "mark_correction"
 
 
 @dataclass(frozen=True)
@@ -89,13 +92,15 @@ class InputBus:
 KEYMAP = {
     "t": Button.TAKE_OVER, "r": Button.RELEASE, "s": Button.SAVE, "d": Button.DISCARD,
     "x": Button.RESET, " ": Button.ESTOP, "g": Button.START, "q": Button.STOP,
+    "c": Button.MARK_CORRECTION,
 }
 
 
 def keyboard_thread(bus: InputBus, read_char: Callable[[], str] | None = None
                     ) -> threading.Thread:
     """Terminal keys as handle buttons (one key per line unless the terminal is raw):
-    t take over · r release · s save · d discard · x reset · space e-stop · g start · q stop."""
+    t take over · r release · s save · d discard · x reset · space e-stop · g start · q stop ·
+    c recovery over (correcting)."""
 
     def read() -> str:
         return sys.stdin.read(1)

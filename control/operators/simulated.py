@@ -153,6 +153,7 @@ class SimulatedOperator:
         self._still_at: np.ndarray | None = None  # the commands standing still since...
         self._still_since: float | None = None  # ...this time
         self._working_since: float | None = None  # driving with nothing done since
+        self._recovering = False  # in a take-over, not yet back where demonstrations go
 
     def observe(self, obs: Observation, proposal: np.ndarray | None, mode: Mode,
                 progress: tuple[bool, ...] = (), help_requested: bool = False) -> None:
@@ -206,6 +207,7 @@ class SimulatedOperator:
                 blend = expert if proposal is None or not np.all(np.isfinite(proposal)) else (
                     (1 - c.beta) * proposal + c.beta * expert)
                 self._drive(blend, obs.time, advanced)
+                self._mark_recovered()
             return
         if not self.driving:
             self._above = self._above + 1 if gap > c.epsilon else 0
@@ -217,12 +219,21 @@ class SimulatedOperator:
                 self._release()
         if self.driving:
             self._drive(expert, obs.time, advanced)
+            self._mark_recovered()
+
+    def _mark_recovered(self) -> None:
+        """Press the handle's correction button once the expert, driving since a take-over,
+        is back where its demonstrations go (`Expert.on_path`)."""
+        if self.driving and self._recovering and self.expert.on_path:
+            self._recovering = False
+            self.bus.press(Button.MARK_CORRECTION, "simulated")
 
     def _take_over(self, stalled: bool = False, press: bool = True) -> None:
         if stalled:
             self.stalls += 1
             self._rescuing = True
         self.driving = True
+        self._recovering = True
         self.interventions += 1
         self._above = self._below = self._unheld = 0
         self._still_at = self._still_since = self._working_since = None

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, Protocol
 
 import numpy as np
@@ -60,3 +60,11 @@ class SimRunConfig:
     runner: RunnerConfig = field(default_factory=RunnerConfig)
     image_size: tuple[int, int] | None = None  # wrist frames recorded per step
     episode_seconds: float | None = None  # default: the task's step limit
+
+    @property
+    def core(self) -> ControllerConfig:
+        """The control core's settings: the simulated operator marks each recovery's end
+        from its expert's plan, so no retreat rule guesses it."""
+        if self.operator == "simulated":
+            return replace(self.controller, retreat=None)
+        return self.controller

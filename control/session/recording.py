@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from contract.episode import HUMAN_SHARE_COLUMN, EpisodeSchema, Labels
+from contract.episode import HUMAN_SHARE_COLUMN, SEGMENT_COLUMN, EpisodeSchema, Labels
 from contract.lerobot import JointNames
 from contract.recorder import EpisodeRecorder
 from control.core.policy_rate import StepRecord
@@ -48,6 +48,7 @@ def step_schema(robot: RobotDescription, leader: RobotDescription,
         "chunk_standing": ("bool", (1,)),  # the robot held still instead of a chunk's action
         # the person's share of the action: between 0 and 1 in a hand-over's blend
         HUMAN_SHARE_COLUMN: ("float32", (1,)),
+        SEGMENT_COLUMN: ("uint8", (1,)),  # contract.episode.Segment: recovery, correction
     }
     for name, value in objects.items():
         fields[f"object_{name}"] = ("float32", (int(np.asarray(value).size),))
@@ -67,6 +68,7 @@ def step_row(record: StepRecord) -> dict[str, Any]:
         "chunk_switch": np.array([int(record.chunk.switch)], np.uint8),
         "chunk_standing": np.array([record.chunk.standing]),
         HUMAN_SHARE_COLUMN: np.array([record.human_share], np.float32),
+        SEGMENT_COLUMN: np.array([int(record.segment)], np.uint8),
     }
     for name, value in obs.objects.items():
         row[f"object_{name}"] = np.asarray(value).ravel()

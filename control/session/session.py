@@ -293,7 +293,7 @@ class ControlSession:
         assert leader_robot is not None
         p = self.plant
         return ControlCore(self.env.robot, leader_robot, p.follower, p.leader, p.base,
-                           self.bus, runner, p.objects, self.config.controller)
+                           self.bus, runner, p.objects, self.config.core)
 
     # -- between episodes -------------------------------------------------------------------
     def hold(self, done: Callable[[], bool]) -> None:

@@ -74,7 +74,13 @@ class Observation:
 
 class Expert(Protocol):
     """A closed-loop scripted expert: decides from the current observation alone (plus what
-    it can re-derive from it), so it can take over from any state."""
+    it can re-derive from it), so it can take over from any state.
+
+    ``on_path``: whether its last action starts where a demonstration's would, at or past
+    its subtask's approach or pre-grasp state; a person who took over from a policy that
+    went astray has recovered once there, and corrects from then on."""
+
+    on_path: bool
 
     def act(self, obs: Observation) -> np.ndarray: ...
 

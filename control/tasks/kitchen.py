@@ -21,6 +21,7 @@ from control.sim.backend import SimBackend
 from control.sim.world import OBJECT_CONAFFINITY, OBJECT_CONTYPE, object_box
 from control.tasks.base import Observation, Split, Task, body_pose, set_free_body
 from control.tasks.motion import (
+    AT_APPROACH,
     GRIPPER_CLOSED,
     GRIPPER_OPEN,
     ArmDriver,
@@ -364,6 +365,8 @@ class KitchenExpert:
         self.home_left = self.driver.rest["left"]
         self.reach_rot = tilted(self.reach_yaw, self.reach_pitch)
         self.reach_dir = -self.reach_rot[:, 2]
+        self.on_path = True  # (tasks.base.Expert)
+        self._hand_on_path = {s: True for s in ARM_SIDES}  # this step's, per hand
 
     def act(self, obs: Observation) -> np.ndarray:
         c = self.config
@@ -390,6 +393,7 @@ class KitchenExpert:
         else:
             goals["right"], grippers["right"] = self._tomato(obs, tcp["right"], tomato, pot,
                                                              door)
+        self.on_path = all(self._hand_on_path.values())
         return d.act(obs, goals, grippers, torso=c.torso_height)
 
     # -- left hand: the door ---------------------------------------------------------------
@@ -402,6 +406,8 @@ class KitchenExpert:
         opening = d.gripper(obs, "left")
         r = c.handle_radius
         held = r - 0.005 < opening < r + 0.006 and np.linalg.norm(here - handle) < 0.025
+        # Backing off a grasp closed on nothing is recovering; the rest is on the way.
+        self._hand_on_path["left"] = True
         if not need:
             # Let go and rise clear of the handle before going back to rest.
             if opening < r + 0.012 or here[2] < handle[2] + 0.04:
@@ -417,7 +423,9 @@ class KitchenExpert:
         pre = handle + np.array([0.0, 0.0, self.approach_height])
         if opening < r - 0.005:
             # Closed on nothing: open and back off upward.
+            self._hand_on_path["left"] = False
             return pin.SE3(rot, np.array([*here[:2], max(here[2], pre[2])])), GRIPPER_OPEN
+        self._hand_on_path["left"] = self._at_top_down_path(tcp, rot, handle, pre)
         return self._top_down_grasp(tcp, rot, handle, pre)
 
     # -- right hand: the tomato ------------------------------------------------------------
@@ -430,6 +438,7 @@ class KitchenExpert:
         r = c.tomato_radius
         held = r - 0.008 < opening < r + 0.004 and np.linalg.norm(here - tomato) < 0.03
         inside = here[0] > c.cabinet_front - 0.02 and here[1] > c.cabinet_y[0] - 0.03
+        self._hand_on_path["right"] = True
         if held:
             rim = pot[2] + c.pot_height
             carry_z = rim + self.carry_clearance + r
@@ -458,6 +467,7 @@ class KitchenExpert:
             return None, wide  # wait clear of the swinging door
         if opening < r - 0.008:
             # Closed on nothing: open, and back off along the reach line.
+            self._hand_on_path["right"] = False
             return pin.SE3(self.reach_rot, here - 0.02 * self.reach_dir), wide
         grasp = tomato - np.array([0.0, 0.0, self.grasp_below])
         entry = grasp - self.entry_distance * self.reach_dir
@@ -468,6 +478,10 @@ class KitchenExpert:
         if off_line < 0.012 and turned < 0.15 and along > -0.02:
             near = np.linalg.norm(here - grasp) < 0.012
             return pin.SE3(self.reach_rot, grasp), GRIPPER_CLOSED if near else wide
+        # Off the reach line it recovers (straight back out first, inside the cabinet),
+        # until it is at the line's entry point, where a demonstration's reach begins.
+        self._hand_on_path["right"] = bool(np.linalg.norm(here - entry) < AT_APPROACH[0]
+                                           and turned < AT_APPROACH[1])
         if inside and off_line > 0.03:
             # Off the line inside the cabinet: straight back out before lining up.
             return pin.SE3(self.reach_rot, here - 0.05 * self.reach_dir), wide
@@ -485,6 +499,7 @@ class KitchenExpert:
         pre = grasp + np.array([0.0, 0.0, self.approach_height])
         fin = c.dial_fin[0]
         held = fin - 0.005 < opening < fin + 0.006 and np.linalg.norm(here - grasp) < 0.02
+        self._hand_on_path["right"] = True
         if dial >= c.dial_target - 0.05:
             # Turned: let go and rise clear of the stove.
             if here[2] < pre[2] - 0.02:
@@ -497,8 +512,21 @@ class KitchenExpert:
         axis = yaw_rotation(c.dial_yaw + dial)[:, 0]
         rot = top_down(axis, d.home_rotation("right"))
         if opening < fin - 0.005:
+            self._hand_on_path["right"] = False
             return pin.SE3(rot, np.array([*here[:2], max(here[2], pre[2])])), GRIPPER_OPEN
+        self._hand_on_path["right"] = self._at_top_down_path(tcp, rot, grasp, pre)
         return self._top_down_grasp(tcp, rot, grasp, pre)
+
+    @staticmethod
+    def _at_top_down_path(tcp: pin.SE3, rot: np.ndarray, grasp: np.ndarray,
+                          pre: np.ndarray) -> bool:
+        """Where `_top_down_grasp` goes down from, turned to it: over the grasp, or at the
+        approach point above it."""
+        turned = np.linalg.norm(pin.log3(rot.T @ tcp.rotation))
+        here = tcp.translation
+        return bool(turned < AT_APPROACH[1] and (
+            np.linalg.norm(here[:2] - grasp[:2]) < 0.012
+            or np.linalg.norm(here - pre) < AT_APPROACH[0]))
 
     @staticmethod
     def _top_down_grasp(tcp: pin.SE3, rot: np.ndarray, grasp: np.ndarray,

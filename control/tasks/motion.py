@@ -52,6 +52,26 @@ def yaw_rotation(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+# How near the approach point above a grasp, and how nearly turned to it, a hand is where a
+# demonstration's passes (m, rad): the expert's own tolerances for going down onto it.
+AT_APPROACH = (0.015, 0.15)
+
+
+def on_grasp_path(tcp: pin.SE3, rot: np.ndarray, point: np.ndarray, opening: float,
+                  half_section: float, approach_height: float) -> bool:
+    """Whether a hand on its way to a top-down grasp (as `toward_grasp` drives it) is where a
+    demonstration's passes: open, and at the approach point above the grasp or over the
+    grasp on the way down, turned to it. Backing off a grasp closed on nothing, rising
+    before going across, or heading for the approach point from elsewhere is recovering."""
+    turned = np.linalg.norm(pin.log3(rot.T @ tcp.rotation))
+    if opening < half_section - 0.008 or turned >= AT_APPROACH[1]:
+        return False
+    here = tcp.translation
+    pre = point + np.array([0, 0, approach_height])
+    return bool(np.linalg.norm(here[:2] - point[:2]) < 0.012
+                or np.linalg.norm(here - pre) < AT_APPROACH[0])
+
+
 def toward_grasp(tcp: pin.SE3, rot: np.ndarray, point: np.ndarray, opening: float,
                  half_section: float, approach_height: float, open_to: float = GRIPPER_OPEN
                  ) -> tuple[pin.SE3, float]:

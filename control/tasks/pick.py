@@ -24,6 +24,7 @@ from control.tasks.motion import (
     GRIPPER_OPEN,
     ArmDriver,
     MotionLimits,
+    on_grasp_path,
     step_toward,
     top_down,
     toward_grasp,
@@ -251,6 +252,7 @@ class PickExpert:
         assert gripper is not None, "the pick expert drives a robot with grippers"
         self.finger = (gripper.finger_width, gripper.finger_thickness)
         self._still_since: tuple[float, np.ndarray] | None = None  # (time, bar position)
+        self.on_path = True  # (tasks.base.Expert)
 
     def _perched(self, obs: Observation, bar: np.ndarray, bin_pos: np.ndarray) -> bool:
         """In the bin, off its floor, and still for ``perched_after`` s."""
@@ -340,6 +342,7 @@ class PickExpert:
         grippers = {s: GRIPPER_OPEN for s in ARM_SIDES}
         perched = self._perched(obs, bar[:3], bin_pos)
 
+        self.on_path = True  # placed, or carrying: where demonstrations go
         if _in_bin(bar[:3], bin_pos, c) and not perched:
             for s in hands:
                 grippers[s] = GRIPPER_OPEN
@@ -401,6 +404,12 @@ class PickExpert:
         # A hand with no room beside the bin's wall waits above while the hands that hold
         # drag the bar clear of the wall, low over the table.
         cramped = [s for s in hands if not plans[s].room and not held[s]]
+        # Dragging the bar off the bin's wall is recovering; else each hand holds or is on
+        # its grasp's path.
+        self.on_path = not cramped and all(
+            held[s] or on_grasp_path(tcp[s], plans[s].rotation, plans[s].point,
+                                     d.gripper(obs, s), half, self.approach_height)
+            for s in hands)
         drag_to = None
         if cramped and any(held.values()) and not _in_bin(bar[:3], bin_pos, c):
             away = _away_from_bin(plans[cramped[0]].point, bin_pos, c)

@@ -25,6 +25,7 @@ from control.tasks.motion import (
     GRIPPER_OPEN,
     ArmDriver,
     MotionLimits,
+    on_grasp_path,
     step_toward,
     top_down,
     toward_grasp,
@@ -210,6 +211,7 @@ class TransportExpert:
         self.torso_index = self.driver.layout.index("torso_lift")
         # Hands while the base moves them: the base's own speed plus the beam's.
         self.carry_limits = MotionLimits(speed=2.0, turn_rate=4.0)
+        self.on_path = True  # (tasks.base.Expert)
 
     def act(self, obs: Observation) -> np.ndarray:
         c = self.config
@@ -229,6 +231,7 @@ class TransportExpert:
         half = c.beam_half_section
         held = {s: self._holds(obs, tcp[s], beam_pose, axis, offsets[s]) for s in ARM_SIDES}
         rim = tote[2] + c.tote_height
+        self.on_path = True  # releasing or carrying: where demonstrations go
         if _over_tote(beam[:3], tote, c) and beam[2] - half < rim + self.release_clearance + 0.01:
             return self._release(obs, tcp)
         if all(held.values()):
@@ -309,6 +312,8 @@ class TransportExpert:
         lined_up = (self.reach_x[0] < rel.translation[0] < self.standoff + 0.05
                     and abs(rel.translation[1]) < 0.08
                     and abs(math.sin(across_yaw)) < math.sin(self.reach_yaw))
+        # Lined up across the beam is where a demonstration's approach drives in from.
+        self.on_path = lined_up
         ahead = sum(self.reach_x) / 2 if lined_up else self.standoff
         xy = beam.translation[:2] - ahead * np.array([math.cos(facing), math.sin(facing)])
         goal = np.array([*xy, _wrap(facing)])
@@ -337,6 +342,8 @@ class TransportExpert:
             # Of the two top-down grasps, the one nearer the hand's home pose as the base
             # stands now (home_rotation is for a base at yaw 0).
             rot = top_down(across, base.rotation @ d.home_rotation(s))
+            self.on_path = self.on_path and (held[s] or on_grasp_path(
+                tcp[s], rot, g, d.gripper(obs, s), half, self.approach_height))
             if held[s]:
                 # Hold still until the other hand has its grasp too.
                 grippers[s] = GRIPPER_CLOSED

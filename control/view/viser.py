@@ -33,8 +33,9 @@ if TYPE_CHECKING:
     from control.view.gizmos import HandGizmos
 
 BUTTONS = (("Start", Button.START), ("Take over", Button.TAKE_OVER),
-           ("Release", Button.RELEASE), ("Save", Button.SAVE), ("Discard", Button.DISCARD),
-           ("Reset", Button.RESET), ("E-STOP", Button.ESTOP))
+           ("Recovered", Button.MARK_CORRECTION), ("Release", Button.RELEASE),
+           ("Save", Button.SAVE), ("Discard", Button.DISCARD), ("Reset", Button.RESET),
+           ("E-STOP", Button.ESTOP))
 _PATH_COLORS = {"left": (40, 120, 255), "right": (255, 120, 40)}
 TORSO_HEIGHT = 0.8  # m: where the camera takes the robot to be, over its base
 

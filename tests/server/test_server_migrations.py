@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import create_engine, inspect
@@ -118,11 +119,13 @@ def test_stored_demonstrations_stop_counting_as_interventions(database_url: str)
         engine.dispose()
 
 
-def test_a_replay_command_is_a_kind_the_database_takes_and_others_still_are_not(
-        database_url: str) -> None:
-    """Migration 0010 widens the command kinds' check; the index and the status check stay,
-    and going back drops the commands the old check could not hold."""
-    import pytest
+@pytest.mark.parametrize(("kind", "before"), [("replay_episode", "0009"),
+                                              ("mark_correction", "0010")])
+def test_a_new_command_is_a_kind_the_database_takes_and_others_still_are_not(
+        database_url: str, kind: str, before: str) -> None:
+    """Migrations 0010 (replaying an episode) and 0011 (marking a recovery's end) widen the
+    command kinds' check; the index and the status check stay, and going back drops the
+    commands the old check could not hold."""
     from sqlalchemy import text
     from sqlalchemy.exc import IntegrityError
 
@@ -139,20 +142,20 @@ def test_a_replay_command_is_a_kind_the_database_takes_and_others_still_are_not(
         with engine.begin() as conn:
             conn.execute(text("INSERT INTO robots (id, name, backend, registered_at, state) "
                               "VALUES ('r1', 'sim-1', 'sim', CURRENT_TIMESTAMP, '{}')"))
-            insert(conn, "c1", "replay_episode")
+            insert(conn, "c1", kind)
             insert(conn, "c2", "estop")
-        for kind, status in (("replay_everything", "pending"), ("estop", "lost")):
+        for bad_kind, status in (("replay_everything", "pending"), ("estop", "lost")):
             with pytest.raises(IntegrityError), engine.begin() as conn:
-                insert(conn, "bad", kind, status)
+                insert(conn, "bad", bad_kind, status)
         assert any(i["name"] == "ix_robot_commands_robot_id"
                    for i in inspect(engine).get_indexes("robot_commands"))
         engine.dispose()
-        migrate.downgrade(database_url, "0009")
+        migrate.downgrade(database_url, before)
         with engine.begin() as conn:
             kinds = conn.execute(text("SELECT kind FROM robot_commands")).scalars().all()
             assert kinds == ["estop"]
         with pytest.raises(IntegrityError), engine.begin() as conn:
-            insert(conn, "c3", "replay_episode")
+            insert(conn, "c3", kind)
         migrate.upgrade(database_url)
         with engine.begin() as conn:
             conn.execute(text("DELETE FROM robot_commands"))

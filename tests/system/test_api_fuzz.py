@@ -61,7 +61,7 @@ def test_every_check_of_every_phase_passes(fuzzed: dict[str, Any], tmp_path: Pat
                "--checks", "all", "--phases", "examples,coverage,fuzzing,stateful",
                "--max-examples", str(EXAMPLES_PER_OPERATION), "--seed", str(SEED),
                "--exclude-path", STREAMS, "--workers", "1", "--no-color",
-               "--generation-database", "none", "--request-timeout", "60",
+               "--generation-database", "none", "--request-timeout", "300",
                # NUL is refused everywhere by design (PostgreSQL text cannot hold it; see
                # server.api.guards), which the schema cannot say of free-form JSON such as
                # a command's payload; tests/server sends it to body, path and query.

@@ -2,7 +2,9 @@
 
 import { api, apiBlob, auth, on } from "./api.js";
 import { fmtTime, h, pct, shortId, showError } from "./dom.js";
-import { SOURCE_COLOURS, SOURCE_NAMES, legend, lineChart, sourceTimeline } from "./plot.js";
+import {
+  SEGMENT_COLOURS, SEGMENT_NAMES, SOURCE_COLOURS, SOURCE_NAMES, legend, lineChart, sourceTimeline,
+} from "./plot.js";
 import { chooseRobot, sendCommand, viserSlot } from "./robot.js";
 
 // Wide plots: the episode page spans the window, and a narrow viewBox would blow the text up.
@@ -53,7 +55,7 @@ export async function episodePage(view, { params: [episodeId], onLeave }) {
     }
   }
   const timeline = sourceTimeline(trace.sources, trace.num_steps, trace.fps,
-                                  { width: 1200, height: 70 });
+                                  { width: 1200, height: 78, segments: trace.segments });
   view.append(
     h("div", { class: "page-head" },
       h("h1", {}, `Episode ${shortId(episode.id)}`),
@@ -75,7 +77,9 @@ export async function episodePage(view, { params: [episodeId], onLeave }) {
       auth.canAct ? null : h("p", { class: "muted" }, "Viewer: labelling needs an operator.")),
     trace.cameras.length ? replayCard(episode.id, trace, timeline) : null,
     h("section", { class: "card", id: "control-timeline" }, timeline,
-      legend([0, 1, 2, 3].map((k) => [SOURCE_NAMES[k], SOURCE_COLOURS[k]]))),
+      legend([0, 1, 2, 3].map((k) => [SOURCE_NAMES[k], SOURCE_COLOURS[k]]).concat(
+        trace.segments.length ? [1, 2].map((k) => [`take-over: ${SEGMENT_NAMES[k]}`,
+                                                    SEGMENT_COLOURS[k]]) : []))),
     ...await replay3d(episode, onLeave),
     h("section", { class: "card plots-wide" }, ...plots));
 }

@@ -5,6 +5,9 @@ const NS = "http://www.w3.org/2000/svg";
 export const SOURCE_COLOURS = { 0: "#9aa3ad", 1: "#2f6fd6", 2: "#e0761a", 3: "#c9a227" };
 // 3: a hand-over's blend, the action a mix of the two (contract.episode.Source.BLEND)
 export const SOURCE_NAMES = { 0: "nobody", 1: "policy", 2: "human", 3: "blend" };
+// A take-over's parts (contract.episode.Segment): undoing the policy's mistake, then the task.
+export const SEGMENT_COLOURS = { 1: "#c0392b", 2: "#2a9d5c" };
+export const SEGMENT_NAMES = { 1: "recovery", 2: "correction" };
 const PALETTE = ["#2f6fd6", "#e0761a", "#2a9d5c", "#c0392b", "#8e44ad", "#16a2b8",
                  "#b8860b", "#5d6d7e"];
 
@@ -120,16 +123,28 @@ export function lineChart(heading, series, { width = 720, height = 200, xLabel =
   return svg;
 }
 
-// runs: [{start, end, source}] over numSteps steps; who drove when.
-export function sourceTimeline(runs, numSteps, fps, { width = 720, height = 64 } = {}) {
+// runs: [{start, end, source}] over numSteps steps; who drove when. segments: [{start, end,
+// segment}], the take-overs' recovery and correction, as a band under the runs.
+export function sourceTimeline(runs, numSteps, fps,
+                               { width = 720, height = 64, segments = [] } = {}) {
   const svg = frame(width, height, "Who was in control");
   const x = (step) => PAD.left + step / Math.max(numSteps, 1) * (width - PAD.left - PAD.right);
+  const band = segments.length ? 8 : 0;
+  const steps = (r) => `steps ${r.start}–${r.end - 1} `
+    + `(${(r.start / fps).toFixed(1)}–${(r.end / fps).toFixed(1)} s)`;
   for (const r of runs) {
     const rect = s("rect", { x: x(r.start), y: PAD.top, width: Math.max(x(r.end) - x(r.start), 1),
-                             height: height - PAD.top - 22, fill: SOURCE_COLOURS[r.source],
+                             height: height - PAD.top - 22 - band, fill: SOURCE_COLOURS[r.source],
                              class: `run source-${SOURCE_NAMES[r.source]}` });
-    rect.append(title(`${SOURCE_NAMES[r.source]}: steps ${r.start}–${r.end - 1} `
-                      + `(${(r.start / fps).toFixed(1)}–${(r.end / fps).toFixed(1)} s)`));
+    rect.append(title(`${SOURCE_NAMES[r.source]}: ${steps(r)}`));
+    svg.append(rect);
+  }
+  for (const r of segments) {
+    const rect = s("rect", { x: x(r.start), y: height - 22 - band + 1,
+                             width: Math.max(x(r.end) - x(r.start), 1), height: band - 1,
+                             fill: SEGMENT_COLOURS[r.segment],
+                             class: `segment segment-${SEGMENT_NAMES[r.segment]}` });
+    rect.append(title(`${SEGMENT_NAMES[r.segment]}: ${steps(r)}`));
     svg.append(rect);
   }
   for (const v of niceTicks(0, numSteps / fps, 8)) {

@@ -31,6 +31,7 @@ const ALERT_TITLES = {
   // These say it all in their detail ("operator grabbed the leader").
   take_over: "",
   release: "",
+  correction: "",
   refused: "Command refused",
   upload: "Episode upload",
   error: "Error",
@@ -137,7 +138,10 @@ export async function robotPanel(onLeave, { onRobot } = {}) {
   card.append(h("div", { class: "card-head" }, h("h2", {}, "Robot"), picker), helpBanner,
     status, cameras.element, alerts,
     h("div", { class: "buttons" },
-      button("take_over", "Take over", ""), button("release", "Release to policy", ""),
+      button("take_over", "Take over", ""),
+      // In a take-over: the policy's mistake is undone, the person carries on with the task.
+      button("mark_correction", "Recovered: correcting", ""),
+      button("release", "Release to policy", ""),
       button("estop", "E-STOP", "danger")),
     message);
   if (!auth.canAct) card.append(h("p", { class: "muted" }, "Viewer: commands need an operator."));

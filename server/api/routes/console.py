@@ -16,9 +16,11 @@ from fastapi import Path as PathParam
 from pydantic import BaseModel
 
 from contract.episode import (
+    SEGMENT_COLUMN,
     VIDEO_DIR,
     EpisodeError,
     MemberMissing,
+    Segment,
     load_episode,
     read_member,
     unpack,
@@ -40,6 +42,12 @@ class SourceRun(BaseModel):
     source: int  # contract.episode.Source
 
 
+class SegmentRun(BaseModel):
+    start: int
+    end: int
+    segment: int  # contract.episode.Segment: recovery or correction
+
+
 class EpisodeTrace(BaseModel):
     episode_id: str
     num_steps: int
@@ -47,19 +55,28 @@ class EpisodeTrace(BaseModel):
     steps: list[int]  # the sampled step indices every series below is given at
     t: list[float]
     sources: list[SourceRun]  # every step, run-length encoded: nothing is decimated away
+    # The take-overs' recovery and correction, every step (none: not recorded)
+    segments: list[SegmentRun]
     disagreement: list[float | None] | None  # |action - proposal|; None without both fields
     traces: dict[str, list[list[float | None]]]  # field -> [sample][joint]
     cameras: list[str]  # each has a video: /console/episodes/{id}/videos/{camera}
 
 
-def _runs(source: np.ndarray) -> list[SourceRun]:
-    if len(source) == 0:
+def _runs(codes: np.ndarray) -> list[tuple[int, int, int]]:
+    """(start, end, code) of each run of equal codes."""
+    if len(codes) == 0:
         return []
-    edges = np.flatnonzero(np.diff(source)) + 1
+    edges = np.flatnonzero(np.diff(codes)) + 1
     starts = np.concatenate(([0], edges))
-    ends = np.concatenate((edges, [len(source)]))
-    return [SourceRun(start=int(s), end=int(e), source=int(source[s]))
-            for s, e in zip(starts, ends, strict=True)]
+    ends = np.concatenate((edges, [len(codes)]))
+    return [(int(s), int(e), int(codes[s])) for s, e in zip(starts, ends, strict=True)]
+
+
+def _segments(steps: dict[str, np.ndarray]) -> list[SegmentRun]:
+    if SEGMENT_COLUMN not in steps:
+        return []
+    return [SegmentRun(start=s, end=e, segment=code)
+            for s, e, code in _runs(steps[SEGMENT_COLUMN].reshape(-1)) if code != Segment.NONE]
 
 
 def _disagreement(steps: dict[str, np.ndarray], index: np.ndarray) -> list[float | None]:
@@ -88,7 +105,9 @@ def trace(episode_dir: Path, episode_id: str, max_points: int) -> EpisodeTrace:
               if c.name.endswith("position") and c.dtype.startswith("float")}
     return EpisodeTrace(
         episode_id=episode_id, num_steps=n, fps=meta.fps, steps=index.tolist(),
-        t=steps["t"][index].astype(float).tolist(), sources=_runs(steps["source"]),
+        t=steps["t"][index].astype(float).tolist(),
+        sources=[SourceRun(start=s, end=e, source=code) for s, e, code in _runs(steps["source"])],
+        segments=_segments(steps),
         disagreement=_disagreement(steps, index) if {ACTION, PROPOSAL} <= fields else None,
         traces=traces, cameras=sorted(meta.cameras))
 
