@@ -157,8 +157,10 @@ def postgres_cluster() -> Iterator[tuple[str, str]]:
 
 
 @contextmanager
-def uvicorn_server(settings: Settings) -> Iterator[str]:
-    """A real uvicorn process serving create_app(settings) on loopback; yields its base URL."""
+def uvicorn_server(settings: Settings, on_start: Callable[[int], None] | None = None
+                   ) -> Iterator[str]:
+    """A real uvicorn process serving create_app(settings) on loopback; yields its base URL.
+    ``on_start``: told the process id (whose CPU time a benchmark reads)."""
     port = free_port()
     env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(settings.data_dir),
            "ROBOCOPILOT_DATABASE_URL": settings.sqlalchemy_url,
@@ -168,6 +170,8 @@ def uvicorn_server(settings: Settings) -> Iterator[str]:
          "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
          "--no-access-log", "--timeout-keep-alive", "120",
          "--limit-concurrency", str(settings.max_concurrency)], cwd=ROOT, env=env)
+    if on_start is not None:
+        on_start(proc.pid)
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 30

@@ -1,0 +1,370 @@
+"""The server under a fleet's load, arriving at fixed rates (open loop), on SQLite and
+PostgreSQL side by side.
+
+A lab's fleet puts a steady load on the server whatever its answers: R robots each report
+their state at 10 Hz and poll for commands at 10 Hz (the control process's link), 8
+workers heartbeat their leases and try to claim a job at 1 Hz each, 8 console viewers hold
+the event stream open, and every robot uploads an episode a minute. Each request is sent
+at its scheduled time, answered or not (no closed loop that slows down with the server),
+and its latency counts from that time, so a server that falls behind shows it. The
+baseline, measured the same way right after: `GET /api/v1/health` alone at the fleet's
+whole request rate.
+
+The load comes from a separate process, whose CPU time is reported beside the server's;
+both share the machine's cores. Per route: the rate offered and achieved, p50, p99 and the
+largest latency, errors; the server's CPU; and for the viewers, how long a robot's state
+took from its report to their event stream.
+
+Usage: python benchmarks/fleet.py [--robots 8 --robots 32 --robots 64] [--db sqlite]
+       [--db postgresql] [--seconds 20] [--out benchmarks/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import asdict, dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+ROOT = Path(__file__).resolve().parents[1]
+# Run as a script, this folder comes first on the path, and its server.py would shadow the
+# server package: the repository's root goes first instead.
+sys.path[:] = [str(ROOT), *(p for p in sys.path
+                            if Path(p or ".").resolve() not in (ROOT, ROOT / "benchmarks"))]
+
+from benchmarks.server import database, machine, percentile, uvicorn_server  # noqa: E402
+from contract.episode import EpisodeSchema, Labels, Mode, Source, pack  # noqa: E402
+from contract.recorder import EpisodeRecorder  # noqa: E402
+from server import manage  # noqa: E402
+from server.models import Role  # noqa: E402
+from server.settings import Settings  # noqa: E402
+
+API = "/api/v1"
+ROUTES = ("robot state", "robot commands", "lease heartbeat", "job claim", "episode upload")
+
+
+@dataclass(frozen=True)
+class Fleet:
+    robots: int
+    seconds: float = 20.0
+    state_hz: float = 10.0  # each robot's state reports
+    command_hz: float = 10.0  # and command polls (control.link.server.LinkConfig)
+    workers: int = 8
+    worker_hz: float = 1.0  # each worker's lease heartbeat, and its claim attempt
+    viewers: int = 8
+    uploads_per_robot_minute: float = 1.0
+    warmup: float = 3.0  # s of the same load first, not counted (connections, caches)
+
+    def offered(self) -> dict[str, float]:
+        """Requests per second, per route."""
+        return {"robot state": self.robots * self.state_hz,
+                "robot commands": self.robots * self.command_hz,
+                "lease heartbeat": self.workers * self.worker_hz,
+                "job claim": self.workers * self.worker_hz,
+                "episode upload": self.robots * self.uploads_per_robot_minute / 60.0}
+
+    @property
+    def uploads(self) -> int:
+        return math.ceil(self.offered()["episode upload"] * self.seconds)
+
+
+# ---------------------------------------------------------------------------------------
+# The fleet's server: robots registered, jobs leased, episodes ready to upload
+
+
+def _episode_archive(root: Path, session_id: str, index: int) -> Path:
+    """A small real episode (5 s at 10 Hz, a take-over in it), packed."""
+    schema = EpisodeSchema.of(position=("float32", (17,)), action=("float32", (20,)))
+    recorder = EpisodeRecorder(root, schema, task="pick", session_id=session_id,
+                               operator="fleet", fps=10, cameras={}, seed=index, realtime=False)
+    recorder.start()
+    for i in range(50):
+        human = 20 <= i < 30
+        recorder.append({"t": i / 10, "source": Source.HUMAN if human else Source.POLICY,
+                         "mode": Mode.TELEOP if human else Mode.POLICY,
+                         "position": np.full(17, i, np.float32),
+                         "action": np.full(20, i, np.float32)}, {})
+    path = root / f"episode-{index}.tar"
+    path.write_bytes(pack(recorder.finish(Labels(success=True))))
+    return path
+
+
+def prepare(base: str, settings: Settings, fleet: Fleet, scratch: Path) -> dict[str, Any]:
+    """What the load generator needs: tokens, robot ids, leased jobs, archives."""
+    tokens = {role: manage.create_token(settings, role, f"fleet-{role.value}",
+                                        operator=f"fleet-{role.value}") for role in Role}
+    with httpx.Client(base_url=base + API, timeout=30) as http:
+        def call(method: str, path: str, role: Role, **kw: Any) -> Any:
+            r = http.request(method, path, headers={"Authorization": f"Bearer {tokens[role]}"},
+                             **kw)
+            r.raise_for_status()
+            return r.json() if r.content else None
+
+        robots = [call("POST", "/robots", Role.CONTROL,
+                       json={"name": f"robot-{i:03d}", "backend": "sim", "task": "pick"})["id"]
+                  for i in range(fleet.robots)]
+        session_id = call("POST", "/sessions", Role.OPERATOR,
+                          json={"name": "fleet", "task": "pick"})["id"]
+        leases = []
+        for i in range(fleet.workers):
+            call("POST", "/jobs", Role.OPERATOR,
+                 json={"kind": "from_scratch", "session_id": session_id, "params": {}})
+            job = call("POST", "/jobs/claim", Role.WORKER, json={"worker": f"worker-{i}"})
+            leases.append((job["id"], job["lease"]))
+    archives = [str(_episode_archive(scratch, session_id, i)) for i in range(fleet.uploads)]
+    return {"base": base, "tokens": {r.value: t for r, t in tokens.items()}, "robots": robots,
+            "leases": leases, "archives": archives, "fleet": asdict(fleet)}
+
+
+# ---------------------------------------------------------------------------------------
+# The load generator (its own process)
+
+
+async def _stream(start: float, period: float, phase: float, until: float,
+                  send: Callable[[float], Awaitable[None]], tasks: set[asyncio.Task]) -> None:
+    """Fire ``send(scheduled)`` at start + phase + k·period, never waiting for answers."""
+    k = 0
+    loop = asyncio.get_running_loop()
+    while True:
+        at = start + phase + k * period
+        if at >= until:
+            return
+        delay = at - loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        task = asyncio.create_task(send(at))
+        tasks.add(task)
+        task.add_done_callback(tasks.discard)
+        k += 1
+
+
+async def _viewer(base: str, token: str, stop: asyncio.Event, counting: asyncio.Event,
+                  delays: list[float]) -> None:
+    """A console on the event stream: how old each robot state is when it arrives."""
+    async with (httpx.AsyncClient(timeout=None) as client,
+                client.stream("GET", f"{base}{API}/events", params={"token": token}) as r):
+        kind = ""
+        async for line in r.aiter_lines():
+            if stop.is_set():
+                return
+            if line.startswith("event:"):
+                kind = line[6:].strip()
+            elif line.startswith("data:") and kind == "robot":
+                sent = json.loads(line[5:]).get("last_heartbeat_at")
+                if sent and counting.is_set():
+                    at = datetime.fromisoformat(sent.replace("Z", "+00:00")).timestamp()
+                    delays.append(time.time() - at)
+
+
+async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
+    fleet = Fleet(**plan["fleet"])
+    base, tokens = plan["base"], plan["tokens"]
+    headers = {role: {"Authorization": f"Bearer {t}"} for role, t in tokens.items()}
+    archives = [Path(p).read_bytes() for p in plan["archives"]]
+    records: dict[str, list[tuple[float, int]]] = {}
+    limits = httpx.Limits(max_connections=512, max_keepalive_connections=512)
+    client = httpx.AsyncClient(base_url=base + API, limits=limits, timeout=30)
+    loop = asyncio.get_running_loop()
+    tasks: set[asyncio.Task] = set()
+
+    def sender(route: str, method: str, path: str, role: str | None,
+               body: Callable[[], dict[str, Any]] | None = None,
+               content: Callable[[], bytes] | None = None
+               ) -> Callable[[float], Awaitable[None]]:
+        out = records.setdefault(route, [])
+
+        async def send(scheduled: float) -> None:
+            counted = scheduled >= measured_from
+            try:
+                r = await client.request(method, path, headers=headers.get(role or "", {}),
+                                         json=body() if body else None,
+                                         content=content() if content else None)
+                code = r.status_code
+            except httpx.HTTPError:
+                code = 0
+            if counted:
+                out.append((loop.time() - scheduled, code))
+
+        return send
+
+    start = loop.time() + 1.0
+    measured_from = start + fleet.warmup
+    until = measured_from + fleet.seconds
+    streams = []
+    if phase == "baseline":
+        rate = sum(fleet.offered().values())
+        streams.append((1.0 / rate, 0.0, sender("health", "GET", "/health", None)))
+    else:
+        state = {"mode": "policy", "in_control": "policy", "loop_hz": 500.0, "alerts": []}
+        for i, robot in enumerate(plan["robots"]):
+            offset = i / max(1, fleet.robots)  # spread over the period, as clocks are
+            streams.append((1 / fleet.state_hz, offset / fleet.state_hz, sender(
+                "robot state", "POST", f"/robots/{robot}/heartbeat", "control",
+                body=lambda: state)))
+            streams.append((1 / fleet.command_hz, offset / fleet.command_hz, sender(
+                "robot commands", "POST", f"/robots/{robot}/commands/next", "control")))
+        for i, (job, lease) in enumerate(plan["leases"]):
+            offset = i / max(1, fleet.workers)
+            streams.append((1 / fleet.worker_hz, offset / fleet.worker_hz, sender(
+                "lease heartbeat", "POST", f"/jobs/{job}/heartbeat", "worker",
+                body=lambda lease=lease: {"lease": lease, "progress": 0.5})))
+            streams.append((1 / fleet.worker_hz, (offset + 0.5) / fleet.worker_hz, sender(
+                "job claim", "POST", "/jobs/claim", "worker",
+                body=lambda i=i: {"worker": f"worker-{i}"})))
+        if archives:
+            pending = iter(archives)
+            streams.append((fleet.seconds / len(archives), fleet.warmup + 0.5, sender(
+                "episode upload", "POST", "/episodes", "control",
+                content=lambda: next(pending))))
+    stop, counting = asyncio.Event(), asyncio.Event()
+    delays: list[float] = []
+    viewers = ([asyncio.create_task(_viewer(base, tokens["viewer"], stop, counting, delays))
+                for _ in range(fleet.viewers)] if phase == "fleet" else [])
+    async def measuring() -> None:
+        await asyncio.sleep(max(0.0, measured_from - loop.time()))
+        marks["cpu0"] = resource.getrusage(resource.RUSAGE_SELF)
+        counting.set()
+        print("measuring", flush=True)  # the parent reads the server's CPU from here
+        await asyncio.sleep(max(0.0, until - loop.time()))
+        counting.clear()
+        print("measured", flush=True)
+
+    marks: dict[str, Any] = {}
+    await asyncio.gather(measuring(),
+                         *(_stream(start, p, ph, until, send, tasks) for p, ph, send in streams))
+    if tasks:
+        await asyncio.wait(list(tasks), timeout=30)
+    cpu1, cpu0 = resource.getrusage(resource.RUSAGE_SELF), marks["cpu0"]
+    stop.set()
+    for v in viewers:
+        v.cancel()
+    await asyncio.gather(*viewers, return_exceptions=True)
+    await client.aclose()
+    elapsed = fleet.seconds
+    routes = {}
+    for route, rows in records.items():
+        latency = [s * 1e3 for s, code in rows if 200 <= code < 300]
+        routes[route] = {
+            "sent": len(rows), "ok": len(latency), "errors": len(rows) - len(latency),
+            "achieved_per_s": len(latency) / elapsed,
+            "p50_ms": percentile(latency, 50), "p99_ms": percentile(latency, 99),
+            "max_ms": max(latency) if latency else float("nan"),
+            "error_codes": sorted({code for _, code in rows if not 200 <= code < 300})}
+    sse = [d * 1e3 for d in delays]
+    return {"routes": routes, "seconds": elapsed,
+            "generator_cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
+            "sse": {"events": len(sse), "p50_ms": percentile(sse, 50),
+                    "p99_ms": percentile(sse, 99), "max_ms": max(sse) if sse else float("nan")}}
+
+
+# ---------------------------------------------------------------------------------------
+# Running it
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def run_phase(plan_file: Path, phase: str, server_pid: int) -> dict[str, Any]:
+    """The generator's run; the server's CPU time over its measured window (the generator
+    says when that opens and closes)."""
+    proc = subprocess.Popen([sys.executable, __file__, "--generate", str(plan_file), phase],
+                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert proc.stdout is not None
+    cpu: dict[str, float] = {}
+    last = ""
+    for line in proc.stdout:
+        last = line.strip() or last
+        if last in ("measuring", "measured"):
+            cpu[last] = _cpu_seconds(server_pid)
+    if proc.wait() != 0:
+        raise RuntimeError(f"the load generator failed ({proc.returncode})")
+    result: dict[str, Any] = json.loads(last)
+    result["server_cpu_s"] = cpu["measured"] - cpu["measuring"]
+    return result
+
+
+def run_database(kind: str, url: str, data_dir: Path, fleet: Fleet) -> dict[str, Any]:
+    settings = Settings(data_dir=data_dir, database_url=url)  # as deployed
+    manage.db_upgrade(settings)
+    pids: list[int] = []
+    with uvicorn_server(settings, on_start=pids.append) as base, \
+            tempfile.TemporaryDirectory() as scratch:
+        plan = prepare(base, settings, fleet, Path(scratch))
+        plan_file = Path(scratch) / "plan.json"
+        plan_file.write_text(json.dumps(plan))
+        return {"fleet": run_phase(plan_file, "fleet", pids[0]),
+                "baseline": run_phase(plan_file, "baseline", pids[0])}
+
+
+def print_table(kind: str, fleet: Fleet, result: dict[str, Any], console: Console) -> None:
+    t = Table(title=f"{kind} · {fleet.robots} robots · {fleet.seconds:g} s open loop")
+    for col in ("route", "offered/s", "achieved/s", "p50 ms", "p99 ms", "max ms", "errors"):
+        t.add_column(col, justify="left" if col == "route" else "right")
+    offered = fleet.offered()
+    rows = [(r, offered[r], result["fleet"]["routes"].get(r)) for r in ROUTES]
+    rows.append(("health (baseline)", sum(offered.values()),
+                 result["baseline"]["routes"].get("health")))
+    for route, rate, m in rows:
+        if m is None:
+            continue
+        t.add_row(route, f"{rate:.1f}", f"{m['achieved_per_s']:.1f}", f"{m['p50_ms']:.1f}",
+                  f"{m['p99_ms']:.1f}", f"{m['max_ms']:.0f}",
+                  f"{m['errors']}" + (f" {m['error_codes']}" if m["errors"] else ""))
+    console.print(t)
+    f, b = result["fleet"], result["baseline"]
+
+    def cpu(r: dict[str, Any], key: str) -> str:
+        return f"{r[key] / r['seconds']:.0%}"
+
+    console.print(f"  server CPU {cpu(f, 'server_cpu_s')} of a core (baseline "
+                  f"{cpu(b, 'server_cpu_s')}); load generator {cpu(f, 'generator_cpu_s')} "
+                  f"({cpu(b, 'generator_cpu_s')}); "
+                  f"SSE delay p50 {f['sse']['p50_ms']:.0f} ms, p99 {f['sse']['p99_ms']:.0f} ms, "
+                  f"max {f['sse']['max_ms']:.0f} ms over {f['sse']['events']} events")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--robots", type=int, action="append")
+    p.add_argument("--db", action="append", choices=("sqlite", "postgresql"))
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument("--generate", nargs=2, metavar=("PLAN", "PHASE"), help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.generate:
+        plan = json.loads(Path(args.generate[0]).read_text())
+        print(json.dumps(asyncio.run(generate(plan, args.generate[1]))))
+        return
+    console = Console()
+    results: dict[str, Any] = {"machine": machine(), "runs": []}
+    for kind in args.db or ["sqlite", "postgresql"]:
+        for robots in args.robots or [8, 32, 64]:
+            fleet = Fleet(robots, args.seconds)
+            with tempfile.TemporaryDirectory() as root, database(kind, Path(root)) as (url, _):
+                result = run_database(kind, url, Path(root) / "data", fleet)
+            print_table(kind, fleet, result, console)
+            results["runs"].append({"database": kind, "config": asdict(fleet), **result})
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "fleet.json").write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,37 @@
+"""benchmarks/fleet.py against SQLite with two robots for a few seconds: the load arrives
+open loop, every scheduled request is sent whatever the server's answers, and the JSON holds
+each route, the baseline, the CPU times and the viewers' event delays. Speed is judged by
+the benchmark itself, never here: a busy machine may answer slowly, or 503."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_a_short_fleet_run_sends_every_scheduled_request_and_writes_its_json(
+        tmp_path: Path) -> None:
+    seconds = 2.0
+    done = subprocess.run([sys.executable, "benchmarks/fleet.py", "--robots", "2", "--db",
+                           "sqlite", "--seconds", str(seconds), "--out", str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "sqlite · 2 robots" in done.stdout
+    results = json.loads((tmp_path / "fleet.json").read_text())
+    [run] = results["runs"]
+    assert run["database"] == "sqlite" and run["config"]["robots"] == 2
+    routes = run["fleet"]["routes"]
+    # Open loop: as many requests as the rates ask for, in the measured window.
+    for route, rate in (("robot state", 20.0), ("robot commands", 20.0),
+                        ("lease heartbeat", 8.0), ("job claim", 8.0)):
+        assert abs(routes[route]["sent"] - rate * seconds) <= 2, (route, routes[route])
+        assert routes[route]["ok"] + routes[route]["errors"] == routes[route]["sent"]
+    health = run["baseline"]["routes"]["health"]
+    assert abs(health["sent"] - 56.0 * seconds) <= 2
+    for phase in ("fleet", "baseline"):
+        assert run[phase]["server_cpu_s"] > 0 and run[phase]["generator_cpu_s"] > 0
+    assert run["fleet"]["sse"]["events"] >= 0
