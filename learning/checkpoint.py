@@ -57,6 +57,10 @@ class RobotLayout:
         return [i for i, n in enumerate(joints)
                 if not n.endswith("_gripper") and n != "torso_lift"]
 
+    def arm_indices_of(self, side: str) -> list[int]:
+        """The arm joints of one side (`control.robot.description.ARM_SIDES`)."""
+        return [i for i in self.arm_indices if self.action_names[i].startswith(f"{side}_")]
+
     def to_dict(self) -> dict[str, Any]:
         return {"action_names": list(self.action_names),
                 "joint_lower": self.joint_lower.tolist(), "joint_upper": self.joint_upper.tolist()}

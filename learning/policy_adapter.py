@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from control.robot.description import ARM_SIDES
 from control.tasks.base import Observation
 from learning.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from learning.config import resolve_device
@@ -24,6 +25,7 @@ class DiffusionPolicy:
             raise ValueError(f"doubt_samples must be at least 1, got {doubt_samples}")
         self.doubt_samples = doubt_samples
         self.last_doubt: float | None = None
+        self.last_doubt_arm: str | None = None  # the arm whose samples spread most
         self.checkpoint = checkpoint
         self.device = resolve_device(device)
         self.model = checkpoint.build_model(self.device)
@@ -77,8 +79,20 @@ class DiffusionPolicy:
         return np.concatenate(parts)
 
     def infer(self, history: Sequence[Observation]) -> np.ndarray:
-        chunk, self.last_doubt = self.infer_many([(history, self.generator)])[0]
-        return chunk
+        chunks = self._sample_many([(history, self.generator)])[0]
+        self._doubt_of(chunks)
+        return np.asarray(chunks[0])
+
+    def _doubt_of(self, chunks: np.ndarray) -> None:
+        """The spread of the samples (K, H, A) as `last_doubt`, and the arm whose actions
+        spread most as `last_doubt_arm` (what a help request names)."""
+        if len(chunks) < 2:
+            self.last_doubt, self.last_doubt_arm = None, None
+            return
+        robot, horizon = self.checkpoint.robot, self.config.action_horizon
+        self.last_doubt = doubt(chunks, robot.arm_indices, horizon)
+        self.last_doubt_arm = max(ARM_SIDES, key=lambda side: doubt(
+            chunks, robot.arm_indices_of(side), horizon))
 
     def infer_with_prefix(self, history: Sequence[Observation], prefix: np.ndarray,
                           weights: np.ndarray) -> np.ndarray:
@@ -113,9 +127,8 @@ class DiffusionPolicy:
         joints = len(self._lower)
         chunks[..., :joints] = np.clip(chunks[..., :joints], self._lower, self._upper)
         committed = int((weight >= 1.0).sum())
-        self.last_doubt = (doubt(chunks[:, committed:], self.checkpoint.robot.arm_indices,
-                                 self.config.action_horizon)
-                           if samples > 1 and committed < horizon else None)
+        # Over the actions after the committed ones, where the samples are free to differ.
+        self._doubt_of(chunks[:, committed:] if committed < horizon else chunks[:1])
         return np.asarray(chunks[0])
 
     def infer_many(self, requests: Sequence[tuple[Sequence[Observation], torch.Generator]]
@@ -123,6 +136,14 @@ class DiffusionPolicy:
         """One forward pass for the observation histories of several episodes, each
         sampled with its own generator (as `infer` would have sampled it alone, up to the
         floating-point order of the batched pass): their chunks and doubts, in order."""
+        k = self.doubt_samples
+        return [(c[0], doubt(c, self.checkpoint.robot.arm_indices, self.config.action_horizon)
+                 if k > 1 else None) for c in self._sample_many(requests)]
+
+    def _sample_many(self, requests: Sequence[tuple[Sequence[Observation], torch.Generator]]
+                     ) -> np.ndarray:
+        """``doubt_samples`` chunks for each request, one forward pass: (R, K, H, A),
+        denormalised, joints clipped to their limits."""
         inputs = [self._inputs(history) for history, _ in requests]
         k = self.doubt_samples
         x = torch.cat([torch.from_numpy(obs)[None].expand(k, -1, -1) for obs, _ in inputs])
@@ -136,8 +157,7 @@ class DiffusionPolicy:
             sample.double().cpu().numpy()).reshape(len(requests), k, *sample.shape[1:])
         joints = len(self._lower)
         chunks[..., :joints] = np.clip(chunks[..., :joints], self._lower, self._upper)
-        return [(c[0], doubt(c, self.checkpoint.robot.arm_indices, self.config.action_horizon)
-                 if k > 1 else None) for c in chunks]
+        return np.asarray(chunks)
 
     def _inputs(self, history: Sequence[Observation]
                 ) -> tuple[np.ndarray, dict[str, torch.Tensor]]:

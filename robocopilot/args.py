@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 
 class UsageError(Exception):
@@ -69,6 +70,14 @@ def unit_interval(text: str) -> float:
     if not 0.0 <= value <= 1.0:
         raise argparse.ArgumentTypeError(f"must be between 0 and 1, got {text!r}")
     return value
+
+
+def round_and_policy(text: str) -> tuple[Path, Path]:
+    """ROUND_DIR=CHECKPOINT: a round's episodes and the policy that drove them."""
+    folder, sep, checkpoint = text.partition("=")
+    if not sep or not folder or not checkpoint:
+        raise argparse.ArgumentTypeError(f"expected ROUND_DIR=CHECKPOINT, got {text!r}")
+    return Path(folder), Path(checkpoint)
 
 
 OBS_HELP = ("what the policy observes: state (the simulator's object poses; simulation "

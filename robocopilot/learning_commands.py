@@ -14,7 +14,9 @@ from robocopilot.args import (
     UsageError,
     add_obs,
     non_negative_int,
+    positive_float,
     positive_int,
+    round_and_policy,
     seed,
     unit_interval,
 )
@@ -100,6 +102,25 @@ def add_commands(sub: Any) -> None:
                    help="s before a take-over in which a request counts as right")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_calibrate_help)
+
+    p = sub.add_parser("help-signals", help="which signal should make the copilot ask for "
+                       "help: candidates on recorded DAgger rounds, calibrated, then measured "
+                       "on held-out rounds (ROC)")
+    p.add_argument("--calibration", type=round_and_policy, action="append", required=True,
+                   metavar="ROUND_DIR=CHECKPOINT",
+                   help="a round's episodes and the policy that drove them (repeatable)")
+    p.add_argument("--held-out", type=round_and_policy, action="append", required=True,
+                   metavar="ROUND_DIR=CHECKPOINT")
+    p.add_argument("--window", type=positive_float, default=2.0,
+                   help="s before a take-over in which a request counts as right")
+    p.add_argument("--max-false-alarms", type=unit_interval, default=0.10)
+    p.add_argument("--samples", type=positive_int, default=4,
+                   help="chunks sampled per step for the spread")
+    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--out", type=Path, required=True,
+                   help="signals (kept: a stopped run goes on), results.json, roc.png")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_help_signals)
 
     p = sub.add_parser("worker", help="train jobs from the server's queue")
     p.add_argument("--server", required=True, help="e.g. http://127.0.0.1:8420")
@@ -228,6 +249,20 @@ def _cmd_teach(args: argparse.Namespace) -> int:
         raise UsageError(f"--finetune-lr must be positive, got {args.finetune_lr}")
     try:
         return teach_report.run(args)
+    except (DatasetError, CheckpointError, ValueError) as e:
+        raise UsageError(str(e)) from None
+
+
+def _cmd_help_signals(args: argparse.Namespace) -> int:
+    from learning.checkpoint import CheckpointError
+    from learning.dataset import DatasetError
+    from robocopilot import help_report
+
+    for folder, checkpoint in [*args.calibration, *args.held_out]:
+        if not folder.is_dir() or not checkpoint.is_file():
+            raise UsageError(f"{folder}={checkpoint}: a round folder and a checkpoint file")
+    try:
+        return help_report.run(args)
     except (DatasetError, CheckpointError, ValueError) as e:
         raise UsageError(str(e)) from None
 

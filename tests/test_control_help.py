@@ -35,6 +35,7 @@ class UnsureAfter:
         self.inner = ExpertPolicy(make_task("pick"), models.follower())
         self.after = after
         self.last_doubt: float | None = None
+        self.last_doubt_arm: str | None = None
 
     @property
     def obs_horizon(self) -> int:
@@ -46,6 +47,7 @@ class UnsureAfter:
 
     def infer(self, history: Sequence[Observation]) -> np.ndarray:
         self.last_doubt = HIGH if history[-1].time >= self.after else LOW
+        self.last_doubt_arm = "right"
         return self.inner.infer(history)
 
 
@@ -102,7 +104,8 @@ def test_the_copilot_asks_the_operator_answers_and_the_threshold_is_learned(
     for s in summaries:
         assert s.help_requests >= 1 and s.interventions >= 1
         assert s.interventions_after_help == s.interventions  # every take-over was asked for
-        assert any(a.startswith("help:") for a in s.alerts)
+        assert any(a.startswith("help: the policy is unsure of the right arm (doubt 0.500 rad, "
+                            "5.0× the help threshold 0.100)") for a in s.alerts), s.alerts
         episode = load_episode(Path(s.saved or ""))
         doubts = episode.steps["policy_doubt"].reshape(-1)
         source, t = episode.steps["source"], episode.steps["t"]
@@ -129,6 +132,8 @@ def test_a_checkpoint_reports_its_doubt_when_asked_to_sample_several(tmp_path: P
     chunk = unsure.infer(history)
     assert chunk.shape == (16, 20)
     assert unsure.last_doubt is not None and unsure.last_doubt > 0  # barely trained: scattered
+    # The arm it names spreads as much as the doubt says (the doubt is over both arms).
+    assert unsure.last_doubt_arm in ("left", "right") and plain.last_doubt_arm is None
     with pytest.raises(ValueError, match="doubt_samples"):
         load_policy(ckpt, device="cpu", doubt_samples=0)
     env.sim.close()

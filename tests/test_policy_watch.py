@@ -31,8 +31,10 @@ def test_no_fallback_is_reported_while_the_policy_does_not_drive() -> None:
 def test_help_is_asked_once_per_crossing_while_driving() -> None:
     w = PolicyWatch(0.1)
     assert w.help(0.0, True, 0.05) is None
-    message = w.help(0.1, True, 0.2)
-    assert message is not None and "0.200" in message and w.help_requested
+    message = w.help(0.1, True, 0.2, "left")
+    # It says which arm, and how unsure against the threshold.
+    assert message == ("the policy is unsure of the left arm (doubt 0.200 rad, 2.0× the help "
+                       "threshold 0.100): take over?") and w.help_requested
     assert w.help(0.2, True, 0.3) is None  # the request stands
     assert w.help(0.3, False, 0.3) is None and not w.help_requested  # a person took over
     assert w.help(0.4, True, 0.3) is not None

@@ -77,7 +77,8 @@ class PolicyRate:
             step = runner.take_step()
         chunk = runner.current_chunk() if runner is not None else None
         doubt = chunk.doubt if chunk is not None and chunk.doubt is not None else float("nan")
-        message = self._watch.help(now, mode is Mode.POLICY, doubt)
+        message = self._watch.help(now, mode is Mode.POLICY, doubt,
+                                   chunk.doubt_arm if chunk is not None else None)
         if message is not None:
             self._alert(now, "help", message)
         if self.on_observation is not None:

@@ -31,8 +31,10 @@ class PolicyWatch:
             self._fallback = ""
         return None
 
-    def help(self, now: float, driving: bool, doubt: float) -> str | None:
-        """The help request when the doubt has just crossed the threshold."""
+    def help(self, now: float, driving: bool, doubt: float, arm: str | None = None
+             ) -> str | None:
+        """The help request when the doubt has just crossed the threshold: which arm the
+        policy is unsure of (``arm``, when it says) and how unsure, against the threshold."""
         threshold = self.help_threshold
         asking = threshold is not None and driving and not math.isnan(doubt) and doubt > threshold
         started = asking and not self.help_requested
@@ -41,4 +43,6 @@ class PolicyWatch:
             return None
         assert threshold is not None
         self.help_requests.append(now)
-        return f"the policy is unsure (doubt {doubt:.3f} rad > {threshold:.3f}): take over?"
+        which = f" of the {arm} arm" if arm else ""
+        return (f"the policy is unsure{which} (doubt {doubt:.3f} rad, {doubt / threshold:.1f}× "
+                f"the help threshold {threshold:.3f}): take over?")

@@ -50,8 +50,9 @@ class ActionChunk:
     dt: float
     actions: np.ndarray
     # The policy's own doubt about this chunk (e.g. the spread of several samples, rad);
-    # None when the policy does not say.
+    # None when the policy does not say. And the arm it doubts most (ARM_SIDES), if it says.
     doubt: float | None = None
+    doubt_arm: str | None = None
 
     def at(self, t: float) -> np.ndarray:
         """Linear interpolation between the chunk's actions (clamped at its start)."""
@@ -157,7 +158,7 @@ class ChunkSchedule:
         old = self.chunk
         if self.mode == "sync" and self._waiting:
             # The robot held since the request: the chunk starts from here.
-            chunk = ActionChunk(now, chunk.dt, chunk.actions, chunk.doubt)
+            chunk = ActionChunk(now, chunk.dt, chunk.actions, chunk.doubt, chunk.doubt_arm)
             self._waiting = False
         if self.mode == "rtc" and old is not None:
             self._previous, self._switched_at = old, now

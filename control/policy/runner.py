@@ -216,6 +216,7 @@ class PolicyRunner:
                 actions = np.asarray(self.policy.infer(history), dtype=float)
             # Read on the thread that ran infer, before anything else can ask again.
             doubt = getattr(self.policy, "last_doubt", None)
+            arm = getattr(self.policy, "last_doubt_arm", None)
         except Exception as exc:  # a crashing policy must not take the loop with it
             return None, f"policy raised {type(exc).__name__}: {exc}"
         if actions.ndim != 2 or actions.shape[1] != self.action_size or len(actions) == 0:
@@ -227,7 +228,7 @@ class PolicyRunner:
         if np.any(joints < self._lower - m) or np.any(joints > self._upper + m):
             return None, "chunk leaves the joint limits"
         return ActionChunk(t0, self.policy.action_dt, actions,
-                           None if doubt is None else float(doubt)), ""
+                           None if doubt is None else float(doubt), arm), ""
 
     def _accept(self, chunk: ActionChunk | None, error: str, generation: int, now: float
                 ) -> None:
