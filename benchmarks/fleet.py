@@ -4,16 +4,20 @@ PostgreSQL side by side.
 A lab's fleet puts a steady load on the server whatever its answers: R robots each report
 their state at 10 Hz and poll for commands at 10 Hz (the control process's link), 8
 workers heartbeat their leases and try to claim a job at 1 Hz each, 8 console viewers hold
-the event stream open, and every robot uploads an episode a minute. Each request is sent
-at its scheduled time, answered or not (no closed loop that slows down with the server),
-and its latency counts from that time, so a server that falls behind shows it. The
-baseline, measured the same way right after: `GET /api/v1/health` alone at the fleet's
-whole request rate.
+the event stream open, and every robot uploads an episode a minute. The rates are fixed:
+a server that falls behind shows it as a rate achieved below the one offered and in the
+latencies. The baseline, measured the same way right after, by the same processes:
+`GET /api/v1/health` alone at the fleet's whole request rate.
 
-The load comes from a separate process, whose CPU time is reported beside the server's;
-both share the machine's cores. Per route: the rate offered and achieved, p50, p99 and the
-largest latency, errors; the server's CPU; and for the viewers, how long a robot's state
-took from its report to their event stream.
+The robots' links come from a compiled load tool, `hey` (Debian's package), one process per
+robot and route: a robot's link sends one request at a time (control.link.server), so each
+is a closed loop held to its rate, its latency counted from when it was sent. The workers,
+the viewers and the uploads, a few dozen requests a second, come from this script's own
+process, each request sent at its scheduled time whether or not the last was answered,
+its latency counted from that time. Every generating process's CPU time is reported
+beside the server's; they all share the machine's cores. Per route: the rate offered and
+achieved, p50, p99 and the largest latency, errors; the server's CPU; and for the
+viewers, how long a robot's state took from its report to their event stream.
 
 Usage: python benchmarks/fleet.py [--robots 8 --robots 32 --robots 64] [--db sqlite]
        [--db postgresql] [--seconds 20] [--out benchmarks/results]
@@ -27,6 +31,7 @@ import json
 import math
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -129,11 +134,54 @@ def prepare(base: str, settings: Settings, fleet: Fleet, scratch: Path) -> dict[
             leases.append((job["id"], job["lease"]))
     archives = [str(_episode_archive(scratch, session_id, i)) for i in range(fleet.uploads)]
     return {"base": base, "tokens": {r.value: t for r, t in tokens.items()}, "robots": robots,
-            "leases": leases, "archives": archives, "fleet": asdict(fleet)}
+            "leases": leases, "archives": archives, "fleet": asdict(fleet),
+            "scratch": str(scratch)}
 
 
 # ---------------------------------------------------------------------------------------
-# The load generator (its own process)
+# The load generator (its own process, and its hey children)
+
+HEY = "hey"
+
+
+@dataclass
+class Link:
+    """One robot's link on one route, driven by hey: a closed loop held to ``rate``."""
+    route: str
+    proc: subprocess.Popen[bytes]
+    output: Path
+    launched: float  # loop time
+
+    def rows(self, start: float, end: float) -> list[tuple[float, int]]:
+        """(latency s, status) of the requests hey sent in [start, end) (loop time)."""
+        self.proc.wait()
+        rows = []
+        # response-time,DNS+dialup,DNS,Request-write,Response-delay,Response-read,status-code,offset
+        for line in self.output.read_text().splitlines()[1:]:
+            fields = line.split(",")
+            sent = self.launched + float(fields[7])
+            if start <= sent < end:
+                rows.append((float(fields[0]), int(fields[6])))
+        return rows
+
+
+def launch_link(route: str, url: str, method: str, token: str | None, body: Path | None,
+                rate: float, seconds: float, output: Path, launched: float) -> Link:
+    if shutil.which(HEY) is None:
+        raise SystemExit("the fleet benchmark drives its robots with hey: apt-get install hey")
+    cmd = [HEY, "-z", f"{seconds:.3f}s", "-c", "1", "-q", f"{rate:g}", "-m", method,
+           "-t", "30", "-o", "csv", "-disable-compression"]
+    if token:
+        cmd += ["-H", f"Authorization: Bearer {token}"]
+    if body is not None:
+        cmd += ["-T", "application/json", "-D", str(body)]
+    with output.open("wb") as out:
+        proc = subprocess.Popen([*cmd, url], stdout=out, stderr=subprocess.DEVNULL)
+    return Link(route, proc, output, launched)
+
+
+def _cpu_of(pids: list[int]) -> float:
+    return sum(_cpu_seconds(pid) for pid in pids)
 
 
 async def _stream(start: float, period: float, phase: float, until: float,
@@ -177,6 +225,7 @@ async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
     base, tokens = plan["base"], plan["tokens"]
     headers = {role: {"Authorization": f"Bearer {t}"} for role, t in tokens.items()}
     archives = [Path(p).read_bytes() for p in plan["archives"]]
+    scratch = Path(plan["scratch"])
     records: dict[str, list[tuple[float, int]]] = {}
     limits = httpx.Limits(max_connections=512, max_keepalive_connections=512)
     client = httpx.AsyncClient(base_url=base + API, limits=limits, timeout=30)
@@ -190,7 +239,7 @@ async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
         out = records.setdefault(route, [])
 
         async def send(scheduled: float) -> None:
-            counted = scheduled >= measured_from
+            counted = measured_from <= scheduled < until
             try:
                 r = await client.request(method, path, headers=headers.get(role or "", {}),
                                          json=body() if body else None,
@@ -207,18 +256,33 @@ async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
     measured_from = start + fleet.warmup
     until = measured_from + fleet.seconds
     streams = []
+    links: list[Link] = []
+    state_file = scratch / "state.json"
+    state_file.write_text(json.dumps({"mode": "policy", "in_control": "policy",
+                                      "loop_hz": 500.0, "alerts": []}))
+
+    def link(route: str, path: str, role: str | None, body: Path | None, rate: float,
+             i: int) -> None:
+        now = loop.time()
+        links.append(launch_link(route, base + API + path, "GET" if role is None else "POST",
+                                 tokens[role] if role else None, body, rate,
+                                 until - now + 1.0, scratch / f"{phase}-{route}-{i}.csv", now))
+
+    # The robots' links: the same processes and rates in both phases, so that the baseline
+    # differs from the fleet only in what is asked.
+    for i, robot in enumerate(plan["robots"]):
+        if phase == "baseline":
+            link("health", "/health", None, None, fleet.state_hz, 2 * i)
+            link("health", "/health", None, None, fleet.command_hz, 2 * i + 1)
+        else:
+            link("robot state", f"/robots/{robot}/heartbeat", "control", state_file,
+                 fleet.state_hz, i)
+            link("robot commands", f"/robots/{robot}/commands/next", "control", None,
+                 fleet.command_hz, i)
+    others = fleet.workers * 2 * fleet.worker_hz + fleet.offered()["episode upload"]
     if phase == "baseline":
-        rate = sum(fleet.offered().values())
-        streams.append((1.0 / rate, 0.0, sender("health", "GET", "/health", None)))
+        streams.append((1.0 / others, 0.0, sender("health", "GET", "/health", None)))
     else:
-        state = {"mode": "policy", "in_control": "policy", "loop_hz": 500.0, "alerts": []}
-        for i, robot in enumerate(plan["robots"]):
-            offset = i / max(1, fleet.robots)  # spread over the period, as clocks are
-            streams.append((1 / fleet.state_hz, offset / fleet.state_hz, sender(
-                "robot state", "POST", f"/robots/{robot}/heartbeat", "control",
-                body=lambda: state)))
-            streams.append((1 / fleet.command_hz, offset / fleet.command_hz, sender(
-                "robot commands", "POST", f"/robots/{robot}/commands/next", "control")))
         for i, (job, lease) in enumerate(plan["leases"]):
             offset = i / max(1, fleet.workers)
             streams.append((1 / fleet.worker_hz, offset / fleet.worker_hz, sender(
@@ -236,26 +300,34 @@ async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
     delays: list[float] = []
     viewers = ([asyncio.create_task(_viewer(base, tokens["viewer"], stop, counting, delays))
                 for _ in range(fleet.viewers)] if phase == "fleet" else [])
+    pids = [ln.proc.pid for ln in links]
+    marks: dict[str, float] = {}
+
+    def cpu_now() -> float:
+        own = resource.getrusage(resource.RUSAGE_SELF)
+        return own.ru_utime + own.ru_stime + _cpu_of(pids)
+
     async def measuring() -> None:
         await asyncio.sleep(max(0.0, measured_from - loop.time()))
-        marks["cpu0"] = resource.getrusage(resource.RUSAGE_SELF)
+        marks["cpu0"] = cpu_now()
         counting.set()
         print("measuring", flush=True)  # the parent reads the server's CPU from here
         await asyncio.sleep(max(0.0, until - loop.time()))
+        marks["cpu1"] = cpu_now()  # the window's, not the backlog's after it
         counting.clear()
         print("measured", flush=True)
 
-    marks: dict[str, Any] = {}
     await asyncio.gather(measuring(),
                          *(_stream(start, p, ph, until, send, tasks) for p, ph, send in streams))
     if tasks:
         await asyncio.wait(list(tasks), timeout=30)
-    cpu1, cpu0 = resource.getrusage(resource.RUSAGE_SELF), marks["cpu0"]
     stop.set()
     for v in viewers:
         v.cancel()
     await asyncio.gather(*viewers, return_exceptions=True)
     await client.aclose()
+    for ln in links:
+        records.setdefault(ln.route, []).extend(ln.rows(measured_from, until))
     elapsed = fleet.seconds
     routes = {}
     for route, rows in records.items():
@@ -268,7 +340,7 @@ async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
             "error_codes": sorted({code for _, code in rows if not 200 <= code < 300})}
     sse = [d * 1e3 for d in delays]
     return {"routes": routes, "seconds": elapsed,
-            "generator_cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
+            "generator_cpu_s": marks["cpu1"] - marks["cpu0"],
             "sse": {"events": len(sse), "p50_ms": percentile(sse, 50),
                     "p99_ms": percentile(sse, 99), "max_ms": max(sse) if sse else float("nan")}}
 

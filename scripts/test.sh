@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Sets up and runs the whole test suite: installs the system services the tests start
-# themselves where missing (PostgreSQL, Chromium, nginx, docker-compose; Debian packages,
+# themselves where missing (PostgreSQL, Chromium, nginx, docker-compose, hey; Debian packages,
 # as root), creates/updates .venv, then lint, types and tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,6 +15,8 @@ command -v chromium >/dev/null || missing+=(chromium)
 command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || missing+=(nginx)
 # The compose file is validated with docker-compose (no engine needed for that).
 command -v docker-compose >/dev/null || missing+=(docker-compose)
+# The fleet benchmark's robots are driven by a compiled load tool (its smoke test runs it).
+command -v hey >/dev/null || missing+=(hey)
 if [ ${#missing[@]} -gt 0 ]; then
   apt-get update && apt-get install -y "${missing[@]}"
 fi

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import os
 import re
@@ -21,7 +22,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
-from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
+from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
@@ -50,6 +51,7 @@ from server.db import make_engine, session_factory, writing
 from server.events import Broker
 from server.frames import FrameStore
 from server.jobs import JobNotFound, JobStore
+from server.live import CommandHints, LiveRobots
 from server.migrate import alembic_config
 from server.models import Role
 from server.queue import QueueError, QueuePolicy
@@ -120,6 +122,17 @@ def bootstrap_admin(settings: Settings, factory: sessionmaker[Session]) -> None:
     log.warning("no admin token existed: created one, saved in %s", path)
 
 
+async def flush_live(live: LiveRobots, every: float) -> None:
+    """Writes the robots' reports behind them (server.live), until cancelled. A flush
+    that fails (the database away) is retried with the next: the reports wait in memory."""
+    while True:
+        await asyncio.sleep(every)
+        try:
+            await anyio.to_thread.run_sync(live.flush)
+        except SQLAlchemyError as e:
+            log.warning("robot states not written yet: %s", e)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
 
@@ -137,15 +150,25 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.sessions = factory
             app.state.store = store = ArtifactStore(settings.artifacts_dir)
             store.open()
+            app.state.tokens = auth.TokenCache(settings.token_cache_seconds)
             app.state.login_limiter = LoginLimiter(settings.login_max_failures,
                                                    settings.login_window_seconds)
-            app.state.broker = Broker(settings.sse_queue_size, loop=asyncio.get_running_loop())
+            app.state.broker = broker = Broker(settings.sse_queue_size,
+                                               loop=asyncio.get_running_loop())
+            app.state.live = live = LiveRobots(factory)
+            app.state.hints = hints = CommandHints(settings.command_recheck_seconds)
+            broker.listen("command", lambda command: hints.issued(command["robot_id"]))
+            flusher = asyncio.create_task(flush_live(live, settings.live_flush_seconds))
             app.state.frames = FrameStore()
             app.state.jobs = JobStore(factory, QueuePolicy(
                 lease=timedelta(seconds=settings.lease_seconds),
                 backoff=timedelta(seconds=settings.backoff_seconds),
                 backoff_max=timedelta(seconds=settings.backoff_max_seconds)))
             yield
+            flusher.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await flusher
+            await anyio.to_thread.run_sync(live.flush)  # the last reports
         finally:
             if store is not None:
                 store.close()

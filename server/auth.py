@@ -5,10 +5,14 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+import threading
+import time
+from collections.abc import Callable
 from datetime import datetime
+from typing import Generic, TypeVar
 
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from server.models import ApiToken, Operator, Role
 
@@ -40,8 +44,9 @@ def find_token(session: Session, secret: str) -> ApiToken | None:
     if not secret.startswith(TOKEN_PREFIX):
         return None
     digest = hash_token(secret)
-    token = session.scalar(select(ApiToken).where(ApiToken.token_hash == digest,
-                                                  ApiToken.revoked_at.is_(None)))
+    # The operator with it: its name is the caller's, and a lazy load would cost a query.
+    token = session.scalar(select(ApiToken).options(joinedload(ApiToken.operator))
+                           .where(ApiToken.token_hash == digest, ApiToken.revoked_at.is_(None)))
     # The index lookup already matched; compare again in constant time so the match itself
     # never depends on a short-circuiting string comparison.
     if token is None or not hmac.compare_digest(token.token_hash, digest):
@@ -64,3 +69,45 @@ def active_admins(session: Session) -> int:
 
 def revoke(token: ApiToken, now: datetime) -> None:
     token.revoked_at = now
+
+
+T = TypeVar("T")
+
+
+class TokenCache(Generic[T]):
+    """Valid tokens found recently, by their digest, so that a robot's twenty requests a
+    second do not each look its token up in the database. A token revoked through this
+    server process is forgotten at once (``forget``); one revoked behind its back (by
+    another server process, or in the database itself) is refused within ``ttl``
+    seconds. Unknown tokens are never cached: they go to the login limiter every time.
+    ``ttl`` 0 caches nothing."""
+
+    def __init__(self, ttl: float, max_entries: int = 10_000,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.ttl, self.max_entries, self._clock = ttl, max_entries, clock
+        self._found: dict[str, tuple[float, str, T]] = {}  # digest: (until, token id, value)
+        self._lock = threading.Lock()  # sync routes run on a thread pool
+
+    def get(self, digest: str) -> T | None:
+        entry = self._found.get(digest)
+        if entry is None:
+            return None
+        if entry[0] <= self._clock():
+            with self._lock:
+                self._found.pop(digest, None)
+            return None
+        return entry[2]
+
+    def put(self, digest: str, token_id: str, value: T) -> None:
+        if self.ttl <= 0:
+            return
+        with self._lock:
+            if len(self._found) >= self.max_entries:  # bounded: forget the oldest half
+                for key in list(self._found)[: self.max_entries // 2]:
+                    del self._found[key]
+            self._found[digest] = (self._clock() + self.ttl, token_id, value)
+
+    def forget(self, token_id: str) -> None:
+        with self._lock:
+            for key in [k for k, (_, tid, _) in self._found.items() if tid == token_id]:
+                del self._found[key]

@@ -1,19 +1,21 @@
 """Live events for the console: a broker with one bounded queue per subscriber. Publishing
 never waits: a subscriber whose queue is full loses its oldest events and is told how
-many, so a slow browser costs nothing to anyone else."""
+many, so a slow browser costs nothing to anyone else. An event is serialised once, when it
+is published, whatever the number of subscribers (a fleet's robot states arrive hundreds
+a second)."""
 
 from __future__ import annotations
 
 import asyncio
 import json
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 
 @dataclass(eq=False)  # identity: each one is a set member
 class Subscriber:
-    queue: asyncio.Queue[tuple[str, Any]]
+    queue: asyncio.Queue[str]  # frames, ready to send
     dropped: int = 0
 
 
@@ -22,27 +24,37 @@ class Broker:
     queue_size: int
     subscribers: set[Subscriber] = field(default_factory=set)
     loop: asyncio.AbstractEventLoop | None = None
+    # Told each event of a kind as it is published, in the publisher's thread: what in
+    # this process follows from it (a command published marks its robot's polls).
+    listeners: dict[str, list[Callable[[Any], None]]] = field(default_factory=dict)
 
-    def publish(self, kind: str, data: Any) -> None:
-        """Safe from any thread (sync routes run in a thread pool)."""
+    def listen(self, kind: str, listener: Callable[[Any], None]) -> None:
+        self.listeners.setdefault(kind, []).append(listener)
+
+    def publish(self, kind: str, data: Any, text: str | None = None) -> None:
+        """Safe from any thread (sync routes run in a thread pool). ``text``: ``data``
+        already as JSON, when the publisher has it."""
+        for listener in self.listeners.get(kind, ()):
+            listener(data)
         loop = self.loop
-        if loop is None or loop.is_closed():
+        if loop is None or loop.is_closed() or not self.subscribers:
             return
+        event = frame(kind, data) if text is None else frame_text(kind, text)
         try:
             running = asyncio.get_running_loop()
         except RuntimeError:
             running = None
         if running is loop:
-            self._deliver(kind, data)
+            self._deliver(event)
         else:
-            loop.call_soon_threadsafe(self._deliver, kind, data)
+            loop.call_soon_threadsafe(self._deliver, event)
 
-    def _deliver(self, kind: str, data: Any) -> None:
+    def _deliver(self, event: str) -> None:
         for sub in self.subscribers:
             if sub.queue.full():
                 sub.queue.get_nowait()
                 sub.dropped += 1
-            sub.queue.put_nowait((kind, data))
+            sub.queue.put_nowait(event)
 
     async def stream(self, keepalive_s: float = 15.0) -> AsyncIterator[str]:
         """Server-sent event frames for one subscriber until the client goes away."""
@@ -52,17 +64,22 @@ class Broker:
             yield "retry: 2000\n\n"
             while True:
                 try:
-                    kind, data = await asyncio.wait_for(sub.queue.get(), keepalive_s)
+                    event = await asyncio.wait_for(sub.queue.get(), keepalive_s)
                 except TimeoutError:
                     yield ": keepalive\n\n"
                     continue
                 if sub.dropped:
                     yield frame("lagged", {"dropped": sub.dropped})
                     sub.dropped = 0
-                yield frame(kind, data)
+                yield event
         finally:
             self.subscribers.discard(sub)
 
 
 def frame(kind: str, data: Any) -> str:
-    return f"event: {kind}\ndata: {json.dumps(data, default=str, separators=(',', ':'))}\n\n"
+    return frame_text(kind, json.dumps(data, default=str, separators=(",", ":")))
+
+
+def frame_text(kind: str, text: str) -> str:
+    """``text``: one line of JSON."""
+    return f"event: {kind}\ndata: {text}\n\n"

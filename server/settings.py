@@ -51,10 +51,19 @@ class Settings(BaseSettings):
     # connection (one already open stays so until it closes).
     view_token_seconds: float = Field(default=300.0, gt=0)
     sse_queue_size: int = Field(default=256, gt=0, description="events buffered per client")
+    # The robots' state reports are kept in memory and written this often (server.live);
+    # a command poll that finds no command committed through this process reads the
+    # database at most this often (commands committed through another server process).
+    live_flush_seconds: float = Field(default=1.0, gt=0)
+    command_recheck_seconds: float = Field(default=1.0, ge=0)
     # Failed logins: an address that presents this many unknown tokens within the window
     # gets 429 for tokens it has not already used successfully (server/ratelimit.py).
     login_max_failures: int = Field(default=20, ge=1)
     login_window_seconds: float = Field(default=60.0, gt=0)
+    # Valid tokens are remembered this long (server.auth.TokenCache): one revoked through
+    # this server is refused at once, one revoked through another server process (or in the
+    # database itself) within this many seconds. 0: every request looks its token up.
+    token_cache_seconds: float = Field(default=5.0, ge=0)
     # The lab's own training presets (a TOML file, contract.training_presets), offered
     # beside the built-in ones.
     training_presets: Path | None = None

@@ -172,11 +172,13 @@ def wait_while_moving(done: Callable[[], bool], progress: Callable[[], object], 
 
 def tree_size(root: Path) -> tuple[int, int]:
     """Files and bytes under ``root`` (0, 0 when it does not exist): a recorder's progress."""
+    # os.walk, not rglob: the recorder renames and removes folders while this walks them,
+    # and os.walk skips a folder that is gone where rglob raises.
     sizes = []
-    for path in root.rglob("*") if root.exists() else ():
-        with contextlib.suppress(FileNotFoundError):  # the recorder renames as it goes
-            if path.is_file():
-                sizes.append(path.stat().st_size)
+    for folder, _, files in os.walk(root):
+        for name in files:
+            with contextlib.suppress(FileNotFoundError):
+                sizes.append(os.stat(os.path.join(folder, name)).st_size)
     return len(sizes), sum(sizes)
 
 

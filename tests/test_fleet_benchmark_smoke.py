@@ -1,7 +1,8 @@
-"""benchmarks/fleet.py against SQLite with two robots for a few seconds: the load arrives
-open loop, every scheduled request is sent whatever the server's answers, and the JSON holds
-each route, the baseline, the CPU times and the viewers' event delays. Speed is judged by
-the benchmark itself, never here: a busy machine may answer slowly, or 503."""
+"""benchmarks/fleet.py against SQLite with two robots for a few seconds: the robots' links
+(hey) are held to their rates, the generator's own streams send every scheduled request
+whatever the server's answers, and the JSON holds each route, the baseline, the CPU times
+and the viewers' event delays. Speed is judged by the benchmark itself, never here: a
+busy machine may answer slowly, or 503."""
 
 from __future__ import annotations
 
@@ -25,13 +26,17 @@ def test_a_short_fleet_run_sends_every_scheduled_request_and_writes_its_json(
     [run] = results["runs"]
     assert run["database"] == "sqlite" and run["config"]["robots"] == 2
     routes = run["fleet"]["routes"]
-    # Open loop: as many requests as the rates ask for, in the measured window.
-    for route, rate in (("robot state", 20.0), ("robot commands", 20.0),
-                        ("lease heartbeat", 8.0), ("job claim", 8.0)):
+    # The robots' links (hey, one request at a time each) send at most their rate; the
+    # generator's own streams are open loop: exactly as many as the rates ask for.
+    for route, rate in (("robot state", 20.0), ("robot commands", 20.0)):
+        assert 0 < routes[route]["sent"] <= rate * seconds + 2, (route, routes[route])
+    for route, rate in (("lease heartbeat", 8.0), ("job claim", 8.0)):
         assert abs(routes[route]["sent"] - rate * seconds) <= 2, (route, routes[route])
-        assert routes[route]["ok"] + routes[route]["errors"] == routes[route]["sent"]
+    for r in routes.values():
+        assert r["ok"] + r["errors"] == r["sent"]
     health = run["baseline"]["routes"]["health"]
-    assert abs(health["sent"] - 56.0 * seconds) <= 2
+    assert 0 < health["sent"] <= 56.0 * seconds + 4
     for phase in ("fleet", "baseline"):
         assert run[phase]["server_cpu_s"] > 0 and run[phase]["generator_cpu_s"] > 0
-    assert run["fleet"]["sse"]["events"] >= 0
+    # Every viewer on the event stream saw the robots' states arrive.
+    assert run["fleet"]["sse"]["events"] > 0 and run["fleet"]["sse"]["p50_ms"] >= 0

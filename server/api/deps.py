@@ -1,15 +1,19 @@
-"""Typed dependencies: settings, sessions, the caller's token and role checks."""
+"""Typed dependencies: settings, sessions, the caller's token and role checks.
+
+Those that only read memory are ``async``: FastAPI runs a sync dependency on the thread
+pool, and on a busy server each such turn costs more than the work itself."""
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Query, Request, Security, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session, sessionmaker
+from starlette.concurrency import run_in_threadpool
 
 from server import auth
 from server.artifacts import ArtifactStore
@@ -17,17 +21,18 @@ from server.db import writing
 from server.events import Broker
 from server.frames import FrameStore
 from server.jobs import JobStore
+from server.live import CommandHints, LiveRobots
 from server.models import Role
 from server.ratelimit import LoginLimiter, retry_after_header
 from server.settings import Settings
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_factory(request: Request) -> sessionmaker[Session]:
+async def get_factory(request: Request) -> sessionmaker[Session]:
     factory: sessionmaker[Session] = request.app.state.sessions
     return factory
 
@@ -44,22 +49,32 @@ def get_writing_session(factory: Annotated[sessionmaker[Session], Depends(get_fa
         yield session
 
 
-def get_store(request: Request) -> ArtifactStore:
+async def get_store(request: Request) -> ArtifactStore:
     store: ArtifactStore = request.app.state.store
     return store
 
 
-def get_broker(request: Request) -> Broker:
+async def get_broker(request: Request) -> Broker:
     broker: Broker = request.app.state.broker
     return broker
 
 
-def get_frames(request: Request) -> FrameStore:
+async def get_frames(request: Request) -> FrameStore:
     frames: FrameStore = request.app.state.frames
     return frames
 
 
-def get_jobs(request: Request) -> JobStore:
+async def get_live(request: Request) -> LiveRobots:
+    live: LiveRobots = request.app.state.live
+    return live
+
+
+async def get_hints(request: Request) -> CommandHints:
+    hints: CommandHints = request.app.state.hints
+    return hints
+
+
+async def get_jobs(request: Request) -> JobStore:
     jobs: JobStore = request.app.state.jobs
     return jobs
 
@@ -73,6 +88,8 @@ StoreDep = Annotated[ArtifactStore, Depends(get_store)]
 BrokerDep = Annotated[Broker, Depends(get_broker)]
 JobsDep = Annotated[JobStore, Depends(get_jobs)]
 FramesDep = Annotated[FrameStore, Depends(get_frames)]
+LiveDep = Annotated[LiveRobots, Depends(get_live)]
+HintsDep = Annotated[CommandHints, Depends(get_hints)]
 
 bearer = HTTPBearer(auto_error=False, description="an API token: robocopilot token create")
 
@@ -84,21 +101,46 @@ class Principal:
     name: str  # the operator's name when the token belongs to one, else the token's
 
 
+async def get_token_cache(request: Request) -> auth.TokenCache[Principal]:
+    cache: auth.TokenCache[Principal] = request.app.state.tokens
+    return cache
+
+
+TokenCacheDep = Annotated[auth.TokenCache[Principal], Depends(get_token_cache)]
+
+
 def _unauthorized(detail: str) -> HTTPException:
     return HTTPException(status.HTTP_401_UNAUTHORIZED, detail,
                          headers={"WWW-Authenticate": "Bearer"})
+
+
+def _secret(credentials: HTTPAuthorizationCredentials | None, token: str | None = None
+            ) -> str | None:
+    return credentials.credentials if credentials else token
+
+
+def _remembered(request: Request, secret: str | None) -> Principal | None:
+    """The principal of a token found valid within the cache's time, without a query."""
+    return request.app.state.tokens.get(auth.hash_token(secret)) if secret else None
 
 
 def _principal(request: Request, factory: sessionmaker[Session], secret: str | None
                ) -> Principal:
     if not secret:
         raise _unauthorized("missing bearer token")
+    cache: auth.TokenCache[Principal] = request.app.state.tokens
+    digest = auth.hash_token(secret)
+    found = cache.get(digest)
+    if found is not None:
+        return found
     # A short session of its own, closed before the route's transaction begins.
     with factory() as session:
         token = auth.find_token(session, secret)
         if token is not None:  # a valid token is never locked out (server/ratelimit.py)
             name = token.operator.name if token.operator is not None else token.name
-            return Principal(token.id, Role(token.role), name)
+            principal = Principal(token.id, Role(token.role), name)
+            cache.put(digest, token.id, principal)
+            return principal
     limiter: LoginLimiter = request.app.state.login_limiter
     address = request.client.host if request.client else "unknown"
     now = time.monotonic()
@@ -111,42 +153,50 @@ def _principal(request: Request, factory: sessionmaker[Session], secret: str | N
     raise _unauthorized("unknown or revoked token")
 
 
-def get_principal(request: Request, factory: FactoryDep,
-                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
-                  ) -> Principal:
+async def _resolve(request: Request, secret: str | None) -> Principal:
+    """From the cache on the event loop; else looked up in the database on the pool."""
+    found = _remembered(request, secret)
+    if found is not None:
+        return found
+    return await run_in_threadpool(_principal, request, request.app.state.sessions, secret)
+
+
+async def get_principal(request: Request,
+                        credentials: Annotated[HTTPAuthorizationCredentials | None,
+                                               Depends(bearer)],
+                        ) -> Principal:
     # Found already, before the body was read (server.api.guards.BoundedBodies).
     found = request.scope.get("state", {}).get("principal")
     if isinstance(found, Principal):
         return found
-    return _principal(request, factory, credentials.credentials if credentials else None)
+    return await _resolve(request, _secret(credentials))
 
 
-def authenticate(request: Request) -> Principal:
+async def authenticate(request: Request) -> Principal:
     """The request's principal from its bearer token, as `get_principal` finds it (401,
     429); for the guard that checks it before a body is read."""
     scheme, _, secret = request.headers.get("authorization", "").partition(" ")
-    return _principal(request, get_factory(request),
-                      secret.strip() if scheme.lower() == "bearer" else None)
+    return await _resolve(request, secret.strip() if scheme.lower() == "bearer" else None)
 
 
-def get_stream_principal(
+async def get_stream_principal(
         request: Request,
-        factory: FactoryDep,
         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
         token: Annotated[str | None, Query(description="for EventSource, which cannot "
                                                        "send headers")] = None,
 ) -> Principal:
-    return _principal(request, factory, credentials.credentials if credentials else token)
+    return await _resolve(request, _secret(credentials, token))
 
 
-def require(*roles: Role) -> Callable[[Principal], Principal]:
+def require(*roles: Role) -> Callable[[Principal], Awaitable[Principal]]:
     """A dependency admitting the given roles (and admin, which may do everything)."""
     allowed = frozenset(roles) | {Role.ADMIN}
     # As Security scopes, the roles appear in the operation's security requirement of the
     # OpenAPI document (3.1: role names for a non-OAuth scheme), which declares its 403.
     scopes = sorted(r.value for r in allowed)
 
-    def check(principal: Principal = Security(get_principal, scopes=scopes)) -> Principal:
+    async def check(principal: Principal = Security(get_principal, scopes=scopes)
+                    ) -> Principal:
         if principal.role not in allowed:
             raise HTTPException(status.HTTP_403_FORBIDDEN,
                                 f"role {principal.role.value} may not do this; needs one of "
@@ -166,7 +216,7 @@ ArtifactWriter = Annotated[Principal, Depends(require(Role.WORKER, Role.CONTROL)
 StreamReader = Annotated[Principal, Depends(get_stream_principal)]
 
 
-def json_body(request: Request) -> None:
+async def json_body(request: Request) -> None:
     """415 for a body that is not JSON on a route that reads JSON. A dependency of every
     API route, so that it runs once the route is found (a method the path does not take
     is a 405, whatever its body) and before the body is validated against the model."""

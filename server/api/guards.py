@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import inspect
 import re
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 from fastapi import HTTPException, status
-from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -59,7 +58,8 @@ class BoundedBodies:
     FastAPI reads and parses a JSON body before it runs a route's dependencies, so without
     this an unauthenticated client could make the server buffer and parse any amount (a
     50 MiB body to POST /jobs took 34 s and 1.2 GB to answer 401). Here the token is checked
-    first (in a worker thread: it is a database lookup), the declared Content-Length is held
+    first (a token found valid a moment ago from memory, any other in a worker thread: it is
+    a database lookup), the declared Content-Length is held
     against the route's cap, and the bytes as they stream in are counted against it too (a
     chunked body declares none). Uploads (`uploads`: method and path pattern) get the
     upload cap and stream to disk in their routes; every other body is JSON, under a small
@@ -69,7 +69,7 @@ class BoundedBodies:
 
     def __init__(self, app: ASGIApp, *, prefix: str, json_limit: int, upload_limit: int,
                  uploads: tuple[tuple[str, re.Pattern[str]], ...],
-                 authenticate: Callable[[Request], object]) -> None:
+                 authenticate: Callable[[Request], Awaitable[object]]) -> None:
         self.app, self.prefix = app, prefix
         self.json_limit, self.upload_limit, self.uploads = json_limit, upload_limit, uploads
         self.authenticate = authenticate
@@ -85,7 +85,7 @@ class BoundedBodies:
         request = Request(scope)
         limit = self.upload_limit if self.is_upload(scope) else self.json_limit
         try:
-            principal = await run_in_threadpool(self.authenticate, request)
+            principal = await self.authenticate(request)
             declared = request.headers.get("content-length")
             if declared is not None and declared.isdigit() and int(declared) > limit:
                 raise too_large(f"a body of {declared} bytes", limit)

@@ -141,8 +141,11 @@ def test_the_guard_stops_reading_a_streamed_body_at_the_cap() -> None:
     async def send(message: dict) -> None:
         raise AssertionError("the reader answers nothing")
 
+    async def someone(request: object) -> str:
+        return "someone"
+
     guard = BoundedBodies(reader, prefix="/api/v1/", json_limit=JSON_LIMIT,
-                          upload_limit=1 << 30, uploads=(), authenticate=lambda r: "someone")
+                          upload_limit=1 << 30, uploads=(), authenticate=someone)
     scope = {"type": "http", "method": "POST", "path": "/api/v1/jobs", "headers": [],
              "query_string": b""}
     anyio.run(guard, scope, receive, send)
@@ -160,7 +163,7 @@ def test_a_database_away_while_the_guard_checks_a_token_is_503_as_anywhere(
     from server.api import deps
     from server.app import create_app
 
-    def database_away(request: object) -> None:
+    async def database_away(request: object) -> None:
         raise OperationalError("SELECT", {}, Exception("the database system is shutting down"))
 
     monkeypatch.setattr(deps, "authenticate", database_away)

@@ -5,14 +5,19 @@ from __future__ import annotations
 
 from datetime import timedelta
 
-from fastapi import APIRouter, status
+from fastapi import APIRouter, Response, status
 from sqlalchemy import select
+from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from contract import view_token
 from server import round_driver
 from server.api.deps import (
     BrokerDep,
     ControlRole,
+    FactoryDep,
+    HintsDep,
+    LiveDep,
     OperatorRole,
     Reader,
     SessionDep,
@@ -31,6 +36,8 @@ from server.api.schemas import (
     RobotState,
     ViewTokenOut,
 )
+from server.db import writing
+from server.live import LiveRobots
 from server.models import (
     CommandKind,
     CommandStatus,
@@ -52,7 +59,8 @@ def _robot(session: SessionDep, robot_id: str) -> Robot:
 
 
 @router.post("/robots", summary="register a control process; idempotent by name")
-def register(body: RobotRegister, session: WriteSessionDep, _: ControlRole) -> RobotRegistered:
+def register(body: RobotRegister, session: WriteSessionDep, _: ControlRole, live: LiveDep
+             ) -> RobotRegistered:
     row = session.scalar(select(Robot).where(Robot.name == body.name))
     if row is None:
         row = Robot(name=body.name, backend=body.backend)
@@ -61,6 +69,7 @@ def register(body: RobotRegister, session: WriteSessionDep, _: ControlRole) -> R
     if row.view_key is None:
         row.view_key = view_token.new_key()
     session.commit()
+    live.remember(row)
     return RobotRegistered(**RobotOut.model_validate(row).model_dump(), view_key=row.view_key)
 
 
@@ -81,25 +90,31 @@ def view_login(robot_id: str, session: SessionDep, who: OperatorRole,
 
 
 @router.get("/robots")
-def list_robots(session: SessionDep, _: Reader) -> list[RobotOut]:
-    return [RobotOut.model_validate(r)
-            for r in session.scalars(select(Robot).order_by(Robot.name))]
+def list_robots(session: SessionDep, _: Reader, live: LiveDep) -> list[RobotOut]:
+    return [_with_live(live, r) for r in session.scalars(select(Robot).order_by(Robot.name))]
 
 
 @router.get("/robots/{robot_id}")
-def get_robot(robot_id: str, session: SessionDep, _: Reader) -> RobotOut:
-    return RobotOut.model_validate(_robot(session, robot_id))
+def get_robot(robot_id: str, session: SessionDep, _: Reader, live: LiveDep) -> RobotOut:
+    return _with_live(live, _robot(session, robot_id))
 
 
-@router.post("/robots/{robot_id}/heartbeat", summary="report liveness and current state")
-def heartbeat(robot_id: str, body: RobotState, session: WriteSessionDep, _: ControlRole,
-              broker: BrokerDep) -> RobotOut:
-    row = _robot(session, robot_id)
-    row.state, row.last_heartbeat_at = body.model_dump(), utcnow()
-    session.commit()
-    out = RobotOut.model_validate(row)
-    broker.publish("robot", out.model_dump(mode="json"))
-    return out
+def _with_live(live: LiveRobots, row: Robot) -> RobotOut:
+    """The row, with the latest report this process holds where the row has not caught up
+    with it (reports are written within a second)."""
+    return RobotOut(**live.overlay(RobotOut.model_validate(row).model_dump()))
+
+
+@router.post("/robots/{robot_id}/heartbeat", summary="report liveness and current state",
+             response_model=RobotOut)
+async def heartbeat(robot_id: str, body: RobotState, _: ControlRole, live: LiveDep,
+                    broker: BrokerDep) -> Response:
+    # In memory, on the event loop; written to the database within a second (server.live).
+    if not live.known(robot_id) and not await run_in_threadpool(live.load, robot_id):
+        raise not_found("robot", robot_id)
+    text = RobotOut(**live.report(robot_id, body.model_dump())).model_dump_json()
+    broker.publish("robot", None, text=text)  # serialised once: the answer and the event
+    return Response(text, media_type="application/json")
 
 
 @router.post("/robots/{robot_id}/commands", status_code=status.HTTP_201_CREATED,
@@ -145,8 +160,20 @@ def _check_replay(session: SessionDep, robot: Robot, episode_id: str) -> None:
 
 @router.post("/robots/{robot_id}/commands/next",
              summary="take the pending commands, oldest first; each is delivered once")
-def take_commands(robot_id: str, session: WriteSessionDep, _: ControlRole
-                  ) -> list[CommandOut]:
+async def take_commands(robot_id: str, _: ControlRole, live: LiveDep, hints: HintsDep,
+                        factory: FactoryDep) -> list[CommandOut]:
+    # Most polls find nothing: those answer from memory (server.live.CommandHints).
+    if live.known(robot_id) and not hints.must_look(robot_id):
+        return []
+    return await run_in_threadpool(_take_commands, factory, robot_id)
+
+
+def _take_commands(factory: FactoryDep, robot_id: str) -> list[CommandOut]:
+    with writing(factory) as session:
+        return _take(session, robot_id)
+
+
+def _take(session: Session, robot_id: str) -> list[CommandOut]:
     _robot(session, robot_id)
     rows = session.scalars(select(RobotCommand)
                            .where(RobotCommand.robot_id == robot_id,

@@ -4,7 +4,14 @@ from fastapi import APIRouter, HTTPException, status
 from sqlalchemy import select
 
 from server import auth
-from server.api.deps import Admin, Reader, SessionDep, WriteSessionDep, not_found
+from server.api.deps import (
+    Admin,
+    Reader,
+    SessionDep,
+    TokenCacheDep,
+    WriteSessionDep,
+    not_found,
+)
 from server.api.schemas import TokenCreate, TokenCreated, TokenOut, WhoAmI
 from server.models import ApiToken, Role, utcnow
 
@@ -31,7 +38,8 @@ def list_tokens(session: SessionDep, _: Admin) -> list[TokenOut]:
 
 @router.delete("/tokens/{token_id}",
                 responses={409: {"description": "the last admin token is not revoked"}})
-def revoke_token(token_id: str, session: WriteSessionDep, _: Admin) -> TokenOut:
+def revoke_token(token_id: str, session: WriteSessionDep, _: Admin,
+                 cache: TokenCacheDep) -> TokenOut:
     token = session.get(ApiToken, token_id)
     if token is None:
         raise not_found("token", token_id)
@@ -43,4 +51,5 @@ def revoke_token(token_id: str, session: WriteSessionDep, _: Admin) -> TokenOut:
                                 "admin token first")
         auth.revoke(token, utcnow())
         session.commit()
+    cache.forget(token.id)  # refused from the next request on, in this process
     return TokenOut.model_validate(token)
