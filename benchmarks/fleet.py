@@ -20,13 +20,15 @@ achieved, p50, p99 and the largest latency, errors; the server's CPU; and for th
 viewers, how long a robot's state took from its report to their event stream.
 
 Usage: python benchmarks/fleet.py [--robots 8 --robots 32 --robots 64] [--db sqlite]
-       [--db postgresql] [--seconds 20] [--out benchmarks/results]
+       [--db postgresql] [--seconds 20] [--out benchmarks/results] [--before CHECKOUT]
+       [--processes 1 --processes 2]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import itertools
 import json
 import math
 import os
@@ -37,6 +39,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Awaitable, Callable
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from datetime import datetime
 from pathlib import Path
@@ -75,6 +78,9 @@ class Fleet:
     viewers: int = 8
     uploads_per_robot_minute: float = 1.0
     warmup: float = 3.0  # s of the same load first, not counted (connections, caches)
+    # Server processes on the one database (PostgreSQL, relaying their events): robot i
+    # talks to process i mod N, viewer j watches process j mod N, the workers process 0.
+    processes: int = 1
 
     def offered(self) -> dict[str, float]:
         """Requests per second, per route."""
@@ -222,7 +228,7 @@ async def _viewer(base: str, token: str, stop: asyncio.Event, counting: asyncio.
 
 async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
     fleet = Fleet(**plan["fleet"])
-    base, tokens = plan["base"], plan["tokens"]
+    base, bases, tokens = plan["base"], plan["bases"], plan["tokens"]
     headers = {role: {"Authorization": f"Bearer {t}"} for role, t in tokens.items()}
     archives = [Path(p).read_bytes() for p in plan["archives"]]
     scratch = Path(plan["scratch"])
@@ -264,7 +270,8 @@ async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
     def link(route: str, path: str, role: str | None, body: Path | None, rate: float,
              i: int) -> None:
         now = loop.time()
-        links.append(launch_link(route, base + API + path, "GET" if role is None else "POST",
+        server = bases[(i // 2 if phase == "baseline" else i) % len(bases)]
+        links.append(launch_link(route, server + API + path, "GET" if role is None else "POST",
                                  tokens[role] if role else None, body, rate,
                                  until - now + 1.0, scratch / f"{phase}-{route}-{i}.csv", now))
 
@@ -298,8 +305,9 @@ async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
                 content=lambda: next(pending))))
     stop, counting = asyncio.Event(), asyncio.Event()
     delays: list[float] = []
-    viewers = ([asyncio.create_task(_viewer(base, tokens["viewer"], stop, counting, delays))
-                for _ in range(fleet.viewers)] if phase == "fleet" else [])
+    viewers = ([asyncio.create_task(_viewer(bases[j % len(bases)], tokens["viewer"], stop,
+                                            counting, delays))
+                for j in range(fleet.viewers)] if phase == "fleet" else [])
     pids = [ln.proc.pid for ln in links]
     marks: dict[str, float] = {}
 
@@ -354,9 +362,9 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def run_phase(plan_file: Path, phase: str, server_pid: int) -> dict[str, Any]:
-    """The generator's run; the server's CPU time over its measured window (the generator
-    says when that opens and closes)."""
+def run_phase(plan_file: Path, phase: str, server_pids: list[int]) -> dict[str, Any]:
+    """The generator's run; the server processes' CPU time over its measured window (the
+    generator says when that opens and closes)."""
     proc = subprocess.Popen([sys.executable, __file__, "--generate", str(plan_file), phase],
                             stdout=subprocess.PIPE, text=True, cwd=ROOT)
     assert proc.stdout is not None
@@ -365,7 +373,7 @@ def run_phase(plan_file: Path, phase: str, server_pid: int) -> dict[str, Any]:
     for line in proc.stdout:
         last = line.strip() or last
         if last in ("measuring", "measured"):
-            cpu[last] = _cpu_seconds(server_pid)
+            cpu[last] = _cpu_of(server_pids)
     if proc.wait() != 0:
         raise RuntimeError(f"the load generator failed ({proc.returncode})")
     result: dict[str, Any] = json.loads(last)
@@ -373,21 +381,31 @@ def run_phase(plan_file: Path, phase: str, server_pid: int) -> dict[str, Any]:
     return result
 
 
-def run_database(kind: str, url: str, data_dir: Path, fleet: Fleet) -> dict[str, Any]:
-    settings = Settings(data_dir=data_dir, database_url=url)  # as deployed
+def run_database(kind: str, url: str, data_dir: Path, fleet: Fleet, root: Path = ROOT
+                 ) -> dict[str, Any]:
+    # As deployed; several processes relay their events to each other (PostgreSQL).
+    settings = Settings(data_dir=data_dir, database_url=url,
+                        relay_events=fleet.processes > 1)
     manage.db_upgrade(settings)
     pids: list[int] = []
-    with uvicorn_server(settings, on_start=pids.append) as base, \
-            tempfile.TemporaryDirectory() as scratch:
-        plan = prepare(base, settings, fleet, Path(scratch))
+    with ExitStack() as stack:
+        bases = [stack.enter_context(uvicorn_server(settings, on_start=pids.append,
+                                                    root=root))
+                 for _ in range(fleet.processes)]
+        scratch = stack.enter_context(tempfile.TemporaryDirectory())
+        plan = {**prepare(bases[0], settings, fleet, Path(scratch)), "bases": bases}
         plan_file = Path(scratch) / "plan.json"
         plan_file.write_text(json.dumps(plan))
-        return {"fleet": run_phase(plan_file, "fleet", pids[0]),
-                "baseline": run_phase(plan_file, "baseline", pids[0])}
+        return {"fleet": run_phase(plan_file, "fleet", pids),
+                "baseline": run_phase(plan_file, "baseline", pids)}
 
 
-def print_table(kind: str, fleet: Fleet, result: dict[str, Any], console: Console) -> None:
-    t = Table(title=f"{kind} · {fleet.robots} robots · {fleet.seconds:g} s open loop")
+def print_table(kind: str, fleet: Fleet, result: dict[str, Any], console: Console,
+                server: str = "") -> None:
+    t = Table(title=f"{kind} · {fleet.robots} robots · {fleet.seconds:g} s"
+                    + (f" · {fleet.processes} server processes" if fleet.processes > 1
+                       else "")
+                    + (f" · server of {server}" if server else ""))
     for col in ("route", "offered/s", "achieved/s", "p50 ms", "p99 ms", "max ms", "errors"):
         t.add_column(col, justify="left" if col == "route" else "right")
     offered = fleet.offered()
@@ -406,8 +424,13 @@ def print_table(kind: str, fleet: Fleet, result: dict[str, Any], console: Consol
     def cpu(r: dict[str, Any], key: str) -> str:
         return f"{r[key] / r['seconds']:.0%}"
 
-    console.print(f"  server CPU {cpu(f, 'server_cpu_s')} of a core (baseline "
-                  f"{cpu(b, 'server_cpu_s')}); load generator {cpu(f, 'generator_cpu_s')} "
+    def per_request(r: dict[str, Any]) -> str:
+        answered = sum(m["ok"] + m["errors"] for m in r["routes"].values())
+        return f"{1e3 * r['server_cpu_s'] / max(1, answered):.2f} ms"
+
+    console.print(f"  server CPU {cpu(f, 'server_cpu_s')} of a core, {per_request(f)} a "
+                  f"request (baseline {cpu(b, 'server_cpu_s')}, {per_request(b)}); "
+                  f"load generator {cpu(f, 'generator_cpu_s')} "
                   f"({cpu(b, 'generator_cpu_s')}); "
                   f"SSE delay p50 {f['sse']['p50_ms']:.0f} ms, p99 {f['sse']['p99_ms']:.0f} ms, "
                   f"max {f['sse']['max_ms']:.0f} ms over {f['sse']['events']} events")
@@ -419,6 +442,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--db", action="append", choices=("sqlite", "postgresql"))
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument("--processes", type=int, action="append",
+                   help="server processes (PostgreSQL only beyond 1); repeat to compare")
+    p.add_argument("--before", type=Path, metavar="CHECKOUT",
+                   help="also run each fleet against this other checkout's server, first "
+                        "(e.g. a git worktree of an earlier commit; same migrations)")
     p.add_argument("--generate", nargs=2, metavar=("PLAN", "PHASE"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.generate:
@@ -427,13 +455,23 @@ def main(argv: list[str] | None = None) -> None:
         return
     console = Console()
     results: dict[str, Any] = {"machine": machine(), "runs": []}
+    servers = [("before", args.before.resolve())] if args.before else []
+    servers.append(("this", ROOT))
     for kind in args.db or ["sqlite", "postgresql"]:
-        for robots in args.robots or [8, 32, 64]:
-            fleet = Fleet(robots, args.seconds)
-            with tempfile.TemporaryDirectory() as root, database(kind, Path(root)) as (url, _):
-                result = run_database(kind, url, Path(root) / "data", fleet)
-            print_table(kind, fleet, result, console)
-            results["runs"].append({"database": kind, "config": asdict(fleet), **result})
+        for robots, processes in itertools.product(args.robots or [8, 32, 64],
+                                                   args.processes or [1]):
+            if processes > 1 and kind != "postgresql":
+                continue  # processes share their events through PostgreSQL
+            fleet = Fleet(robots, args.seconds, processes=processes)
+            for server, checkout in servers:
+                with tempfile.TemporaryDirectory() as root, \
+                        database(kind, Path(root)) as (url, _):
+                    result = run_database(kind, url, Path(root) / "data", fleet, checkout)
+                print_table(kind, fleet, result, console,
+                            f"{checkout.name} ({server})" if args.before else "")
+                results["runs"].append({"database": kind, "server": server,
+                                        "checkout": checkout.name, "config": asdict(fleet),
+                                        **result})
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "fleet.json").write_text(json.dumps(results, indent=1))
 

@@ -157,19 +157,21 @@ def postgres_cluster() -> Iterator[tuple[str, str]]:
 
 
 @contextmanager
-def uvicorn_server(settings: Settings, on_start: Callable[[int], None] | None = None
-                   ) -> Iterator[str]:
+def uvicorn_server(settings: Settings, on_start: Callable[[int], None] | None = None,
+                   root: Path = ROOT) -> Iterator[str]:
     """A real uvicorn process serving create_app(settings) on loopback; yields its base URL.
-    ``on_start``: told the process id (whose CPU time a benchmark reads)."""
+    ``on_start``: told the process id (whose CPU time a benchmark reads). ``root``: the
+    checkout whose server it runs (another one, to compare with this one)."""
     port = free_port()
     env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(settings.data_dir),
            "ROBOCOPILOT_DATABASE_URL": settings.sqlalchemy_url,
-           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+           "ROBOCOPILOT_RELAY_EVENTS": str(settings.relay_events).lower(),
+           "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.Popen(
         [sys.executable, "-m", "uvicorn", "server.app:create_app", "--factory",
          "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
          "--no-access-log", "--timeout-keep-alive", "120",
-         "--limit-concurrency", str(settings.max_concurrency)], cwd=ROOT, env=env)
+         "--limit-concurrency", str(settings.max_concurrency)], cwd=root, env=env)
     if on_start is not None:
         on_start(proc.pid)
     base = f"http://127.0.0.1:{port}"

@@ -210,6 +210,12 @@ class Batch:
                      None if self.action_mask is None else self.action_mask.to(device))
 
 
+def history_rows(t: int | np.ndarray, horizon: int, n: int) -> np.ndarray:
+    """The rows of the ``horizon`` observations a policy sees at step ``t`` (or at each of
+    the steps ``t``) of an ``n``-step episode, the first repeated before the start."""
+    return np.clip(np.asarray(t)[..., None] + np.arange(-horizon + 1, 1), 0, n - 1)
+
+
 class WindowDataset:
     """All windows of some episodes, normalised once up front (the data is small)."""
 
@@ -285,7 +291,7 @@ class WindowDataset:
                      / counted.sum())
 
     def _rows(self, t: int, n: int) -> tuple[np.ndarray, np.ndarray]:
-        obs_rows = np.clip(np.arange(t - self.obs_horizon + 1, t + 1), 0, n - 1)
+        obs_rows = history_rows(t, self.obs_horizon, n)
         action_rows = np.clip(np.arange(t, t + self.pred_horizon), 0, n - 1)
         return obs_rows, action_rows
 

@@ -33,7 +33,7 @@ import torch
 from contract.episode import Source, intervention_segments, load_episode
 from control.robot.description import ARM_SIDES
 from learning.checkpoint import Checkpoint
-from learning.dataset import find_episode_dirs
+from learning.dataset import find_episode_dirs, history_rows
 
 SIGNALS = ("spread", "denoising", "consecutive", "classifier")
 # Noise levels (fractions of the training schedule) the denoising error is averaged over.
@@ -101,8 +101,7 @@ def episode_signals(checkpoint: Checkpoint, episode_dir: Path, config: SignalCon
     layout = checkpoint.layout
     raw = np.concatenate([steps[k].reshape(n, -1) for k, _ in layout.obs_keys], axis=1)
     obs = checkpoint.normalizer.obs.normalize(raw.astype(np.float64))
-    rows = np.clip(np.arange(n)[:, None] + np.arange(-policy_config.obs_horizon + 1, 1), 0,
-                   n - 1)
+    rows = history_rows(np.arange(n), policy_config.obs_horizon, n)
     # Only where the policy drove: the steps a request is scored on.
     source = steps["source"]
     driven = np.flatnonzero(source == Source.POLICY)

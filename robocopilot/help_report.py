@@ -16,7 +16,7 @@ from learning.help_signals import EpisodeSignals, SignalConfig, SignalResult, co
 
 
 def _cache_name(folder: Path, checkpoint: Path) -> str:
-    return f"{folder.parent.name}-{folder.name}-{checkpoint.stem}.json".replace("/", "_")
+    return f"{folder.parent.name}-{folder.name}-{checkpoint.stem}.json"
 
 
 def signals(rounds: list[tuple[Path, Path]], out: Path, config: SignalConfig, what: str

@@ -7,6 +7,7 @@ import contextlib
 import logging
 import os
 import re
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from datetime import timedelta
@@ -48,7 +49,7 @@ from server.api.routes import (
 )
 from server.artifacts import ArtifactStore, StoreFull
 from server.db import make_engine, session_factory, writing
-from server.events import Broker
+from server.events import LOGIN_FAILURE, Broker
 from server.frames import FrameStore
 from server.jobs import JobNotFound, JobStore
 from server.live import CommandHints, LiveRobots
@@ -56,6 +57,7 @@ from server.migrate import alembic_config
 from server.models import Role
 from server.queue import QueueError, QueuePolicy
 from server.ratelimit import LoginLimiter
+from server.relay import PgRelay
 from server.settings import Settings
 
 log = logging.getLogger("robocopilot.server")
@@ -142,6 +144,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.worker_threads
         engine = make_engine(settings.sqlalchemy_url, echo=settings.dev_mode)
         store: ArtifactStore | None = None
+        relay: PgRelay | None = None
         try:
             check_schema(engine, settings.sqlalchemy_url)
             factory = session_factory(engine)
@@ -151,13 +154,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.store = store = ArtifactStore(settings.artifacts_dir)
             store.open()
             app.state.tokens = auth.TokenCache(settings.token_cache_seconds)
-            app.state.login_limiter = LoginLimiter(settings.login_max_failures,
-                                                   settings.login_window_seconds)
+            app.state.login_limiter = limiter = LoginLimiter(settings.login_max_failures,
+                                                             settings.login_window_seconds)
             app.state.broker = broker = Broker(settings.sse_queue_size,
                                                loop=asyncio.get_running_loop())
             app.state.live = live = LiveRobots(factory)
             app.state.hints = hints = CommandHints(settings.command_recheck_seconds)
             broker.listen("command", lambda command: hints.issued(command["robot_id"]))
+            # Failed logins count in every process: a client cannot spread its guesses.
+            broker.listen(LOGIN_FAILURE,
+                          lambda failure: limiter.failed(failure["address"], time.monotonic()))
+            if settings.relay_events:
+                relay = PgRelay(settings.sqlalchemy_url, broker.deliver_remote)
+                broker.relay = relay.send
+                relay.start()
             flusher = asyncio.create_task(flush_live(live, settings.live_flush_seconds))
             app.state.frames = FrameStore()
             app.state.jobs = JobStore(factory, QueuePolicy(
@@ -170,6 +180,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await flusher
             await anyio.to_thread.run_sync(live.flush)  # the last reports
         finally:
+            if relay is not None:
+                relay.stop()
             if store is not None:
                 store.close()
             engine.dispose()

@@ -12,6 +12,15 @@ from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+COALESCE = 64  # events at most in one write to a subscriber
+# An unknown token presented (its address): for the login limiters of every server
+# process, never for viewers. Kinds beginning with "_" are the server's own.
+LOGIN_FAILURE = "_login_failure"
+
+
+def internal(kind: str) -> bool:
+    return kind.startswith("_")
+
 
 @dataclass(eq=False)  # identity: each one is a set member
 class Subscriber:
@@ -27,19 +36,42 @@ class Broker:
     # Told each event of a kind as it is published, in the publisher's thread: what in
     # this process follows from it (a command published marks its robot's polls).
     listeners: dict[str, list[Callable[[Any], None]]] = field(default_factory=dict)
+    # Sends each event to the other server processes (server.relay), as JSON text.
+    relay: Callable[[str, str], None] | None = None
 
     def listen(self, kind: str, listener: Callable[[Any], None]) -> None:
         self.listeners.setdefault(kind, []).append(listener)
 
     def publish(self, kind: str, data: Any, text: str | None = None) -> None:
         """Safe from any thread (sync routes run in a thread pool). ``text``: ``data``
-        already as JSON, when the publisher has it."""
+        already as JSON, when the publisher has it (then ``data`` goes to the listeners
+        alone, as it is)."""
         for listener in self.listeners.get(kind, ()):
             listener(data)
+        if not self.subscribers and self.relay is None:
+            return
+        if text is None:
+            text = json.dumps(data, default=str, separators=(",", ":"))
+        if not internal(kind):
+            self._to_subscribers(frame_text(kind, text))
+        if self.relay is not None:
+            self.relay(kind, text)
+
+    def deliver_remote(self, kind: str, text: str) -> None:
+        """An event another server process published (server.relay), from any thread:
+        to this process's listeners and viewers, as if published here."""
+        listeners = self.listeners.get(kind, ())
+        if listeners:
+            data = json.loads(text)
+            for listener in listeners:
+                listener(data)
+        if not internal(kind):
+            self._to_subscribers(frame_text(kind, text))
+
+    def _to_subscribers(self, event: str) -> None:
         loop = self.loop
         if loop is None or loop.is_closed() or not self.subscribers:
             return
-        event = frame(kind, data) if text is None else frame_text(kind, text)
         try:
             running = asyncio.get_running_loop()
         except RuntimeError:
@@ -64,14 +96,18 @@ class Broker:
             yield "retry: 2000\n\n"
             while True:
                 try:
-                    event = await asyncio.wait_for(sub.queue.get(), keepalive_s)
+                    events = [await asyncio.wait_for(sub.queue.get(), keepalive_s)]
                 except TimeoutError:
                     yield ": keepalive\n\n"
                     continue
+                # Whatever else waits goes in the same write: under load a write per event
+                # costs more than the events themselves, and the stream falls behind.
+                while not sub.queue.empty() and len(events) < COALESCE:
+                    events.append(sub.queue.get_nowait())
                 if sub.dropped:
-                    yield frame("lagged", {"dropped": sub.dropped})
+                    events.insert(0, frame("lagged", {"dropped": sub.dropped}))
                     sub.dropped = 0
-                yield event
+                yield "".join(events)
         finally:
             self.subscribers.discard(sub)
 

@@ -56,6 +56,9 @@ class Settings(BaseSettings):
     # database at most this often (commands committed through another server process).
     live_flush_seconds: float = Field(default=1.0, gt=0)
     command_recheck_seconds: float = Field(default=1.0, ge=0)
+    # Several server processes on one PostgreSQL: each sends its live events to the
+    # others and delivers theirs to its own viewers (server.relay, LISTEN/NOTIFY).
+    relay_events: bool = False
     # Failed logins: an address that presents this many unknown tokens within the window
     # gets 429 for tokens it has not already used successfully (server/ratelimit.py).
     login_max_failures: int = Field(default=20, ge=1)
@@ -76,6 +79,13 @@ class Settings(BaseSettings):
     # server answers 503 (the clients retry).
     worker_threads: int = Field(default=256, ge=8)
     max_concurrency: int = Field(default=192, ge=1)
+
+    @model_validator(mode="after")
+    def _relay_needs_postgresql(self) -> Settings:
+        if self.relay_events and not self.sqlalchemy_url.startswith("postgresql"):
+            raise ValueError("relay_events needs PostgreSQL (its LISTEN/NOTIFY): server "
+                             "processes sharing a SQLite file cannot hear each other")
+        return self
 
     @model_validator(mode="after")
     def _tls_files_together(self) -> Settings:

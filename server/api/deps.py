@@ -18,7 +18,7 @@ from starlette.concurrency import run_in_threadpool
 from server import auth
 from server.artifacts import ArtifactStore
 from server.db import writing
-from server.events import Broker
+from server.events import LOGIN_FAILURE, Broker
 from server.frames import FrameStore
 from server.jobs import JobStore
 from server.live import CommandHints, LiveRobots
@@ -149,7 +149,9 @@ def _principal(request: Request, factory: sessionmaker[Session], secret: str | N
         raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
                             f"too many unknown tokens from {address}; try again in "
                             f"{wait:.0f} s", headers={"Retry-After": retry_after_header(wait)})
-    limiter.failed(address, now)
+    # Counted by every server process's limiter (server.app, server.relay), this one's too.
+    broker: Broker = request.app.state.broker
+    broker.publish(LOGIN_FAILURE, {"address": address})
     raise _unauthorized("unknown or revoked token")
 
 

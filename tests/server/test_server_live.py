@@ -258,7 +258,7 @@ def test_an_event_is_serialised_once_for_every_subscriber_and_told_to_listeners(
             assert await anext(s) == "retry: 2000\n\n"
         pending = [asyncio.ensure_future(anext(s)) for s in streams]
         await asyncio.sleep(0)
-        broker.publish("robot", None, text='{"id":"r"}')
+        broker.publish("robot", {"id": "r"}, text='{"id":"r"}')
         frames = [await p for p in pending]
         broker.publish("command", {"robot_id": "r"})
         frames += [await anext(s) for s in streams]

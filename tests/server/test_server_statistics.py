@@ -97,11 +97,14 @@ def test_broker_bounds_each_subscriber() -> None:
         await asyncio.sleep(0)
         for i in range(10):
             broker.publish("job", {"i": i})
-        frames = [await pending] + [await anext(stream) for _ in range(3)]
+        written = [await pending]  # what waits goes in one write
+        broker.publish("job", {"i": 10})
+        written.append(await anext(stream))
         await stream.aclose()
         assert broker.subscribers == set()
-        return frames
+        return written
 
     # Ten events into a 3-slot queue: the slow reader learns it lost 7, then gets the rest.
-    assert asyncio.run(scenario()) == ['event: lagged\ndata: {"dropped":7}\n\n'] + [
-        f'event: job\ndata: {{"i":{i}}}\n\n' for i in (7, 8, 9)]
+    assert asyncio.run(scenario()) == ['event: lagged\ndata: {"dropped":7}\n\n' + "".join(
+        f'event: job\ndata: {{"i":{i}}}\n\n' for i in (7, 8, 9)),
+        'event: job\ndata: {"i":10}\n\n']

@@ -112,8 +112,9 @@ async def heartbeat(robot_id: str, body: RobotState, _: ControlRole, live: LiveD
     # In memory, on the event loop; written to the database within a second (server.live).
     if not live.known(robot_id) and not await run_in_threadpool(live.load, robot_id):
         raise not_found("robot", robot_id)
-    text = RobotOut(**live.report(robot_id, body.model_dump())).model_dump_json()
-    broker.publish("robot", None, text=text)  # serialised once: the answer and the event
+    out = RobotOut(**live.report(robot_id, body.model_dump()))
+    text = out.model_dump_json()
+    broker.publish("robot", out, text=text)  # serialised once: the answer and the event
     return Response(text, media_type="application/json")
 
 

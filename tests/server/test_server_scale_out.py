@@ -1,0 +1,206 @@
+"""Two server processes on one PostgreSQL, as behind one address: an event published by
+one reaches a console whose stream the other holds, and an operator's command given to
+one reaches the robot polling the other at once (server.relay, LISTEN/NOTIFY)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
+
+import httpx
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from pydantic import ValidationError
+from services import free_port, new_pg_database
+
+from server import manage
+from server.models import Role
+from server.relay import LAGGED, MAX_PAYLOAD, conninfo, decode, encode
+from server.settings import Settings
+
+ROOT = Path(__file__).resolve().parents[2]
+STATE = {"mode": "policy", "in_control": "policy", "loop_hz": 500.0, "alerts": []}
+
+
+def _until(check: Callable[[], bool], what: str, limit: float = 180.0) -> None:
+    """A hang guard, not a speed check."""
+    deadline = time.monotonic() + limit
+    while not check():
+        assert time.monotonic() < deadline, f"never: {what}"
+        time.sleep(0.05)
+
+
+@contextmanager
+def server_process(settings: Settings, **extra: str) -> Iterator[str]:
+    port = free_port()
+    env = {**os.environ, **extra, "ROBOCOPILOT_DATA_DIR": str(settings.data_dir),
+           "ROBOCOPILOT_DATABASE_URL": settings.sqlalchemy_url,
+           "ROBOCOPILOT_RELAY_EVENTS": "true",
+           # A poll answers "none" from memory for an hour: only the relay brings news.
+           "ROBOCOPILOT_COMMAND_RECHECK_SECONDS": "3600"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "server.app:create_app", "--factory", "--host",
+         "127.0.0.1", "--port", str(port), "--log-level", "warning", "--no-access-log"],
+        cwd=ROOT, env=env)
+    url = f"http://127.0.0.1:{port}/api/v1"
+
+    def up() -> bool:
+        assert proc.poll() is None, "the server process exited"
+        try:
+            return httpx.get(f"{url}/health", timeout=5).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    try:
+        _until(up, "the server process answering")
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+class Viewer:
+    """A console's event stream on one server, read by a thread of its own."""
+
+    def __init__(self, url: str, token: str) -> None:
+        self.events: list[tuple[str, dict]] = []
+        self.open = threading.Event()
+        self._client = httpx.Client(timeout=httpx.Timeout(30, read=None))
+        self._thread = threading.Thread(target=self._read, args=(url, token), daemon=True)
+        self._thread.start()
+
+    def _read(self, url: str, token: str) -> None:
+        kind = ""
+        try:
+            with self._client.stream("GET", f"{url}/events", params={"token": token}) as r:
+                for line in r.iter_lines():
+                    self.open.set()
+                    if line.startswith("event:"):
+                        kind = line[6:].strip()
+                    elif line.startswith("data:"):
+                        self.events.append((kind, json.loads(line[5:])))
+        except httpx.HTTPError:
+            pass  # closed at the end of the test
+
+    def close(self) -> None:
+        self._client.close()
+
+
+def test_events_and_commands_cross_between_two_server_processes(
+        pg_server: str, tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path / "data", database_url=new_pg_database(pg_server))
+    manage.db_upgrade(settings)
+    tokens = {role: manage.create_token(settings, role, f"scale-{role.value}",
+                                        operator=f"{role.value}-person") for role in Role}
+    auth = {role: {"Authorization": f"Bearer {t}"} for role, t in tokens.items()}
+    with ExitStack() as stack:
+        a = stack.enter_context(server_process(settings))
+        b = stack.enter_context(server_process(settings))
+        viewer = Viewer(b, tokens[Role.VIEWER])
+        stack.callback(viewer.close)
+        _until(viewer.open.is_set, "the viewer's stream open")
+        robot = httpx.post(f"{a}/robots", headers=auth[Role.CONTROL],
+                           json={"name": "fleet-1", "backend": "sim", "task": "pick"}).json()
+
+        # The robot reports to A; B's viewer sees it (reported again until B listens, as a
+        # robot does ten times a second).
+        def seen_on_b() -> bool:
+            answer = httpx.post(f"{a}/robots/{robot['id']}/heartbeat",
+                                headers=auth[Role.CONTROL], json={**STATE, "alerts": ["via a"]})
+            assert answer.status_code == 200, answer.text
+            return any(kind == "robot" and e["id"] == robot["id"]
+                       and e["state"]["alerts"] == ["via a"] for kind, e in viewer.events)
+
+        _until(seen_on_b, "A's robot event on B's stream")
+
+        # The robot polls A, which has looked and found nothing; the operator commands it
+        # through B. Without the relay, A would answer "none" for an hour.
+        poll = f"{a}/robots/{robot['id']}/commands/next"
+        assert httpx.post(poll, headers=auth[Role.CONTROL]).json() == []
+        issued = httpx.post(f"{b}/robots/{robot['id']}/commands", headers=auth[Role.OPERATOR],
+                            json={"kind": "take_over", "payload": {}})
+        assert issued.status_code == 201, issued.text
+        taken: list[dict] = []
+
+        def delivered() -> bool:
+            taken.extend(httpx.post(poll, headers=auth[Role.CONTROL]).json())
+            return bool(taken)
+
+        _until(delivered, "B's command delivered by A")
+        assert [t["id"] for t in taken] == [issued.json()["id"]]
+        # B's own viewer sees the command too (published in B), once.
+        _until(lambda: any(k == "command" for k, _ in viewer.events), "B's command event")
+        assert [e["id"] for k, e in viewer.events if k == "command"] == [issued.json()["id"]]
+
+
+def test_unknown_tokens_count_against_an_address_in_every_server_process(
+        pg_server: str, tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path / "data", database_url=new_pg_database(pg_server))
+    manage.db_upgrade(settings)
+    control = manage.create_token(settings, Role.CONTROL, "scale-control")
+    viewer_token = manage.create_token(settings, Role.VIEWER, "scale-viewer")
+    bad = {"Authorization": "Bearer rcp_not-a-token"}
+    limit = {"ROBOCOPILOT_LOGIN_MAX_FAILURES": "4"}
+    with ExitStack() as stack:
+        a = stack.enter_context(server_process(settings, **limit))
+        b = stack.enter_context(server_process(settings, **limit))
+        viewer = Viewer(b, viewer_token)
+        stack.callback(viewer.close)
+        _until(viewer.open.is_set, "the viewer's stream open")
+        robot = httpx.post(f"{a}/robots", headers={"Authorization": f"Bearer {control}"},
+                           json={"name": "fleet-2", "backend": "sim", "task": "pick"}).json()
+        beat = 0
+
+        def marker_seen_on_b() -> bool:
+            # A's events reach B in the order A sent them: once B has seen this one, it has
+            # heard every failure A counted before it.
+            nonlocal beat
+            beat += 1
+            httpx.post(f"{a}/robots/{robot['id']}/heartbeat",
+                       headers={"Authorization": f"Bearer {control}"},
+                       json={**STATE, "alerts": [f"marker {beat}"]})
+            return any(k == "robot" and e["state"]["alerts"] == [f"marker {beat}"]
+                       for k, e in viewer.events)
+
+        _until(marker_seen_on_b, "B hearing A")  # the relay is in force both ways now
+        for _ in range(4):
+            assert httpx.get(f"{a}/whoami", headers=bad).status_code == 401
+        _until(marker_seen_on_b, "B hearing A's failures")
+        # B has seen none of them itself, and locks the address out at its first try.
+        refused = httpx.get(f"{b}/whoami", headers=bad)
+        assert refused.status_code == 429, refused.text
+        assert "Retry-After" in refused.headers
+        # No viewer was told of an address.
+        assert not any(k.startswith("_") for k, _ in viewer.events)
+
+
+def test_relaying_events_needs_postgresql(tmp_path: Path) -> None:
+    with pytest.raises(ValidationError, match="relay_events needs PostgreSQL"):
+        Settings(data_dir=tmp_path, relay_events=True)
+
+
+@given(origin=st.text("0123456789abcdef", min_size=32, max_size=32),
+       kind=st.sampled_from(["robot", "job", "episode", "command", "statistics"]),
+       data=st.recursive(st.none() | st.booleans() | st.integers() | st.text(),
+                         lambda inner: st.lists(inner) | st.dictionaries(st.text(), inner)))
+def test_a_notification_carries_an_event_whole_or_says_lagged(
+        origin: str, kind: str, data: object) -> None:
+    text = json.dumps(data, separators=(",", ":"))
+    got = decode(encode(origin, kind, text))
+    if len(f"{origin} {kind} {text}".encode()) <= MAX_PAYLOAD:
+        assert got == (origin, kind, text)
+    else:  # too big for NOTIFY: the other processes' consoles read everything again
+        assert got == (origin, "lagged", LAGGED)
+    assert len(encode(origin, kind, text).encode()) <= MAX_PAYLOAD
+
+
+def test_the_relay_connects_with_the_servers_own_url() -> None:
+    assert conninfo("postgresql+psycopg://u:p%40ss@db:5433/rc") == "postgresql://u:p%40ss@db:5433/rc"
