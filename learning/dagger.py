@@ -14,7 +14,9 @@ All policies are evaluated on the same held-back seeds, none of which was ever c
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import shutil
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -57,6 +59,10 @@ class TeachConfig:
     # finetune_steps) whatever the size.
     scratch_rule: StepRule | None = None
     finetune_rule: StepRule | None = None
+    # Trainings at once: beyond 1, the baselines' trainings and evaluations (Batched
+    # DAgger, Offline BC) run in processes of their own beside the Continual chain, each as
+    # its turn would have made it (seeded); how fast a run goes, not what it gives.
+    parallel: int = 1
 
     def sizes(self) -> list[int]:
         """Rollouts collected in each round."""
@@ -177,7 +183,7 @@ def collect(spec: RolloutSpec, seeds: range, workers: int, say: Progress) -> Col
 
 
 def _train(folders: list[Path], config: TrainConfig, out: Path, init: Path | None,
-           seed: int, say: Progress) -> tuple[Path, float]:
+           seed: int, say: Progress, bar: bool = True) -> tuple[Path, float]:
     from learning.checkpoint import load_checkpoint
     from learning.train import train
 
@@ -186,8 +192,67 @@ def _train(folders: list[Path], config: TrainConfig, out: Path, init: Path | Non
     say(f"  training {out.name} on {len(folders)} folders"
         + (f", fine-tuning {init.name}" if init else ", from scratch")
         + f" ({config.steps} steps)")
-    result = train(folders, config, out, init_checkpoint=init, seed=seed, progress_bar=True)
+    result = train(folders, config, out, init_checkpoint=init, seed=seed, progress_bar=bar)
     return result.checkpoint, result.seconds
+
+
+@dataclass(frozen=True)
+class _Job:
+    """A from-scratch training and its evaluation, as teach's own turn would run them."""
+    folders: tuple[Path, ...]
+    train: TrainConfig
+    out: Path
+    teach: TeachConfig
+
+
+def _train_and_evaluate(job: _Job) -> None:
+    """In a process of its own (spawned)."""
+    def say(line: str) -> None:
+        print(f"  [beside] {line.strip()}", flush=True)
+
+    checkpoint, _ = _train(list(job.folders), job.train, job.out, None, job.teach.seed, say,
+                           bar=False)
+    _evaluate(checkpoint, job.teach, say)
+
+
+class _Beside:
+    """Jobs run in processes beside the Continual chain, at most ``limit`` at once. They
+    leave their checkpoints and evaluations where teach's own turns look for them, so
+    the turns find them done; one that failed is simply done in its turn."""
+
+    def __init__(self, limit: int, say: Progress) -> None:
+        self.limit, self.say = limit, say
+        self.waiting: list[_Job] = []
+        self.running: list[tuple[_Job, Any]] = []
+
+    def add(self, job: _Job) -> None:
+        if not (job.out.is_file() and job.out.with_suffix(".eval.json").is_file()):
+            self.waiting.append(job)
+        self.poll()
+
+    def poll(self) -> None:
+        for job, proc in list(self.running):
+            if not proc.is_alive():
+                proc.join()
+                self.running.remove((job, proc))
+                if proc.exitcode:
+                    self.say(f"  {job.out.name} beside the chain failed (exit "
+                             f"{proc.exitcode}): it is trained in its turn")
+        while self.waiting and len(self.running) < self.limit:
+            job = self.waiting.pop(0)
+            # Not a daemon: its evaluation starts rollout processes of its own.
+            proc = mp.get_context("spawn").Process(target=_train_and_evaluate, args=(job,),
+                                                   name=f"beside-{job.out.stem}")
+            proc.start()
+            self.running.append((job, proc))
+            self.say(f"  {job.out.stem}: trained beside the chain")
+
+    def drain(self, limit: int) -> None:
+        """Waits for every job, now with ``limit`` at once (the chain is done)."""
+        self.limit = max(self.limit, limit)
+        while self.waiting or self.running:
+            self.poll()
+            time.sleep(0.5)
 
 
 def _evaluate(checkpoint: Path, c: TeachConfig, say: Progress) -> Summary:
@@ -261,10 +326,22 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
 
     warm = demos("round-00", c.seeds("warmup", c.warmup))
     data = [warm]
+    sizes = c.sizes()
+    beside = _Beside(c.parallel - 1 if c.baselines and sizes else 0, say)
+    if beside.limit:
+        # Offline BC's demonstrations first, so that its trainings can go on beside the
+        # chain from the start (the last, largest, first: the longest to wait for).
+        extra = demos("offline", c.seeds("offline", sum(sizes)))
+        by_seed = sorted(extra.episodes, key=lambda e: e.seed)
+        for r in range(len(sizes), 0, -1):
+            take = sum(sizes[:r])
+            _subset(extra.folder, out / f"offline-{r:02d}", take)
+            part = Collected(out / f"offline-{r:02d}", by_seed[:take])
+            beside.add(_Job((warm.folder, part.folder), scratch([warm, part]),
+                            out / f"offline-{r:02d}.pt", c))
     policy, seconds = _train([warm.folder], scratch(data), out / "continual-00.pt", None,
                              c.seed, say)
     add(_row("continual", 0, data, warm, policy, seconds, _evaluate(policy, c, say)))
-    sizes = c.sizes()
     for r, size in enumerate(sizes, start=1):
         name = f"round-{r:02d}"
         say(f"{name}: {size} rollouts of {policy.name} with the operator watching")
@@ -274,9 +351,14 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
                                   doubt_samples=c.doubt_samples),
                       c.seeds(f"round{r}", size), c.workers, say)
         data.append(new)
+        if beside.limit:  # Batched DAgger on this round's aggregate, beside the chain
+            beside.add(_Job(tuple(d.folder for d in data), scratch(data),
+                            out / f"batched-{r:02d}.pt", c))
         policy, seconds = _train([d.folder for d in data], finetune(data),
                                  out / f"continual-{r:02d}.pt", policy, c.seed, say)
         add(_row("continual", r, data, new, policy, seconds, _evaluate(policy, c, say)))
+        beside.poll()
+    beside.drain(c.parallel)  # the turns below find these done
 
     if c.baselines and sizes:
         # Batched DAgger: from scratch on each round's aggregate.
@@ -307,10 +389,11 @@ def same_settings(stored: dict[str, Any], current: dict[str, Any],
                   defaults: dict[str, Any]) -> bool:
     """Whether a run begun with the ``stored`` settings goes on with the ``current`` ones.
     Settings added since it began count as their ``defaults``, so an older run still
-    resumes; the worker count is not compared, as it only changes how fast a run goes
-    (each episode is seeded on its own); any other setting that differs is another run."""
+    resumes; the worker and parallel counts are not compared, as they only change how
+    fast a run goes (each episode and training is seeded on its own); any other setting
+    that differs is another run."""
     def comparable(settings: dict[str, Any]) -> dict[str, Any]:
-        return {k: v for k, v in settings.items() if k != "workers"}
+        return {k: v for k, v in settings.items() if k not in ("workers", "parallel")}
 
     plain = json.loads(json.dumps(defaults))  # tuples as the stored JSON has them: lists
     return comparable(_with_defaults(stored, plain)) == comparable(json.loads(json.dumps(current)))

@@ -37,18 +37,25 @@ from learning.dagger import (
 PAPER_BUDGETS = (10, 15, 20, 30, 40)
 
 
+# The table's recipe was frozen (docs/experiments/pick/experiment-config.json) before blend
+# steps had a label of their own: they were trained on as the person's. A stored recipe
+# without the setting compares as this, so its seeds go on as they began.
+TABLE_BLEND_RULE = "human"
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     task: str
     seeds: int = 3
     budgets: tuple[int, ...] = PAPER_BUDGETS  # trajectories; the first is the warm-up
     eval_episodes: int = 50  # per policy, on held-out ("test") placements
-    train: TrainConfig = field(default_factory=small_config)
+    train: TrainConfig = field(default_factory=lambda: small_config(blend_rule=TABLE_BLEND_RULE))
     finetune_steps: int | None = None
     workers: int = 2
     episode_seconds: float | None = None
     scratch_rule: StepRule | None = None  # see TeachConfig
     finetune_rule: StepRule | None = None
+    parallel: int = 1  # trainings at once (TeachConfig.parallel)
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
@@ -66,7 +73,8 @@ class ExperimentConfig:
                            train=self.train, finetune_steps=self.finetune_steps,
                            baselines=True, workers=self.workers,
                            episode_seconds=self.episode_seconds,
-                           scratch_rule=self.scratch_rule, finetune_rule=self.finetune_rule)
+                           scratch_rule=self.scratch_rule, finetune_rule=self.finetune_rule,
+                           parallel=self.parallel)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

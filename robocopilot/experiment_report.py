@@ -39,6 +39,9 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--finetune-steps", type=positive_int,
                    help="Continual DAgger's steps per round (default: a third of --steps)")
     p.add_argument("--workers", type=positive_int, default=2, help="parallel processes")
+    p.add_argument("--parallel", type=positive_int, default=1,
+                   help="trainings at once: beyond 1, Batched DAgger's and Offline BC's run "
+                        "beside the Continual chain (the same results, sooner)")
     p.add_argument("--device", default="auto", help="training device: auto, cpu or cuda[:N]")
     p.add_argument("--out", type=Path, default=None,
                    help="results: the report, and a record of each finished seed, which is "
@@ -76,13 +79,16 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
     if args.task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
-    overrides: dict[str, object] = {"device": args.device}
+    from learning.experiment import TABLE_BLEND_RULE
+
+    overrides: dict[str, object] = {"device": args.device, "blend_rule": TABLE_BLEND_RULE}
     if args.steps is not None:
         overrides["steps"] = args.steps
     c = ExperimentConfig(task=args.task, seeds=args.seeds, budgets=args.budgets,
                          eval_episodes=args.eval_episodes,
                          train=observing(CONFIGS[args.config](**overrides), args.obs),
-                         finetune_steps=args.finetune_steps, workers=args.workers)
+                         finetune_steps=args.finetune_steps, workers=args.workers,
+                         parallel=args.parallel)
     out: Path = args.out or Path("runs") / f"experiment-{args.task}"
     err = Console(stderr=True)
     clock = WallClock(out)

@@ -225,3 +225,31 @@ def test_the_experiment_runs_every_method_at_every_budget_and_resumes(tmp_path: 
     assert not any("training" in line or "evaluating" in line for line in again)
     with pytest.raises(ValueError, match="another configuration"):
         run(ExperimentConfig(task="pick", seeds=2, budgets=(2, 3)), tmp_path)
+
+
+def test_baselines_trained_beside_the_chain_are_what_their_turns_would_have_made(
+        tmp_path: Path) -> None:
+    """--parallel 2 only changes when the baselines train: every row is the same as one
+    training after another, every checkpoint too (to float rounding)."""
+
+    config = ExperimentConfig(task="pick", seeds=1, budgets=(2, 3), eval_episodes=2,
+                              train=tiny(steps=8), episode_seconds=2.5)
+    alone = run(config, tmp_path / "in-turn", say=lambda line: None)
+    lines: list[str] = []
+    beside = run(replace(config, parallel=2), tmp_path / "beside", say=lines.append)
+    assert any("trained beside the chain" in line for line in lines)
+    assert beside.cells == alone.cells
+    rows = {(r.method, r.trajectories): r for r in beside.runs[0].rows}
+    for r in alone.runs[0].rows:
+        other = rows[(r.method, r.trajectories)]
+        assert (other.success, other.transitions, other.human_steps_total) == \
+            (r.success, r.transitions, r.human_steps_total)
+        a = load_checkpoint(tmp_path / "in-turn" / r.checkpoint)
+        b = load_checkpoint(tmp_path / "beside" / other.checkpoint)
+        # The same training; a process of its own may sum in another order (its thread
+        # count), so the weights agree to float rounding, not always bit for bit.
+        gap = max(float((a.state_dict[k].float() - b.state_dict[k].float()).abs().max())
+                  for k in a.state_dict)
+        assert gap < 1e-4, (r.method, r.trajectories, gap)
+    # How fast is not what: the same experiment resumes whichever count it is given.
+    assert run(config, tmp_path / "beside", say=lambda line: None).cells == beside.cells
