@@ -7,6 +7,7 @@ import re
 from collections.abc import Awaitable, Callable
 from typing import Any
 
+import anyio
 from fastapi import HTTPException, status
 from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -51,6 +52,23 @@ class RefuseNulInUrls:
 BODY_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 
 
+DRAIN_MAX = 8 << 20  # bytes: a refused body up to this size is read and dropped
+DRAIN_SECONDS = 10.0
+
+
+async def _discard(receive: Receive, most: int) -> None:
+    """Reads and drops up to ``most`` bytes of the request body, for at most a while."""
+    seen = 0
+    with anyio.move_on_after(DRAIN_SECONDS):
+        while seen <= most:
+            message = await receive()
+            if message["type"] != "http.request":
+                return
+            seen += len(message.get("body", b""))
+            if not message.get("more_body", False):
+                return
+
+
 class BoundedBodies:
     """Every API request that carries a body is authenticated, and its size bounded,
     before a byte of the body is read.
@@ -84,20 +102,28 @@ class BoundedBodies:
             return
         request = Request(scope)
         limit = self.upload_limit if self.is_upload(scope) else self.json_limit
+        drain = 0
         try:
             principal = await self.authenticate(request)
             declared = request.headers.get("content-length")
             if declared is not None and declared.isdigit() and int(declared) > limit:
+                # A known client's body a little over the cap is read and dropped before
+                # the answer: closed with it unread, the connection is reset, and a
+                # streaming proxy in front (docs/nginx.conf) answers 502 for our 413.
+                drain = int(declared) if int(declared) <= DRAIN_MAX else 0
                 raise too_large(f"a body of {declared} bytes", limit)
         except Exception as exc:
             # Answered as the app answers it (401, 429, 413, and 503 for a database away),
-            # without reading the body: the server closes the connection after.
+            # without reading the body (but the small excess above): the server closes the
+            # connection after.
             handler = _handler_for(scope, exc)
             if handler is None:
                 raise
             response = handler(request, exc)
             if inspect.isawaitable(response):
                 response = await response
+            if drain:
+                await _discard(receive, drain)
             await response(scope, receive, send)
             return
         scope.setdefault("state", {})["principal"] = principal
