@@ -16,6 +16,8 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import shutil
+import signal
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -206,7 +208,10 @@ class _Job:
 
 
 def _train_and_evaluate(job: _Job) -> None:
-    """In a process of its own (spawned)."""
+    """In a process of its own (spawned). Terminated, it exits as from an exception, so
+    that its evaluation's rollout processes are stopped with it."""
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
+
     def say(line: str) -> None:
         print(f"  [beside] {line.strip()}", flush=True)
 
@@ -253,6 +258,17 @@ class _Beside:
         while self.waiting or self.running:
             self.poll()
             time.sleep(0.5)
+
+    def close(self) -> None:
+        """Stops the jobs still running (teach failed or was stopped): their trainings'
+        saved states stay, so the next invocation resumes them."""
+        self.waiting.clear()
+        for _, proc in self.running:
+            if proc.is_alive():
+                proc.terminate()
+        for _, proc in self.running:
+            proc.join()
+        self.running.clear()
 
 
 def _evaluate(checkpoint: Path, c: TeachConfig, say: Progress) -> Summary:
@@ -328,37 +344,40 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
     data = [warm]
     sizes = c.sizes()
     beside = _Beside(c.parallel - 1 if c.baselines and sizes else 0, say)
-    if beside.limit:
-        # Offline BC's demonstrations first, so that its trainings can go on beside the
-        # chain from the start (the last, largest, first: the longest to wait for).
-        extra = demos("offline", c.seeds("offline", sum(sizes)))
-        by_seed = sorted(extra.episodes, key=lambda e: e.seed)
-        for r in range(len(sizes), 0, -1):
-            take = sum(sizes[:r])
-            _subset(extra.folder, out / f"offline-{r:02d}", take)
-            part = Collected(out / f"offline-{r:02d}", by_seed[:take])
-            beside.add(_Job((warm.folder, part.folder), scratch([warm, part]),
-                            out / f"offline-{r:02d}.pt", c))
-    policy, seconds = _train([warm.folder], scratch(data), out / "continual-00.pt", None,
-                             c.seed, say)
-    add(_row("continual", 0, data, warm, policy, seconds, _evaluate(policy, c, say)))
-    for r, size in enumerate(sizes, start=1):
-        name = f"round-{r:02d}"
-        say(f"{name}: {size} rollouts of {policy.name} with the operator watching")
-        new = collect(RolloutSpec(c.task, policy, "train", "simulated", out / name, c.operator,
-                                  episode_seconds=c.episode_seconds,
-                                  image_size=c.train.policy.image_size, round_id=name,
-                                  doubt_samples=c.doubt_samples),
-                      c.seeds(f"round{r}", size), c.workers, say)
-        data.append(new)
-        if beside.limit:  # Batched DAgger on this round's aggregate, beside the chain
-            beside.add(_Job(tuple(d.folder for d in data), scratch(data),
-                            out / f"batched-{r:02d}.pt", c))
-        policy, seconds = _train([d.folder for d in data], finetune(data),
-                                 out / f"continual-{r:02d}.pt", policy, c.seed, say)
-        add(_row("continual", r, data, new, policy, seconds, _evaluate(policy, c, say)))
-        beside.poll()
-    beside.drain(c.parallel)  # the turns below find these done
+    try:
+        if beside.limit:
+            # Offline BC's demonstrations first, so that its trainings can go on beside the
+            # chain from the start (the last, largest, first: the longest to wait for).
+            extra = demos("offline", c.seeds("offline", sum(sizes)))
+            by_seed = sorted(extra.episodes, key=lambda e: e.seed)
+            for r in range(len(sizes), 0, -1):
+                take = sum(sizes[:r])
+                _subset(extra.folder, out / f"offline-{r:02d}", take)
+                part = Collected(out / f"offline-{r:02d}", by_seed[:take])
+                beside.add(_Job((warm.folder, part.folder), scratch([warm, part]),
+                                out / f"offline-{r:02d}.pt", c))
+        policy, seconds = _train([warm.folder], scratch(data), out / "continual-00.pt", None,
+                                 c.seed, say)
+        add(_row("continual", 0, data, warm, policy, seconds, _evaluate(policy, c, say)))
+        for r, size in enumerate(sizes, start=1):
+            name = f"round-{r:02d}"
+            say(f"{name}: {size} rollouts of {policy.name} with the operator watching")
+            new = collect(RolloutSpec(c.task, policy, "train", "simulated", out / name, c.operator,
+                                      episode_seconds=c.episode_seconds,
+                                      image_size=c.train.policy.image_size, round_id=name,
+                                      doubt_samples=c.doubt_samples),
+                          c.seeds(f"round{r}", size), c.workers, say)
+            data.append(new)
+            if beside.limit:  # Batched DAgger on this round's aggregate, beside the chain
+                beside.add(_Job(tuple(d.folder for d in data), scratch(data),
+                                out / f"batched-{r:02d}.pt", c))
+            policy, seconds = _train([d.folder for d in data], finetune(data),
+                                     out / f"continual-{r:02d}.pt", policy, c.seed, say)
+            add(_row("continual", r, data, new, policy, seconds, _evaluate(policy, c, say)))
+            beside.poll()
+        beside.drain(c.parallel)  # the turns below find these done
+    finally:
+        beside.close()  # nothing left running if the chain failed or was stopped
 
     if c.baselines and sizes:
         # Batched DAgger: from scratch on each round's aggregate.
@@ -385,10 +404,17 @@ def teach(c: TeachConfig, out: Path, say: Progress = print,
     return result
 
 
+# Training settings whose default is not what runs stored before the setting existed
+# did: before blend steps were labelled as such (blend_rule), training counted them as
+# the person's steps.
+TRAIN_BEFORE_THEY_EXISTED: dict[str, Any] = {"blend_rule": "human"}
+
+
 def same_settings(stored: dict[str, Any], current: dict[str, Any],
                   defaults: dict[str, Any]) -> bool:
     """Whether a run begun with the ``stored`` settings goes on with the ``current`` ones.
-    Settings added since it began count as their ``defaults``, so an older run still
+    Settings added since it began count as what the code did before they existed (their
+    ``defaults``, unless ``TRAIN_BEFORE_THEY_EXISTED`` says otherwise), so an older run still
     resumes; the worker and parallel counts are not compared, as they only change how
     fast a run goes (each episode and training is seeded on its own); any other setting
     that differs is another run."""
@@ -396,6 +422,8 @@ def same_settings(stored: dict[str, Any], current: dict[str, Any],
         return {k: v for k, v in settings.items() if k not in ("workers", "parallel")}
 
     plain = json.loads(json.dumps(defaults))  # tuples as the stored JSON has them: lists
+    if isinstance(plain.get("train"), dict):
+        plain["train"] = {**plain["train"], **TRAIN_BEFORE_THEY_EXISTED}
     return comparable(_with_defaults(stored, plain)) == comparable(json.loads(json.dumps(current)))
 
 

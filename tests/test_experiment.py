@@ -133,6 +133,13 @@ def test_a_seed_on_record_is_not_run_again_even_where_its_work_folder_is_gone(
     del older["config"]["doubt_samples"]
     (results / "seed-1.json").write_text(json.dumps(older))
     assert run(c, results, say=lambda line: None, work=work).cells == first.cells
+    # One made before blend steps were told apart trained them as the person's: the
+    # table's recipe (TABLE_BLEND_RULE), not the drop a new teach run defaults to.
+    del older["config"]["train"]["blend_rule"]
+    (results / "seed-1.json").write_text(json.dumps(older))
+    assert run(c, results, say=lambda line: None, work=work).cells == first.cells
+    with pytest.raises(ValueError, match="another configuration"):
+        run(replace(c, train=replace(c.train, blend_rule="drop")), results, work=work)
     # A record that is not one, or is another experiment's, is refused, not rerun over.
     (results / "seed-1.json").write_text('{"rows": [')
     with pytest.raises(ValueError, match=r"seed-1\.json: not a seed's record"):
@@ -253,3 +260,28 @@ def test_baselines_trained_beside_the_chain_are_what_their_turns_would_have_made
         assert gap < 1e-4, (r.method, r.trajectories, gap)
     # How fast is not what: the same experiment resumes whichever count it is given.
     assert run(config, tmp_path / "beside", say=lambda line: None).cells == beside.cells
+
+
+def test_a_failed_chain_leaves_no_baseline_training_running_beside_it(
+        tmp_path: Path, monkeypatch) -> None:
+    """The chain fails (here its first training) while the baselines train beside it:
+    teach raises, and no process of theirs outlives it (each would train for long)."""
+    import multiprocessing
+
+    import learning.dagger
+
+    real = learning.dagger._train
+
+    def failing(folders, config, out, *args, **kwargs):
+        if out.name.startswith("continual"):
+            raise RuntimeError("the chain's training failed")
+        return real(folders, config, out, *args, **kwargs)
+
+    monkeypatch.setattr(learning.dagger, "_train", failing)
+    config = ExperimentConfig(task="pick", seeds=1, budgets=(2, 3), eval_episodes=2,
+                              train=tiny(steps=100_000), episode_seconds=2.5, parallel=2)
+    lines: list[str] = []
+    with pytest.raises(RuntimeError, match="the chain's training failed"):
+        run(config, tmp_path, say=lines.append)
+    assert any("trained beside the chain" in line for line in lines)
+    assert multiprocessing.active_children() == []
