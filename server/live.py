@@ -72,13 +72,17 @@ class LiveRobots:
             else:
                 live.static = static
 
-    def report(self, robot_id: str, state: dict[str, Any]) -> dict[str, Any]:
-        """Takes a known robot's report; what a reader now sees of it (RobotOut's fields)."""
-        live = self._robots[robot_id]
+    def report(self, robot_id: str, state: dict[str, Any]) -> dict[str, Any] | None:
+        """Takes a robot's report; what a reader now sees of it (RobotOut's fields), or
+        None when memory does not hold the robot (never loaded, or dropped by a flush
+        that found its row gone)."""
         with self._lock:
+            live = self._robots.get(robot_id)
+            if live is None:
+                return None
             live.state, live.at = state, self.clock()
             live.version += 1
-        return self._view(live)
+            return self._view(live)
 
     def view(self, robot_id: str) -> dict[str, Any] | None:
         live = self._robots.get(robot_id)

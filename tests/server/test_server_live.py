@@ -173,7 +173,35 @@ def test_an_older_report_never_overwrites_a_newer_one(settings: Settings) -> Non
                               "last_heartbeat_at": row.last_heartbeat_at})
         assert seen["state"]["alerts"] == ["newer"]
     assert not older.load("no-such-robot")
+    # A report for a robot memory does not hold (a flush may drop one between a route's
+    # look and its report) is not taken: the route answers 404 from it.
+    assert older.report("no-such-robot", STATE) is None
     engine.dispose()
+
+
+def test_a_robot_deleted_from_the_database_is_forgotten_and_its_reports_refused(
+        settings: Settings, tokens: dict[Role, str]) -> None:
+    """A row deleted behind the server (by hand, by another process) is dropped from
+    memory by the next flush; the robot's next report gets a 404, not a server error."""
+    ctl = _auth(tokens[Role.CONTROL])
+    with TestClient(create_app(settings)) as c:
+        robot = c.post("/api/v1/robots", headers=ctl,
+                       json={"name": "live-6", "backend": "sim", "task": "pick"}).json()
+        first = c.post(f"/api/v1/robots/{robot['id']}/heartbeat", headers=ctl, json=STATE)
+        assert first.status_code == 200, first.text
+        engine = make_engine(settings.sqlalchemy_url)
+        try:
+            with writing(session_factory(engine)) as session:
+                session.delete(session.get(Robot, robot["id"]))
+                session.commit()
+        finally:
+            engine.dispose()
+        live: LiveRobots = c.app.state.live  # type: ignore[attr-defined]
+        c.post(f"/api/v1/robots/{robot['id']}/heartbeat", headers=ctl, json=STATE)
+        _until(lambda: not live.known(robot["id"]), "the flush dropping the deleted robot")
+        after = c.post(f"/api/v1/robots/{robot['id']}/heartbeat", headers=ctl, json=STATE)
+        assert after.status_code == 404 and robot["id"] in after.json()["detail"]
+        assert c.get(f"/api/v1/robots/{robot['id']}", headers=ctl).status_code == 404
 
 
 def test_command_hints_look_when_marked_or_when_the_last_look_is_old() -> None:

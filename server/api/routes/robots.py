@@ -110,9 +110,15 @@ def _with_live(live: LiveRobots, row: Robot) -> RobotOut:
 async def heartbeat(robot_id: str, body: RobotState, _: ControlRole, live: LiveDep,
                     broker: BrokerDep) -> Response:
     # In memory, on the event loop; written to the database within a second (server.live).
-    if not live.known(robot_id) and not await run_in_threadpool(live.load, robot_id):
-        raise not_found("robot", robot_id)
-    out = RobotOut(**live.report(robot_id, body.model_dump()))
+    state = body.model_dump()
+    view = live.report(robot_id, state)
+    if view is None:  # not in memory yet (or its row was deleted): the database decides
+        if not await run_in_threadpool(live.load, robot_id):
+            raise not_found("robot", robot_id)
+        view = live.report(robot_id, state)
+        if view is None:  # deleted between the load and the report
+            raise not_found("robot", robot_id)
+    out = RobotOut(**view)
     text = out.model_dump_json()
     broker.publish("robot", out, text=text)  # serialised once: the answer and the event
     return Response(text, media_type="application/json")
