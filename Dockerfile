@@ -1,14 +1,23 @@
 # One image per role of the stack, from the role's extra (pyproject.toml): ROLE=server
 # (the console server: no torch, no MuJoCo), control (the control process, on the
 # simulation or the robot), worker (training), all (everything; the default). The compose
-# file builds each service's role and picks the command. Built and run where a Docker
-# engine is available (the development machines have none).
-FROM python:3.11-slim
+# file builds each service's role and picks the command. Where no image registry is
+# reachable, scripts/images.sh builds on a base made from Debian's packages instead
+# (BASE) and installs from a wheelhouse made on the host (PIP_OPTIONS).
+ARG BASE=python:3.11-slim
+FROM ${BASE}
 
-# EGL + Mesa for MuJoCo's offscreen rendering on CPU; nothing else is needed at run time.
-RUN apt-get update && apt-get install -y --no-install-recommends \
-        libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 \
-    && rm -rf /var/lib/apt/lists/*
+# EGL + Mesa for MuJoCo's offscreen rendering on CPU, and the OpenMP runtime Pinocchio's
+# wheels link against; nothing else is needed at run time. A base that has them already
+# (scripts/images.sh's) needs no package index.
+ARG RUNTIME_PACKAGES="libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 libgomp1"
+RUN if ! dpkg-query -W ${RUNTIME_PACKAGES} >/dev/null 2>&1; then \
+      apt-get update && apt-get install -y --no-install-recommends ${RUNTIME_PACKAGES} \
+      && rm -rf /var/lib/apt/lists/*; \
+    fi
+# A virtual environment of its own: a Debian base's Python refuses system-wide installs.
+RUN python3 -m venv /opt/robocopilot
+ENV PATH=/opt/robocopilot/bin:$PATH
 
 WORKDIR /app
 COPY pyproject.toml README.md alembic.ini ./
@@ -24,8 +33,11 @@ ARG ROLE=all
 # x86_64, which the GPU worker wants); pass a CPU-only spec for a smaller image. The
 # server's image has no torch at all.
 ARG TORCH_SPEC="torch>=2.4"
-RUN if [ "${ROLE}" != server ]; then pip install --no-cache-dir "${TORCH_SPEC}"; fi \
-    && pip install --no-cache-dir ".[${ROLE}]"
+# PIP_OPTIONS: e.g. "--no-index --find-links /wheels" with a wheelhouse mounted there.
+ARG PIP_OPTIONS=""
+RUN if [ "${ROLE}" != server ]; then \
+      pip install --no-cache-dir ${PIP_OPTIONS} "${TORCH_SPEC}"; fi \
+    && pip install --no-cache-dir ${PIP_OPTIONS} ".[${ROLE}]"
 
 ENV MUJOCO_GL=egl \
     ROBOCOPILOT_DATA_DIR=/data \

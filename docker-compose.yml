@@ -1,6 +1,8 @@
 # The same stack as `robocopilot up`, with PostgreSQL and one container per process.
-# Needs a Docker engine (not on the development machines: build and run the images
-# elsewhere). Secrets come from the environment or an .env file beside this file:
+# Runs on a Docker engine, or on podman (podman-compose): where no image registry is
+# reachable, scripts/images.sh builds every image from Debian's packages, and
+# ROBOCOPILOT_POSTGRES_IMAGE=robocopilot-postgres:latest takes its database image.
+# Secrets come from the environment or an .env file beside this file:
 #   POSTGRES_PASSWORD, ROBOCOPILOT_CONTROL_TOKEN, ROBOCOPILOT_WORKER_TOKEN
 # (create the tokens once with `docker-compose run --rm server token create --role ...`).
 # More workers, here or on other machines: `docker-compose up --scale worker=3`, or run
@@ -12,7 +14,7 @@ x-app: &app
 
 services:
   db:
-    image: postgres:16
+    image: ${ROBOCOPILOT_POSTGRES_IMAGE:-postgres:16}
     restart: unless-stopped
     environment:
       POSTGRES_USER: robocopilot
@@ -40,7 +42,8 @@ services:
     volumes:
       - artifacts:/data
     ports:
-      - "127.0.0.1:8420:8420"  # the console; loopback unless you publish it on purpose
+      # The console; loopback unless you publish it on purpose.
+      - "127.0.0.1:${ROBOCOPILOT_PORT:-8420}:8420"
     depends_on:
       db:
         condition: service_healthy
@@ -62,7 +65,7 @@ services:
     volumes:
       - outbox:/outbox  # recordings wait here while the server is away
     ports:
-      - "127.0.0.1:8080:8080"  # the Viser 3D view
+      - "127.0.0.1:${ROBOCOPILOT_VISER_PORT:-8080}:8080"  # the Viser 3D view
     depends_on:
       server:
         condition: service_healthy

@@ -11,7 +11,6 @@ import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from datetime import timedelta
-from pathlib import Path
 from typing import Any
 
 import anyio.to_thread
@@ -59,6 +58,7 @@ from server.queue import QueueError, QueuePolicy
 from server.ratelimit import LoginLimiter
 from server.relay import PgRelay
 from server.settings import Settings
+from server.shipped import shipped
 
 log = logging.getLogger("robocopilot.server")
 API_PREFIX = "/api/v1"
@@ -69,7 +69,7 @@ UPLOADS = (("POST", re.compile(API_PREFIX + "/episodes")),
            # Bounded by max_frame_bytes in its route.
            ("PUT", re.compile(API_PREFIX + "/robots/[^/]+/frames/[^/]+")))
 BOOTSTRAP_TOKEN_FILE = "admin-token"
-WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+WEB_DIR = shipped("web")
 
 
 class ConsoleFiles(StaticFiles):

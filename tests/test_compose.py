@@ -50,8 +50,10 @@ def test_the_image_builds_from_files_that_exist() -> None:
 
 
 def test_the_image_holds_every_package_the_project_installs() -> None:
-    packages = tomllib.loads((ROOT / "pyproject.toml").read_text()
-                             )["tool"]["setuptools"]["packages"]["find"]["include"]
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    mapped = setuptools["package-dir"]  # folders shipped under another package's name
+    sources = {mapped.get(p, p.split(".")[0]) for p in setuptools["packages"]}
     copied = {src for line in (ROOT / "Dockerfile").read_text().splitlines()
               if line.startswith("COPY ") for src in line.split()[1:-1]}
-    assert {p.rstrip("*") for p in packages} <= copied
+    assert {"web", "migrations", "server", "control"} <= sources
+    assert sources <= copied, sources - copied

@@ -93,3 +93,54 @@ def test_a_server_process_serves_the_console_without_torch_mujoco_or_pinocchio(
     assert "fastapi" in imported and "sqlalchemy" in imported  # the log is read right
     assert not imported & {"torch", "mujoco", "pinocchio", "viser", "can", "matplotlib"}, (
         imported & {"torch", "mujoco", "pinocchio", "viser", "can", "matplotlib"})
+
+
+def _setuptools() -> dict:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+
+
+def test_every_package_on_disk_is_in_the_list_the_wheel_is_built_from() -> None:
+    from setuptools import find_namespace_packages
+
+    listed = set(_setuptools()["packages"])
+    on_disk = set(find_namespace_packages(
+        where=str(ROOT), include=["robocopilot*", "contract*", "control*", "server*",
+                                  "learning*"]))
+    assert on_disk - listed == set()  # a new subpackage would be missing from the wheel
+    shipped_folders = _setuptools()["package-dir"]
+    assert listed - on_disk == set(shipped_folders) | {"server.migrations.versions"}
+
+
+def test_the_wheel_serves_the_console_and_migrates_from_its_own_files(
+        tmp_path: Path) -> None:
+    """Built and unpacked, not installed in place: the server package finds the console's
+    page and the migrations inside itself, as in an image."""
+    import zipfile
+
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps",
+                    "--no-build-isolation", "-w", str(tmp_path / "dist"), str(ROOT)],
+                   check=True, capture_output=True, timeout=600)
+    wheel = next((tmp_path / "dist").glob("robocopilot-*.whl"))
+    site = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(site)
+    names = {p.relative_to(site).as_posix() for p in site.rglob("*") if p.is_file()}
+    for page in ("index.html", "console.css", *(f"js/{p.name}"
+                                                for p in (ROOT / "web" / "js").glob("*.js"))):
+        assert f"server/web/{page}" in names, page
+    for migration in (ROOT / "migrations" / "versions").glob("*.py"):
+        assert f"server/migrations/versions/{migration.name}" in names, migration.name
+    assert {"server/migrations/env.py", "server/migrations/script.py.mako"} <= names
+    # The unpacked wheel, alone on the path, migrates a database and serves the page.
+    db = tmp_path / "data"
+    db.mkdir()
+    probe = ("from server import app, migrate; from server.settings import Settings; "
+             "s = Settings(); migrate.upgrade(s.sqlalchemy_url); "
+             "print(app.WEB_DIR, migrate.MIGRATIONS_DIR)")
+    env = {**os.environ, "PYTHONPATH": str(site), "ROBOCOPILOT_DATA_DIR": str(db)}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True,
+                         text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    web, migrations = out.stdout.split()
+    assert Path(web) == site / "server" / "web"
+    assert Path(migrations) == site / "server" / "migrations"
+    assert (db / "robocopilot.db").is_file()
