@@ -20,14 +20,6 @@ RUN python3 -m venv /opt/robocopilot
 ENV PATH=/opt/robocopilot/bin:$PATH
 
 WORKDIR /app
-COPY pyproject.toml README.md alembic.ini ./
-COPY contract contract
-COPY control control
-COPY server server
-COPY learning learning
-COPY robocopilot robocopilot
-COPY migrations migrations
-COPY web web
 ARG ROLE=all
 # TORCH_SPEC: the default resolves to the registry's default build (CUDA-enabled on
 # x86_64, which the GPU worker wants); pass a CPU-only spec for a smaller image. The
@@ -35,9 +27,24 @@ ARG ROLE=all
 ARG TORCH_SPEC="torch>=2.4"
 # PIP_OPTIONS: e.g. "--no-index --find-links /wheels" with a wheelhouse mounted there.
 ARG PIP_OPTIONS=""
+# The role's dependencies first, in a layer of their own: an edit to the code (or the
+# README) rebuilds the small layers below, not this one (minutes per image).
+COPY pyproject.toml scripts/images/requirements.py ./
 RUN if [ "${ROLE}" != server ]; then \
       pip install --no-cache-dir ${PIP_OPTIONS} "${TORCH_SPEC}"; fi \
-    && pip install --no-cache-dir ${PIP_OPTIONS} ".[${ROLE}]"
+    && python3 requirements.py "${ROLE}" > /tmp/requirements.txt \
+    && pip install --no-cache-dir ${PIP_OPTIONS} -r /tmp/requirements.txt \
+    && rm requirements.py /tmp/requirements.txt
+COPY README.md alembic.ini ./
+COPY contract contract
+COPY control control
+COPY server server
+COPY learning learning
+COPY robocopilot robocopilot
+COPY migrations migrations
+COPY web web
+# The project itself; its dependencies are all in already (pip checks they are).
+RUN pip install --no-cache-dir --no-deps ${PIP_OPTIONS} . && pip check
 
 ENV MUJOCO_GL=egl \
     ROBOCOPILOT_DATA_DIR=/data \

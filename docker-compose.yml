@@ -34,8 +34,10 @@ services:
     image: robocopilot-server:latest
     # Clear HTTP inside the compose network only (ports are published on 127.0.0.1); a
     # lab network reaches it through a TLS-terminating proxy (README, Deployment).
+    # ROBOCOPILOT_SERVER_PROCESSES: worker processes on the one address (their live events
+    # relayed through PostgreSQL); a lab's fleet needs more than one (README, Deployment).
     command: ["server", "--host", "0.0.0.0", "--port", "8420", "--no-access-log",
-              "--insecure"]
+              "--insecure", "--processes", "${ROBOCOPILOT_SERVER_PROCESSES:-1}"]
     environment:
       ROBOCOPILOT_DATABASE_URL: postgresql+psycopg://robocopilot:${POSTGRES_PASSWORD}@db/robocopilot
       ROBOCOPILOT_DATA_DIR: /data

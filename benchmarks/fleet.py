@@ -21,7 +21,8 @@ viewers, how long a robot's state took from its report to their event stream.
 
 Usage: python benchmarks/fleet.py [--robots 8 --robots 32 --robots 64] [--db sqlite]
        [--db postgresql] [--seconds 20] [--out benchmarks/results] [--before CHECKOUT]
-       [--processes 1 --processes 2]
+       [--processes 1 --processes 2] [--link separate --link one-trip]
+       [--uvicorn asyncio/h11 --uvicorn uvloop/httptools]
 """
 
 from __future__ import annotations
@@ -64,7 +65,12 @@ from server.models import Role  # noqa: E402
 from server.settings import Settings  # noqa: E402
 
 API = "/api/v1"
-ROUTES = ("robot state", "robot commands", "lease heartbeat", "job claim", "episode upload")
+ROUTES = ("robot state", "robot commands", "robot state + commands", "lease heartbeat",
+          "job claim", "episode upload")
+# How a robot's link talks: a heartbeat and a command poll of their own (separate), or the
+# state report in the body of the poll (one-trip, control.link.server since issue #30).
+LINKS = ("separate", "one-trip")
+UVICORN = ("asyncio/h11", "uvloop/httptools")
 
 
 @dataclass(frozen=True)
@@ -81,11 +87,18 @@ class Fleet:
     # Server processes on the one database (PostgreSQL, relaying their events): robot i
     # talks to process i mod N, viewer j watches process j mod N, the workers process 0.
     processes: int = 1
+    link: str = "separate"  # LINKS; one-trip reports at the poll rate, in the poll
+    # uvicorn's event loop and HTTP parser (UVICORN): the standard library's asyncio and h11,
+    # or uvloop and httptools (C).
+    uvicorn: str = "asyncio/h11"
 
     def offered(self) -> dict[str, float]:
         """Requests per second, per route."""
-        return {"robot state": self.robots * self.state_hz,
-                "robot commands": self.robots * self.command_hz,
+        robots = ({"robot state + commands": self.robots * self.command_hz}
+                  if self.link == "one-trip" else
+                  {"robot state": self.robots * self.state_hz,
+                   "robot commands": self.robots * self.command_hz})
+        return {**robots,
                 "lease heartbeat": self.workers * self.worker_hz,
                 "job claim": self.workers * self.worker_hz,
                 "episode upload": self.robots * self.uploads_per_robot_minute / 60.0}
@@ -278,9 +291,14 @@ async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
     # The robots' links: the same processes and rates in both phases, so that the baseline
     # differs from the fleet only in what is asked.
     for i, robot in enumerate(plan["robots"]):
-        if phase == "baseline":
+        if phase == "baseline" and fleet.link == "one-trip":
+            link("health", "/health", None, None, fleet.command_hz, 2 * i)
+        elif phase == "baseline":
             link("health", "/health", None, None, fleet.state_hz, 2 * i)
             link("health", "/health", None, None, fleet.command_hz, 2 * i + 1)
+        elif fleet.link == "one-trip":
+            link("robot state + commands", f"/robots/{robot}/commands/next", "control",
+                 state_file, fleet.command_hz, i)
         else:
             link("robot state", f"/robots/{robot}/heartbeat", "control", state_file,
                  fleet.state_hz, i)
@@ -389,8 +407,9 @@ def run_database(kind: str, url: str, data_dir: Path, fleet: Fleet, root: Path =
     manage.db_upgrade(settings)
     pids: list[int] = []
     with ExitStack() as stack:
+        loop, http = fleet.uvicorn.split("/")
         bases = [stack.enter_context(uvicorn_server(settings, on_start=pids.append,
-                                                    root=root))
+                                                    root=root, loop=loop, http=http))
                  for _ in range(fleet.processes)]
         scratch = stack.enter_context(tempfile.TemporaryDirectory())
         plan = {**prepare(bases[0], settings, fleet, Path(scratch)), "bases": bases}
@@ -405,11 +424,12 @@ def print_table(kind: str, fleet: Fleet, result: dict[str, Any], console: Consol
     t = Table(title=f"{kind} · {fleet.robots} robots · {fleet.seconds:g} s"
                     + (f" · {fleet.processes} server processes" if fleet.processes > 1
                        else "")
+                    + f" · {fleet.link} link · {fleet.uvicorn}"
                     + (f" · server of {server}" if server else ""))
     for col in ("route", "offered/s", "achieved/s", "p50 ms", "p99 ms", "max ms", "errors"):
         t.add_column(col, justify="left" if col == "route" else "right")
     offered = fleet.offered()
-    rows = [(r, offered[r], result["fleet"]["routes"].get(r)) for r in ROUTES]
+    rows = [(r, offered[r], result["fleet"]["routes"].get(r)) for r in ROUTES if r in offered]
     rows.append(("health (baseline)", sum(offered.values()),
                  result["baseline"]["routes"].get("health")))
     for route, rate, m in rows:
@@ -444,6 +464,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     p.add_argument("--processes", type=int, action="append",
                    help="server processes (PostgreSQL only beyond 1); repeat to compare")
+    p.add_argument("--link", action="append", choices=LINKS,
+                   help="how each robot talks: a heartbeat and a poll of their own "
+                        "(separate), or its report in the poll (one-trip); repeat to compare "
+                        "(default: separate)")
+    p.add_argument("--uvicorn", action="append", choices=UVICORN,
+                   help="the server's event loop and HTTP parser; repeat to compare "
+                        "(default: asyncio/h11)")
     p.add_argument("--before", type=Path, metavar="CHECKOUT",
                    help="also run each fleet against this other checkout's server, first "
                         "(e.g. a git worktree of an earlier commit; same migrations)")
@@ -458,11 +485,12 @@ def main(argv: list[str] | None = None) -> None:
     servers = [("before", args.before.resolve())] if args.before else []
     servers.append(("this", ROOT))
     for kind in args.db or ["sqlite", "postgresql"]:
-        for robots, processes in itertools.product(args.robots or [8, 32, 64],
-                                                   args.processes or [1]):
+        for robots, processes, link, uv in itertools.product(
+                args.robots or [8, 32, 64], args.processes or [1], args.link or ["separate"],
+                args.uvicorn or ["asyncio/h11"]):
             if processes > 1 and kind != "postgresql":
                 continue  # processes share their events through PostgreSQL
-            fleet = Fleet(robots, args.seconds, processes=processes)
+            fleet = Fleet(robots, args.seconds, processes=processes, link=link, uvicorn=uv)
             for server, checkout in servers:
                 with tempfile.TemporaryDirectory() as root, \
                         database(kind, Path(root)) as (url, _):

@@ -158,10 +158,12 @@ def postgres_cluster() -> Iterator[tuple[str, str]]:
 
 @contextmanager
 def uvicorn_server(settings: Settings, on_start: Callable[[int], None] | None = None,
-                   root: Path = ROOT) -> Iterator[str]:
+                   root: Path = ROOT, loop: str = "auto", http: str = "auto") -> Iterator[str]:
     """A real uvicorn process serving create_app(settings) on loopback; yields its base URL.
     ``on_start``: told the process id (whose CPU time a benchmark reads). ``root``: the
-    checkout whose server it runs (another one, to compare with this one)."""
+    checkout whose server it runs (another one, to compare with this one). ``loop`` and
+    ``http``: uvicorn's event loop and HTTP parser ("auto": uvloop and httptools where they
+    are installed, as `robocopilot server` runs)."""
     port = free_port()
     env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(settings.data_dir),
            "ROBOCOPILOT_DATABASE_URL": settings.sqlalchemy_url,
@@ -170,7 +172,7 @@ def uvicorn_server(settings: Settings, on_start: Callable[[int], None] | None = 
     proc = subprocess.Popen(
         [sys.executable, "-m", "uvicorn", "server.app:create_app", "--factory",
          "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
-         "--no-access-log", "--timeout-keep-alive", "120",
+         "--no-access-log", "--timeout-keep-alive", "120", "--loop", loop, "--http", http,
          "--limit-concurrency", str(settings.max_concurrency)], cwd=root, env=env)
     if on_start is not None:
         on_start(proc.pid)

@@ -87,7 +87,14 @@ def _cmd_server(args: argparse.Namespace) -> int:
     problem = exposure_problem(settings, args.insecure)
     if problem is not None:
         raise UsageError(problem)
-    serve(settings, access_log=args.access_log)
+    if args.processes > 1:
+        if not settings.sqlalchemy_url.startswith("postgresql"):
+            raise UsageError(f"--processes {args.processes} needs PostgreSQL "
+                             "(ROBOCOPILOT_DATABASE_URL): processes on one SQLite file "
+                             "cannot hear each other's events")
+        settings = _settings(**settings.model_dump(include=settings.model_fields_set),
+                             relay_events=True)
+    serve(settings, access_log=args.access_log, processes=args.processes)
     return 0
 
 
@@ -162,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--trusted-proxy", action="append", metavar="ADDRESS",
                      help="a reverse proxy whose X-Forwarded-For is believed (repeat; "
                           "ROBOCOPILOT_FORWARDED_ALLOW_IPS)")
+    srv.add_argument("--processes", type=positive_int, default=1, metavar="N",
+                     help="serve as N processes on the one address (PostgreSQL; their live "
+                          "events relayed to each other: ROBOCOPILOT_RELAY_EVENTS)")
     srv.add_argument("--no-access-log", dest="access_log", action="store_false",
                      help="no line per request (the robot's polls would flood the log)")
     srv.set_defaults(func=_cmd_server)

@@ -38,13 +38,16 @@ fi
 
 # The wheelhouse: torch's CPU build and every role's dependencies, as wheels, from this
 # host's own pip (its index and the wheels it keeps); setuptools for the project's build.
+# Made again (the wheels it has kept) when pyproject.toml's dependencies may have changed.
 wheels="$work/wheels"
-if [ ! -f "$wheels/.complete" ]; then
+stamp=$(sha256sum pyproject.toml | cut -c1-16)
+if [ "$(cat "$wheels/.complete" 2>/dev/null)" != "$stamp" ]; then
   say "wheelhouse in $wheels"
   python=.venv/bin/python
   [ -x "$python" ] || python=python3
-  "$python" -m pip wheel -q --wheel-dir "$wheels" "torch==2.13.0" ".[all]" setuptools wheel
-  touch "$wheels/.complete"
+  "$python" -m pip wheel -q --wheel-dir "$wheels" --find-links "$wheels" "torch==2.13.0" \
+    ".[all]" setuptools wheel
+  echo "$stamp" > "$wheels/.complete"
 fi
 
 offline=(--build-arg "BASE=$base" --build-arg "TORCH_SPEC=torch==2.13.0"

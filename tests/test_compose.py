@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -57,3 +59,32 @@ def test_the_image_holds_every_package_the_project_installs() -> None:
               if line.startswith("COPY ") for src in line.split()[1:-1]}
     assert {"web", "migrations", "server", "control"} <= sources
     assert sources <= copied, sources - copied
+
+
+def _requirements(role: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, str(ROOT / "scripts/images/requirements.py"), role],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+
+
+def test_each_image_installs_its_roles_dependencies_before_the_code() -> None:
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extras = project["optional-dependencies"]
+    names = {role: {re.split(r"[\[<>=;! ]", line, maxsplit=1)[0]
+                    for line in _requirements(role).stdout.splitlines()}
+             for role in ("server", "control", "worker", "all")}
+    base = {re.split(r"[<>=]", r, maxsplit=1)[0] for r in project["dependencies"]}
+    assert base <= names["server"] and "fastapi" in names["server"]
+    assert "torch" not in names["server"] and "mujoco" not in names["server"]
+    # The worker's extra names the control extra: resolved, not passed to pip as itself.
+    assert {"torch", "mujoco", "pin", "matplotlib"} <= names["worker"]
+    assert names["all"] == names["server"] | names["worker"]
+    assert not any(n.startswith("robocopilot") for ns in names.values() for n in ns)
+    assert len(extras["control"]) + len(base) == len(names["control"])
+    # In the Dockerfile the dependencies' layer comes before any of the code's.
+    lines = (ROOT / "Dockerfile").read_text().splitlines()
+    deps = next(i for i, ln in enumerate(lines) if "-r /tmp/requirements.txt" in ln)
+    code = min(i for i, ln in enumerate(lines) if ln.startswith(("COPY contract",
+                                                                 "COPY README")))
+    assert deps < code
+    unknown = _requirements("gpu")
+    assert unknown.returncode != 0 and "no extra 'gpu'" in unknown.stderr

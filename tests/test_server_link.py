@@ -7,6 +7,7 @@ import io
 import json
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import httpx
@@ -199,7 +200,7 @@ def test_losing_the_server_mid_episode_stops_a_console_driven_robot(stack, tmp_p
             session_id = api.post("/sessions", json={"name": "comms", "task": "pick"}
                                   ).json()["id"]
             link.start()
-            deadline = time.monotonic() + 20
+            deadline = time.monotonic() + 120  # hang guards: each wait ends on its event
             while link.robot_id is None and time.monotonic() < deadline:
                 time.sleep(0.05)
             api.post(f"/robots/{link.robot_id}/commands",
@@ -209,7 +210,7 @@ def test_losing_the_server_mid_episode_stops_a_console_driven_robot(stack, tmp_p
                 time.sleep(0.05)
             assert link.status.mode in ("policy", "teleop")
         # The server is gone; the episode goes on being recorded.
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 120
         while not any("comms" in a for a in link.status.alerts) and \
                 time.monotonic() < deadline:
             time.sleep(0.05)
@@ -242,8 +243,6 @@ def test_a_server_that_forgot_the_robot_gets_it_registered_again(tmp_path) -> No
         robot = path.split("/")[2]
         if robot in forgotten:
             return httpx.Response(404, json={"detail": f"robot {robot} not found"})
-        if path.endswith("/heartbeat"):
-            return httpx.Response(200, json={})
         if path.endswith("/commands/next"):
             return httpx.Response(200, json=[{"kind": "estop", "payload": {}}])
         return httpx.Response(404)
@@ -261,6 +260,38 @@ def test_a_server_that_forgot_the_robot_gets_it_registered_again(tmp_path) -> No
         assert link.connected and "404" in link.last_error
     finally:
         link.close()
+
+
+def test_the_state_report_rides_on_a_command_poll_at_the_heartbeat_rate(tmp_path) -> None:
+    """One request per poll: a heartbeat's report in the body of every poll that falls due
+    for one, none sent on its own (a fleet's server takes half the requests)."""
+    polls: list[dict | None] = []
+
+    def server(request: httpx.Request) -> httpx.Response:
+        path = request.url.path.removeprefix("/api/v1")
+        if path == "/robots":
+            return httpx.Response(201, json={"id": "r1"})
+        assert path == "/robots/r1/commands/next", f"a request of its own: {path}"
+        polls.append(json.loads(request.content) if request.content else None)
+        return httpx.Response(200, json=[])
+
+    link = ServerLink("http://robocopilot.test", "token", "one-trip", "sim", InputBus(),
+                      tmp_path / "outbox", LinkConfig(heartbeat_period=0.1, poll_period=0.02),
+                      transport=httpx.MockTransport(server))
+    link.status = replace(link.status, mode="teleop", in_control="human")
+    link.start()
+    try:
+        deadline = time.monotonic() + 30
+        while sum(p is not None for p in polls) < 4:
+            assert time.monotonic() < deadline, link.last_error
+            time.sleep(0.02)
+    finally:
+        link.close()
+    reports = [p for p in polls if p is not None]
+    assert polls[0] is not None, "the first poll reports at once"
+    assert all(r["mode"] == "teleop" and r["in_control"] == "human" for r in reports)
+    # Polls between the reports carry none: the report keeps its own, slower rate.
+    assert len(polls) > len(reports)
 
 
 def test_loading_a_policy_does_not_hold_up_the_link(tmp_path) -> None:
@@ -371,7 +402,7 @@ def test_an_upload_refused_for_a_while_is_retried_and_one_refused_for_good_is_ke
         if path == "/episodes":
             code = left.pop(0) if len(left) > 1 else left[0]
             return httpx.Response(code, json={"detail": f"answer {code}"})
-        if path.endswith("/heartbeat"):
+        if path.endswith("/commands/next") and request.content:  # a poll with a report
             told.append(json.loads(request.content)["alerts"])
         return httpx.Response(200, json=[] if path.endswith("/next") else {})
 

@@ -189,10 +189,11 @@ class ServerLink:
                 if self.robot_id is None:
                     self._register()
                 now = time.monotonic()
-                if now >= next_beat:
-                    self._heartbeat()
+                # The state report rides on the poll when one is due: one request, not two.
+                beat = now >= next_beat
+                self._take_commands(report=beat)
+                if beat:
                     next_beat = now + c.heartbeat_period
-                self._take_commands()
                 self.connected, backoff = True, c.retry_min
                 self._last_answer = time.monotonic()
                 self._stop.wait(c.poll_period)
@@ -280,18 +281,21 @@ class ServerLink:
         robot_id, key = self.robot_id, self.view_key
         return (robot_id, key) if robot_id is not None and key is not None else None
 
-    def _heartbeat(self) -> None:
+    def _state_report(self) -> dict[str, Any]:
+        """The heartbeat: the robot's state, as the console shows it."""
         s = self.status
         uploads = self._refused_uploads[-5:]
         if self._upload_trouble is not None:
             uploads = [*uploads, self._upload_trouble]
-        self._call("POST", f"/robots/{self.robot_id}/heartbeat", json={
-            "mode": s.mode, "in_control": s.in_control, "episode_id": s.episode_id,
-            "loop_hz": s.loop_hz, "alerts": [*s.alerts[-20:], *uploads],
-            "viser_url": s.viser_url})
+        return {"mode": s.mode, "in_control": s.in_control, "episode_id": s.episode_id,
+                "loop_hz": s.loop_hz, "alerts": [*s.alerts[-20:], *uploads],
+                "viser_url": s.viser_url}
 
-    def _take_commands(self) -> None:
-        for command in self._call("POST", f"/robots/{self.robot_id}/commands/next").json():
+    def _take_commands(self, report: bool) -> None:
+        """A command poll; with ``report``, the state report in its body."""
+        body = {"json": self._state_report()} if report else {}
+        for command in self._call("POST", f"/robots/{self.robot_id}/commands/next",
+                                  **body).json():
             kind, payload = command["kind"], command.get("payload") or {}
             if kind == "start_episode":
                 # The session starts the episode (and presses START) when it takes this.

@@ -115,6 +115,41 @@ def test_a_command_reaches_the_next_poll_at_once_and_is_delivered_once(
         assert c.post(poll, headers=ctl).json() == []
 
 
+def test_a_poll_that_carries_a_report_is_the_heartbeat_too_and_still_takes_commands(
+        settings: Settings, tokens: dict[Role, str]) -> None:
+    ctl, op = _auth(tokens[Role.CONTROL]), _auth(tokens[Role.OPERATOR])
+    with TestClient(create_app(settings)) as c:
+        robot = c.post("/api/v1/robots", headers=ctl,
+                       json={"name": "live-combined", "backend": "sim", "task": "pick"}).json()
+        poll = f"/api/v1/robots/{robot['id']}/commands/next"
+        issued = c.post(f"/api/v1/robots/{robot['id']}/commands", headers=op,
+                        json={"kind": "take_over", "payload": {}}).json()
+        told: list[dict] = []
+        c.app.state.broker.listen("robot", lambda out: told.append(out.model_dump()))
+        taken = c.post(poll, headers=ctl, json={**STATE, "alerts": ["in the poll"]})
+        assert taken.status_code == 200, taken.text
+        assert [t["id"] for t in taken.json()] == [issued["id"]]
+        # The report was taken as a heartbeat's: read back at once, told to the viewers.
+        seen = c.get(f"/api/v1/robots/{robot['id']}", headers=ctl).json()
+        assert seen["state"]["alerts"] == ["in the poll"]
+        assert seen["last_heartbeat_at"] is not None
+        assert [t["state"]["alerts"] for t in told] == [["in the poll"]]
+        _until(lambda: _row(settings, robot["id"]).state.get("alerts") == ["in the poll"],
+               "the poll's report written to the database")
+        # A bad report refuses the whole poll: the command queue is left untouched.
+        again = c.post(f"/api/v1/robots/{robot['id']}/commands", headers=op,
+                       json={"kind": "take_over", "payload": {}}).json()
+        bad = c.post(poll, headers=ctl, json={**STATE, "mode": "flying"})
+        assert bad.status_code == 422
+        assert [t["id"] for t in c.post(poll, headers=ctl).json()] == [again["id"]]
+        # A poll without a body is a poll alone: the last report stands.
+        assert c.get(f"/api/v1/robots/{robot['id']}",
+                     headers=ctl).json()["state"]["alerts"] == ["in the poll"]
+        missing = c.post("/api/v1/robots/no-such-robot/commands/next", headers=ctl,
+                         json=STATE)
+        assert missing.status_code == 404
+
+
 def test_a_command_committed_elsewhere_is_found_within_the_recheck_period(
         settings: Settings, tokens: dict[Role, str]) -> None:
     """As by another server process: no mark here, so the poll's periodic look finds it."""

@@ -1,9 +1,10 @@
 """The stack deployed from its images: scripts/images.sh builds them with podman (a base
 from Debian's packages, a wheelhouse made on this host, no registry), podman-compose
-brings docker-compose.yml up (PostgreSQL, the server, the control process on the
-simulation, two training workers), one autopilot round is taught through the containers
-from outside, and the database then holds the round's episodes and the policies its
-trainings made. Skipped where podman cannot run; docs/deployment.md has its wall time."""
+brings docker-compose.yml up (PostgreSQL, the server as two processes, the control
+process on the simulation, two training workers), one autopilot round is taught through
+the containers from outside, and the database then holds the round's episodes and the
+policies its trainings made. Skipped where podman cannot run; docs/deployment.md has its
+wall time."""
 
 from __future__ import annotations
 
@@ -105,7 +106,9 @@ def test_the_stack_from_its_images_teaches_a_round_through_the_containers(
     env.update(POSTGRES_PASSWORD=secrets.token_hex(16),
                ROBOCOPILOT_POSTGRES_IMAGE="robocopilot-postgres:latest",
                ROBOCOPILOT_PORT=str(port), ROBOCOPILOT_VISER_PORT=str(free_port()),
-               ROBOCOPILOT_CONTROL_TOKEN="unset", ROBOCOPILOT_WORKER_TOKEN="unset")
+               ROBOCOPILOT_CONTROL_TOKEN="unset", ROBOCOPILOT_WORKER_TOKEN="unset",
+               # The server as two processes on its one address, relaying their events.
+               ROBOCOPILOT_SERVER_PROCESSES="2")
     project = f"rcp-systest-{secrets.token_hex(3)}"
     compose = ["podman-compose", "-p", project, "-f", str(ROOT / "docker-compose.yml"),
                "-f", str(override)]
@@ -143,6 +146,10 @@ def test_the_stack_from_its_images_teaches_a_round_through_the_containers(
             return inside("server_1", "robocopilot", "token", "create", "--role", role,
                           "--name", f"systest-{role}", "--operator", "systest")
 
+        serving = inside("server_1", "python", "-c", (
+            "import pathlib; print(sum(b'spawn_main' in p.read_bytes() "
+            "for p in pathlib.Path('/proc').glob('[0-9]*/cmdline')))"))
+        assert serving == "2", f"{serving} server worker processes"
         env.update(ROBOCOPILOT_CONTROL_TOKEN=token("control"),
                    ROBOCOPILOT_WORKER_TOKEN=token("worker"))
         operator = token("operator")

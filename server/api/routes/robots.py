@@ -109,7 +109,13 @@ def _with_live(live: LiveRobots, row: Robot) -> RobotOut:
              response_model=RobotOut)
 async def heartbeat(robot_id: str, body: RobotState, _: ControlRole, live: LiveDep,
                     broker: BrokerDep) -> Response:
-    # In memory, on the event loop; written to the database within a second (server.live).
+    return Response(await _report(robot_id, body, live, broker), media_type="application/json")
+
+
+async def _report(robot_id: str, body: RobotState, live: LiveRobots, broker: BrokerDep
+                  ) -> str:
+    """Takes a state report; the robot as readers now see it, as JSON. In memory, on the
+    event loop; written to the database within a second (server.live)."""
     state = body.model_dump()
     view = live.report(robot_id, state)
     if view is None:  # not in memory yet (or its row was deleted): the database decides
@@ -121,7 +127,7 @@ async def heartbeat(robot_id: str, body: RobotState, _: ControlRole, live: LiveD
     out = RobotOut(**view)
     text = out.model_dump_json()
     broker.publish("robot", out, text=text)  # serialised once: the answer and the event
-    return Response(text, media_type="application/json")
+    return text
 
 
 @router.post("/robots/{robot_id}/commands", status_code=status.HTTP_201_CREATED,
@@ -166,9 +172,15 @@ def _check_replay(session: SessionDep, robot: Robot, episode_id: str) -> None:
 
 
 @router.post("/robots/{robot_id}/commands/next",
-             summary="take the pending commands, oldest first; each is delivered once")
+             summary="take the pending commands, oldest first; each is delivered once",
+             description="With a state report as its body, the poll is also the robot's "
+                         "heartbeat (as `POST /robots/{robot_id}/heartbeat`): a robot "
+                         "that reports as often as it polls sends one request, not two.")
 async def take_commands(robot_id: str, _: ControlRole, live: LiveDep, hints: HintsDep,
-                        factory: FactoryDep) -> list[CommandOut]:
+                        factory: FactoryDep, broker: BrokerDep,
+                        body: RobotState | None = None) -> list[CommandOut]:
+    if body is not None:
+        await _report(robot_id, body, live, broker)
     # Most polls find nothing: those answer from memory (server.live.CommandHints).
     if live.known(robot_id) and not hints.must_look(robot_id):
         return []
