@@ -75,10 +75,11 @@ class ControlProcessConfig:
     the operator teleoperates (warm-up demos)"""
     doubt_samples: int = 1
     """chunks sampled per observation; their spread is the policy's doubt"""
-    chunking: Literal["async", "sync", "rtc"] = "async"
-    """from one action chunk to the next while inference runs: async switches when the
-    new one lands, sync stands still for it, rtc (real-time chunking) inpaints the
-    committed actions and blends at the switch (benchmarks/async_inference.py)"""
+    chunking: Literal["async", "sync", "rtc"] = "rtc"
+    """from one action chunk to the next while inference runs: rtc (real-time chunking)
+    inpaints the committed actions and blends at the switch, async switches when the new
+    one lands, sync stands still for it; rtc jumps 60-70x less than either at every
+    latency measured (benchmarks/async_inference.py)"""
     help_threshold: float | None = None
     """ask the operator for help above this doubt (robocopilot calibrate-help)"""
     answer_help: bool = False

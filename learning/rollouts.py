@@ -45,6 +45,10 @@ class RolloutSpec:
     doubt_samples: int = 1  # > 1: the policy reports its doubt (recorded per step)
     session_id: str = "local"
     round_id: str | None = None
+    # How one chunk follows another. The tables in docs/experiments.md were all measured
+    # with "async", the control process's default before real-time chunking became it:
+    # teach and experiment keep it, so that their seeds stay alike.
+    chunking: Literal["async", "sync", "rtc"] = "async"
 
 
 def _session(spec: RolloutSpec, policy: Policy | None, image_size: tuple[int, int] | None
@@ -52,7 +56,7 @@ def _session(spec: RolloutSpec, policy: Policy | None, image_size: tuple[int, in
     if policy is None and spec.operator != "simulated":
         raise ValueError("episodes without a policy need the simulated operator")
     config = ControlProcessConfig(task=spec.task, split=spec.split, operator=spec.operator,
-                                  cameras=image_size, out=spec.out)
+                                  cameras=image_size, out=spec.out, chunking=spec.chunking)
     return build_control_process(config, policy=policy, operator=spec.operator_config,
                                  episode_seconds=spec.episode_seconds,
                                  session_id=spec.session_id, round_id=spec.round_id).session
