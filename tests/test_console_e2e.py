@@ -119,7 +119,9 @@ def _view_loaded(page: Page) -> None:
 def _view(page: Page) -> np.ndarray:
     from PIL import Image
 
-    shot = page.locator("#viser").screenshot()
+    # Taken once the frame holds still, which on a loaded machine took past the default
+    # 20 s: the bound is a hang's, as the waits above.
+    shot = page.locator("#viser").screenshot(timeout=120_000)
     return np.asarray(Image.open(BytesIO(shot)).convert("RGB")).astype(int)
 
 

@@ -60,6 +60,14 @@ class RobotStatus:
     viser_url: str | None = None
 
 
+def state_report(s: RobotStatus, uploads: list[str]) -> dict[str, Any]:
+    """The heartbeat: the robot's state as the console shows it, with what the uploads
+    have to say."""
+    return {"mode": s.mode, "in_control": s.in_control, "episode_id": s.episode_id,
+            "loop_hz": s.loop_hz, "alerts": [*s.alerts[-20:], *uploads],
+            "viser_url": s.viser_url}
+
+
 @dataclass(frozen=True)
 class LinkConfig:
     heartbeat_period: float = 0.25  # s: the console's live view of the robot
@@ -281,19 +289,10 @@ class ServerLink:
         robot_id, key = self.robot_id, self.view_key
         return (robot_id, key) if robot_id is not None and key is not None else None
 
-    def _state_report(self) -> dict[str, Any]:
-        """The heartbeat: the robot's state, as the console shows it."""
-        s = self.status
-        uploads = self._refused_uploads[-5:]
-        if self._upload_trouble is not None:
-            uploads = [*uploads, self._upload_trouble]
-        return {"mode": s.mode, "in_control": s.in_control, "episode_id": s.episode_id,
-                "loop_hz": s.loop_hz, "alerts": [*s.alerts[-20:], *uploads],
-                "viser_url": s.viser_url}
-
     def _take_commands(self, report: bool) -> None:
         """A command poll; with ``report``, the state report in its body."""
-        body = {"json": self._state_report()} if report else {}
+        uploads = [*self._refused_uploads[-5:], *filter(None, [self._upload_trouble])]
+        body = {"json": state_report(self.status, uploads)} if report else {}
         for command in self._call("POST", f"/robots/{self.robot_id}/commands/next",
                                   **body).json():
             kind, payload = command["kind"], command.get("payload") or {}

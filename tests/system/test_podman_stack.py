@@ -146,9 +146,10 @@ def test_the_stack_from_its_images_teaches_a_round_through_the_containers(
             return inside("server_1", "robocopilot", "token", "create", "--role", role,
                           "--name", f"systest-{role}", "--operator", "systest")
 
-        serving = inside("server_1", "python", "-c", (
-            "import pathlib; print(sum(b'spawn_main' in p.read_bytes() "
-            "for p in pathlib.Path('/proc').glob('[0-9]*/cmdline')))"))
+        serving = inside("server_1", "python", "-c", (  # (this command's own not counted)
+            "import os, pathlib; print(sum(b'spawn_main' in p.read_bytes() "
+            "for p in pathlib.Path('/proc').glob('[0-9]*/cmdline') "
+            "if p.parent.name != str(os.getpid())))"))
         assert serving == "2", f"{serving} server worker processes"
         env.update(ROBOCOPILOT_CONTROL_TOKEN=token("control"),
                    ROBOCOPILOT_WORKER_TOKEN=token("worker"))

@@ -27,7 +27,9 @@ from server.settings import Settings
 pytestmark = pytest.mark.system
 
 
-def _wait(what: str, check: Callable[[], Any], timeout: float = 90.0) -> Any:
+def _wait(what: str, check: Callable[[], Any], timeout: float = 900.0) -> Any:
+    """Waits for ``check()``; the limit guards against a hang (a real-time episode on a
+    loaded machine runs its loop at a tenth of its rate, and takes that much longer)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
