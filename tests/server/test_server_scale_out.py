@@ -40,6 +40,23 @@ def _until(check: Callable[[], bool], what: str, limit: float = 180.0) -> None:
         time.sleep(0.05)
 
 
+def command_delivered(issue: Callable[[], httpx.Response],
+                      poll: Callable[[], httpx.Response], what: str) -> str:
+    """An operator's take-over issued one way, polled for another way until it comes,
+    exactly once; its id."""
+    issued = issue()
+    assert issued.status_code == 201, issued.text
+    taken: list[dict] = []
+
+    def delivered() -> bool:
+        taken.extend(poll().json())
+        return bool(taken)
+
+    _until(delivered, what)
+    assert [t["id"] for t in taken] == [issued.json()["id"]]
+    return str(issued.json()["id"])
+
+
 @contextmanager
 def server_process(settings: Settings, **extra: str) -> Iterator[str]:
     port = free_port()
@@ -129,20 +146,14 @@ def test_events_and_commands_cross_between_two_server_processes(
         # through B. Without the relay, A would answer "none" for an hour.
         poll = f"{a}/robots/{robot['id']}/commands/next"
         assert httpx.post(poll, headers=auth[Role.CONTROL]).json() == []
-        issued = httpx.post(f"{b}/robots/{robot['id']}/commands", headers=auth[Role.OPERATOR],
-                            json={"kind": "take_over", "payload": {}})
-        assert issued.status_code == 201, issued.text
-        taken: list[dict] = []
-
-        def delivered() -> bool:
-            taken.extend(httpx.post(poll, headers=auth[Role.CONTROL]).json())
-            return bool(taken)
-
-        _until(delivered, "B's command delivered by A")
-        assert [t["id"] for t in taken] == [issued.json()["id"]]
+        issued = command_delivered(
+            lambda: httpx.post(f"{b}/robots/{robot['id']}/commands",
+                               headers=auth[Role.OPERATOR],
+                               json={"kind": "take_over", "payload": {}}),
+            lambda: httpx.post(poll, headers=auth[Role.CONTROL]), "B's command delivered by A")
         # B's own viewer sees the command too (published in B), once.
         _until(lambda: any(k == "command" for k, _ in viewer.events), "B's command event")
-        assert [e["id"] for k, e in viewer.events if k == "command"] == [issued.json()["id"]]
+        assert [e["id"] for k, e in viewer.events if k == "command"] == [issued]
 
 
 def client_port(response: httpx.Response) -> int:
@@ -269,18 +280,12 @@ def test_one_address_served_by_two_processes_is_one_server_to_viewers_and_robots
                            for k, e in v.events) for v in everyone)
 
         _until(seen_by_all, "the report on every viewer's stream, on both processes")
-        issued = operator_http.post(f"/robots/{robot['id']}/commands",
-                                    headers=auth[Role.OPERATOR],
-                                    json={"kind": "take_over", "payload": {}})
-        assert issued.status_code == 201, issued.text
-        taken: list[dict] = []
-
-        def delivered() -> bool:
-            taken.extend(robot_http.post(poll, headers=auth[Role.CONTROL]).json())
-            return bool(taken)
-
-        _until(delivered, "the command taken by one process, delivered by the other")
-        assert [t["id"] for t in taken] == [issued.json()["id"]]
+        command_delivered(
+            lambda: operator_http.post(f"/robots/{robot['id']}/commands",
+                                       headers=auth[Role.OPERATOR],
+                                       json={"kind": "take_over", "payload": {}}),
+            lambda: robot_http.post(poll, headers=auth[Role.CONTROL]),
+            "the command taken by one process, delivered by the other")
         # Both were answered by the processes they were held by all along.
         assert holder(workers, port, client_port(robot_http.get("/health"))) == robot_side
         assert holder(workers, port, client_port(operator_http.get("/health"))) == other
