@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import itertools
 import json
 import math
@@ -84,8 +85,9 @@ class Fleet:
     viewers: int = 8
     uploads_per_robot_minute: float = 1.0
     warmup: float = 3.0  # s of the same load first, not counted (connections, caches)
-    # Server processes on the one database (PostgreSQL, relaying their events): robot i
-    # talks to process i mod N, viewer j watches process j mod N, the workers process 0.
+    # Server processes behind one address, on the one database (PostgreSQL, relaying their
+    # events), as `robocopilot server --processes N` runs them: the kernel hands each new
+    # connection to one of them.
     processes: int = 1
     link: str = "separate"  # LINKS; one-trip reports at the poll rate, in the poll
     # uvicorn's event loop and HTTP parser (UVICORN): the standard library's asyncio and h11,
@@ -199,8 +201,25 @@ def launch_link(route: str, url: str, method: str, token: str | None, body: Path
     return Link(route, proc, output, launched)
 
 
+def _descendants(pid: int) -> list[int]:
+    """``pid`` and every live process under it (uvicorn's workers under their supervisor)."""
+    found, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        found.append(p)
+        for task in Path(f"/proc/{p}/task").glob("*/children"):
+            with contextlib.suppress(OSError):  # gone meanwhile
+                todo += [int(c) for c in task.read_text().split()]
+    return found
+
+
 def _cpu_of(pids: list[int]) -> float:
-    return sum(_cpu_seconds(pid) for pid in pids)
+    """CPU seconds of ``pids`` and their descendants, as they stand now."""
+    total = 0.0
+    for pid in {d for p in pids for d in _descendants(p)}:
+        with contextlib.suppress(OSError):  # ended between the listing and the read
+            total += _cpu_seconds(pid)
+    return total
 
 
 async def _stream(start: float, period: float, phase: float, until: float,
@@ -241,7 +260,7 @@ async def _viewer(base: str, token: str, stop: asyncio.Event, counting: asyncio.
 
 async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
     fleet = Fleet(**plan["fleet"])
-    base, bases, tokens = plan["base"], plan["bases"], plan["tokens"]
+    base, tokens = plan["base"], plan["tokens"]
     headers = {role: {"Authorization": f"Bearer {t}"} for role, t in tokens.items()}
     archives = [Path(p).read_bytes() for p in plan["archives"]]
     scratch = Path(plan["scratch"])
@@ -283,8 +302,7 @@ async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
     def link(route: str, path: str, role: str | None, body: Path | None, rate: float,
              i: int) -> None:
         now = loop.time()
-        server = bases[(i // 2 if phase == "baseline" else i) % len(bases)]
-        links.append(launch_link(route, server + API + path, "GET" if role is None else "POST",
+        links.append(launch_link(route, base + API + path, "GET" if role is None else "POST",
                                  tokens[role] if role else None, body, rate,
                                  until - now + 1.0, scratch / f"{phase}-{route}-{i}.csv", now))
 
@@ -323,7 +341,7 @@ async def generate(plan: dict[str, Any], phase: str) -> dict[str, Any]:
                 content=lambda: next(pending))))
     stop, counting = asyncio.Event(), asyncio.Event()
     delays: list[float] = []
-    viewers = ([asyncio.create_task(_viewer(bases[j % len(bases)], tokens["viewer"], stop,
+    viewers = ([asyncio.create_task(_viewer(base, tokens["viewer"], stop,
                                             counting, delays))
                 for j in range(fleet.viewers)] if phase == "fleet" else [])
     pids = [ln.proc.pid for ln in links]
@@ -382,20 +400,24 @@ def _cpu_seconds(pid: int) -> float:
 
 def run_phase(plan_file: Path, phase: str, server_pids: list[int]) -> dict[str, Any]:
     """The generator's run; the server processes' CPU time over its measured window (the
-    generator says when that opens and closes)."""
+    generator says when that opens and closes), with how many processes it was read from
+    (uvicorn's workers and their supervisor)."""
     proc = subprocess.Popen([sys.executable, __file__, "--generate", str(plan_file), phase],
                             stdout=subprocess.PIPE, text=True, cwd=ROOT)
     assert proc.stdout is not None
     cpu: dict[str, float] = {}
+    counted = 0
     last = ""
     for line in proc.stdout:
         last = line.strip() or last
         if last in ("measuring", "measured"):
             cpu[last] = _cpu_of(server_pids)
+            counted = len({d for p in server_pids for d in _descendants(p)})
     if proc.wait() != 0:
         raise RuntimeError(f"the load generator failed ({proc.returncode})")
     result: dict[str, Any] = json.loads(last)
     result["server_cpu_s"] = cpu["measured"] - cpu["measuring"]
+    result["server_processes_counted"] = counted
     return result
 
 
@@ -408,11 +430,11 @@ def run_database(kind: str, url: str, data_dir: Path, fleet: Fleet, root: Path =
     pids: list[int] = []
     with ExitStack() as stack:
         loop, http = fleet.uvicorn.split("/")
-        bases = [stack.enter_context(uvicorn_server(settings, on_start=pids.append,
-                                                    root=root, loop=loop, http=http))
-                 for _ in range(fleet.processes)]
+        base = stack.enter_context(uvicorn_server(settings, on_start=pids.append, root=root,
+                                                  loop=loop, http=http,
+                                                  workers=fleet.processes))
         scratch = stack.enter_context(tempfile.TemporaryDirectory())
-        plan = {**prepare(bases[0], settings, fleet, Path(scratch)), "bases": bases}
+        plan = prepare(base, settings, fleet, Path(scratch))
         plan_file = Path(scratch) / "plan.json"
         plan_file.write_text(json.dumps(plan))
         return {"fleet": run_phase(plan_file, "fleet", pids),

@@ -158,12 +158,15 @@ def postgres_cluster() -> Iterator[tuple[str, str]]:
 
 @contextmanager
 def uvicorn_server(settings: Settings, on_start: Callable[[int], None] | None = None,
-                   root: Path = ROOT, loop: str = "auto", http: str = "auto") -> Iterator[str]:
+                   root: Path = ROOT, loop: str = "auto", http: str = "auto",
+                   workers: int = 1) -> Iterator[str]:
     """A real uvicorn process serving create_app(settings) on loopback; yields its base URL.
-    ``on_start``: told the process id (whose CPU time a benchmark reads). ``root``: the
+    ``on_start``: told the process id (whose CPU time a benchmark reads; with ``workers``
+    > 1 it is their supervisor's, and the workers are its children). ``root``: the
     checkout whose server it runs (another one, to compare with this one). ``loop`` and
     ``http``: uvicorn's event loop and HTTP parser ("auto": uvloop and httptools where they
-    are installed, as `robocopilot server` runs)."""
+    are installed, as `robocopilot server` runs). ``workers``: processes behind the one
+    address, as `robocopilot server --processes` runs them (PostgreSQL, relaying events)."""
     port = free_port()
     env = {**os.environ, "ROBOCOPILOT_DATA_DIR": str(settings.data_dir),
            "ROBOCOPILOT_DATABASE_URL": settings.sqlalchemy_url,
@@ -173,7 +176,8 @@ def uvicorn_server(settings: Settings, on_start: Callable[[int], None] | None = 
         [sys.executable, "-m", "uvicorn", "server.app:create_app", "--factory",
          "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
          "--no-access-log", "--timeout-keep-alive", "120", "--loop", loop, "--http", http,
-         "--limit-concurrency", str(settings.max_concurrency)], cwd=root, env=env)
+         "--limit-concurrency", str(settings.max_concurrency),
+         *(["--workers", str(workers)] if workers > 1 else [])], cwd=root, env=env)
     if on_start is not None:
         on_start(proc.pid)
     base = f"http://127.0.0.1:{port}"

@@ -40,3 +40,23 @@ def test_a_short_fleet_run_sends_every_scheduled_request_and_writes_its_json(
         assert run[phase]["server_cpu_s"] > 0 and run[phase]["generator_cpu_s"] > 0
     # Every viewer on the event stream saw the robots' states arrive.
     assert run["fleet"]["sse"]["events"] > 0 and run["fleet"]["sse"]["p50_ms"] >= 0
+
+
+def test_several_server_processes_serve_one_address_and_all_their_cpu_is_counted(
+        tmp_path: Path) -> None:
+    """`--processes 2`: one uvicorn supervisor with two workers on one port, as `robocopilot
+    server --processes 2` deploys it; the server's CPU is read from all of them."""
+    done = subprocess.run([sys.executable, "benchmarks/fleet.py", "--robots", "2", "--db",
+                           "postgresql", "--processes", "2", "--seconds", "2", "--out",
+                           str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "2 server processes" in done.stdout
+    [run] = json.loads((tmp_path / "fleet.json").read_text())["runs"]
+    assert run["database"] == "postgresql" and run["config"]["processes"] == 2
+    for phase in ("fleet", "baseline"):
+        # the supervisor and both workers (and multiprocessing's helper, where it runs one)
+        assert run[phase]["server_processes_counted"] >= 3, run[phase]
+        assert run[phase]["server_cpu_s"] > 0
+    routes = run["fleet"]["routes"]
+    assert all(r["ok"] > 0 for r in routes.values()), routes
