@@ -18,4 +18,7 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # The interval holds p; clamped to it as well, because at 0 or n successes the
+    # arithmetic leaves a bound a rounding error past p (5.6e-17 for 0 of 7), which a
+    # plot's error bar then refuses as negative.
+    return min(p, max(0.0, centre - half)), max(p, min(1.0, centre + half))

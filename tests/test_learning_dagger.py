@@ -131,3 +131,17 @@ def test_teach_command_refuses_bad_arguments(tmp_path: Path) -> None:
     bad_rounds = run("--task", "pick", "--rounds", "-1")
     assert bad_rounds.returncode == 2 and "must not be negative" in bad_rounds.stderr
     assert not (tmp_path / "a").exists()
+
+
+def test_the_report_plots_a_run_in_which_every_policy_failed(tmp_path: Path) -> None:
+    """0 of 50 everywhere (transport's first policies): the error bars reach exactly to 0,
+    never a rounding error below it, which matplotlib refuses."""
+    from contract.intervals import wilson_interval
+    from learning.dagger import Row
+    from robocopilot.teach_report import plot
+
+    rows = [Row(method, r, 10 + 5 * r, 1.0 if r == 0 else 0.4, None if r == 0 else 1.0, 1.0,
+                100, 1000, 0.0, wilson_interval(0, 50), {"lift": 0.0}, f"{method}-{r}.pt", 1.0)
+            for method in ("continual", "batched", "offline") for r in range(3)]
+    plot(TeachResult(TeachConfig(task="transport"), rows), tmp_path / "teach.png")
+    assert (tmp_path / "teach.png").stat().st_size > 10_000
