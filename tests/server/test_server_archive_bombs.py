@@ -114,12 +114,15 @@ def test_a_parquet_bomb_is_refused_from_its_footer(
     episode = _episode_dir(tmp_path, session_id)
     steps = pq.read_table(episode / "steps.parquet")
     rows = 30_000_000
-    # The episode's own columns, each one value repeated: run-length encoded, a few MB on
-    # disk for 30 M rows that would take GBs decoded.
+    # The episode's own columns, each one value repeated: run-length encoded and
+    # compressed, a few MB on disk for 30 M rows that would take GBs decoded. (Written
+    # with pyarrow 27's defaults the file came to 11.9 MB; version 1 data pages with zstd
+    # keep it well under the test's 8 MB.)
     bomb = pa.Table.from_arrays(
         [pa.repeat(steps.column(f.name)[0], rows).cast(f.type) for f in steps.schema],
         schema=steps.schema)
-    pq.write_table(bomb, episode / "steps.parquet", row_group_size=rows)
+    pq.write_table(bomb, episode / "steps.parquet", row_group_size=rows, compression="zstd",
+                   data_page_version="1.0")
     del bomb
     assert (episode / "steps.parquet").stat().st_size < 8 << 20
     status, detail = _refused(roomy, tokens[Role.CONTROL], pack(episode), settings.data_dir)
