@@ -1,18 +1,20 @@
 """Success against training steps, from scratch, on the experiment's own data: what the
 paper experiment's step rule is measured on, and the cost of its evaluation.
 
-Two training sets of `pick`, collected as the experiment's seed collects them: the 10
-warm-up demonstrations (every budget's smallest set) and 40 demonstrations (Offline BC's
-largest). Each is trained once from scratch for ``--steps`` with the EMA weights written
-at every ``--at`` step, and every snapshot is evaluated on the experiment's held-out test
-placements. A snapshot of a longer run is not a shorter run (its learning rate has not
-decayed yet), so where the curve has flattened a run of that length does at least as well.
+Two training sets of a task (``--task``, default `pick`), collected as the experiment's
+seed collects them: the 10 warm-up demonstrations (every budget's smallest set) and 40
+demonstrations (Offline BC's largest). Each is trained once from scratch for ``--steps``
+with the EMA weights written at every ``--at`` step, and every snapshot is evaluated on the
+experiment's held-out test placements. A snapshot of a longer run is not a shorter run (its
+learning rate has not decayed yet), so where the curve has flattened a run of that length
+does at least as well.
 
 The baseline of the evaluation, measured in the same run on the same checkpoint and
 seeds: one episode at a time per process (as evaluation ran before), against all of a
 process's episodes side by side with one forward pass for them (`learning.inference_batch`).
 
-Usage: python benchmarks/training_steps.py [--work DIR] [--out benchmarks/results]
+Usage: python benchmarks/training_steps.py [--task pick] [--work DIR] [--out benchmarks/results]
+       [--steps 3000] [--at 250,500,...] [--data 10,40] [--down-dims 64,128]
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ def _evaluate(checkpoint: Path, c: TeachConfig, side_by_side: int | None = None
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="pick", help="pick, transport or kitchen")
     parser.add_argument("--work", type=Path, default=Path("runs/training-steps"))
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--steps", type=int, default=3000)
@@ -72,12 +75,14 @@ def main() -> None:
         dims = tuple(int(d) for d in args.down_dims.split(","))
         train_config = replace(train_config, policy=replace(train_config.policy, down_dims=dims))
     net = "-".join(str(d) for d in train_config.policy.down_dims)
-    c = TeachConfig(task="pick", seed=args.seed, eval_episodes=args.eval_episodes,
+    c = TeachConfig(task=args.task, seed=args.seed, eval_episodes=args.eval_episodes,
                     train=train_config)
-    work = args.work / f"seed-{args.seed}"
+    # pick's results keep the names they were first written under
+    stem = "training_steps" + ("" if args.task == "pick" else f"-{args.task}") + f"-{net}"
+    work = args.work / args.task / f"seed-{args.seed}"
     warm = _demos(c, work, "round-00", c.seeds("warmup", 10), console)
     extra = _demos(c, work, "offline", c.seeds("offline", 30), console)
-    results_path = args.out / f"training_steps-{net}.json"
+    results_path = args.out / f"{stem}.json"
     sets = {"10": ("10 demonstrations", [warm]), "40": ("40 demonstrations", [warm, extra])}
     rows: list[dict[str, object]] = []
     baseline: dict[str, object] = {}
@@ -114,8 +119,8 @@ def main() -> None:
                                                 "rows": rows,
                                                 "evaluation": baseline}, indent=1) + "\n")
 
-    table = Table(title=f"pick, U-Net {net}: success on {c.eval_episodes} held-out placements "
-                        "against training steps")
+    table = Table(title=f"{args.task}, U-Net {net}: success on {c.eval_episodes} held-out "
+                        "placements against training steps")
     for col in ("data", "steps", "success [95 % CI]", "eval s", "train s/step"):
         table.add_column(col)
     for r in rows:
@@ -128,10 +133,10 @@ def main() -> None:
         e = baseline
         console.print(f"evaluation of {e['checkpoint']}, {e['episodes']} episodes: "
                       f"one at a time {e['one_at_a_time']}, side by side {e['side_by_side']}")
-    _plot(rows, args.out / f"training_steps-{net}.png")
+    _plot(rows, args.out / f"{stem}.png", args.task)
 
 
-def _plot(rows: list[dict[str, object]], path: Path) -> None:
+def _plot(rows: list[dict[str, object]], path: Path, task: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,7 +155,7 @@ def _plot(rows: list[dict[str, object]], path: Path) -> None:
     ax.set_ylabel("success, held-out placements")
     ax.set_ylim(0, 1)
     ax.legend()
-    ax.set_title("pick, from scratch (small config but the U-Net)")
+    ax.set_title(f"{task}, from scratch (small config but the U-Net)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
