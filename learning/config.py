@@ -26,6 +26,10 @@ IMAGE_ENCODERS = ("resnet18", "small")
 class PolicyConfig:
     obs: str = "state"  # one of OBSERVATIONS
     obs_horizon: int = 2  # observations the policy conditions on (DESIGN §8)
+    # Also the hands' poses, from the joints by forward kinematics, and each object's
+    # position relative to each hand (learning.hand_features): what a two-handed grasp and
+    # hold are judged by.
+    hand_features: bool = False
     pred_horizon: int = 16  # actions predicted per chunk
     action_horizon: int = 8  # actions executed before replanning (the runner's replan_every)
     down_dims: tuple[int, ...] = (64, 128, 256)  # U-Net channels per level

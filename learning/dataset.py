@@ -12,7 +12,8 @@ its wrist frames, what the real robot has.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import functools
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,11 +33,23 @@ from contract.episode import (
     load_episode,
 )
 from learning.config import BLEND_RULES
+from learning.hand_features import (
+    OBJECT_PREFIX,
+    HandKinematics,
+    hand_columns,
+    hand_keys,
+    is_hand_key,
+)
 from learning.normalize import OBS_MIN_RANGE, MinMax, Normalizer
 
 ROBOT_KEYS = ("follower_position", "base_pose")
-OBJECT_PREFIX = "object_"
 ACTION_KEY = "action"
+
+
+@functools.cache
+def _kinematics() -> HandKinematics:
+    """One per process: the robot's model, for the hand features of every layout."""
+    return HandKinematics()
 
 
 class DatasetError(ValueError):
@@ -56,9 +69,10 @@ class Layout:
         return sum(size for _, size in self.obs_keys)
 
     @classmethod
-    def of(cls, meta: EpisodeMeta, obs: str = "state") -> Layout:
+    def of(cls, meta: EpisodeMeta, obs: str = "state", hands: bool = False) -> Layout:
         """The layout of ``meta``'s episode for a policy observing ``obs`` (learning.config
-        OBSERVATIONS): the object columns only for the simulator's state."""
+        OBSERVATIONS): the object columns only for the simulator's state. ``hands``: then
+        the hands' poses, derived from the joints (learning.hand_features)."""
         columns = {c.name: c.size for c in meta.schema.fields}
         missing = [k for k in (*ROBOT_KEYS, ACTION_KEY) if k not in columns]
         if missing:
@@ -67,7 +81,31 @@ class Layout:
         if obs == "state":
             keys += [(c.name, c.size) for c in meta.schema.fields
                      if c.name.startswith(OBJECT_PREFIX)]
+        if hands:
+            keys += hand_keys([k for k, _ in keys if k.startswith(OBJECT_PREFIX)])
         return cls(tuple(keys), columns[ACTION_KEY], meta.fps)
+
+    def rows(self, columns: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The raw observation vectors (n, obs_dim) from recorded ``columns`` (an episode's
+        steps, or one observation's values as rows of one): recorded keys as they are,
+        hand features derived from the joints."""
+        derived = [k for k, _ in self.obs_keys if is_hand_key(k)]
+        hands = hand_columns(derived, columns, _kinematics()) if derived else {}
+        parts = []
+        for name, size in self.obs_keys:
+            if name in hands:
+                value = hands[name]
+            elif name in columns:
+                value = np.asarray(columns[name])
+                value = value.reshape(len(value), -1)
+            else:
+                raise DatasetError(f"the observation has no {name!r}, which the policy "
+                                   "was trained on")
+            if value.shape[1] != size:
+                raise DatasetError(f"{name} has {value.shape[1]} values, the policy expects "
+                                   f"{size}")
+            parts.append(value)
+        return np.concatenate(parts, axis=1)
 
     def to_dict(self) -> dict[str, Any]:
         return {"obs_keys": [list(k) for k in self.obs_keys], "action_size": self.action_size,
@@ -117,8 +155,8 @@ def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def load_episodes(paths: Iterable[Path], cameras: Sequence[str] = (),
-                  image_size: tuple[int, int] | None = None, obs: str = "state"
-                  ) -> tuple[list[EpisodeArrays], Layout]:
+                  image_size: tuple[int, int] | None = None, obs: str = "state",
+                  hands: bool = False) -> tuple[list[EpisodeArrays], Layout]:
     """Every non-discarded episode under ``paths``, on one common layout (``obs``: what the
     policy observes, `Layout.of`), in a fixed order:
     by reset seed, then id. Not by id alone: ids are random, so the same episodes collected
@@ -134,14 +172,13 @@ def load_episodes(paths: Iterable[Path], cameras: Sequence[str] = (),
         meta = episode.meta
         if meta.labels.discarded or meta.num_steps == 0:
             continue
-        this = Layout.of(meta, obs)
+        this = Layout.of(meta, obs, hands)
         if layout is None:
             layout = this
         elif this != layout:
             raise DatasetError(f"episode {meta.episode_id} has layout {this}, others {layout}")
         steps = episode.steps
-        low_dim = np.concatenate([steps[k].reshape(len(steps[k]), -1)
-                                  for k, _ in layout.obs_keys], axis=1).astype(np.float32)
+        low_dim = layout.rows(steps).astype(np.float32)
         images = {}
         for cam in cameras:
             if cam not in meta.cameras:

@@ -99,7 +99,7 @@ def episode_signals(checkpoint: Checkpoint, episode_dir: Path, config: SignalCon
                          "policy's frames would be decoded for every step")
     n = meta.num_steps
     layout = checkpoint.layout
-    raw = np.concatenate([steps[k].reshape(n, -1) for k, _ in layout.obs_keys], axis=1)
+    raw = layout.rows(steps)
     obs = checkpoint.normalizer.obs.normalize(raw.astype(np.float64))
     rows = history_rows(np.arange(n), policy_config.obs_horizon, n)
     # Only where the policy drove: the steps a request is scored on.

@@ -13,7 +13,7 @@ from control.robot.description import ARM_SIDES
 from control.tasks.base import Observation
 from learning.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from learning.config import resolve_device
-from learning.dataset import OBJECT_PREFIX, resize_frames
+from learning.dataset import OBJECT_PREFIX, DatasetError, resize_frames
 
 
 class DiffusionPolicy:
@@ -62,21 +62,15 @@ class DiffusionPolicy:
         return 1.0 / self.checkpoint.layout.fps
 
     def _low_dim(self, obs: Observation) -> np.ndarray:
-        parts = []
-        for name, size in self.checkpoint.layout.obs_keys:
-            if name == "follower_position":
-                value = obs.joint_position
-            elif name == "base_pose":
-                value = obs.base_pose
-            elif name.startswith(OBJECT_PREFIX) and name[len(OBJECT_PREFIX):] in obs.objects:
-                value = obs.objects[name[len(OBJECT_PREFIX):]]
-            else:
-                raise ValueError(f"observation has no {name!r}, which the policy was trained on")
-            flat = np.asarray(value, np.float64).ravel()
-            if flat.size != size:
-                raise ValueError(f"{name} has {flat.size} values, the policy expects {size}")
-            parts.append(flat)
-        return np.concatenate(parts)
+        """The observation as the episodes' columns name it, one row, in the layout's order
+        (hand features derived as training derived them: `Layout.rows`)."""
+        columns = {"follower_position": obs.joint_position, "base_pose": obs.base_pose,
+                   **{OBJECT_PREFIX + k: v for k, v in obs.objects.items()}}
+        rows = {k: np.asarray(v, np.float64).reshape(1, -1) for k, v in columns.items()}
+        try:
+            return self.checkpoint.layout.rows(rows)[0]
+        except DatasetError as e:
+            raise ValueError(str(e)) from None
 
     def infer(self, history: Sequence[Observation]) -> np.ndarray:
         chunks = self._sample_many([(history, self.generator)])[0]

@@ -150,7 +150,7 @@ def train(episode_dirs: Iterable[Path], config: TrainConfig | None = None,
         raise ValueError(f"batch size {config.batch_size} does not split over {group.world} "
                          "ranks")
     episodes, layout = load_episodes(episode_dirs, policy.cameras, policy.image_size,
-                                     policy.obs)
+                                     policy.obs, policy.hand_features)
     if base is not None and layout != base.layout:
         raise DatasetError(f"episodes have layout {layout}, the checkpoint {base.layout}")
     robot = RobotLayout.follower()

@@ -420,6 +420,59 @@ def test_a_camera_policy_sees_the_wrist_frames_and_the_robot_never_the_objects(
     assert len(state.obs_keys) > len(layout.obs_keys)  # the state layout has the objects
 
 
+
+def test_hand_features_are_the_robots_kinematics_and_the_same_when_acting(
+        demos: Path, tmp_path: Path) -> None:
+    """`hand_features`: the layout adds each hand's pose, the gap between the hands and each
+    object relative to each hand, derived from the recorded joints; they are the poses the
+    experts steer by (the arm driver's own forward kinematics), and a trained policy derives
+    the same row from a live observation as training derived from the recorded step."""
+    from contract.episode import load_episode
+    from control.robot import models
+    from control.tasks.base import Observation
+    from control.tasks.motion import ArmDriver
+    from learning.dataset import find_episode_dirs
+
+    layout = load_episodes([demos], hands=True)[1]
+    plain = load_episodes([demos])[1]
+    names = [n for n, _ in layout.obs_keys]
+    objects = [n.removeprefix("object_") for n in names if n.startswith("object_")]
+    assert names == [n for n, _ in plain.obs_keys] + ["hand_poses", "hand_gap"] + [
+        f"hand_to_{o}" for o in objects]
+    assert layout.obs_dim == plain.obs_dim + 18 + 3 + 6 * len(objects)
+
+    config = replace(tiny(steps=2, val_fraction=0.0),
+                     policy=replace(TINY_POLICY, hand_features=True))
+    checkpoint = train([demos], config, tmp_path / "hands.pt").checkpoint
+    assert load_checkpoint(checkpoint).layout == layout
+    policy = load_policy(checkpoint, num_inference_steps=2)
+
+    driver = ArmDriver(models.follower())
+    path = next(d for d in find_episode_dirs([demos]) if not read_meta(d).labels.discarded)
+    steps = load_episode(path).steps
+    row = layout.rows(steps)
+    for i in (0, len(row) // 2, len(row) - 1):
+        obs = Observation(float(i), steps["follower_position"][i], steps["follower_velocity"][i],
+                          steps["base_pose"][i], steps["base_velocity"][i],
+                          {o: steps[f"object_{o}"][i] for o in objects})
+        tcp = {s: driver.tcp(obs, s) for s in ("left", "right")}
+        hands = row[i, plain.obs_dim:]
+        np.testing.assert_allclose(hands[0:3], tcp["left"].translation, atol=1e-6)
+        np.testing.assert_allclose(hands[3:9], tcp["left"].rotation[:, :2].T.ravel(), atol=1e-6)
+        np.testing.assert_allclose(hands[9:12], tcp["right"].translation, atol=1e-6)
+        np.testing.assert_allclose(hands[18:21],
+                                   tcp["right"].translation - tcp["left"].translation, atol=1e-6)
+        first = np.asarray(obs.objects[objects[0]][:3])
+        np.testing.assert_allclose(hands[21:27], np.concatenate(
+            [first - tcp["left"].translation, first - tcp["right"].translation]), atol=1e-6)
+        np.testing.assert_allclose(policy._low_dim(obs), row[i], atol=1e-6)
+    chunk = policy.infer([obs])
+    assert chunk.shape == (16, 20) and np.isfinite(chunk).all()
+    # An observation without the object its features are taken to: refused, with its name.
+    with pytest.raises(ValueError, match=f"object_{objects[0]}"):
+        policy.infer([replace(obs, objects={})])
+
+
 def test_a_policy_config_refuses_what_it_cannot_observe() -> None:
     from learning.config import PolicyConfig, observing, paper_config, small_config
 
