@@ -162,12 +162,15 @@ class StepRule:
         return min(self.most, max(self.least, math.ceil(self.epochs * windows / batch_size)))
 
 
-def observing(config: TrainConfig, obs: str) -> TrainConfig:
+def observing(config: TrainConfig, obs: str, hand_features: bool = False) -> TrainConfig:
     """``config`` for a policy that observes ``obs`` (OBSERVATIONS): for ``cameras``, the
     wrist cameras at the size the robot delivers, cropped at random in training; the
-    network is the config's own."""
+    network is the config's own. ``hand_features``: the hands' poses too (a config that has
+    them keeps them)."""
     if obs not in OBSERVATIONS:
         raise ValueError(f"obs must be one of {', '.join(OBSERVATIONS)}, got {obs!r}")
+    if hand_features:
+        config = replace(config, policy=replace(config.policy, hand_features=True))
     if obs == "state":
         return replace(config, policy=replace(config.policy, obs="state"))
     return replace(config, policy=replace(

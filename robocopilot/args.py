@@ -85,7 +85,13 @@ OBS_HELP = ("what the policy observes: state (the simulator's object poses; simu
             "robot has)")
 
 
-def add_obs(parser: argparse.ArgumentParser, default: str | None = "state") -> None:
-    """The one switch of what a trained policy observes (learning.config.OBSERVATIONS)."""
+def add_obs(parser: argparse.ArgumentParser, default: str | None = "state",
+            hand_features: bool = False) -> None:
+    """The one switch of what a trained policy observes (learning.config.OBSERVATIONS);
+    ``hand_features``: for a command that trains, also `--hand-features`."""
     parser.add_argument("--obs", choices=("state", "cameras"), default=default,
                         help=OBS_HELP)
+    if hand_features:
+        parser.add_argument("--hand-features", action="store_true",
+                            help="also observe the hands' poses, from the joints, and each "
+                                 "object relative to each hand (learning.hand_features)")

@@ -50,7 +50,7 @@ def add_commands(sub: Any) -> None:
                    help="the seeds' episodes and checkpoints, where a stopped seed resumes "
                         "(default: --out); a finished seed's can be deleted")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
-    add_obs(p)
+    add_obs(p, hand_features=True)
     p.set_defaults(func=_cmd_paper)
 
 
@@ -86,7 +86,8 @@ def _cmd_paper(args: argparse.Namespace) -> int:
         overrides["steps"] = args.steps
     c = ExperimentConfig(task=args.task, seeds=args.seeds, budgets=args.budgets,
                          eval_episodes=args.eval_episodes,
-                         train=observing(CONFIGS[args.config](**overrides), args.obs),
+                         train=observing(CONFIGS[args.config](**overrides), args.obs,
+                                           args.hand_features),
                          finetune_steps=args.finetune_steps, workers=args.workers,
                          parallel=args.parallel)
     out: Path = args.out or Path("runs") / f"experiment-{args.task}"

@@ -45,7 +45,7 @@ def add_commands(sub: Any) -> None:
                         "--batch-size, --device, --blend-rule)")
     p.add_argument("--progress-lines", action="store_true",
                    help="one JSON line per step on stdout instead of a progress bar")
-    add_obs(p)
+    add_obs(p, hand_features=True)
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate", help="run a checkpoint in simulation")
@@ -88,7 +88,7 @@ def add_commands(sub: Any) -> None:
                    help="record the policy's doubt in the rounds (spread of this many sampled "
                         "chunks) and calibrate the copilot's help threshold from the take-overs")
     p.add_argument("--device", default="auto", help="training device: auto, cpu or cuda[:N]")
-    add_obs(p)
+    add_obs(p, hand_features=True)
     p.add_argument("--out", type=Path, default=Path("runs/teach"),
                    help="where episodes, checkpoints and results go (a stopped run resumes)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -163,7 +163,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             config = TrainConfig.from_dict(json.loads(args.config_file.read_text()))
         except (OSError, ValueError, TypeError, KeyError) as e:
             raise UsageError(f"--config-file {args.config_file}: {e}") from None
-    config = observing(config, args.obs)
+    config = observing(config, args.obs, args.hand_features)
     main = os.environ.get("RANK", "0") == "0"  # under torchrun, rank 0 speaks for the run
 
     def line(p: Progress) -> None:

@@ -504,3 +504,12 @@ def test_the_train_command_trains_what_obs_says_and_says_what_is_missing(
                  "--obs", "cameras", "--out", str(tmp_path / "c.pt")]) == 2
     assert "recorded with their wrist cameras" in capsys.readouterr().err
     assert not (tmp_path / "c.pt").exists()
+    # --hand-features: the checkpoint's layout has the hands after the recorded columns.
+    assert main(["train", "--episodes", str(demos), "--steps", "1", "--batch-size", "4",
+                 "--hand-features", "--out", str(tmp_path / "h.pt")]) == 0
+    checkpoint = load_checkpoint(tmp_path / "h.pt")
+    assert checkpoint.policy_config.hand_features
+    names = [n for n, _ in checkpoint.layout.obs_keys]
+    objects = [n.removeprefix("object_") for n in names if n.startswith("object_")]
+    assert names[-2 - len(objects):] == ["hand_poses", "hand_gap"] + [
+        f"hand_to_{o}" for o in objects]
