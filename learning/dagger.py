@@ -28,7 +28,7 @@ from control.operators.simulated import OperatorConfig
 from control.tasks.base import Split
 from control.tasks.evaluation import EpisodeResult, Summary
 from learning.config import StepRule, TrainConfig, small_config
-from learning.rollouts import RolloutSpec, run_episodes
+from learning.rollouts import RolloutSpec, exit_with_parent, run_episodes
 
 Method = Literal["continual", "batched", "offline"]
 DONE_MARK = ".collected"  # in a collection folder once all its episodes are written
@@ -209,8 +209,10 @@ class _Job:
 
 def _train_and_evaluate(job: _Job) -> None:
     """In a process of its own (spawned). Terminated, it exits as from an exception, so
-    that its evaluation's rollout processes are stopped with it."""
+    that its evaluation's rollout processes are stopped with it; and it ends with the
+    process that started it, however that ended."""
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
+    exit_with_parent()
 
     def say(line: str) -> None:
         print(f"  [beside] {line.strip()}", flush=True)

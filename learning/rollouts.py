@@ -11,7 +11,10 @@ simulated operator watching it, taking over and recording for DAgger's data coll
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.connection
 import multiprocessing.queues
+import os
+import threading
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -121,9 +124,27 @@ class _Worker:
             session.close()
 
 
+def exit_with_parent() -> None:
+    """Ends this process when the one that started it ends, however it ended. A parent
+    killed outright (SIGKILL, or SIGTERM to a script without the CLI's handler) runs no
+    cleanup, and its workers went on recording episodes into a folder that the next run
+    collects again: their half-written episodes vanished under them, and a finished one
+    could double a seed."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _process(spec: RolloutSpec, seeds: list[int], side_by_side: int | None,
              results: multiprocessing.queues.Queue[tuple[str, object]]) -> None:
     """A worker process: its share of the seeds, each summary sent back as it ends."""
+    exit_with_parent()
     try:
         worker = _Worker(spec, 1)
         try:
