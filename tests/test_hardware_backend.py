@@ -67,9 +67,17 @@ def test_follower_leader_and_base_end_to_end(pipelined):
                 time.sleep(0.02 if pipelined else 0.002)
             assert np.allclose(state.position, target, atol=0.01)
             assert np.all(np.isfinite(lstate.position)) and lstate.position.shape == (14,)
-            # A reply the emulator thread could not send in time on a loaded machine is a
-            # scheduling artefact, not a protocol one: allow a few in 6200 replies.
-            assert f.stats.missing + ld.stats.missing <= 30
+            # On a loaded machine the emulator threads, which share this interpreter, send
+            # some replies after their deadline (beside a training run: 86 of 6,200). That
+            # is scheduling, not the protocol, and how many depends on the machine. What
+            # the protocol holds to whatever the load: no reply garbled, none lost (each
+            # one missed at its deadline came in later, but for the last cycle's, which
+            # no read follows), and most of them in time.
+            for group in (f, ld):
+                s, motors = group.stats, len(group.joint_names)
+                assert s.rejected == 0, s
+                assert s.missing - s.late <= motors, s
+                assert s.missing < 0.25 * 200 * motors, s
             # The torso drum: 0.1 m is 2 motor radians at 0.05 m/rad.
             torso = emulators.motors["torso"].snapshot(1)
             assert torso.position == pytest.approx(2.0, abs=0.1)
