@@ -14,7 +14,7 @@ seeds: one episode at a time per process (as evaluation ran before), against all
 process's episodes side by side with one forward pass for them (`learning.inference_batch`).
 
 Usage: python benchmarks/training_steps.py [--task pick] [--work DIR] [--out benchmarks/results]
-       [--steps 3000] [--at 250,500,...] [--data 10,40] [--down-dims 64,128]
+       [--steps 3000] [--at 250,500,...] [--data 10,40] [--down-dims 64,128] [--hand-features]
 """
 
 from __future__ import annotations
@@ -64,6 +64,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--down-dims", default=None,
                         help="U-Net channels per level, e.g. 64,128 (default: the small config's)")
+    parser.add_argument("--hand-features", action="store_true",
+                        help="the policy also observes the hands' poses (learning.hand_features)")
     parser.add_argument("--data", default="10,40", help="training sets: 10 and/or 40 demos")
     parser.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True,
                         help="also evaluate the 10-demonstration policy one episode at a time")
@@ -74,7 +76,11 @@ def main() -> None:
     if args.down_dims:
         dims = tuple(int(d) for d in args.down_dims.split(","))
         train_config = replace(train_config, policy=replace(train_config.policy, down_dims=dims))
+    if args.hand_features:
+        train_config = replace(train_config,
+                               policy=replace(train_config.policy, hand_features=True))
     net = "-".join(str(d) for d in train_config.policy.down_dims)
+    net += "-hands" if args.hand_features else ""
     c = TeachConfig(task=args.task, seed=args.seed, eval_episodes=args.eval_episodes,
                     train=train_config)
     # pick's results keep the names they were first written under
@@ -103,10 +109,13 @@ def main() -> None:
             summary, seconds = _evaluate(checkpoint, c)
             rows.append({"data": name, "net": net, "steps": step,
                          "success": summary["success_rate"],
-                         "ci95": summary["success_ci95"], "eval_seconds": seconds,
+                         "ci95": summary["success_ci95"],
+                         # a multi-stage task fails whole long before it fails every stage
+                         "subtasks": summary["subtask_rates"], "eval_seconds": seconds,
                          "train_seconds_per_step": train_seconds / args.steps})
+            stages = " ".join(f"{k} {v:.0%}" for k, v in summary["subtask_rates"].items())
             console.print(f"{name} at {step} steps: {summary['success_rate']:.0%} "
-                          f"{summary['success_ci95']} ({seconds:.0f} s to evaluate)")
+                          f"{summary['success_ci95']}, {stages} ({seconds:.0f} s to evaluate)")
             if name.startswith("10") and step == args.steps and args.baseline:
                 one, one_seconds = _evaluate(checkpoint, c, side_by_side=1)
                 baseline = {"checkpoint": str(checkpoint.name), "episodes": c.eval_episodes,
@@ -121,12 +130,14 @@ def main() -> None:
 
     table = Table(title=f"{args.task}, U-Net {net}: success on {c.eval_episodes} held-out "
                         "placements against training steps")
-    for col in ("data", "steps", "success [95 % CI]", "eval s", "train s/step"):
+    for col in ("data", "steps", "success [95 % CI]", "subtasks", "eval s", "train s/step"):
         table.add_column(col)
     for r in rows:
         lo, hi = r["ci95"]  # type: ignore[misc]
+        stages = r["subtasks"].items()  # type: ignore[attr-defined]
         table.add_row(str(r["data"]), str(r["steps"]),
                       f"{r['success']:.0%} [{lo:.0%}–{hi:.0%}]",
+                      " ".join(f"{k} {v:.0%}" for k, v in stages),
                       f"{r['eval_seconds']:.0f}", f"{r['train_seconds_per_step']:.3f}")
     console.print(table)
     if baseline:
