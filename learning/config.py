@@ -156,6 +156,14 @@ class StepRule:
         if not self.epochs > 0 or not 1 <= self.least <= self.most:
             raise ValueError(f"a step rule needs epochs > 0 and 1 <= least <= most: {self}")
 
+    @classmethod
+    def at_least(cls, steps: int, epochs: float) -> StepRule:
+        """``steps``, or ``epochs`` over the set where that is more: a floor that leaves the
+        small sets' recipe as it was and gives the long-episode tasks' sets (``transport``'s
+        demonstrations are 3.4 times ``pick``'s) the passes they need. Capped at ten times
+        ``steps``, so that a mistaken rule cannot run for days."""
+        return cls(epochs=epochs, least=steps, most=10 * steps)
+
     def steps(self, windows: int, batch_size: int) -> int:
         if windows < 0 or batch_size < 1:
             raise ValueError(f"windows {windows} and batch size {batch_size}")

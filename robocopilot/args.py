@@ -95,3 +95,12 @@ def add_obs(parser: argparse.ArgumentParser, default: str | None = "state",
         parser.add_argument("--hand-features", action="store_true",
                             help="also observe the hands' poses, from the joints, and each "
                                  "object relative to each hand (learning.hand_features)")
+
+
+def add_scratch_epochs(parser: argparse.ArgumentParser) -> None:
+    """`--scratch-epochs`: the from-scratch trainings' step rule (learning.config.StepRule)."""
+    parser.add_argument("--scratch-epochs", type=positive_float, default=None,
+                        help="from-scratch trainings (warm-up, Batched DAgger, Offline BC) take "
+                             "this many epochs over their labelled steps where that is more "
+                             "than --steps (at most 10 times it); default: --steps whatever "
+                             "the set's size")

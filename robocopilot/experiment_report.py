@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 from rich.console import Console
 from rich.table import Table
 
-from robocopilot.args import UsageError, add_obs, positive_int
+from robocopilot.args import UsageError, add_obs, add_scratch_epochs, positive_int
 
 if TYPE_CHECKING:
     from learning.experiment import ExperimentResult
@@ -36,6 +36,7 @@ def add_commands(sub: Any) -> None:
                    help="per policy, on held-out placements")
     p.add_argument("--config", choices=("small", "paper"), default="small")
     p.add_argument("--steps", type=positive_int, help="from-scratch training steps")
+    add_scratch_epochs(p)
     p.add_argument("--finetune-steps", type=positive_int,
                    help="Continual DAgger's steps per round (default: a third of --steps)")
     p.add_argument("--workers", type=positive_int, default=2, help="parallel processes")
@@ -67,7 +68,7 @@ def _budgets(text: str) -> tuple[int, ...]:
 
 def _cmd_paper(args: argparse.Namespace) -> int:
     from control.tasks import TASKS
-    from learning.config import CONFIGS, observing
+    from learning.config import CONFIGS, StepRule, observing
     from learning.dagger import TeachResult
     from learning.experiment import (
         ExperimentConfig,
@@ -84,11 +85,12 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     overrides: dict[str, object] = {"device": args.device, "blend_rule": TABLE_BLEND_RULE}
     if args.steps is not None:
         overrides["steps"] = args.steps
+    train = observing(CONFIGS[args.config](**overrides), args.obs, args.hand_features)
     c = ExperimentConfig(task=args.task, seeds=args.seeds, budgets=args.budgets,
-                         eval_episodes=args.eval_episodes,
-                         train=observing(CONFIGS[args.config](**overrides), args.obs,
-                                           args.hand_features),
+                         eval_episodes=args.eval_episodes, train=train,
                          finetune_steps=args.finetune_steps, workers=args.workers,
+                         scratch_rule=None if args.scratch_epochs is None
+                         else StepRule.at_least(train.steps, args.scratch_epochs),
                          parallel=args.parallel)
     out: Path = args.out or Path("runs") / f"experiment-{args.task}"
     err = Console(stderr=True)

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 from robocopilot.args import (
     UsageError,
     add_obs,
+    add_scratch_epochs,
     non_negative_int,
     positive_float,
     positive_int,
@@ -73,6 +74,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--eval-split", choices=("train", "test"), default="train")
     p.add_argument("--config", choices=("small", "paper"), default="small")
     p.add_argument("--steps", type=positive_int, help="warm-up and from-scratch training steps")
+    add_scratch_epochs(p)
     p.add_argument("--finetune-steps", type=positive_int,
                    help="steps per round (default: a third of --steps)")
     p.add_argument("--finetune-lr", type=float, help="default: the training config's")

@@ -79,7 +79,7 @@ def plot(result: TeachResult, path: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from learning.config import CONFIGS, observing
+    from learning.config import CONFIGS, StepRule, observing
     from learning.dagger import TeachConfig, teach
 
     overrides: dict[str, object] = {"device": args.device,
@@ -88,15 +88,17 @@ def run(args: argparse.Namespace) -> int:
                                     "recovery_weight": args.recovery_weight}
     if args.steps is not None:
         overrides["steps"] = args.steps
+    train = observing(CONFIGS[args.config](**overrides), args.obs, args.hand_features)
     c = TeachConfig(task=args.task, warmup=args.warmup, rounds=args.rounds,
                     episodes_per_round=args.episodes_per_round,
                     eval_episodes=args.eval_episodes, eval_split=args.eval_split, seed=args.seed,
-                    train=observing(CONFIGS[args.config](**overrides), args.obs,
-                                   args.hand_features),
+                    train=train,
                     finetune_steps=args.finetune_steps,
                     finetune_lr=args.finetune_lr,
                     baselines=args.baselines, workers=args.workers,
-                    doubt_samples=args.doubt_samples)
+                    doubt_samples=args.doubt_samples,
+                    scratch_rule=None if args.scratch_epochs is None
+                    else StepRule.at_least(train.steps, args.scratch_epochs))
     err = Console(stderr=True)
     out = Path(args.out)
 

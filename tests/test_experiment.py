@@ -68,8 +68,10 @@ def test_the_command_reports_each_seed_as_it_finishes(tmp_path: Path, monkeypatc
     from robocopilot.cli import main
 
     seen: list[str] = []
+    rules: list[StepRule | None] = []
 
     def fake_run(c, out, say, on_seed, work):
+        rules.append(c.scratch_rule)
         results = [TeachResult(c.teach_config(seed), [_row("continual", 0, 10, 0.2 * (seed + 1)),
                                                       _row("continual", 1, 15, 0.5)])
                    for seed in range(c.seeds)]
@@ -93,6 +95,18 @@ def test_the_command_reports_each_seed_as_it_finishes(tmp_path: Path, monkeypatc
     assert "over 2 seed(s)" in final and "| Offline BC | 30% ± 10% |" in final
     assert json.loads((out / "results.json").read_text())["seeds_done"] == 2
     assert (out / "wall-seconds.json").is_file() and (out / "experiment.png").is_file()
+    # --scratch-epochs: at least --steps, more where a set needs them for that many epochs.
+    assert main(["experiment", "paper", "--task", "pick", "--seeds", "2", "--budgets", "10,15",
+                 "--steps", "3000", "--scratch-epochs", "40", "--out", str(tmp_path / "e")]) == 0
+    assert rules == [None, StepRule(epochs=40.0, least=3000, most=30_000)]
+    assert rules[1] is not None and rules[1].steps(2_880, 64) == 3000  # pick's 40 demos
+    assert rules[1].steps(9_827, 64) == 6_142  # transport's
+
+
+def test_a_floor_step_rule_leaves_small_sets_alone() -> None:
+    rule = StepRule.at_least(3000, 40.0)
+    assert [rule.steps(w, 64) for w in (0, 720, 4_800, 4_801, 9_827, 10**7)] == \
+        [3000, 3000, 3000, 3001, 6_142, 30_000]
 
 
 def test_a_seed_on_record_is_not_run_again_even_where_its_work_folder_is_gone(

@@ -130,6 +130,8 @@ def test_teach_command_refuses_bad_arguments(tmp_path: Path) -> None:
     assert bad_task.returncode == 2 and "unknown task 'juggling'" in bad_task.stderr
     bad_rounds = run("--task", "pick", "--rounds", "-1")
     assert bad_rounds.returncode == 2 and "must not be negative" in bad_rounds.stderr
+    bad_rule = run("--task", "pick", "--scratch-epochs", "0", "--out", str(tmp_path / "a"))
+    assert bad_rule.returncode == 2 and "must be a positive number" in bad_rule.stderr
     assert not (tmp_path / "a").exists()
 
 
