@@ -15,7 +15,10 @@ policy step, from what the robot has when it acts:
 - ``consecutive``: how far the step's chunk departs from the one computed an action
   horizon earlier, over the actions both cover (the replanning's disagreement);
 - ``classifier``: a logistic regression on the three and the arm's speed, trained on the
-  calibration rounds' take-overs.
+  calibration rounds' take-overs;
+- each of the first three on its policy's own scale (``.../own``): over the median of the
+  same checkpoint's recent values (`control.core.own_scale`), since a threshold in the
+  signal's units does not carry over from one checkpoint to another.
 
 Thresholds are chosen on calibration rounds and measured on held-out ones.
 """
@@ -31,11 +34,14 @@ import numpy as np
 import torch
 
 from contract.episode import Source, intervention_segments, load_episode
+from control.core.own_scale import OwnScale
 from control.robot.description import ARM_SIDES
 from learning.checkpoint import Checkpoint
 from learning.dataset import find_episode_dirs, history_rows
 
-SIGNALS = ("spread", "denoising", "consecutive", "classifier")
+RAW_SIGNALS = ("spread", "denoising", "consecutive")
+OWN_SCALE = "/own"  # suffix: the signal over its checkpoint's own recent median
+SIGNALS = (*RAW_SIGNALS, "classifier", *(name + OWN_SCALE for name in RAW_SIGNALS))
 # Noise levels (fractions of the training schedule) the denoising error is averaged over.
 DENOISING_LEVELS = (0.2, 0.5, 0.8)
 
@@ -52,9 +58,11 @@ class EpisodeSignals:
     signals: dict[str, np.ndarray]  # name -> (n,) (NaN where there is none)
     arm_spread: np.ndarray  # (n, arms)
     arm_speed: np.ndarray  # (n,) largest arm-joint speed read (rad/s)
+    checkpoint: str = ""  # the policy that drove it: whose own scale its signals are on
 
     def to_dict(self) -> dict[str, Any]:
-        return {"episode_id": self.episode_id, "t": self.t.tolist(),
+        return {"episode_id": self.episode_id, "checkpoint": self.checkpoint,
+                "t": self.t.tolist(),
                 "policy": self.policy.tolist(), "takeovers": self.takeovers,
                 "signals": {k: _nan_list(v) for k, v in self.signals.items()},
                 "arm_spread": _nan_list(self.arm_spread), "arm_speed": self.arm_speed.tolist()}
@@ -66,7 +74,7 @@ class EpisodeSignals:
 
         return cls(d["episode_id"], arr(d["t"]), np.asarray(d["policy"], bool),
                    list(d["takeovers"]), {k: arr(v) for k, v in d["signals"].items()},
-                   arr(d["arm_spread"]), arr(d["arm_speed"]))
+                   arr(d["arm_spread"]), arr(d["arm_speed"]), d.get("checkpoint", ""))
 
 
 def _nan_list(a: np.ndarray) -> Any:
@@ -290,8 +298,12 @@ def roc(scores: Sequence[tuple[EpisodeSignals, np.ndarray]], window: float) -> R
     raised strictly above the threshold."""
     h, z = _scored(scores, window)
     thresholds = np.concatenate([[-np.inf], np.unique(np.concatenate([h[np.isfinite(h)], z]))])
-    recall = 1.0 - np.searchsorted(h, thresholds, side="right") / max(len(h), 1)
-    alarms = 1.0 - np.searchsorted(z, thresholds, side="right") / max(len(z), 1)
+    # No take-over (or no quiet step) scored, as when every score is still undefined: none
+    # foretold (or none raised in vain) at any threshold, not all of them.
+    recall = (1.0 - np.searchsorted(h, thresholds, side="right") / len(h) if len(h)
+              else np.zeros(len(thresholds)))
+    alarms = (1.0 - np.searchsorted(z, thresholds, side="right") / len(z) if len(z)
+              else np.zeros(len(thresholds)))
     return Roc(thresholds.tolist(), recall.tolist(), alarms.tolist(), len(h), len(z))
 
 
@@ -332,20 +344,33 @@ def auc(curve: Roc) -> float:
     return float(np.sum(np.diff(fa) * (rec[1:] + rec[:-1]) / 2))
 
 
+def own_scale_scores(episodes: Sequence[EpisodeSignals], name: str) -> list[np.ndarray]:
+    """Each episode's ``name`` signal over the median of its checkpoint's values before it,
+    the episodes of one checkpoint taken in the order given (as they were recorded): what
+    the copilot would have seen live, scale and all."""
+    scales: dict[str, OwnScale] = {}
+    return [scales.setdefault(e.checkpoint, OwnScale()).ratios(
+        np.where(e.policy, e.signals[name], np.nan)) for e in episodes]
+
+
 def compare(calibration: Sequence[EpisodeSignals], held_out: Sequence[EpisodeSignals],
             window: float = 2.0, max_false_alarms: float = 0.10) -> list[SignalResult]:
     """Each candidate: a threshold chosen on ``calibration`` at no more than
     ``max_false_alarms``, then measured on ``held_out``."""
     classifier = Classifier.fit(calibration, window)
 
-    def score(e: EpisodeSignals, name: str) -> np.ndarray:
-        return classifier(features(e)) if name == "classifier" else e.signals[name]
+    def scores(episodes: Sequence[EpisodeSignals], name: str) -> list[np.ndarray]:
+        if name == "classifier":
+            return [classifier(features(e)) for e in episodes]
+        if name.endswith(OWN_SCALE):
+            return own_scale_scores(episodes, name.removesuffix(OWN_SCALE))
+        return [e.signals[name] for e in episodes]
 
     results = []
     for name in SIGNALS:
-        cal = roc([(e, score(e, name)) for e in calibration], window)
+        cal = roc(list(zip(calibration, scores(calibration, name), strict=True)), window)
         threshold, recall, alarms = operating_point(cal, max_false_alarms)
-        scored = [(e, score(e, name)) for e in held_out]
+        scored = list(zip(held_out, scores(held_out, name), strict=True))
         test = roc(scored, window)
         results.append(SignalResult(name, threshold, (recall, alarms),
                                     at_threshold(scored, window, threshold), auc(test), test))

@@ -6,13 +6,20 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 from rich import progress
 from rich.console import Console
 from rich.table import Table
 
-from learning.help_signals import EpisodeSignals, SignalConfig, SignalResult, compare
+from learning.help_signals import (
+    OWN_SCALE,
+    EpisodeSignals,
+    SignalConfig,
+    SignalResult,
+    compare,
+)
 
 
 def _cache_name(folder: Path, checkpoint: Path) -> str:
@@ -33,7 +40,8 @@ def signals(rounds: list[tuple[Path, Path]], out: Path, config: SignalConfig, wh
     for folder, checkpoint in rounds:
         file = cache / _cache_name(folder, checkpoint)
         if file.is_file():
-            found += [EpisodeSignals.from_dict(d) for d in json.loads(file.read_text())]
+            found += [replace(EpisodeSignals.from_dict(d), checkpoint=str(checkpoint))
+                      for d in json.loads(file.read_text())]
         else:
             todo.append((folder, checkpoint, file))
     total = sum(len(find_episode_dirs([f])) for f, _, _ in todo)
@@ -46,7 +54,8 @@ def signals(rounds: list[tuple[Path, Path]], out: Path, config: SignalConfig, wh
             policy = load_checkpoint(checkpoint)
             done = []
             for path in find_episode_dirs([folder]):
-                done.append(episode_signals(policy, path, config))
+                done.append(replace(episode_signals(policy, path, config),
+                                    checkpoint=str(checkpoint)))
                 bar.advance(task)
             file.write_text(json.dumps([e.to_dict() for e in done]))
             found += done
@@ -76,6 +85,7 @@ def plot(results: list[SignalResult], path: Path, max_false_alarms: float) -> No
     for r in results:
         roc = r.held_out_roc
         ax.step(roc.false_alarms, roc.recall, where="post",
+                ls="--" if r.signal.endswith(OWN_SCALE) else "-",
                 label=f"{r.signal} (AUC {r.held_out_auc:.2f})")
         ax.plot([r.held_out[1]], [r.held_out[0]], "o", color=ax.lines[-1].get_color())
     ax.axvline(max_false_alarms, color="grey", ls=":", lw=1)
