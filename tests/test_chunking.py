@@ -249,3 +249,40 @@ def test_a_trained_policy_inpaints_the_prefix_the_runner_commits(tmp_path: Path)
     # help request reads (it had none under real-time chunking).
     assert all(d is not None and np.isfinite(d) and d >= 0 for d in rtc.doubts)
     assert max(d for d in rtc.doubts if d is not None) > 0
+
+
+@pytest.mark.parametrize("mode", ["async", "rtc"])
+def test_a_policy_asked_at_every_action_is_followed_without_falling_behind(mode: str) -> None:
+    """A policy whose chunk is one action (the tasks' experts, asked at every action): its
+    command tracks a joint moving at 0.5 rad/s. Real-time chunking's blend has to end before
+    the next chunk lands, or the robot keeps executing the chunk before last; it then lags
+    no more than the naive switch does."""
+    from control.policy.runner import PolicyRunner, RunnerConfig
+    from control.tasks.base import Observation
+
+    speed = 0.5
+
+    class Tracking:
+        obs_horizon = 1
+        action_dt = DT
+
+        def infer(self, history):  # type: ignore[no-untyped-def]
+            return np.array([[speed * history[-1].time, 0.0]])
+
+    runner = PolicyRunner(Tracking(), 2, np.full(2, -10.0), np.full(2, 10.0),
+                          RunnerConfig(simulated_latency=0.01, mode=mode))
+    assert runner.replan_every == 1
+    lags = []
+    for k in range(60):
+        t = k * DT
+        zero = np.zeros(2)
+        runner.observe(Observation(t, zero, zero, np.zeros(3), np.zeros(3), {}))
+        for sub in range(5):  # the joint loop, 5 times per action here
+            now = t + sub * DT / 5
+            action = runner.proposal(now)
+            if action is not None and k >= 10:
+                lags.append(speed * now - float(action[0]))
+    # The newest chunk was asked for at most one action ago and lands 10 ms after: the
+    # command is at most one action period plus that behind the motion it tracks.
+    assert len(lags) == 50 * 5
+    assert max(lags) <= speed * (DT + 0.01 + DT / 5) + 1e-9

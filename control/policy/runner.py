@@ -80,8 +80,6 @@ class PolicyRunner:
         self._upper = joint_upper
         self._history: collections.deque[Observation] = collections.deque(
             maxlen=max(1, policy.obs_horizon))
-        self.schedule = ChunkSchedule(self.config.mode, self.config.blend_steps,
-                                      joints=len(joint_lower))
         # A chunk computed, and when it lands (lockstep: at its simulated latency; threaded:
         # at once), with the generation it was asked in.
         self._pending: tuple[float, ActionChunk | None, str, int] | None = None
@@ -99,6 +97,13 @@ class PolicyRunner:
         self._latency = self.config.simulated_latency
         self.replan_every = (self.config.replan_every
                              or int(getattr(policy, "action_horizon", 1) or 1))
+        # rtc's blend hands over from the chunk a switch interrupts, so it has to end before
+        # the next switch: one that outlasts the replanning interval never ends, and the
+        # robot follows each chunk but one, late (a policy asked at every action, such as
+        # the tasks' experts, failed kitchen's grasp 4 times in 6 that way).
+        self.schedule = ChunkSchedule(self.config.mode,
+                                      min(self.config.blend_steps, self.replan_every - 1),
+                                      joints=len(joint_lower))
         # Threaded mode
         self._lock = threading.Lock()
         self._wake = threading.Event()
