@@ -14,8 +14,11 @@ do (end-effector pose, object relative to it):
   the world frame;
 - ``hand_gap``: the right TCP's position minus the left's (3): what a two-handed hold keeps
   constant;
-- ``hand_to_<object>``: for each of the task's object poses (``object_<object>`` columns,
-  position first), its position minus each TCP's (left, then right; 6).
+- ``hand_to_<object>``: for each of the task's objects recorded as a place
+  (``object_<name>_pose`` or ``object_<name>_position`` columns, position first), its
+  position minus each TCP's (left, then right; 6). The other object columns (a door's
+  angle, a one-hot, a bar's length) are not places: a hand's distance to them means
+  nothing.
 
 They are derived, not recorded: an episode of any age gives them, from its
 ``follower_position`` and ``base_pose`` columns.
@@ -36,10 +39,16 @@ OBJECT_PREFIX = "object_"  # recorded object columns: object_<name> (learning.da
 _POSE_SIZE = 9  # position + two rotation columns
 
 
+PLACE_SUFFIXES = ("_pose", "_position")  # object columns whose first three values are a point
+
+
 def hand_keys(object_columns: Sequence[str]) -> list[tuple[str, int]]:
-    """The derived (name, size) entries of a layout, after its ``object_columns``."""
+    """The derived (name, size) entries of a layout, after its ``object_columns``.
+    (Checkpoints made before only places were taken hold ``hand_to_`` entries for other
+    columns too; `hand_columns` still derives those, as they were trained.)"""
     keys = [(HAND_POSES, _POSE_SIZE * len(ARM_SIDES)), (HAND_GAP, 3)]
-    keys += [(HAND_TO + c[len(OBJECT_PREFIX):], 3 * len(ARM_SIDES)) for c in object_columns]
+    keys += [(HAND_TO + c[len(OBJECT_PREFIX):], 3 * len(ARM_SIDES)) for c in object_columns
+             if c.endswith(PLACE_SUFFIXES)]
     return keys
 
 

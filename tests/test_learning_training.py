@@ -437,9 +437,13 @@ def test_hand_features_are_the_robots_kinematics_and_the_same_when_acting(
     plain = load_episodes([demos])[1]
     names = [n for n, _ in layout.obs_keys]
     objects = [n.removeprefix("object_") for n in names if n.startswith("object_")]
+    # Only the objects recorded as places: pick's bar and bin, not its bar's length or
+    # its task's one-hot.
+    places = [o for o in objects if o.endswith(("_pose", "_position"))]
+    assert places == ["bar_pose", "bin_position"]
     assert names == [n for n, _ in plain.obs_keys] + ["hand_poses", "hand_gap"] + [
-        f"hand_to_{o}" for o in objects]
-    assert layout.obs_dim == plain.obs_dim + 18 + 3 + 6 * len(objects)
+        f"hand_to_{o}" for o in places]
+    assert layout.obs_dim == plain.obs_dim + 18 + 3 + 6 * len(places)
 
     config = replace(tiny(steps=2, val_fraction=0.0),
                      policy=replace(TINY_POLICY, hand_features=True))
@@ -462,14 +466,20 @@ def test_hand_features_are_the_robots_kinematics_and_the_same_when_acting(
         np.testing.assert_allclose(hands[9:12], tcp["right"].translation, atol=1e-6)
         np.testing.assert_allclose(hands[18:21],
                                    tcp["right"].translation - tcp["left"].translation, atol=1e-6)
-        first = np.asarray(obs.objects[objects[0]][:3])
-        np.testing.assert_allclose(hands[21:27], np.concatenate(
-            [first - tcp["left"].translation, first - tcp["right"].translation]), atol=1e-6)
+        for k, place in enumerate(places):
+            point = np.asarray(obs.objects[place][:3])
+            np.testing.assert_allclose(hands[21 + 6 * k:27 + 6 * k], np.concatenate(
+                [point - tcp["left"].translation, point - tcp["right"].translation]),
+                atol=1e-6)
         np.testing.assert_allclose(policy._low_dim(obs), row[i], atol=1e-6)
     chunk = policy.infer([obs])
     assert chunk.shape == (16, 20) and np.isfinite(chunk).all()
+    # A checkpoint made when every object column was taken as a place still gets its rows.
+    from learning.hand_features import HandKinematics, hand_columns
+    old = hand_columns(["hand_to_bar_length"], steps, HandKinematics())["hand_to_bar_length"]
+    assert old.shape == (len(row), 6) and np.isfinite(old).all()
     # An observation without the object its features are taken to: refused, with its name.
-    with pytest.raises(ValueError, match=f"object_{objects[0]}"):
+    with pytest.raises(ValueError, match=f"object_{places[0]}"):
         policy.infer([replace(obs, objects={})])
 
 
@@ -510,6 +520,7 @@ def test_the_train_command_trains_what_obs_says_and_says_what_is_missing(
     checkpoint = load_checkpoint(tmp_path / "h.pt")
     assert checkpoint.policy_config.hand_features
     names = [n for n, _ in checkpoint.layout.obs_keys]
-    objects = [n.removeprefix("object_") for n in names if n.startswith("object_")]
-    assert names[-2 - len(objects):] == ["hand_poses", "hand_gap"] + [
-        f"hand_to_{o}" for o in objects]
+    places = [n.removeprefix("object_") for n in names
+              if n.startswith("object_") and n.endswith(("_pose", "_position"))]
+    assert names[-2 - len(places):] == ["hand_poses", "hand_gap"] + [
+        f"hand_to_{o}" for o in places]
