@@ -29,6 +29,7 @@ def _cache_name(folder: Path, checkpoint: Path) -> str:
 def signals(rounds: list[tuple[Path, Path]], out: Path, config: SignalConfig, what: str
             ) -> list[EpisodeSignals]:
     """Each round's signals, computed once and kept in ``out`` (a stopped run goes on)."""
+    from contract.episode import read_meta
     from learning.checkpoint import load_checkpoint
     from learning.dataset import find_episode_dirs
     from learning.help_signals import episode_signals
@@ -53,7 +54,10 @@ def signals(rounds: list[tuple[Path, Path]], out: Path, config: SignalConfig, wh
         for folder, checkpoint, file in todo:
             policy = load_checkpoint(checkpoint)
             done = []
-            for path in find_episode_dirs([folder]):
+            # In the order they were recorded: a signal's own scale is the median of what
+            # its policy showed before it (learning.help_signals.own_scale_scores).
+            paths = sorted(find_episode_dirs([folder]), key=lambda p: read_meta(p).created_at)
+            for path in paths:
                 done.append(replace(episode_signals(policy, path, config),
                                     checkpoint=str(checkpoint)))
                 bar.advance(task)
